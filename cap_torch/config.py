@@ -1,0 +1,238 @@
+"""Named presets plus ``--key=value`` overrides, parsed into validated dataclasses.
+
+A preset is ``configs/NAME.toml``. Each entry point reads its own table of it (``[sim]``,
+``[train]``, ``[classic]``, ``[experiments]``); a missing table means that entry point's defaults.
+Overrides address dataclass fields by name, nested ones with dots (``--model.embed_dim=32``);
+``-`` and ``_`` are interchangeable. Unknown keys and values of the wrong type raise
+:class:`~cap_torch.errors.ConfigError` naming the key; range checks live in each dataclass's
+``__post_init__``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+from cap_torch.errors import ConfigError
+
+T = TypeVar("T")
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def preset_names(config_dir: Path = CONFIG_DIR) -> list[str]:
+    """Names of the presets in ``config_dir``."""
+    return sorted(p.stem for p in config_dir.glob("*.toml"))
+
+
+def load_preset(name: str, section: str, config_dir: Path = CONFIG_DIR) -> dict[str, Any]:
+    """Table ``section`` of preset ``name`` (a name in ``configs/`` or a path to a ``.toml``)."""
+    path = Path(name)
+    if path.suffix != ".toml":
+        path = config_dir / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(
+            f"no preset {name!r} (looked for {path}); choose one of {preset_names(config_dir)} "
+            "or pass a path to a .toml file"
+        )
+    try:
+        with path.open("rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"preset {path} is not valid TOML: {exc}") from None
+    table = data.get(section, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"preset {path}: [{section}] must be a table, got {table!r}")
+    return table
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` (a TOML value or a command-line string) to annotation ``tp``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: cannot be {value!r}")
+    if origin is typing.Literal:
+        for choice in args:
+            if value == choice or (isinstance(value, str) and str(choice) == value):
+                return choice
+        raise ConfigError(f"{key}={value!r} is not one of {list(args)}")
+    if origin in (tuple, list):
+        if isinstance(value, str):
+            value = [v for v in (s.strip() for s in value.split(",")) if v] if value.strip() else []
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}={value!r}: expected a list (comma-separated on the command line)")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{key}={value!r}: expected {len(args)} values")
+            items = [_coerce(v, a, key) for v, a in zip(value, args)]
+        else:
+            item_tp = args[0] if args else Any
+            items = [_coerce(v, item_tp, key) for v in value]
+        return tuple(items) if origin is tuple else items
+    if origin in (dict, Mapping) or tp is dict:
+        if isinstance(value, str):
+            try:
+                value = json.loads(value)
+            except json.JSONDecodeError:
+                raise ConfigError(f"{key}={value!r}: expected a JSON object") from None
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}={value!r}: expected a table")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{key}={value!r}: expected true or false")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}={value!r}: expected an integer")
+        if isinstance(value, int):
+            return value
+        try:
+            return int(str(value))
+        except ValueError:
+            raise ConfigError(f"{key}={value!r}: expected an integer") from None
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}={value!r}: expected a number")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}={value!r}: expected a number") from None
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}={value!r}: expected a string")
+        return value
+    if tp is Path:
+        return Path(value)
+    raise ConfigError(f"{key}: unsupported config type {tp!r}")
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+    """Build dataclass ``cls`` from a (nested) mapping, rejecting unknown keys."""
+    types_ = _field_types(cls)
+    kwargs: dict[str, Any] = {}
+    for raw_key, value in data.items():
+        name = raw_key.replace("-", "_")
+        key = f"{prefix}{raw_key}"
+        if name not in types_:
+            raise ConfigError(
+                f"unknown config key {key!r}; valid keys here: {sorted(types_)}"
+            )
+        tp = types_[name]
+        if _is_dataclass_type(tp):
+            if isinstance(value, tp):
+                kwargs[name] = value
+                continue
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{key} is a table of settings, got {value!r}")
+            kwargs[name] = from_dict(tp, value, prefix=f"{key}.")
+        else:
+            kwargs[name] = _coerce(value, tp, key)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix or cls.__name__}: {exc}") from None
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """JSON-ready view of a config dataclass (paths and tuples become strings and lists)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, Path):
+            return str(v)
+        return v
+
+    return plain(cfg)
+
+
+def parse_overrides(args: Sequence[str]) -> dict[str, Any]:
+    """``["--a.b=1", "--c", "2"]`` -> ``{"a": {"b": "1"}, "c": "2"}`` (values stay strings)."""
+    out: dict[str, Any] = {}
+    i = 0
+    args = list(args)
+    while i < len(args):
+        arg = args[i]
+        if not arg.startswith("--") or arg == "--":
+            raise ConfigError(f"unexpected argument {arg!r}; overrides look like --key=value")
+        body = arg[2:]
+        if "=" in body:
+            key, value = body.split("=", 1)
+        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
+            key, value = body, args[i + 1]
+            i += 1
+        else:
+            raise ConfigError(f"override {arg!r} has no value; write --{body}=VALUE")
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override --{key} conflicts with an earlier --{part}")
+        node[parts[-1]] = value
+        i += 1
+    return out
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        k = k.replace("-", "_")
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(
+    cls: type[T],
+    section: str,
+    preset: str = "default",
+    overrides: Sequence[str] | Mapping[str, Any] = (),
+    config_dir: Path = CONFIG_DIR,
+) -> T:
+    """Preset ``preset``'s table ``section``, updated by ``overrides``, as a validated ``cls``."""
+    data = {k.replace("-", "_"): v for k, v in load_preset(preset, section, config_dir).items()}
+    extra = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
+    return from_dict(cls, _merge(data, extra))

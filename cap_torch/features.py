@@ -1,0 +1,50 @@
+"""The dataset contract: feature names, affordances and categories.
+
+The simulator writes these LeRobot features and every model reads them; nothing else crosses
+between the two. Names here are public API: renaming one breaks recorded datasets.
+"""
+
+from __future__ import annotations
+
+#: The seed's seven object categories (its table 3), in index order.
+CATEGORIES: tuple[str, ...] = ("box", "cabinet", "chair", "door", "shelf", "table", "ground")
+
+#: The six affordances in index order; the first three are measured by experiments.
+AFFORDANCES: tuple[str, ...] = (
+    "traversable",
+    "movable",
+    "supportive",
+    "magnetic",
+    "lockable",
+    "flammable",
+)
+BASE_AFFORDANCES: tuple[str, ...] = AFFORDANCES[:3]
+NEW_AFFORDANCES: tuple[str, ...] = AFFORDANCES[3:]
+
+#: Value stored in ``affordance`` where an experiment gave no outcome for a frame.
+UNKNOWN_AFFORDANCE = -1.0
+#: Value stored in ``category`` where the frame's episode is weakly labelled.
+UNKNOWN_CATEGORY = -1
+
+IMAGE = "observation.images.front"
+STATE = "observation.state"
+ACTION = "action"
+AFFORDANCE = "affordance"
+AFFORDANCE_MASK = "affordance_mask"
+CATEGORY = "category"
+GT_AFFORDANCE = "gt.affordance"
+GT_CATEGORY = "gt.category"
+GT_OBJECT_ID = "gt.object_id"
+
+#: Features every cap_torch dataset has; readers check for all of them.
+REQUIRED_FEATURES: tuple[str, ...] = (
+    IMAGE,
+    STATE,
+    ACTION,
+    AFFORDANCE,
+    AFFORDANCE_MASK,
+    CATEGORY,
+    GT_AFFORDANCE,
+    GT_CATEGORY,
+    GT_OBJECT_ID,
+)

@@ -1,0 +1,174 @@
+"""Evaluation shared by the learned and the classic models (section 6.2).
+
+All functions take NumPy arrays (tensors are converted) and return plain floats or arrays, so
+the numbers in a report come from one place whatever produced the predictions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from cap_torch import inference
+from cap_torch.errors import CapError
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def affordance_errors(pred, truth, mask=None) -> np.ndarray:
+    """Per-affordance error rate xi^k over the frames where the truth is known; ``(K,)``.
+
+    An affordance with no known value in the set gets NaN.
+    """
+    pred, truth = _np(pred).astype(bool), _np(truth).astype(bool)
+    m = np.ones_like(truth, dtype=bool) if mask is None else _np(mask).astype(bool)
+    if pred.shape != truth.shape or m.shape != truth.shape:
+        raise CapError(f"pred {pred.shape}, truth {truth.shape} and mask {m.shape} must match")
+    wrong = ((pred != truth) & m).sum(0)
+    n = m.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, wrong / np.maximum(n, 1), np.nan)
+
+
+def average_error(pred, truth, mask=None) -> float:
+    """xi_1 (eq. 63): the mean error over all known (frame, affordance) pairs."""
+    pred, truth = _np(pred).astype(bool), _np(truth).astype(bool)
+    m = np.ones_like(truth, dtype=bool) if mask is None else _np(mask).astype(bool)
+    n = m.sum()
+    return float(((pred != truth) & m).sum() / n) if n else float("nan")
+
+
+def group_error(pred, truth, mask=None) -> float:
+    """xi_inf (eq. 64): the fraction of frames with any affordance wrong.
+
+    Only frames whose K affordances are all known count.
+    """
+    pred, truth = _np(pred).astype(bool), _np(truth).astype(bool)
+    m = np.ones_like(truth, dtype=bool) if mask is None else _np(mask).astype(bool)
+    full = m.all(1)
+    if not full.any():
+        return float("nan")
+    return float((pred[full] != truth[full]).any(1).mean())
+
+
+def independent_group_error(per_affordance) -> float:
+    """The group error expected if affordance errors were independent (eq. 66)."""
+    xi = _np(per_affordance).astype(float)
+    return float(1.0 - np.prod(1.0 - xi))
+
+
+def confusion_matrix(true, pred, n_true: int, n_pred: int | None = None) -> np.ndarray:
+    """Counts ``F[i, j]`` of frames of true category i assigned to category j."""
+    true, pred = _np(true).astype(int), _np(pred).astype(int)
+    n_pred = n_true if n_pred is None else n_pred
+    keep = true >= 0
+    f = np.zeros((n_true, n_pred), dtype=np.int64)
+    np.add.at(f, (true[keep], pred[keep]), 1)
+    return f
+
+
+def match_categories(conf: np.ndarray) -> np.ndarray:
+    """The one-to-one map learned -> true category maximising agreement (Hungarian method).
+
+    Used for category error when categories were learned without fixed labels, so the learned
+    index carries no name. Returns ``perm`` with ``perm[j]`` the true category of learned j
+    (-1 for learned categories left unmatched when there are more of them).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    rows, cols = linear_sum_assignment(-conf)
+    perm = np.full(conf.shape[1], -1, dtype=int)
+    perm[cols] = rows
+    return perm
+
+
+def category_error(true, pred, n_categories: int, match: bool = False) -> float:
+    """Fraction of labelled frames whose predicted category is wrong.
+
+    With ``match=True`` learned categories are first mapped to true ones by
+    :func:`match_categories` (for models trained without category labels).
+    """
+    true, pred = _np(true).astype(int), _np(pred).astype(int)
+    keep = true >= 0
+    if not keep.any():
+        return float("nan")
+    if match:
+        n_pred = int(max(pred.max() + 1, n_categories))
+        perm = match_categories(confusion_matrix(true, pred, n_categories, n_pred))
+        pred = perm[pred]
+    return float((pred[keep] != true[keep]).mean())
+
+
+@dataclass
+class Evaluation:
+    """Every section 6.2 figure for one model on one set of frames."""
+
+    affordance_error: np.ndarray  # (K,) per affordance, from the marginals (eq. 60)
+    average_error: float  # xi_1, eq. 63
+    group_error: float  # xi_inf, eq. 64, from the joint prediction (eq. 62)
+    group_error_marginal: float  # xi_inf from per-affordance predictions
+    independent_group_error: float  # eq. 66
+    category_error: float  # NaN for DP
+    confusion: np.ndarray | None = None  # (N_true, N_learned) counts
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self, names: list[str] | None = None) -> dict[str, float]:
+        names = names or [f"a{k}" for k in range(len(self.affordance_error))]
+        out = {f"error/{n}": float(e) for n, e in zip(names, self.affordance_error)}
+        out.update(
+            {
+                "error/average": self.average_error,
+                "error/group": self.group_error,
+                "error/group_marginal": self.group_error_marginal,
+                "error/group_independent": self.independent_group_error,
+                "error/category": self.category_error,
+            }
+        )
+        return out
+
+
+def evaluate(
+    log_post,
+    logits,
+    truth,
+    mask=None,
+    true_category=None,
+    n_categories: int | None = None,
+    match_categories: bool = False,
+    joint: bool = True,
+) -> Evaluation:
+    """Evaluate a CA (or DP, with N = 1) model from its factors ``log p(c|x)`` and logits.
+
+    Affordances are predicted one at a time by eq. 60 for the per-affordance errors, and as a
+    set by eq. 62 for the group error (``joint=False`` uses the marginals for both).
+    """
+    log_post_t, logits_t = inference._as_tensors(log_post, logits)
+    p1 = inference.marginal(log_post_t, logits_t)
+    pred = _np(p1) > 0.5
+    truth = _np(truth)
+    per = affordance_errors(pred, truth, mask)
+    if joint and logits_t.shape[-1] <= inference.MAX_JOINT_K:
+        joint_pred = _np(inference.joint_map(log_post_t, logits_t)[0]) > 0.5
+    else:
+        joint_pred = pred
+    cat_err, conf = float("nan"), None
+    if true_category is not None and log_post_t.shape[1] > 1:
+        n_true = n_categories or log_post_t.shape[1]
+        learned = _np(log_post_t.argmax(1))
+        conf = confusion_matrix(true_category, learned, n_true, log_post_t.shape[1])
+        cat_err = category_error(true_category, learned, n_true, match=match_categories)
+    return Evaluation(
+        affordance_error=per,
+        average_error=average_error(pred, truth, mask),
+        group_error=group_error(joint_pred, truth, mask),
+        group_error_marginal=group_error(pred, truth, mask),
+        independent_group_error=independent_group_error(np.nan_to_num(per)),
+        category_error=cat_err,
+        confusion=conf,
+    )
