@@ -1,0 +1,150 @@
+"""The dataset layer: LeRobot round trip, atomic writes, image statistics, object splits."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cap_torch import features as ft
+from cap_torch.data import DatasetWriter, Frames, check_dataset_root, load_frames, split_by_object
+from cap_torch.errors import CapError
+
+
+def _frame(rng, size, cat, obj, labelled):
+    aff = rng.integers(0, 2, 6).astype(np.float32)
+    mask = np.zeros(6, bool)
+    if labelled:
+        mask[:3] = True
+    return {
+        ft.IMAGE: rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        ft.STATE: rng.normal(size=6),
+        ft.ACTION: rng.normal(size=2),
+        ft.AFFORDANCE: np.where(mask, aff, ft.UNKNOWN_AFFORDANCE),
+        ft.AFFORDANCE_MASK: mask,
+        ft.CATEGORY: cat if labelled else ft.UNKNOWN_CATEGORY,
+        ft.GT_AFFORDANCE: aff,
+        ft.GT_CATEGORY: cat,
+        ft.GT_OBJECT_ID: obj,
+        "gt.mass": np.float32(obj * 0.5),
+    }
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    root = tmp_path_factory.mktemp("data") / "ds"
+    w = DatasetWriter(root, fps=4, image_size=12, property_features={"mass": {"dtype": "float32"}})
+    episodes = []
+    for e in range(14):
+        frames = [_frame(rng, 12, e % 7, 100 + e, labelled=i % 2 == 0) for i in range(3)]
+        w.add_episode(frames)
+        episodes.append(frames)
+    assert not root.exists(), "the dataset must not appear before finalize()"
+    w.finalize()
+    return root, episodes
+
+
+def test_round_trip_is_exact(recorded):
+    root, episodes = recorded
+    frames = load_frames(root)
+    flat = [f for ep in episodes for f in ep]
+    assert len(frames) == len(flat) == 42
+    np.testing.assert_array_equal(frames.images, np.stack([f[ft.IMAGE] for f in flat]))
+    np.testing.assert_array_equal(frames.affordance, np.stack([f[ft.AFFORDANCE] for f in flat]))
+    np.testing.assert_array_equal(frames.affordance_mask, np.stack([f[ft.AFFORDANCE_MASK] for f in flat]))
+    np.testing.assert_array_equal(frames.category, [f[ft.CATEGORY] for f in flat])
+    np.testing.assert_array_equal(frames.object_id, [f[ft.GT_OBJECT_ID] for f in flat])
+    np.testing.assert_array_equal(frames.episode, np.repeat(np.arange(14), 3))
+    np.testing.assert_allclose(frames.properties["mass"].reshape(-1), [f["gt.mass"] for f in flat])
+    assert frames.affordance_names == ft.AFFORDANCES and frames.category_names == ft.CATEGORIES
+
+
+def test_image_stats_are_exact(recorded):
+    root, episodes = recorded
+    imgs = np.stack([f[ft.IMAGE] for ep in episodes for f in ep]).astype(np.float64) / 255
+    stats = json.loads((root / "meta" / "stats.json").read_text())[ft.IMAGE]
+    np.testing.assert_allclose(np.ravel(stats["mean"]), imgs.reshape(-1, 3).mean(0), rtol=1e-12)
+    np.testing.assert_allclose(np.ravel(stats["std"]), imgs.reshape(-1, 3).std(0), rtol=1e-12)
+
+
+def test_plain_lerobot_reads_it(recorded):
+    root, _ = recorded
+    code = (
+        "import sys; from lerobot.datasets.lerobot_dataset import LeRobotDataset;"
+        f"ds = LeRobotDataset('x/y', root={str(root)!r}); item = ds[4];"
+        "assert 'cap_torch' not in sys.modules;"
+        "print(len(ds), tuple(item['observation.images.front'].shape), item['affordance'].tolist())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"HF_HUB_OFFLINE": "1", "PATH": ""})
+    assert out.returncode == 0, out.stderr
+    n, shape = out.stdout.split(" (")[0], out.stdout.split("(")[1].split(")")[0]
+    assert n == "42" and shape == "3, 12, 12"
+
+
+def test_existing_output_is_refused_and_kept(recorded, tmp_path):
+    root, _ = recorded
+    before = sorted(p.name for p in root.rglob("*"))
+    with pytest.raises(CapError, match="already exists.*--overwrite"):
+        DatasetWriter(root, fps=4, image_size=12)
+    assert sorted(p.name for p in root.rglob("*")) == before
+
+
+def test_unfinished_recording_does_not_load(tmp_path):
+    rng = np.random.default_rng(1)
+    root = tmp_path / "killed"
+    w = DatasetWriter(root, fps=4, image_size=8)
+    w.add_episode([_frame(rng, 8, 0, 1, True)])
+    # no finalize(): as after a kill
+    with pytest.raises(CapError, match="unfinished recording"):
+        load_frames(root)
+
+
+def test_missing_files_are_named(recorded, tmp_path):
+    import shutil
+
+    root, _ = recorded
+    broken = tmp_path / "broken"
+    shutil.copytree(root, broken)
+    (broken / "meta" / "stats.json").unlink()
+    with pytest.raises(CapError, match="incomplete.*meta/stats.json"):
+        check_dataset_root(broken)
+
+
+def test_wrong_image_size_is_an_error(tmp_path):
+    rng = np.random.default_rng(2)
+    w = DatasetWriter(tmp_path / "ds", fps=4, image_size=8)
+    with pytest.raises(CapError, match=r"must be uint8 \(8, 8, 3\)"):
+        w.add_episode([_frame(rng, 12, 0, 1, True)])
+
+
+def test_split_by_object_is_disjoint_and_balanced():
+    rng = np.random.default_rng(3)
+    n_obj = 70
+    obj = np.repeat(np.arange(n_obj), 4)
+    cat = obj % 7
+    k = 6
+    frames = Frames(
+        images=np.zeros((len(obj), 2, 2, 3), np.uint8),
+        state=np.zeros((len(obj), 6), np.float32),
+        action=np.zeros((len(obj), 2), np.float32),
+        affordance=np.zeros((len(obj), k), np.float32),
+        affordance_mask=np.ones((len(obj), k), bool),
+        category=cat,
+        gt_affordance=rng.integers(0, 2, (len(obj), k)).astype(np.float32),
+        gt_category=cat,
+        object_id=obj,
+        episode=obj,
+    )
+    parts = split_by_object(frames, (0.6, 0.2, 0.2), seed=0)
+    ids = [set(p.object_id.tolist()) for p in parts]
+    assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
+    assert sum(len(p) for p in parts) == len(frames)
+    assert [len(i) for i in ids] == [42, 14, 14]  # 6/2/2 objects of each of the 7 categories
+    for p in parts:
+        assert np.bincount(p.gt_category, minlength=7).min() > 0
+    again = split_by_object(frames, (0.6, 0.2, 0.2), seed=0)
+    assert all(np.array_equal(a.object_id, b.object_id) for a, b in zip(parts, again))
+    with pytest.raises(CapError, match="sum to 1"):
+        split_by_object(frames, (0.6, 0.6))
