@@ -1,0 +1,75 @@
+"""Inference speed of the exported (ONNX) model with onnxruntime on 2 threads at 64x64.
+
+    .venv/bin/python benchmarks/bench_inference.py [CHECKPOINT] [--threads 2] [--batch 256]
+
+Without a checkpoint a freshly initialised model of the default config is exported (speed
+does not depend on the weights). Prints batched frames/s and single-frame latency, medians
+over repeats, with the PyTorch eager model measured side by side for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cap_torch.config import load_config
+from cap_torch.models import CAPModel, JobConfig
+from cap_torch.models.export import export_onnx, onnx_session
+
+
+def median_seconds(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("checkpoint", nargs="?", default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--config", default="default")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.checkpoint:
+        model = CAPModel.from_pretrained(args.checkpoint)
+    else:
+        cfg = load_config(JobConfig, "train", args.config).model
+        if cfg.image_size == 0:
+            cfg = type(cfg)(**{**cfg.__dict__, "image_size": 64})
+        torch.manual_seed(0)
+        model = CAPModel(cfg).eval()
+    size = model.config.image_size
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model, Path(tmp) / "model.onnx")
+        sess = onnx_session(path, threads=args.threads)
+        rng = np.random.default_rng(0)
+        batch = rng.integers(0, 256, (args.batch, size, size, 3), dtype=np.uint8)
+        one = batch[:1]
+        t_batch = median_seconds(lambda: sess.run(None, {"images": batch}), args.repeats)
+        t_one = median_seconds(lambda: sess.run(None, {"images": one}), args.repeats * 10)
+        t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3))
+        t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3)
+    c = model.config
+    print(f"model: {c.learner}, {size}x{size}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
+          f"D={c.embed_dim}, N={c.n_categories}, K={c.n_affordances}; threads: {args.threads}")
+    print(f"onnxruntime batched ({args.batch} frames): {args.batch / t_batch:.0f} frames/s (median of {args.repeats})")
+    print(f"onnxruntime single frame: {1000 * t_one:.2f} ms (median of {args.repeats * 10})")
+    print(f"pytorch eager batched: {args.batch / t_batch_pt:.0f} frames/s; single frame {1000 * t_one_pt:.2f} ms")
+    print(f"onnxruntime / pytorch speed-up: batched {t_batch_pt / t_batch:.2f}x, single {t_one_pt / t_one:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

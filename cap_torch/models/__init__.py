@@ -1,0 +1,40 @@
+"""Learned category-affordance models (chapters IV-V) on a CNN encoder.
+
+Public API (used by ``train.py``, ``cap_torch.predict`` and ``cap_torch.experiments``):
+
+- :class:`ModelConfig`, :class:`TrainConfig`, :class:`JobConfig`: settings (``cap_torch.models.config``).
+  ``ModelConfig.learner`` is ``"ca_full"`` (eq. 22), ``"ca_chain"`` (eq. 18) or ``"dp"`` (eq. 9);
+  ``dp_mode`` is ``"shared"`` (one encoder, a head per affordance) or ``"separate"`` (an encoder
+  per affordance); ``fixed_labels`` picks eq. 57 (posterior fixed to given labels, eq. 58) over
+  eq. 28 for frames whose category is given.
+- :class:`CAPModel`: ``forward(batch) -> (loss, info)``; ``factors(images) -> (log_post (B, N),
+  logits (B, N, K))`` for uint8 ``(B, H, W, 3)`` arrays or float ``(B, 3, H, W)`` tensors
+  (``log_post`` is zeros ``(B, 1)`` for DP); ``embed(images) -> z (B, D)``; ``log_p_z(images)``;
+  ``add_category(images, name=...)`` (section 8.2.3); ``save_pretrained(path)`` /
+  ``CAPModel.from_pretrained(path)``.
+- ``fit(train: Frames, val: Frames | None, model_cfg, train_cfg, *, log_dir=None, progress=True,
+  checkpoint_dir=None, resume=True) -> (CAPModel, history: list[dict])``, plus the pieces
+  ``update(model, batch, optimizer, cfg)`` and ``evaluate(model, data)``.
+- ``learn_new_affordance(model, frames, affordance, *, eps=0.05, ...) -> NewAffordanceHead`` with
+  ``.factors(images) -> (log_post, logits (B, N, 1))`` (section 6.6, eqs. 67-68).
+- ``learn_continuous_affordance(model, images, targets, ...) -> RegressionHead`` (eq. 87).
+- ``export_onnx(model, path)`` / ``check_onnx(model, path, images)``.
+
+Learned categories without labels are identified up to a permutation; with ``fixed_labels``
+category slot i is ``ModelConfig.categories[i]``.
+"""
+
+from cap_torch.models.cap_model import CAPModel
+from cap_torch.models.config import AugmentConfig, JobConfig, ModelConfig, TrainConfig
+from cap_torch.models.training import evaluate, fit, update
+
+__all__ = [
+    "AugmentConfig",
+    "CAPModel",
+    "JobConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "evaluate",
+    "fit",
+    "update",
+]

@@ -1,0 +1,212 @@
+"""CAPModel: encoder, category head and affordance heads behind one ``nn.Module``.
+
+At test time a model reduces to ``factors(images) -> (log_post (B, N), logits (B, N, K))``;
+marginals, conditioning on measured affordances and the joint prediction are computed from
+those by :mod:`cap_torch.inference`, apart from the module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from cap_torch.errors import CapError
+from cap_torch.models import likelihood
+from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads
+from cap_torch.models.category_head import MixtureCategoryHead
+from cap_torch.models.config import ModelConfig
+from cap_torch.models.encoder import Encoder
+
+
+def to_pixels(images, image_size: int) -> torch.Tensor:
+    """Frames as float ``(B, 3, H, W)`` in [0, 1], checked.
+
+    Accepts uint8 arrays or tensors ``(B, H, W, 3)`` (or one frame ``(H, W, 3)``), and float
+    tensors or arrays ``(B, 3, H, W)`` already in [0, 1].
+    """
+    x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else torch.as_tensor(images)
+    if x.dtype == torch.uint8:
+        if x.ndim == 3:
+            x = x.unsqueeze(0)
+        if x.ndim != 4 or x.shape[-1] != 3:
+            raise CapError(f"uint8 images must be (B, H, W, 3) RGB, got shape {tuple(x.shape)}")
+        x = x.permute(0, 3, 1, 2).float().div_(255.0)
+    elif torch.is_floating_point(x):
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise CapError(f"float images must be (B, 3, H, W) in [0, 1], got shape {tuple(x.shape)}")
+        x = x.float()
+        if not torch.isfinite(x).all():
+            raise CapError("the image batch contains NaN or infinite pixels; check the frames before predicting")
+    else:
+        raise CapError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {x.dtype}")
+    if tuple(x.shape[2:]) != (image_size, image_size):
+        raise CapError(
+            f"images are {x.shape[2]}x{x.shape[3]} but the model takes {image_size}x{image_size}; "
+            f"resize them (python -m cap_torch.predict --resize) or train with --model.image_size={x.shape[2]}"
+        )
+    return x
+
+
+class CAPModel(nn.Module):
+    """A CA-full, CA-chain or DP model (``config.learner``) on a shared CNN encoder."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        if config.image_size == 0:
+            raise CapError("ModelConfig.image_size=0 (match the dataset) is resolved by fit(); set the size to build a model directly")
+        self.config = config
+        c = config
+        k, d = c.n_affordances, c.embed_dim
+        self.separate = c.learner == "dp" and c.dp_mode == "separate"
+        if self.separate:
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage) for _ in range(k))
+            self.heads: nn.Module = SeparateDPHeads(k, d)
+        else:
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
+            n = c.n_categories
+            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d)
+        if c.learner != "dp":
+            self.category_head = MixtureCategoryHead(
+                c.n_categories, c.n_components, d, reg_covar=c.reg_covar, init_scale=c.init_scale
+            )
+        # frames with log p(z) below this are flagged out of distribution (set by fit)
+        self.register_buffer("ood_threshold", torch.tensor(float("-inf")))
+
+    # -- tensors in, tensors out (used by training and export) --------------------------------
+
+    @property
+    def has_categories(self) -> bool:
+        return self.config.learner != "dp"
+
+    def embed_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
+        """z: ``(B, D)``, or ``(B, K, D)`` for DP with separate encoders."""
+        if self.separate:
+            return torch.stack([enc(pixels) for enc in self.encoders], dim=1)  # (B, K, D)
+        return self.encoder(pixels)  # (B, D)
+
+    def factors_from_z(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits = self.heads(z)  # (B, N, K)
+        if self.has_categories:
+            return self.category_head.log_posterior(z), logits  # (B, N) eq. 49
+        return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
+
+    def factors_from_pixels(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
+        return self.factors_from_z(self.embed_pixels(pixels))
+
+    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None, density_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+        """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
+        ``affordance_mask (B, K)`` and optionally ``category (B,)``.
+
+        ``fixed_labels`` overrides ``config.fixed_labels`` (eq. 57 vs eq. 28); DP ignores it.
+        """
+        pixels = batch["pixels"]
+        targets, mask = batch["affordance"], batch["affordance_mask"].bool()
+        if not torch.isfinite(pixels).all() or not torch.isfinite(torch.where(mask, targets, 0)).all():
+            raise CapError("the batch contains NaN or infinite values (pixels or observed affordances)")
+        z = self.embed_pixels(pixels)
+        log_post, logits = self.factors_from_z(z)
+        fixed = self.config.fixed_labels if fixed_labels is None else fixed_labels
+        log_p_x = self.category_head.log_p_z(z) if self.has_categories else None
+        loss, terms = likelihood.ca_objective(
+            log_post=log_post,
+            logits=logits,
+            targets=targets,
+            mask=mask,
+            category=batch.get("category"),
+            fixed_labels=fixed and self.has_categories,
+            log_p_x=log_p_x,
+            density_weight=density_weight if self.has_categories else 0.0,
+        )
+        info = {"loss": loss.detach(), **terms}
+        return loss, info
+
+    # -- arrays in, CPU tensors out (inference API) ----------------------------------------------
+
+    def _batched(self, images, fn, batch_size: int):
+        size = self.config.image_size
+        if not isinstance(images, (np.ndarray, torch.Tensor)):
+            images = np.asarray(images)
+        if images.ndim == 3 and images.dtype in (np.uint8, torch.uint8):
+            images = images[None]  # one frame (H, W, 3)
+        was_training = self.training
+        self.eval()
+        dev = next(self.parameters()).device
+        try:
+            with torch.no_grad():
+                # converted chunk by chunk: a float copy of every frame at once can be large
+                outs = [fn(to_pixels(images[i : i + batch_size], size).to(dev)) for i in range(0, len(images), batch_size)]
+                if not outs:
+                    outs = [fn(to_pixels(images, size).to(dev))]
+        finally:
+            self.train(was_training)
+        if isinstance(outs[0], tuple):
+            return tuple(torch.cat([o[j] for o in outs]).detach().cpu() for j in range(len(outs[0])))
+        return torch.cat(outs).detach().cpu()
+
+    def factors(self, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log_post (B, N), logits (B, N, K))`` for uint8 ``(B, H, W, 3)`` or float
+        ``(B, 3, H, W)`` frames, in eval mode without gradients. DP gives ``log_post = 0 (B, 1)``."""
+        return self._batched(images, self.factors_from_pixels, batch_size)
+
+    def embed(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """z ``(B, D)`` (``(B, K * D)`` for DP with separate encoders)."""
+        return self._batched(images, lambda p: self.embed_pixels(p).flatten(1), batch_size)
+
+    def log_p_z(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """log p(z) under the category mixtures, ``(B,)``; low values flag unfamiliar frames."""
+        if not self.has_categories:
+            raise CapError("a DP model has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
+        return self._batched(images, lambda p: self.category_head.log_p_z(self.embed_pixels(p)), batch_size)
+
+    def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """``(B,)`` bool: log p(z) below the threshold calibrated on the training frames."""
+        return self.log_p_z(images, batch_size=batch_size) < self.ood_threshold.cpu()
+
+    # -- growing the model -------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def add_category(self, images, *, name: str, affordance=None, affordance_mask=None, prior: float | None = None, eps: float = 0.05) -> int:
+        """Append category ``name`` learned from frames of it, leaving the others unchanged
+        (section 8.2.3). Its mixture is fitted to the frames' embeddings; its affordance heads
+        start from the label frequencies clipped as in eqs. 67-68 (0.5 where no label is given),
+        with zero appearance weights. Returns the new category index."""
+        from cap_torch.models.new_affordance import clipped_rate
+
+        if not self.has_categories:
+            raise CapError("a DP model has no categories to add to; use a ca_full or ca_chain model")
+        if name in self.config.categories:
+            raise CapError(f"category {name!r} already exists ({list(self.config.categories)})")
+        z = self.embed(images)  # (S, D)
+        k = self.config.n_affordances
+        if affordance is None:
+            p = torch.full((k,), 0.5)
+        else:
+            y = torch.as_tensor(np.asarray(affordance), dtype=torch.float32)  # (S, K)
+            m = torch.as_tensor(np.asarray(affordance_mask), dtype=torch.bool) if affordance_mask is not None else torch.ones_like(y, dtype=torch.bool)
+            q = torch.ones(len(y), 1)  # every frame is of the new category
+            p = torch.stack([clipped_rate(y[:, j], m[:, j], q, eps=eps)[0][0] if m[:, j].any() else torch.tensor(0.5) for j in range(k)])
+        idx = self.category_head.add_category(z.to(self.category_head.mean.device), prior=prior)
+        self.heads.add_category(torch.zeros(k, self.config.embed_dim), torch.logit(p))
+        self.config = dataclasses.replace(self.config, categories=(*self.config.categories, name))
+        return idx
+
+    # -- checkpoints -------------------------------------------------------------------------------
+
+    def save_pretrained(self, path: str | Path, *, extra: Mapping | None = None) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` into folder ``path``, atomically."""
+        from cap_torch.models.checkpoint import save_model
+
+        return save_model(self, path, extra=extra)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, *, map_location: str = "cpu") -> CAPModel:
+        """Load a folder written by :meth:`save_pretrained` (no pickles are read)."""
+        from cap_torch.models.checkpoint import load_model
+
+        return load_model(path, map_location=map_location)

@@ -1,0 +1,212 @@
+"""Settings of the learned CA models (:class:`ModelConfig`), of their training loop
+(:class:`TrainConfig`) and of the ``train.py`` job that trains and compares them (:class:`JobConfig`).
+
+The ``[train]`` table of a preset is a :class:`JobConfig`; its sub-tables ``[train.model]`` and
+``[train.fit]`` are the other two, so ``--model.embed_dim=32`` and ``--fit.steps=100`` work on the
+command line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from cap_torch import features as ft
+from cap_torch.errors import ConfigError
+
+LEARNERS = ("ca_full", "ca_chain", "dp")
+
+
+def _positive(name: str, value, allow_zero: bool = False) -> None:
+    if value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(f"{name}={value!r} must be {bound}")
+
+
+@dataclass
+class AugmentConfig:
+    """Random image changes applied to training frames only (never at evaluation)."""
+
+    flip: bool = True
+    """Mirror a frame left-right with probability 1/2 (affordances do not depend on handedness)."""
+    shift: int = 4
+    """Largest translation in pixels, both axes (edges are padded by replication); 0 disables it."""
+    brightness: float = 0.15
+    """Largest relative change of brightness (a frame's pixels are scaled by 1 +- this)."""
+    contrast: float = 0.15
+    """Largest relative change of contrast around the frame's mean."""
+
+    def __post_init__(self) -> None:
+        _positive("augment.shift", self.shift, allow_zero=True)
+        for name in ("brightness", "contrast"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1.0:
+                raise ConfigError(f"augment.{name}={v!r} must be in [0, 1)")
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of one CA (or DP) model; stored in the checkpoint's ``config.json``."""
+
+    learner: Literal["ca_full", "ca_chain", "dp"] = "ca_full"
+    """``ca_full`` (eq. 22), ``ca_chain`` (eq. 18) or ``dp`` (eq. 9, no category)."""
+    affordances: tuple[str, ...] = ft.BASE_AFFORDANCES
+    """Affordances the model predicts (K = their number); dataset columns are picked by name."""
+    categories: tuple[str, ...] = ft.CATEGORIES
+    """Category slots (N = their number). With ``fixed_labels`` slot i is the dataset category of
+    that name; without, slots are learned and carry no meaning beyond their index."""
+    fixed_labels: bool = True
+    """Frames with a given category use eq. 57 (posterior fixed to the label, eq. 58); otherwise
+    every frame uses eq. 28 and category labels are ignored."""
+    dp_mode: Literal["shared", "separate"] = "shared"
+    """DP only: ``shared`` = one encoder, a head per affordance; ``separate`` = one encoder
+    network per affordance (affordances learned independently, as in eq. 9)."""
+    image_size: int = 64
+    """Height and width of the square RGB frames the model takes; other sizes are refused.
+    0 = the training dataset's size (resolved by ``fit``; a saved model always has a number)."""
+    channels: tuple[int, ...] = (16, 32, 64, 64)
+    """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
+    blocks_per_stage: int = 1
+    """Extra stride-1 conv blocks after each stride-2 block (0 = one conv per stage)."""
+    embed_dim: int = 16
+    """Dimension D of the embedding z on which the mixtures and heads work."""
+    n_components: int = 2
+    """Gaussian components M per category (section 6.1.2 uses 2)."""
+    reg_covar: float = 1e-3
+    """Added to every mixture variance, so no component collapses onto a point."""
+    init_scale: float = 1.0
+    """Standard deviation of the initial mixture means in z."""
+    ood_quantile: float = 0.01
+    """Frames whose log p(z) is below this quantile of the training frames' are flagged as
+    out of distribution."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Training-time image augmentation."""
+
+    def __post_init__(self) -> None:
+        if self.learner not in LEARNERS:
+            raise ConfigError(f"learner={self.learner!r} is not one of {list(LEARNERS)}")
+        if not self.affordances:
+            raise ConfigError("affordances=[] : a model needs at least one affordance")
+        if len(set(self.affordances)) != len(self.affordances):
+            raise ConfigError(f"affordances={list(self.affordances)} has a duplicate name")
+        if not self.categories or len(set(self.categories)) != len(self.categories):
+            raise ConfigError(f"categories={list(self.categories)} must be non-empty and distinct")
+        if self.image_size == 0:
+            pass  # resolved from the data by fit()
+        elif not 8 <= self.image_size <= 512:
+            raise ConfigError(f"image_size={self.image_size} must be 0 (match the dataset) or in 8..512")
+        if not self.channels or any(c <= 0 for c in self.channels):
+            raise ConfigError(f"channels={list(self.channels)} must be a non-empty list of positive widths")
+        if self.image_size and self.image_size < 2 ** len(self.channels):
+            raise ConfigError(
+                f"image_size={self.image_size} is too small for {len(self.channels)} stride-2 stages; "
+                f"use at most {max(1, self.image_size.bit_length() - 1)} channels entries"
+            )
+        _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
+        _positive("embed_dim", self.embed_dim)
+        _positive("n_components", self.n_components)
+        _positive("reg_covar", self.reg_covar)
+        _positive("init_scale", self.init_scale)
+        if not 0.0 <= self.ood_quantile < 1.0:
+            raise ConfigError(f"ood_quantile={self.ood_quantile!r} must be in [0, 1)")
+
+    @property
+    def n_affordances(self) -> int:
+        return len(self.affordances)
+
+    @property
+    def n_categories(self) -> int:
+        """N; 1 for DP, which has no category."""
+        return 1 if self.learner == "dp" else len(self.categories)
+
+
+@dataclass
+class TrainConfig:
+    """The training loop of :func:`cap_torch.models.fit`."""
+
+    steps: int = 600
+    """Optimizer updates in total."""
+    batch_size: int = 64
+    """Frames per update."""
+    lr: float = 3e-3
+    """AdamW learning rate (cosine-decayed to ``lr * min_lr_ratio``)."""
+    min_lr_ratio: float = 0.05
+    """Final learning rate as a fraction of ``lr``."""
+    warmup_steps: int = 50
+    """Linear learning-rate warm-up."""
+    weight_decay: float = 1e-4
+    """AdamW decoupled weight decay."""
+    grad_clip: float = 5.0
+    """Clip the gradient norm to this (0 disables)."""
+    label_warmup: float = 0.2
+    """With ``fixed_labels=false``: fraction of the steps trained with eq. 57 first, so learned
+    categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
+    density_weight: float = 0.0
+    """Weight of (1/B) sum log p(z) added to the CLL (1 = LL of eq. 27 via eq. 29 in z space)."""
+    eval_every: int = 100
+    """Steps between evaluations on the validation (and training) frames."""
+    checkpoint_every: int = 100
+    """Steps between writes of ``checkpoints/last`` (when a checkpoint folder is given)."""
+    select_by: Literal["val", "train", "last"] = "val"
+    """Which evaluated model to keep: least validation average error, least training average
+    error (section 6.2's post-training selection; ties go to fewer steps), or the last one."""
+    seed: int = 0
+    """Seeds initialisation, batch order and augmentation."""
+    device: str = "auto"
+    """``auto`` (a GPU when one exists, else CPU), ``cpu`` or ``cuda``."""
+    num_threads: int = 0
+    """CPU threads for torch (0 keeps torch's default)."""
+    eval_batch_size: int = 512
+    """Frames per forward pass at evaluation."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "eval_every", "checkpoint_every", "eval_batch_size"):
+            _positive(name, getattr(self, name))
+        for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads"):
+            _positive(name, getattr(self, name), allow_zero=True)
+        _positive("lr", self.lr)
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ConfigError(f"min_lr_ratio={self.min_lr_ratio!r} must be in [0, 1]")
+        if not 0.0 <= self.label_warmup <= 1.0:
+            raise ConfigError(f"label_warmup={self.label_warmup!r} must be in [0, 1]")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"device={self.device!r} must be auto, cpu or cuda[:N]")
+
+
+@dataclass
+class JobConfig:
+    """``python train.py``: train the learners on one dataset split, evaluate, compare."""
+
+    dataset: Path = Path("datasets/default")
+    """LeRobot dataset folder written by ``python -m cap_torch.sim record``."""
+    out_dir: Path = Path("runs")
+    """Runs go to ``out_dir/name``."""
+    name: str = "default"
+    """Run name (folder under ``out_dir``)."""
+    learners: tuple[str, ...] = LEARNERS
+    """Learners trained in order on the same split; the first is the main model."""
+    split: tuple[float, float, float] = (0.6, 0.2, 0.2)
+    """Train / validation / test fractions, split by object instance."""
+    split_seed: int = 0
+    """Seed of the object split."""
+    max_train_frames: int = 0
+    """Keep at most this many training frames, balanced over categories (0 keeps all)."""
+    resume: bool = True
+    """Continue from ``checkpoints/last`` when it exists and was written by the same config."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """The main model; other learners change only ``learner``."""
+    fit: TrainConfig = field(default_factory=TrainConfig)
+    """The training loop, shared by all learners."""
+
+    def __post_init__(self) -> None:
+        if not self.learners:
+            raise ConfigError("learners=[] : name at least one of " + ", ".join(LEARNERS))
+        bad = [x for x in self.learners if x not in LEARNERS]
+        if bad or len(set(self.learners)) != len(self.learners):
+            raise ConfigError(f"learners={list(self.learners)} must be distinct names from {list(LEARNERS)}")
+        if any(f < 0 for f in self.split) or abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] == 0:
+            raise ConfigError(f"split={list(self.split)} must be 3 non-negative fractions summing to 1")
+        if not self.name or "/" in self.name or self.name.startswith("."):
+            raise ConfigError(f"name={self.name!r} must be a plain folder name")
+        _positive("max_train_frames", self.max_train_frames, allow_zero=True)

@@ -1,0 +1,67 @@
+"""The appearance encoder: an RGB frame to an embedding z (the learned stand-in for the
+hand-made colour and edge histograms of section 6.1.2), plus the training-time augmentation."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torchvision.ops import Conv2dNormActivation
+
+from cap_torch.models.config import AugmentConfig
+
+#: Pixel statistics used to centre frames; fixed, so an exported model needs no dataset stats.
+PIXEL_MEAN = 0.5
+PIXEL_STD = 0.25
+
+
+class Encoder(nn.Module):
+    """Stride-2 conv stages, global average pooling and a linear map to ``embed_dim``.
+
+    Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``.
+    """
+
+    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c_out in channels:
+            layers.append(Conv2dNormActivation(c_in, c_out, kernel_size=3, stride=2))
+            for _ in range(blocks_per_stage):
+                layers.append(Conv2dNormActivation(c_out, c_out, kernel_size=3, stride=1))
+            c_in = c_out
+        self.features = nn.Sequential(*layers)
+        self.proj = nn.Linear(c_in, embed_dim)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
+        x = self.features(x)  # (B, C, H', W')
+        return self.proj(x.mean(dim=(2, 3)))  # (B, D)
+
+
+def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
+    """Randomly flip, shift and jitter a batch ``(B, 3, H, W)`` in [0, 1].
+
+    All randomness comes from ``generator`` (a CPU generator), so a run is reproducible and a
+    resumed run draws the same changes as an uninterrupted one.
+    """
+    b, _, h, w = pixels.shape
+    dev = pixels.device
+    out = pixels
+    if cfg.flip:
+        flip = torch.rand(b, generator=generator) < 0.5  # (B,)
+        out = torch.where(flip.to(dev)[:, None, None, None], out.flip(-1), out)
+    if cfg.shift > 0:
+        s = cfg.shift
+        padded = nn.functional.pad(out, (s, s, s, s), mode="replicate")  # (B, 3, H+2s, W+2s)
+        dy = torch.randint(0, 2 * s + 1, (b,), generator=generator).to(dev)
+        dx = torch.randint(0, 2 * s + 1, (b,), generator=generator).to(dev)
+        rows = (dy[:, None] + torch.arange(h, device=dev)[None]).view(b, 1, h, 1).expand(b, 3, h, w + 2 * s)
+        cols = (dx[:, None] + torch.arange(w, device=dev)[None]).view(b, 1, 1, w).expand(b, 3, h, w)
+        out = padded.gather(2, rows).gather(3, cols)  # (B, 3, H, W)
+    if cfg.brightness > 0 or cfg.contrast > 0:
+        gain = 1 + cfg.brightness * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        con = 1 + cfg.contrast * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        mean = out.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
+        out = (out - mean) * con.to(dev).view(b, 1, 1, 1) + mean
+        out = (out * gain.to(dev).view(b, 1, 1, 1)).clamp(0.0, 1.0)
+    return out

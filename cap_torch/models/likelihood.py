@@ -1,0 +1,111 @@
+"""The training objectives of chapter V as pure, batched functions in log space.
+
+Inputs are a model's two factors, ``log_post`` = log p(c | x) ``(B, N)`` and ``logits`` =
+logit p(a^k = 1 | c, x) ``(B, N, K)``, plus the frame labels: ``targets (B, K)`` in {0, 1}
+where ``mask (B, K)`` is true (anything elsewhere) and ``category (B,)`` (-1 = not given).
+Unobserved affordances never enter a sum, so their gradient is exactly zero.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """log p(a_n | c, x_n) over the observed affordances only: ``(B, N)``.
+
+    The per-affordance terms are the Bernoulli log-likelihoods of eq. 42, summed over the
+    observed set of each frame (the S_k of eq. 40, seen from the frame's side).
+    """
+    mask = mask.bool()
+    t = torch.where(mask, targets.to(logits.dtype), torch.zeros((), dtype=logits.dtype, device=logits.device))  # (B, K)
+    ll = -F.binary_cross_entropy_with_logits(logits, t.unsqueeze(1).expand_as(logits), reduction="none")  # (B, N, K) eq. 42
+    ll = torch.where(mask.unsqueeze(1), ll, torch.zeros((), dtype=ll.dtype, device=ll.device))  # (B, N, K)
+    return ll.sum(-1)  # (B, N)
+
+
+def cll_per_frame(*, log_post: torch.Tensor, aff_ll: torch.Tensor) -> torch.Tensor:
+    """log p(a_n | x_n) = logsumexp_c(log p(c | x_n) + log p(a_n | c, x_n)): ``(B,)`` (eq. 28)."""
+    return torch.logsumexp(log_post + aff_ll, dim=1)  # (B,) eq. 28
+
+
+def fixed_label_per_frame(*, log_post: torch.Tensor, aff_ll: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
+    """Per-frame terms of eq. 57: log p(a_n, c_n | x_n) where the category is given (eq. 55,
+    i.e. the posterior fixed to the label, eq. 58) and log p(a_n | x_n) (eq. 28) elsewhere: ``(B,)``."""
+    strong = category >= 0  # (B,)
+    idx = category.clamp_min(0).long().unsqueeze(1)  # (B, 1)
+    labelled = (log_post + aff_ll).gather(1, idx).squeeze(1)  # (B,) eq. 55 with eq. 58
+    return torch.where(strong, labelled, cll_per_frame(log_post=log_post, aff_ll=aff_ll))  # eq. 57
+
+
+def ll_per_frame(*, cll: torch.Tensor, log_p_x: torch.Tensor) -> torch.Tensor:
+    """log p(a_n, x_n) = log p(a_n | x_n) + log p(x_n) (eq. 29, so eq. 27 from eq. 28): ``(B,)``."""
+    return cll + log_p_x  # eq. 29
+
+
+def marginal_nll(*, log_post: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean -log p(a^k | x) (eq. 60's probability) over the frames where a^k is observed: ``(K,)``.
+
+    NaN for an affordance observed nowhere in the batch. A diagnostic, not a training term.
+    """
+    mask = mask.bool()
+    t = torch.where(mask, targets.to(logits.dtype), torch.zeros((), dtype=logits.dtype, device=logits.device))
+    ll = -F.binary_cross_entropy_with_logits(logits, t.unsqueeze(1).expand_as(logits), reduction="none")  # (B, N, K)
+    lp = torch.logsumexp(log_post.unsqueeze(-1) + ll, dim=1)  # (B, K)
+    lp = torch.where(mask, lp, torch.zeros((), dtype=lp.dtype, device=lp.device))
+    n = mask.sum(0)  # (K,)
+    return torch.where(n > 0, -lp.sum(0) / n.clamp_min(1), torch.full_like(lp[0], float("nan")))
+
+
+def ca_objective(
+    *,
+    log_post: torch.Tensor,
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    mask: torch.Tensor,
+    category: torch.Tensor | None = None,
+    fixed_labels: bool = False,
+    log_p_x: torch.Tensor | None = None,
+    density_weight: float = 0.0,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Negative mean objective over contributing frames, and its terms.
+
+    With ``fixed_labels`` (and ``category`` given) the objective is eq. 57, else eq. 28 for every
+    frame. A frame contributes when it has an observed affordance, or (eq. 57 only) a category
+    label. ``log_p_x (B,)`` times ``density_weight`` adds the log p(x) of eq. 29 (weight 1 turns
+    the CLL into the LL of eq. 27 / eq. 56). A batch with nothing to learn gives loss 0.
+
+    Returns ``(loss, terms)`` with ``terms`` holding (detached) ``cll_weak`` and ``cll_strong``
+    (sums over their frames), ``n_weak``, ``n_strong``, ``log_p_x`` (mean) and ``nll`` ``(K,)``.
+    """
+    mask = mask.bool()
+    b = log_post.shape[0]
+    if category is None:
+        category = torch.full((b,), -1, dtype=torch.long, device=log_post.device)
+    aff_ll = affordance_log_lik(logits=logits, targets=targets, mask=mask)  # (B, N)
+    has_aff = mask.any(1)  # (B,)
+    if fixed_labels:
+        strong = category >= 0
+        per = fixed_label_per_frame(log_post=log_post, aff_ll=aff_ll, category=category)  # (B,)
+    else:
+        strong = torch.zeros_like(has_aff)
+        per = cll_per_frame(log_post=log_post, aff_ll=aff_ll)  # (B,)
+    weak = has_aff & ~strong
+    used = weak | strong  # (B,)
+    zero = torch.zeros((), dtype=per.dtype, device=per.device)
+    n_used = used.sum().clamp_min(1)
+    objective = torch.where(used, per, zero).sum() / n_used
+    terms = {
+        "cll_weak": torch.where(weak, per, zero).sum().detach(),
+        "cll_strong": torch.where(strong, per, zero).sum().detach(),
+        "n_weak": weak.sum().detach(),
+        "n_strong": strong.sum().detach(),
+        "nll": marginal_nll(log_post=log_post.detach(), logits=logits.detach(), targets=targets, mask=mask),
+    }
+    if log_p_x is not None:
+        density = torch.where(used, log_p_x, zero).sum() / n_used
+        terms["log_p_x"] = density.detach()
+        if density_weight:
+            objective = objective + density_weight * density  # eq. 29
+    return -objective, terms

@@ -1,0 +1,302 @@
+"""The reusable training loop: :func:`fit`, one :func:`update`, :func:`evaluate`.
+
+Batches are a deterministic function of ``(seed, step)`` (epoch permutations and augmentation
+draws come from generators seeded per epoch and per step), so a run resumed from
+``checkpoints/last`` continues exactly where an uninterrupted one would be.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from cap_torch import metrics
+from cap_torch.config import to_dict
+from cap_torch.errors import CapError
+from cap_torch.models import checkpoint as ckpt
+from cap_torch.models.cap_model import CAPModel
+from cap_torch.models.config import ModelConfig, TrainConfig
+from cap_torch.models.encoder import augment
+
+#: TrainConfig keys that may differ between a run and its resumption.
+_RESUME_FREE = ("device", "num_threads", "eval_batch_size")
+
+
+@dataclass
+class FrameTensors:
+    """What the model needs from :class:`cap_torch.data.Frames`, columns in model order."""
+
+    images: torch.Tensor  # (F, H, W, 3) uint8
+    affordance: torch.Tensor  # (F, K) float, observed outcomes
+    mask: torch.Tensor  # (F, K) bool
+    category: torch.Tensor  # (F,) long, model category index or -1
+    gt_affordance: torch.Tensor  # (F, K) float
+    gt_mask: torch.Tensor  # (F, K) bool, where the truth is known
+    gt_category: torch.Tensor  # (F,) long, -1 where the true category is not a model slot
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def _category_map(names, model_names) -> np.ndarray:
+    """Dataset category index -> model slot (-1 when the model has no slot of that name)."""
+    return np.array([model_names.index(n) if n in model_names else -1 for n in names] + [-1], dtype=np.int64)
+
+
+def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
+    """Pick the model's affordance columns and category slots out of ``frames``, checked."""
+    imgs = np.asarray(frames.images)
+    if imgs.ndim != 4 or imgs.shape[1:] != (cfg.image_size, cfg.image_size, 3) or imgs.dtype != np.uint8:
+        raise CapError(
+            f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
+            f"({cfg.image_size}, {cfg.image_size}, 3); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
+            "or record the dataset at that size"
+        )
+    names = list(frames.affordance_names)
+    missing = [a for a in cfg.affordances if a not in names]
+    if missing:
+        raise CapError(f"dataset has no affordance(s) {missing} (it has {names}); set --model.affordances to a subset of those")
+    cols = [names.index(a) for a in cfg.affordances]
+    cmap = _category_map(list(frames.category_names), list(cfg.categories))
+    aff = np.asarray(frames.affordance, dtype=np.float32)[:, cols]
+    mask = np.asarray(frames.affordance_mask, dtype=bool)[:, cols]
+    gt = np.asarray(frames.gt_affordance, dtype=np.float32)[:, cols]
+    if not np.isfinite(np.where(mask, aff, 0)).all():
+        raise CapError("dataset has NaN or infinite observed affordance values; record it again")
+    return FrameTensors(
+        images=torch.from_numpy(np.ascontiguousarray(imgs)),
+        affordance=torch.from_numpy(np.where(mask, aff, 0.0).astype(np.float32)),
+        mask=torch.from_numpy(mask),
+        category=torch.from_numpy(cmap[np.asarray(frames.category, dtype=np.int64)]),
+        gt_affordance=torch.from_numpy(np.clip(gt, 0, 1)),
+        gt_mask=torch.from_numpy(np.isfinite(gt) & (gt >= 0)),
+        gt_category=torch.from_numpy(cmap[np.asarray(frames.gt_category, dtype=np.int64)]),
+    )
+
+
+def select_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise CapError(f"device={name!r} but no GPU is visible; pass --fit.device=cpu")
+    return torch.device(name)
+
+
+def learning_rate(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to ``lr * min_lr_ratio``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
+
+
+def batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
+    """Frame indices of batch ``step``: a fresh permutation per epoch, seeded by ``(seed, epoch)``."""
+    b = min(batch_size, n)
+    per_epoch = n // b
+    epoch, j = divmod(step, per_epoch)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+    return perm[j * b : (j + 1) * b]
+
+
+def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: int, seed: int, device) -> dict[str, torch.Tensor]:
+    """The augmented batch for ``step`` (augmentation drawn from a generator seeded per step)."""
+    g = torch.Generator().manual_seed(seed * 7_919 + step + 1)
+    pixels = data.images[idx].to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W)
+    return {
+        "pixels": augment(pixels, cfg.augment, g),
+        "affordance": data.affordance[idx].to(device),
+        "affordance_mask": data.mask[idx].to(device),
+        "category": data.category[idx].to(device),
+    }
+
+
+def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, fixed_labels: bool | None = None) -> dict[str, float]:
+    """One optimizer step on ``batch``; returns every loss term as a float."""
+    model.train()
+    loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip > 0:
+        info["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    optimizer.step()
+    out = {}
+    for k, v in info.items():
+        if k == "nll":
+            out.update({f"nll/{a}": float(x) for a, x in zip(model.config.affordances, v)})
+        else:
+            out[k] = float(v)
+    return out
+
+
+def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_size: int = 512) -> metrics.Evaluation:
+    """Section 6.2's figures through :func:`cap_torch.metrics.evaluate`.
+
+    ``truth="gt"`` scores against the true affordances (validation / test); ``truth="labels"``
+    against the observed training labels (the training error of section 6.2).
+    """
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    t, m = (data.gt_affordance, data.gt_mask) if truth == "gt" else (data.affordance, data.mask)
+    return metrics.evaluate(
+        log_post, logits, t.numpy(), m.numpy(),
+        true_category=data.gt_category.numpy() if model.has_categories else None,
+        n_categories=model.config.n_categories,
+        match_categories=not model.config.fixed_labels,
+    )
+
+
+def _resume_mismatch(meta: dict, model_cfg: ModelConfig, train_cfg: TrainConfig) -> str | None:
+    want = {"model": to_dict(model_cfg), "fit": {k: v for k, v in to_dict(train_cfg).items() if k not in _RESUME_FREE}}
+    have = {"model": meta.get("model", {}), "fit": {k: v for k, v in meta.get("fit", {}).items() if k not in _RESUME_FREE}}
+    for section in want:
+        for key in sorted(set(want[section]) | set(have[section])):
+            if want[section].get(key) != have[section].get(key):
+                return f"{section}.{key}: checkpoint has {have[section].get(key)!r}, this run {want[section].get(key)!r}"
+    return None
+
+
+def fit(
+    train,
+    val,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig,
+    *,
+    log_dir: str | Path | None = None,
+    progress: bool = True,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = True,
+) -> tuple[CAPModel, list[dict]]:
+    """Train a model on ``train`` (a :class:`~cap_torch.data.Frames`), select it on ``val``.
+
+    With ``checkpoint_dir``, ``checkpoint_dir/last`` is written every ``checkpoint_every``
+    steps and at the end, and (``resume=True``) a run continues from it. Returns the selected
+    model in eval mode and the history: one dict per evaluation with the step, the elapsed
+    seconds, the mean training loss terms since the last evaluation, and ``train/...`` and
+    ``val/...`` errors.
+    """
+    if train_cfg.num_threads:
+        torch.set_num_threads(train_cfg.num_threads)
+    device = select_device(train_cfg.device)
+    if model_cfg.image_size == 0:
+        model_cfg = dataclasses.replace(model_cfg, image_size=int(np.asarray(train.images).shape[1]))
+    data = frame_tensors(train, model_cfg)
+    used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
+    if len(used) < 2:
+        raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
+    vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
+    select_by = train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train"
+
+    torch.manual_seed(train_cfg.seed)
+    model = CAPModel(model_cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    step, history, best_score, best_state, elapsed0 = 0, [], math.inf, copy.deepcopy(model.state_dict()), 0.0
+    last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
+    extra = {"fit": to_dict(train_cfg)}
+    if last is not None and resume and (last / ckpt.CONFIG_FILE).exists():
+        _, meta = ckpt.read_config(last)
+        why = _resume_mismatch(meta, model_cfg, train_cfg)
+        if why:
+            raise CapError(f"checkpoint {last} was written by another config ({why}); pass --resume=false with a new --name, or restore the config")
+        best_state, state, _ = ckpt.load_checkpoint(last, model, map_location=str(device))
+        optimizer.load_state_dict(state["optimizer"])
+        step, history, best_score = int(state["step"]), list(state["history"]), float(state["best_score"])
+        elapsed0 = float(state.get("elapsed", 0.0))
+
+    writer = None
+    if log_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(log_dir), purge_step=step or None)
+    warm_label_steps = int(train_cfg.label_warmup * train_cfg.steps) if not model_cfg.fixed_labels else 0
+    t0 = time.perf_counter() - elapsed0
+    running: dict[str, list[float]] = {}
+
+    def save() -> None:
+        if last is not None:
+            state = {"step": step, "optimizer": optimizer.state_dict(), "history": history, "best_score": best_score,
+                     "elapsed": time.perf_counter() - t0}
+            ckpt.save_checkpoint(last, model, best_state=best_state, training_state=state, extra=extra)
+
+    bar = tqdm(total=train_cfg.steps, initial=step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
+    while step < train_cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, train_cfg)
+        idx = used[batch_indices(step, len(used), train_cfg.batch_size, train_cfg.seed)]
+        batch = make_batch(data, idx, model_cfg, step, train_cfg.seed, device)
+        terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if step < warm_label_steps else None)
+        step += 1
+        bar.update(1)
+        for k, v in terms.items():
+            running.setdefault(k, []).append(v)
+        if writer is not None and step % 10 == 0:
+            for k, v in terms.items():
+                writer.add_scalar(f"train/{k}", v, step)
+            writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
+        if step % train_cfg.eval_every == 0 or step == train_cfg.steps:
+            record = {"step": step, "time": time.perf_counter() - t0}
+            record.update({f"train/{k}": float(np.nanmean(v)) for k, v in running.items()})
+            running = {}
+            tr = evaluate(model, data, truth="labels", batch_size=train_cfg.eval_batch_size)
+            record.update({f"train/{k}": v for k, v in tr.as_dict(list(model_cfg.affordances)).items()})
+            ev = evaluate(model, vdata, batch_size=train_cfg.eval_batch_size) if vdata is not None else None
+            if ev is not None:
+                record.update({f"val/{k}": v for k, v in ev.as_dict(list(model_cfg.affordances)).items()})
+            score = {"val": record.get("val/error/average", math.inf), "train": record["train/error/average"], "last": -step}[select_by]
+            if score < best_score:  # strict: ties keep the earlier (fewer steps) model
+                best_score, best_state = score, copy.deepcopy(model.state_dict())
+                record["best"] = True
+            history.append(record)
+            bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
+            if writer is not None:
+                _log_eval(writer, record, ev, step, model_cfg)
+        if step % train_cfg.checkpoint_every == 0 or step == train_cfg.steps:
+            save()
+    bar.close()
+    if writer is not None:
+        writer.close()
+    model.load_state_dict(best_state)
+    if model.has_categories:
+        lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
+        model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
+    return model.eval(), history
+
+
+def _log_eval(writer, record: dict, ev, step: int, cfg: ModelConfig) -> None:
+    for k, v in record.items():
+        if k.startswith(("train/error", "val/")) and isinstance(v, float) and math.isfinite(v):
+            writer.add_scalar(k, v, step)
+    if ev is not None and ev.confusion is not None:
+        writer.add_image("val/confusion", confusion_image(ev.confusion, cfg), step, dataformats="HWC")
+
+
+def confusion_image(conf: np.ndarray, cfg: ModelConfig) -> np.ndarray:
+    """The category confusion matrix (rows true, columns predicted) as an RGB uint8 image."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4, 4), dpi=80)
+    rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+    ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+    names = list(cfg.categories)
+    ax.set_xticks(range(conf.shape[1]), names[: conf.shape[1]] if cfg.fixed_labels else range(conf.shape[1]), rotation=90)
+    ax.set_yticks(range(conf.shape[0]), names[: conf.shape[0]])
+    for i in range(conf.shape[0]):
+        for j in range(conf.shape[1]):
+            ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    fig.tight_layout()
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img

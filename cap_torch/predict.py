@@ -1,0 +1,168 @@
+"""Affordance prediction from a trained checkpoint.
+
+    python -m cap_torch.predict runs/default/model frame.png other.png
+    python -m cap_torch.predict runs/default/model datasets/default --limit 5 --measured movable=1
+
+Prints, per frame, p(a^k = 1 | x) for each affordance (eq. 60; with ``--measured`` the
+prediction given those outcomes, eq. 61), the jointly most likely affordance set (eq. 62) and
+the category posterior. Inputs may be image files, LeRobot dataset folders, or (from Python)
+uint8 arrays and :class:`cap_torch.data.Frames`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cap_torch import inference
+from cap_torch.errors import CapError, run_cli
+
+
+@dataclass
+class Prediction:
+    """Predictions for B frames (NumPy arrays)."""
+
+    names: list[str]  # (B,) where each frame came from
+    affordances: tuple[str, ...]
+    categories: tuple[str, ...]
+    probability: np.ndarray  # (B, K) p(a^k = 1 | x) (eq. 60) or given the measured ones (eq. 61)
+    joint: np.ndarray  # (B, K) bool, the most likely set (eq. 62)
+    joint_probability: np.ndarray  # (B,)
+    category_posterior: np.ndarray  # (B, N); (B, 1) ones for DP
+    out_of_distribution: np.ndarray | None  # (B,) bool, None for DP
+
+    def records(self) -> list[dict]:
+        out = []
+        for i, name in enumerate(self.names):
+            rec = {
+                "input": name,
+                "affordance_probability": {a: round(float(p), 6) for a, p in zip(self.affordances, self.probability[i])},
+                "joint": {a: bool(v) for a, v in zip(self.affordances, self.joint[i])},
+                "joint_probability": round(float(self.joint_probability[i]), 6),
+            }
+            if len(self.categories) > 1:
+                rec["category_posterior"] = {c: round(float(p), 6) for c, p in zip(self.categories, self.category_posterior[i])}
+            if self.out_of_distribution is not None:
+                rec["out_of_distribution"] = bool(self.out_of_distribution[i])
+            out.append(rec)
+        return out
+
+
+def read_image(path: str | Path, size: int, *, resize: bool = False) -> np.ndarray:
+    """An image file as uint8 RGB ``(size, size, 3)``; refuses other sizes unless ``resize``."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CapError(f"cannot read an image from {path} (missing, or not a PNG/JPEG/...)")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.shape[:2] != (size, size):
+        if not resize:
+            raise CapError(f"{path} is {img.shape[1]}x{img.shape[0]} but the model takes {size}x{size}; pass --resize to rescale it")
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
+    """Frames ``(B, size, size, 3)`` uint8 and a name per frame from arrays, Frames, files or dataset folders."""
+    from cap_torch.data import Frames, load_frames
+
+    if isinstance(inputs, (np.ndarray, torch.Tensor)):
+        arr = np.asarray(inputs)
+        arr = arr[None] if arr.ndim == 3 else arr
+        return arr, [f"[{i}]" for i in range(len(arr))]
+    if isinstance(inputs, Frames):
+        return inputs.images, [f"frame {i}" for i in range(len(inputs))]
+    images, names = [], []
+    for item in [inputs] if isinstance(inputs, (str, Path)) else inputs:
+        p = Path(item)
+        if p.is_dir():
+            frames = load_frames(p)
+            n = len(frames) if not limit else min(limit, len(frames))
+            images.extend(frames.images[:n])
+            names.extend(f"{p}#{i}" for i in range(n))
+        else:
+            images.append(read_image(p, size, resize=resize))
+            names.append(str(p))
+    if not images:
+        raise CapError("no input frames; pass image files or a dataset folder")
+    return np.stack(images), names
+
+
+def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: bool = False, limit: int = 0) -> Prediction:
+    """Run ``model`` (a :class:`CAPModel` or anything with ``factors`` and ``config``) on ``inputs``."""
+    cfg = model.config
+    images, names = load_inputs(inputs, cfg.image_size, resize=resize, limit=limit)
+    log_post, logits = model.factors(images)
+    k = logits.shape[-1]
+    if measured:
+        unknown = [a for a in measured if a not in cfg.affordances]
+        if unknown:
+            raise CapError(f"--measured names {unknown} are not affordances of this model ({list(cfg.affordances)})")
+        obs = torch.zeros(len(images), k, dtype=torch.float64)
+        mask = torch.zeros(len(images), k, dtype=torch.bool)
+        for a, v in measured.items():
+            j = cfg.affordances.index(a)
+            obs[:, j], mask[:, j] = float(v), True
+        prob = inference.conditional(log_post, logits, obs, mask)  # eq. 61
+        post = inference.category_posterior(log_post, logits, obs, mask)
+    else:
+        prob = inference.marginal(log_post, logits)  # eq. 60
+        post = log_post.exp()
+    joint, lp = inference.joint_map(log_post, logits)  # eq. 62, raises past MAX_JOINT_K
+    ood = model.out_of_distribution(images).numpy() if getattr(model, "has_categories", False) else None
+    cats = tuple(cfg.categories) if getattr(model, "has_categories", False) else ("-",)
+    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood)
+
+
+def format_table(pred: Prediction, top: int = 3) -> str:
+    """A readable block per frame."""
+    lines = []
+    for rec in pred.records():
+        lines.append(rec["input"])
+        probs = "  ".join(f"{a}={p:.3f}" for a, p in rec["affordance_probability"].items())
+        lines.append(f"  p(affordance): {probs}")
+        chosen = [a for a, v in rec["joint"].items() if v]
+        lines.append(f"  joint set:     {{{', '.join(chosen)}}}  (p={rec['joint_probability']:.3f})")
+        if "category_posterior" in rec:
+            best = sorted(rec["category_posterior"].items(), key=lambda kv: -kv[1])[:top]
+            lines.append("  category:      " + "  ".join(f"{c}={p:.3f}" for c, p in best))
+        if rec.get("out_of_distribution"):
+            lines.append("  warning:       unlike the training frames (low log p(z)); treat with care")
+    return "\n".join(lines)
+
+
+def _parse_measured(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or value not in ("0", "1"):
+            raise CapError(f"--measured {item!r}: write NAME=0 or NAME=1")
+        out[name] = float(value)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    from cap_torch.models import CAPModel
+
+    ap = argparse.ArgumentParser(prog="python -m cap_torch.predict", description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors), e.g. runs/default/model")
+    ap.add_argument("inputs", nargs="+", help="image files or LeRobot dataset folders")
+    ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
+    ap.add_argument("--resize", action="store_true", help="rescale images of another size to the model's")
+    ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")
+    ap.add_argument("--json", action="store_true", help="print JSON records instead of a table")
+    args = ap.parse_args(argv)
+    model = CAPModel.from_pretrained(args.checkpoint)
+    pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
+    print(json.dumps(pred.records(), indent=2) if args.json else format_table(pred))
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(main))

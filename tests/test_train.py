@@ -1,0 +1,121 @@
+"""train.py end to end on a tiny recorded dataset: smoke preset, resume, bad input."""
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cap_torch import features as ft
+from cap_torch.data import DatasetWriter
+from cap_torch.errors import run_cli
+from cap_torch.models.synthetic import synthetic_frames
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def write_dataset(root: Path, frames) -> Path:
+    """Record ``frames`` (one episode per object) through the project's LeRobot writer."""
+    w = DatasetWriter(root, fps=4, image_size=frames.images.shape[1])
+    for obj in np.unique(frames.object_id):
+        rows = []
+        for i in np.flatnonzero(frames.object_id == obj):
+            rows.append({
+                ft.IMAGE: frames.images[i],
+                ft.STATE: frames.state[i],
+                ft.ACTION: frames.action[i],
+                ft.AFFORDANCE: frames.affordance[i],
+                ft.AFFORDANCE_MASK: frames.affordance_mask[i],
+                ft.CATEGORY: frames.category[i],
+                ft.GT_AFFORDANCE: frames.gt_affordance[i],
+                ft.GT_CATEGORY: frames.gt_category[i],
+                ft.GT_OBJECT_ID: frames.object_id[i],
+            })
+        w.add_episode(rows)
+    return w.finalize()
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    frames = synthetic_frames(3, 3, image_size=16, seed=1)  # 63 frames, colour depends on category
+    return write_dataset(tmp_path_factory.mktemp("ds") / "tiny", frames)
+
+
+def run_train(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def train_main():
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+@pytest.fixture
+def run_inproc(train_main, capsys):
+    """train.py's main through run_cli in this process (no interpreter start-up)."""
+
+    def run(*args):
+        rc = run_cli(train_main, list(args))
+        captured = capsys.readouterr()
+        return SimpleNamespace(returncode=rc, stdout=captured.out, stderr=captured.err)
+
+    return run
+
+
+def test_smoke_preset_trains_all_learners_and_resumes(tiny_dataset, tmp_path):
+    out = run_train("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "smoke"
+    for sub in ("model", "ca_chain/model", "dp/model"):
+        assert (run / sub / "config.json").is_file() and (run / sub / "model.safetensors").is_file()
+    assert (run / "checkpoints" / "last" / "training_state.pt").is_file()
+    assert list((run / "tb" / "ca_full").glob("events.out.tfevents.*"))
+    table = (run / "eval.md").read_text()
+    for learner in ("ca_full", "ca_chain", "dp"):
+        assert f"| {learner} |" in table and f"| {learner} |" in out.stdout
+    first = json.loads((run / "eval.json").read_text())["results"]
+    assert first["ca_full"]["test"]["error/average"] >= 0
+    assert np.isnan(first["dp"]["test"]["error/category"])
+    again = run_train("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
+    assert again.returncode == 0, again.stderr
+    second = json.loads((run / "eval.json").read_text())["results"]
+    assert second["ca_full"]["test"] == first["ca_full"]["test"]  # resumed a finished run: same model
+
+
+def test_missing_dataset_says_how_to_record_one(tmp_path, run_inproc):
+    out = run_inproc("--config", "smoke", f"--dataset={tmp_path / 'nope'}", f"--out_dir={tmp_path}")
+    assert out.returncode == 2 and out.stderr.startswith("error: no dataset at") and "make dataset" in out.stderr
+    assert "Traceback" not in out.stderr and not (tmp_path / "smoke").exists()
+
+
+def test_dataset_without_expected_features_is_refused(tiny_dataset, tmp_path, run_inproc):
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_dataset, broken)
+    info = json.loads((broken / "meta" / "info.json").read_text())
+    del info["features"][ft.AFFORDANCE]
+    (broken / "meta" / "info.json").write_text(json.dumps(info))
+    out = run_inproc("--config", "smoke", f"--dataset={broken}", f"--out_dir={tmp_path}")
+    assert out.returncode == 2 and "has no feature" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_bad_overrides_and_changed_config_keep_the_run(tiny_dataset, tmp_path, run_inproc):
+    out = run_inproc("--config", "smoke", "--model.embed_dimm=3")
+    assert out.returncode == 2 and "unknown config key" in out.stderr
+    out = run_inproc("--config", "smoke", "--learners=ca_full,cnn")
+    assert out.returncode == 2 and "learners" in out.stderr
+    ok = run_inproc("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--learners=ca_full")
+    assert ok.returncode == 0, ok.stderr
+    weights = (tmp_path / "smoke" / "model" / "model.safetensors").read_bytes()
+    out = run_inproc("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--learners=ca_full", "--model.embed_dim=5")
+    assert out.returncode == 2 and "another config" in out.stderr
+    out = run_inproc("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--learners=ca_full", "--resume=false")
+    assert out.returncode == 2 and "already holds a run" in out.stderr
+    assert (tmp_path / "smoke" / "model" / "model.safetensors").read_bytes() == weights

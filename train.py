@@ -1,0 +1,148 @@
+"""Train the CA-full model (and the DP and CA-chain baselines) on a recorded dataset.
+
+    python train.py --config default                 # the main job
+    python train.py --config smoke                   # seconds
+    python train.py --dataset=datasets/big --fit.steps=3000 --model.embed_dim=32
+
+Steps: 1. read the config; 2. load the dataset and split it by object; 3. for every learner,
+train (resuming from runs/NAME/.../checkpoints/last when present), keep the selected model and
+score it on the test split; 4. write eval.json / eval.md and print the comparison.
+Outputs: runs/NAME/{model (safetensors + model.onnx), checkpoints/last, tb/, eval.json, eval.md}; baselines under
+runs/NAME/<learner>/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from cap_torch.config import load_config, to_dict
+from cap_torch.errors import CapError, run_cli
+from cap_torch.models import JobConfig, ModelConfig, evaluate, fit
+from cap_torch.models.export import export_onnx
+from cap_torch.models.training import frame_tensors
+
+
+def parse(argv: Sequence[str] | None) -> JobConfig:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any config key may be overridden: --key=value")
+    ap.add_argument("--config", default="default", help="preset in configs/ (default: default)")
+    args, overrides = ap.parse_known_args(argv)
+    return load_config(JobConfig, "train", args.config, overrides)
+
+
+def load_splits(cfg: JobConfig):
+    """Train / validation / test :class:`Frames`, disjoint in object instances."""
+    from cap_torch.data import load_frames, split_by_object
+
+    frames = load_frames(cfg.dataset)
+    train, val, test = split_by_object(frames, cfg.split, seed=cfg.split_seed)
+    if cfg.max_train_frames and len(train) > cfg.max_train_frames:
+        train = train.subset(balanced_subset(train.gt_category, cfg.max_train_frames, cfg.split_seed))
+    if len(train) == 0:
+        raise CapError(f"the split {list(cfg.split)} left no training frames in {cfg.dataset}; record more objects")
+    return train, val, test
+
+
+def balanced_subset(category: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``n`` frame indices spread evenly over the categories."""
+    rng = np.random.default_rng(seed)
+    cats = np.unique(category)
+    per = [rng.permutation(np.flatnonzero(category == c)) for c in cats]
+    take = [p[: n // len(cats) + (i < n % len(cats))] for i, p in enumerate(per)]
+    return np.sort(np.concatenate(take))
+
+
+def learner_dir(run_dir: Path, cfg: JobConfig, learner: str) -> Path:
+    return run_dir if learner == cfg.learners[0] else run_dir / learner
+
+
+def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path):
+    """Fit one learner (resuming when possible) and save its selected model."""
+    model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
+    out = learner_dir(run_dir, cfg, learner)
+    t0 = time.perf_counter()
+    model, history = fit(
+        train, val, model_cfg, cfg.fit,
+        log_dir=run_dir / "tb" / learner,
+        checkpoint_dir=out / "checkpoints",
+        resume=cfg.resume,
+    )
+    seconds = time.perf_counter() - t0
+    best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
+    model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "selected_step": best.get("step")})
+    export_onnx(model, out / "model" / "model.onnx")  # checked against PyTorch with onnxruntime
+    return model, history, seconds, out / "model"
+
+
+def score(model, test, cfg: JobConfig) -> dict[str, float]:
+    data = frame_tensors(test, model.config)
+    ev = evaluate(model, data, batch_size=cfg.fit.eval_batch_size)
+    return ev.as_dict(list(model.config.affordances))
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
+    cols = [*affordances, "average", "group", "category"]
+    lines = ["| learner | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for learner, r in results.items():
+        cells = []
+        for c in cols:
+            v = r["test"].get(f"error/{c}", math.nan)
+            cells.append("-" if not math.isfinite(v) else f"{100 * v:.1f}%")
+        lines.append(f"| {learner} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    # 1. config
+    cfg = parse(argv)
+    run_dir = cfg.out_dir / cfg.name
+    if run_dir.exists() and not cfg.resume and any(run_dir.iterdir()):
+        raise CapError(f"{run_dir} already holds a run; pass --resume=true to continue it or choose another --name")
+    # 2. data
+    train, val, test = load_splits(cfg)
+    if len(test) == 0:
+        print("warning: the test split is empty; scoring on the validation split", file=sys.stderr)
+        test = val
+    print(f"dataset {cfg.dataset}: {len(train)} train / {len(val)} val / {len(test)} test frames")
+    # 3. every learner on the same split
+    results: dict[str, dict] = {}
+    for learner in cfg.learners:
+        model, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir)
+        frames_seen = cfg.fit.steps * min(cfg.fit.batch_size, len(train))
+        results[learner] = {
+            "test": score(model, test, cfg),
+            "model": str(model_dir),
+            "seconds": seconds,
+            "train_frames_per_s": frames_seen / seconds if seconds > 0 and history else None,
+            "history": history,
+        }
+        print(f"{learner}: trained in {seconds:.1f}s, test average error {100 * results[learner]['test']['error/average']:.1f}%")
+    # 4. report
+    table = markdown_table(results, cfg.model.affordances)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    payload = {"config": to_dict(cfg), "n_frames": {"train": len(train), "val": len(val), "test": len(test)}, "results": results}
+    write_text_atomic(run_dir / "eval.json", json.dumps(payload, indent=2, default=float))
+    write_text_atomic(run_dir / "eval.md", f"# Test error, run {cfg.name}\n\n{table}\n")
+    print("\n" + table + "\n")
+    print(f"model:       {results[cfg.learners[0]]['model']}")
+    print(f"logs:        {run_dir / 'tb'}  (tensorboard --logdir {run_dir / 'tb'})")
+    print(f"evaluation:  {run_dir / 'eval.json'}, {run_dir / 'eval.md'}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(main))
