@@ -156,15 +156,26 @@ def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
 
     Computed in float64 over every pixel: lerobot 0.4.4 sums uint8 images in their own dtype.
     """
-    x = images.reshape(-1, 3).astype(np.float64) / 255.0  # (F*H*W, 3)
+    # uint8 pixels take 256 values: per-channel histograms give the same numbers as sorting
+    # every pixel (np.quantile's linear method included) at a fraction of the cost
+    flat = images.reshape(-1, 3)  # (F*H*W, 3) uint8
+    hist = np.stack([np.bincount(flat[:, c], minlength=256) for c in range(3)])  # (3, 256)
+    levels = np.arange(256, dtype=np.float64) / 255.0  # (256,)
+    n = flat.shape[0]
+    mean = hist @ levels / n  # (3,)
+    cum = np.cumsum(hist, axis=1)  # (3, 256)
     stats = {
-        "min": x.min(0),
-        "max": x.max(0),
-        "mean": x.mean(0),
-        "std": x.std(0),
+        "min": levels[np.argmax(hist > 0, axis=1)],
+        "max": levels[255 - np.argmax(hist[:, ::-1] > 0, axis=1)],
+        "mean": mean,
+        "std": np.sqrt(np.maximum(hist @ levels**2 / n - mean**2, 0.0)),
     }
     for q in (0.01, 0.10, 0.50, 0.90, 0.99):
-        stats[f"q{int(round(q * 100)):02d}"] = np.quantile(x, q, axis=0)
+        pos = q * (n - 1)
+        lo, frac = int(np.floor(pos)), pos - np.floor(pos)
+        v_lo = levels[[np.searchsorted(cum[c], lo, side="right") for c in range(3)]]
+        v_hi = levels[[np.searchsorted(cum[c], min(lo + 1, n - 1), side="right") for c in range(3)]]
+        stats[f"q{int(round(q * 100)):02d}"] = v_lo + frac * (v_hi - v_lo)
     out = {k: v.reshape(3, 1, 1) for k, v in stats.items()}
     out["count"] = np.array([len(images)])
     return out

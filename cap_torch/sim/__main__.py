@@ -1,0 +1,64 @@
+"""``python -m cap_torch.sim record|show``: record a LeRobot dataset, or look at one."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from cap_torch.config import load_config
+from cap_torch.errors import CapError, run_cli
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m cap_torch.sim", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="record episodes into a LeRobot dataset")
+    rec.add_argument("--out", required=True, help="dataset folder to create")
+    rec.add_argument("--episodes", type=int, default=None, help="episodes to record (default: the preset's)")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--workers", type=int, default=1, help="parallel recording processes")
+    rec.add_argument("--image-size", type=int, default=None, help="image side in pixels, 16..128 (default 64)")
+    rec.add_argument("--config", default="default", help="preset in configs/ (or a .toml path)")
+    rec.add_argument("--overwrite", action="store_true", help="replace an existing --out (at the very end)")
+    rec.add_argument("--resume", action="store_true", help="continue an interrupted recording into --out")
+    rec.add_argument("--quiet", action="store_true", help="no progress bar")
+    show = sub.add_parser("show", help="write a PNG contact sheet of a dataset")
+    show.add_argument("dataset", help="dataset folder")
+    show.add_argument("--out", default=None, help="PNG to write (default: DATASET/contact_sheet.png)")
+    show.add_argument("--frames", type=int, default=48, help="frames on the sheet")
+    show.add_argument("--seed", type=int, default=0, help="which frames are picked")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args, rest = _parser().parse_known_args(argv)
+    if args.command == "record":
+        from cap_torch.sim.config import SimConfig
+        from cap_torch.sim.record import record, summary_lines
+
+        overrides = list(rest)
+        if args.episodes is not None:
+            overrides.append(f"--episodes={args.episodes}")
+        if args.image_size is not None:
+            overrides.append(f"--image_size={args.image_size}")
+        cfg = load_config(SimConfig, "sim", args.config, overrides)
+        counts = record(
+            cfg, args.out, seed=args.seed, workers=args.workers, overwrite=args.overwrite, resume=args.resume, progress=not args.quiet
+        )
+        print(f"wrote {args.out}")
+        for line in summary_lines(counts):
+            print(line)
+        t = counts.timing
+        print(f"{counts.labelled_frames / t['total']:.0f} labelled frames/s ({counts.frames / t['total']:.0f} frames/s) in {t['total']:.1f} s")
+    else:
+        if rest:
+            raise CapError(f"show takes no config overrides, got {rest}")
+        from cap_torch.sim.show import contact_sheet
+
+        path = contact_sheet(args.dataset, args.out, n=args.frames, seed=args.seed)
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(main, sys.argv[1:]))

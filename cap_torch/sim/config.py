@@ -1,0 +1,189 @@
+"""Settings of the office simulator, validated on construction.
+
+Read with ``load_config(SimConfig, "sim", preset, overrides)``; every field below can be set in
+the ``[sim]`` table of a preset or as ``--key=value`` on the command line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from cap_torch import features as ft
+from cap_torch.errors import ConfigError
+
+#: Physical properties whose per-category range a config may change, with their unit and the
+#: smallest value that makes physical sense.
+RANGE_KEYS: dict[str, tuple[str, float]] = {
+    "width": ("m", 0.05),
+    "depth": ("m", 0.02),
+    "height": ("m", 0.002),
+    "mass": ("kg", 0.05),
+}
+
+
+def _check_fraction(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"sim.{name}={value!r} must lie in [0, 1]")
+
+
+def _check_names(name: str, values: tuple[str, ...], allowed: tuple[str, ...]) -> None:
+    bad = [v for v in values if v not in allowed]
+    if bad:
+        raise ConfigError(f"sim.{name}: unknown name(s) {bad}; choose from {list(allowed)}")
+    if len(set(values)) != len(values):
+        raise ConfigError(f"sim.{name}={list(values)} lists a name twice")
+
+
+@dataclass
+class SimConfig:
+    """How the office world is sampled, how the robot experiments, and how it is recorded."""
+
+    episodes: int = 287
+    """Episodes to record; each is one object instance (the default gives about 8,000 labelled frames)."""
+
+    fps: int = 4
+    """Camera frames per second of simulated time."""
+
+    image_size: int = 64
+    """Side of the square camera image in pixels (16..128)."""
+
+    categories: tuple[str, ...] = ft.CATEGORIES
+    """Categories to record, cycled episode by episode so each gets the same number."""
+
+    measured: tuple[str, ...] = ft.AFFORDANCES
+    """Affordances an episode may measure: the first three by physical experiments, the rest by probes."""
+
+    measure_fraction: float = 1.0
+    """Chance that an episode measures each affordance in ``measured`` (below 1, frames carry subsets)."""
+
+    strong_fraction: float = 0.5
+    """Fraction of episodes whose labelled frames also carry the category label (section 5.5)."""
+
+    association_radius: float = 1.5
+    """Frames taken within this distance (m) of an experiment's spot receive its outcome (section 6.1.1)."""
+
+    movable_box_fraction: float = 0.717
+    """P(movable | box): the rest are bolted to the floor with visible brackets (table 10)."""
+
+    movable_chair_fraction: float = 0.841
+    """P(movable | chair): movable chairs roll on casters, the rest stand on legs and are heavy (table 10)."""
+
+    elevator_door_fraction: float = 0.126
+    """P(elevator | door): metal, magnetic, no lock, not flammable; other doors are wooden office doors."""
+
+    carpet_fraction: float = 0.740
+    """P(carpet | ground): carpet burns, the rest of the floors are marble (table 10)."""
+
+    ranges: dict[str, Any] = field(default_factory=dict)
+    """Per-category overrides of property ranges, e.g. ``{"box": {"mass": [1.0, 4.0]}}`` (m, kg)."""
+
+    push_angle_std_deg: float = 6.0
+    """Spread of the robot's heading error when it drives into an object (degrees)."""
+
+    cup_offset_std: float = 0.06
+    """Spread of where the arm releases the cup around the centre of the top surface (m)."""
+
+    probe_error: float = 0.02
+    """Chance that a probe outcome (magnetic, lockable, flammable) is flipped."""
+
+    clutter_max: int = 3
+    """Most clutter items (bins, plants, boxes) placed around the path; they are never targets."""
+
+    camera_height: float = 1.2
+    """Camera height above the floor (m)."""
+
+    camera_pitch_deg: tuple[float, float] = (32.0, 46.0)
+    """Range of the camera's downward pitch per episode (degrees)."""
+
+    camera_noise_std: float = 4.0
+    """Standard deviation of the Gaussian pixel noise added to every frame (0..255 scale)."""
+
+    start_distance: tuple[float, float] = (2.0, 3.0)
+    """Range of the robot's starting distance from the experiment spot (m)."""
+
+    speed: float = 0.5
+    """Forward/backward speed of the robot while approaching and retreating (m/s)."""
+
+    turn_rate: float = 1.0
+    """Angular speed of point turns (rad/s)."""
+
+    chunk_episodes: int = 144
+    """Episodes per chunk; a chunk is the unit of parallel work and of resuming."""
+
+    def __post_init__(self) -> None:
+        self.categories = tuple(self.categories)
+        self.measured = tuple(self.measured)
+        if self.episodes < 1:
+            raise ConfigError(f"sim.episodes={self.episodes!r} must be at least 1")
+        if not 1 <= self.fps <= 60:
+            raise ConfigError(f"sim.fps={self.fps!r} must lie in 1..60")
+        if not 16 <= self.image_size <= 128:
+            raise ConfigError(f"sim.image_size={self.image_size!r} must lie in 16..128 pixels")
+        if not self.categories:
+            raise ConfigError("sim.categories is empty; list at least one of " + str(list(ft.CATEGORIES)))
+        _check_names("categories", self.categories, ft.CATEGORIES)
+        _check_names("measured", self.measured, ft.AFFORDANCES)
+        for name in (
+            "measure_fraction",
+            "strong_fraction",
+            "movable_box_fraction",
+            "movable_chair_fraction",
+            "elevator_door_fraction",
+            "carpet_fraction",
+            "probe_error",
+        ):
+            _check_fraction(name, getattr(self, name))
+        if not 0.1 <= self.association_radius <= 10.0:
+            raise ConfigError(f"sim.association_radius={self.association_radius!r} must lie in 0.1..10 m")
+        if not 0 <= self.push_angle_std_deg <= 45:
+            raise ConfigError(f"sim.push_angle_std_deg={self.push_angle_std_deg!r} must lie in 0..45")
+        if not 0 <= self.cup_offset_std <= 1:
+            raise ConfigError(f"sim.cup_offset_std={self.cup_offset_std!r} must lie in 0..1 m")
+        if not 0 <= self.clutter_max <= 8:
+            raise ConfigError(f"sim.clutter_max={self.clutter_max!r} must lie in 0..8")
+        if not 0.5 <= self.camera_height <= 2.0:
+            raise ConfigError(f"sim.camera_height={self.camera_height!r} must lie in 0.5..2 m")
+        lo, hi = self.camera_pitch_deg
+        if not 0 <= lo <= hi <= 80:
+            raise ConfigError(f"sim.camera_pitch_deg={list(self.camera_pitch_deg)} must satisfy 0 <= low <= high <= 80")
+        if not 0 <= self.camera_noise_std <= 50:
+            raise ConfigError(f"sim.camera_noise_std={self.camera_noise_std!r} must lie in 0..50")
+        lo, hi = self.start_distance
+        if not self.association_radius * 0.5 <= lo <= hi <= 10:
+            raise ConfigError(
+                f"sim.start_distance={list(self.start_distance)} must satisfy "
+                f"{self.association_radius * 0.5} <= low <= high <= 10 m"
+            )
+        if not 0.05 <= self.speed <= 2.0:
+            raise ConfigError(f"sim.speed={self.speed!r} must lie in 0.05..2 m/s")
+        if not 0.1 <= self.turn_rate <= 5.0:
+            raise ConfigError(f"sim.turn_rate={self.turn_rate!r} must lie in 0.1..5 rad/s")
+        if self.chunk_episodes < 1:
+            raise ConfigError(f"sim.chunk_episodes={self.chunk_episodes!r} must be at least 1")
+        self.ranges = check_ranges(self.ranges)
+
+
+def check_ranges(ranges: dict[str, Any]) -> dict[str, dict[str, tuple[float, float]]]:
+    """Validate ``ranges`` overrides: known categories and properties, 0 < low <= high."""
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for cat, table in ranges.items():
+        if cat not in ft.CATEGORIES:
+            raise ConfigError(f"sim.ranges: unknown category {cat!r}; choose from {list(ft.CATEGORIES)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"sim.ranges.{cat} must be a table like {{mass = [1.0, 4.0]}}, got {table!r}")
+        out[cat] = {}
+        for key, value in table.items():
+            if key not in RANGE_KEYS:
+                raise ConfigError(f"sim.ranges.{cat}: unknown property {key!r}; choose from {list(RANGE_KEYS)}")
+            unit, floor = RANGE_KEYS[key]
+            try:
+                lo, hi = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"sim.ranges.{cat}.{key}={value!r} must be [low, high] in {unit}") from None
+            if not floor <= lo <= hi:
+                raise ConfigError(
+                    f"sim.ranges.{cat}.{key}=[{lo}, {hi}] is impossible: need {floor} <= low <= high ({unit})"
+                )
+            out[cat][key] = (lo, hi)
+    return out

@@ -1,0 +1,222 @@
+"""One episode: the robot approaches one object, experiments on it, and labels its frames.
+
+The robot moves only straight forward/backward and by point turns (section 6.1.1). Free-space
+motion is kinematic; the experiments run in physics. Frames are taken every ``1/fps`` seconds
+throughout. An experiment's outcome arrives when it ends and is attached to every frame taken
+up to then while the robot was within ``association_radius`` of the experiment's spot; other
+frames stay unlabelled. Category labels are attached to labelled frames of strongly labelled
+episodes only (section 5.5). Truth (``gt.*``) is stored on every frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cap_torch import features as ft
+from cap_torch.sim.config import SimConfig
+from cap_torch.sim.experiments import World, drive, place_cup, probe
+from cap_torch.sim.gl import OffscreenRenderer
+from cap_torch.sim.objects import Instance, affordances, property_values, sample_instance
+from cap_torch.sim.scene import MAX_BEARING, build_scene
+
+PHYSICAL = ("traversable", "movable", "supportive")
+
+
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of episode ``index``: the same whatever worker records it."""
+    return np.random.default_rng([int(seed), int(index), 0x0FF1CE])
+
+
+@dataclass
+class Timing:
+    """Wall time per stage, summed over episodes (seconds)."""
+
+    physics: float = 0.0
+    rendering: float = 0.0
+    scene: float = 0.0
+    frames: int = 0
+
+    def add(self, other: Timing) -> None:
+        self.physics += other.physics
+        self.rendering += other.rendering
+        self.scene += other.scene
+        self.frames += other.frames
+
+
+@dataclass
+class Label:
+    """An experiment's outcome, where it was measured and the frame count when it arrived."""
+
+    affordance: str
+    value: bool
+    spot: tuple[float, float]
+    arrived: int  # frames recorded before the outcome was known
+
+
+@dataclass
+class Episode:
+    """A recorded episode: frames as feature dicts plus a summary for reports."""
+
+    index: int
+    instance: Instance
+    frames: list[dict]
+    labels: list[Label]
+    strong: bool
+    truth: np.ndarray  # (K,) A(Y)
+    timing: Timing = field(default_factory=Timing)
+
+
+class _Camera:
+    """Takes frames: renders, adds noise, remembers pose and action."""
+
+    def __init__(self, world: World, renderer: OffscreenRenderer, rng: np.random.Generator, noise: float, timing: Timing):
+        self.world, self.renderer, self.rng, self.noise, self.timing = world, renderer, rng, noise, timing
+        renderer.set_model(world.model, "front")
+        self.images: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+        self.actions: list[tuple[float, float]] = []
+        self.phase = 0.0  # seconds since the last frame
+
+    def __call__(self, world: World, action: tuple[float, float]) -> None:
+        t0 = time.perf_counter()
+        img = self.renderer.render(world.data)  # (H, W, 3) uint8
+        if self.noise > 0:
+            img = np.clip(img + self.rng.normal(0.0, self.noise, img.shape), 0, 255).astype(np.uint8)
+        self.timing.rendering += time.perf_counter() - t0
+        self.images.append(img)
+        self.states.append(world.state())
+        self.actions.append(action)
+
+    def _frame_times(self, duration: float, fps: float) -> list[float]:
+        """Times within a motion segment of ``duration`` s at which frames fall (clock runs on)."""
+        dt = 1.0 / fps
+        times, t = [], dt - self.phase
+        while t <= duration + 1e-12:
+            times.append(t)
+            t += dt
+        self.phase = duration - times[-1] if times else self.phase + duration
+        return times
+
+    def turn_to(self, theta: float, rate: float, fps: float) -> None:
+        """Point turn to heading ``theta`` at ``rate`` rad/s, kinematically."""
+        x, y, th = self.world.pose()
+        delta = (theta - th + math.pi) % (2 * math.pi) - math.pi
+        om = math.copysign(rate, delta)
+        for t in self._frame_times(abs(delta) / rate, fps):
+            self.world.set_pose(x, y, th + om * t, 0.0, om)
+            self(self.world, (0.0, om))
+        self.world.set_pose(x, y, th + delta)
+
+    def straight(self, distance: float, speed: float, fps: float) -> None:
+        """Drive ``distance`` (negative: backward) along the current heading, kinematically."""
+        x, y, th = self.world.pose()
+        v = math.copysign(speed, distance)
+        c, s = math.cos(th), math.sin(th)
+        for t in self._frame_times(abs(distance) / speed, fps):
+            self.world.set_pose(x + c * v * t, y + s * v * t, th, v, 0.0)
+            self(self.world, (v, 0.0))
+        self.world.set_pose(x + c * distance, y + s * distance, th)
+
+
+def choose_measured(rng: np.random.Generator, cfg: SimConfig) -> tuple[str, ...]:
+    """Affordances this episode measures: each of ``cfg.measured`` with ``cfg.measure_fraction``."""
+    draws = rng.uniform(size=len(ft.AFFORDANCES))
+    return tuple(a for a, u in zip(ft.AFFORDANCES, draws) if a in cfg.measured and u < cfg.measure_fraction)
+
+
+def associate(positions: np.ndarray, labels: list[Label], radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Outcomes per frame: (F, K) values with the unknown sentinel and (F, K) mask.
+
+    A label reaches frame ``i`` if ``i`` was taken before the label arrived and the robot was
+    within ``radius`` of the label's spot then (section 6.1.1). ``positions`` is (F, 2).
+    """
+    n = len(positions)
+    values = np.full((n, len(ft.AFFORDANCES)), ft.UNKNOWN_AFFORDANCE, dtype=np.float32)  # (F, K)
+    mask = np.zeros((n, len(ft.AFFORDANCES)), dtype=bool)  # (F, K)
+    for lab in labels:
+        k = ft.AFFORDANCES.index(lab.affordance)
+        near = np.linalg.norm(positions - np.asarray(lab.spot), axis=1) <= radius  # (F,)
+        near[lab.arrived :] = False
+        values[near, k] = float(lab.value)
+        mask[near, k] = True
+    return values, mask
+
+
+def run_episode(
+    index: int,
+    seed: int,
+    cfg: SimConfig,
+    renderer: OffscreenRenderer,
+    instance: Instance | None = None,
+) -> Episode:
+    """Record episode ``index``: sample an instance (unless given), approach, experiment, label."""
+    rng = episode_rng(seed, index)
+    category = cfg.categories[index % len(cfg.categories)]
+    obj = instance or sample_instance(rng, category, object_id=index, cfg=cfg)
+    timing = Timing()
+    t0 = time.perf_counter()
+    scene = build_scene(obj, rng, cfg)
+    world = World(scene, fps=cfg.fps)
+    cam = _Camera(world, renderer, rng, cfg.camera_noise_std, timing)
+    timing.scene += time.perf_counter() - t0
+    fps = float(cfg.fps)
+    measured = choose_measured(rng, cfg)
+    strong = bool(rng.uniform() < cfg.strong_fraction)
+    heading = float(rng.normal(0.0, math.radians(cfg.push_angle_std_deg)))
+
+    # approach: start behind the spot, turn towards it, drive to it, turn to the push heading
+    sx, sy = scene.spot
+    r = float(rng.uniform(*cfg.start_distance))
+    bearing = float(rng.uniform(-MAX_BEARING, MAX_BEARING))
+    x0, y0 = sx - r * math.cos(bearing), sy + r * math.sin(bearing)
+    to_spot = math.atan2(sy - y0, sx - x0)
+    world.set_pose(x0, y0, to_spot + float(rng.uniform(-0.8, 0.8)))
+    cam(world, (0.0, 0.0))
+    cam.turn_to(to_spot, cfg.turn_rate, fps)
+    cam.straight(math.hypot(sx - x0, sy - y0), cfg.speed, fps)
+    look = float(rng.uniform(0.2, 0.45)) * (1 if rng.uniform() < 0.5 else -1)
+    cam.turn_to(heading + look, cfg.turn_rate, fps)  # look around before experimenting
+    cam.turn_to(heading, cfg.turn_rate, fps)
+
+    labels: list[Label] = []
+    if "traversable" in measured or "movable" in measured:
+        res = drive(world, heading=heading, hook=cam)
+        for a, v in (("traversable", res.traversable), ("movable", res.movable)):
+            if a in measured:
+                labels.append(Label(a, v, res.spot, len(cam.images)))
+    if "supportive" in measured:
+        offset = tuple(float(v) for v in rng.normal(0.0, cfg.cup_offset_std, 2))
+        cup = place_cup(world, offset=offset, hook=cam)
+        labels.append(Label("supportive", cup.supportive, cup.spot, len(cam.images)))
+    for a in measured:
+        if a not in PHYSICAL:
+            labels.append(Label(a, probe(obj, a, rng, cfg.probe_error), scene.spot, len(cam.images)))
+    cam.phase = 0.0  # the experiments took their own frames
+    timing.physics += world.physics_seconds
+
+    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius)
+    truth = affordances(obj)
+    props = property_values(obj)
+    frames = []
+    for i, img in enumerate(cam.images):
+        labelled = bool(mask[i].any())
+        frames.append(
+            {
+                ft.IMAGE: img,
+                ft.STATE: cam.states[i],
+                ft.ACTION: np.asarray(cam.actions[i], dtype=np.float32),
+                ft.AFFORDANCE: values[i],
+                ft.AFFORDANCE_MASK: mask[i],
+                ft.CATEGORY: np.array([obj.category_index if (strong and labelled) else ft.UNKNOWN_CATEGORY], dtype=np.int64),
+                ft.GT_AFFORDANCE: truth,
+                ft.GT_CATEGORY: np.array([obj.category_index], dtype=np.int64),
+                ft.GT_OBJECT_ID: np.array([obj.object_id], dtype=np.int64),
+                **props,
+            }
+        )
+    timing.frames += len(frames)
+    return Episode(index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, timing=timing)

@@ -1,0 +1,136 @@
+"""Headless OpenGL for MuJoCo: pick a backend before the first ``import mujoco``, render offscreen.
+
+MuJoCo reads ``MUJOCO_GL`` once, when it is imported, so :func:`select_backend` must run
+first; every module of ``cap_torch.sim`` that touches MuJoCo imports it through
+:func:`import_mujoco`. The choice is probed in a subprocess (a failed context creation can
+abort the process) and passed on to worker processes through the environment.
+
+:class:`OffscreenRenderer` keeps one GL context per process and swaps models cheaply: creating
+a context costs about 100 ms under Mesa, a model's render context a few ms.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from cap_torch.errors import CapError
+
+BACKENDS = ("egl", "osmesa")
+_PROBE = (
+    "import mujoco\n"
+    "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\".1\"/></worldbody></mujoco>')\n"
+    "r = mujoco.Renderer(m, 8, 8)\n"
+    "r.update_scene(mujoco.MjData(m))\n"
+    "r.render()\n"
+)
+_INSTALL = {
+    "egl": "apt-get install libegl1 libgl1 (or libegl1-mesa-dev)",
+    "osmesa": "apt-get install libosmesa6",
+}
+
+
+def _probe(backend: str) -> str | None:
+    """None if MuJoCo renders with ``backend`` in a fresh interpreter, else the error text."""
+    env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+    try:
+        res = subprocess.run(
+            [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=60
+        )
+    except subprocess.TimeoutExpired:
+        return "timed out"
+    if res.returncode == 0:
+        return None
+    lines = (res.stderr or res.stdout).strip().splitlines()
+    return lines[-1] if lines else f"exit status {res.returncode}"
+
+
+def select_backend() -> str:
+    """Set ``MUJOCO_GL`` to a working headless backend and return its name."""
+    chosen = os.environ.get("CAP_TORCH_GL_OK")
+    if chosen:
+        return chosen
+    if "mujoco" in sys.modules:
+        # too late to choose; trust whatever the importer set
+        return os.environ.get("MUJOCO_GL", "glfw")
+    requested = os.environ.get("MUJOCO_GL")
+    candidates = (requested,) if requested else BACKENDS
+    errors = {}
+    for backend in candidates:
+        err = _probe(backend)
+        if err is None:
+            os.environ["MUJOCO_GL"] = backend
+            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+            os.environ["CAP_TORCH_GL_OK"] = backend
+            return backend
+        errors[backend] = err
+    tried = "; ".join(f"{b}: {e}" for b, e in errors.items())
+    fixes = " or ".join(_INSTALL[b] for b in BACKENDS)
+    raise CapError(
+        f"MuJoCo cannot render headless (MUJOCO_GL tried {list(candidates)}: {tried}). "
+        f"Install a backend: {fixes}; then run again (with MUJOCO_GL unset, or set to egl or osmesa)"
+    )
+
+
+def import_mujoco():
+    """``import mujoco`` after choosing the GL backend."""
+    select_backend()
+    import mujoco
+
+    return mujoco
+
+
+class OffscreenRenderer:
+    """RGB renders of a fixed camera, for a sequence of models sharing one GL context."""
+
+    def __init__(self, width: int, height: int, max_geom: int = 400) -> None:
+        mujoco = import_mujoco()
+        from mujoco import gl_context
+
+        self._mj = mujoco
+        self.width, self.height = width, height
+        self._max_geom = max_geom
+        self._gl = gl_context.GLContext(max(width, 8), max(height, 8))
+        self._gl.make_current()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._model = None
+        self._ctx = None
+        self._scene = None
+
+    def set_model(self, model, camera: str) -> None:
+        """Use ``model`` (its offscreen buffer must be at least the image size) and its ``camera``."""
+        mj = self._mj
+        self._gl.make_current()
+        if self._ctx is not None:
+            self._ctx.free()
+        self._model = model
+        self._scene = mj.MjvScene(model, maxgeom=self._max_geom)
+        self._ctx = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50.value)
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        cam = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA.value, camera)
+        if cam < 0:
+            raise ValueError(f"model has no camera {camera!r}")
+        self._camera.fixedcamid = cam
+
+    def render(self, data) -> np.ndarray:
+        """(H, W, 3) uint8 image of ``data`` seen from the camera."""
+        mj = self._mj
+        mj.mjv_updateScene(self._model, data, self._option, None, self._camera, mj.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mj.mjr_render(self._rect, self._scene, self._ctx)
+        out = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        mj.mjr_readPixels(out, None, self._rect, self._ctx)
+        return out[::-1].copy()  # GL rows run bottom-up
+
+    def close(self) -> None:
+        if self._ctx is not None:
+            self._ctx.free()
+            self._ctx = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
