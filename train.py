@@ -44,6 +44,9 @@ def load_splits(cfg: JobConfig):
     from cap_torch.data import load_frames, split_by_object
 
     frames = load_frames(cfg.dataset)
+    # Frames recorded far from the experiment spot carry no label and often show the object
+    # small or not at all; like the seed's image sets, every split holds only labelled frames.
+    frames = frames.subset(frames.labelled)
     train, val, test = split_by_object(frames, cfg.split, seed=cfg.split_seed)
     if cfg.max_train_frames and len(train) > cfg.max_train_frames:
         train = train.subset(balanced_subset(train.gt_category, cfg.max_train_frames, cfg.split_seed))

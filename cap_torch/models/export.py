@@ -77,13 +77,18 @@ def onnx_session(path: str | Path, *, threads: int = 0):
 
 
 def check_onnx(model, path: str | Path, images, *, atol: float = 1e-5) -> float:
-    """Largest absolute difference between onnxruntime and PyTorch factors on ``images``
-    (uint8 ``(B, H, W, 3)``); raises :class:`CapError` above ``atol``."""
+    """Largest difference between onnxruntime and PyTorch factors on ``images`` (uint8
+    ``(B, H, W, 3)``); raises :class:`CapError` above ``atol``.
+
+    The difference is |onnx - torch| / (1 + |torch|): absolute for values near zero (logits,
+    probable categories) and relative for large log-densities, where float32 kernels that sum
+    in another order legitimately differ by more than 1e-5 in absolute terms.
+    """
     sess = onnx_session(path)
     images = np.ascontiguousarray(images, dtype=np.uint8)
     lp_o, lg_o = sess.run(None, {"images": images})
-    lp_t, lg_t = model.factors(images)
-    diff = max(float(np.abs(lp_o - lp_t.numpy()).max()), float(np.abs(lg_o - lg_t.numpy()).max()))
+    lp_t, lg_t = (t.numpy() for t in model.factors(images))
+    diff = max(float((np.abs(o - t) / (1.0 + np.abs(t))).max()) for o, t in ((lp_o, lp_t), (lg_o, lg_t)))
     if not diff <= atol:
         raise CapError(f"the ONNX export of {path} differs from PyTorch by {diff:.3g} (> {atol}); not kept")
     return diff
