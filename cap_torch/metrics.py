@@ -172,3 +172,110 @@ def evaluate(
         category_error=cat_err,
         confusion=conf,
     )
+
+
+@dataclass
+class Recategorization:
+    """The section 6.5.2 view of a learned categorization (figure 19, table 7).
+
+    Learned categories are compared by their *affordance signature*, the set of affordances
+    each one predicts (P(A^k = 1 | C) > 0.5); categories sharing a signature are interchangeable
+    for affordance prediction, so the confusion matrix is regrouped by signature.
+    """
+
+    prior: np.ndarray  # (N,) the model's P(C); NaN where the model does not expose one
+    affordance_prob: np.ndarray  # (N, K) the model's P(A^k = 1 | C), posterior-weighted over frames
+    posterior_frequency: np.ndarray  # (N,) mean p(c | x_n) over the frames
+    signature: np.ndarray  # (N, K) bool: affordance_prob > 0.5
+    groups: list[list[int]]  # learned categories sharing one signature, in column order
+    correspondence: list[list[int]]  # per learned category, the true categories behind it
+    confusion: np.ndarray  # (N_true, N) counts, true category x learned argmax
+    column_order: np.ndarray  # (N,) learned categories, grouped by signature
+    row_order: np.ndarray  # (N_true,) true categories, ordered by where their frames go
+
+    @property
+    def regrouped(self) -> np.ndarray:
+        """The confusion matrix with rows and columns permuted as in figure 19."""
+        return self.confusion[self.row_order][:, self.column_order]
+
+    @property
+    def by_signature(self) -> np.ndarray:
+        """(N_true, G) counts with the learned categories of each signature group merged."""
+        return np.stack([self.confusion[:, g].sum(1) for g in self.groups], axis=1)
+
+    def table(self, category_names, affordance_names, eps: float | None = None) -> str:
+        """Markdown in the shape of table 7 (one row per learned category, in column order)."""
+        head = ["learned C", "prior P(C)", *[f"P({a}=1|C)" for a in affordance_names], "true categories", "posterior freq."]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for c in self.column_order:
+            probs = [_prob_cell(p, eps) for p in self.affordance_prob[c]]
+            names = "/".join(category_names[t] for t in self.correspondence[c]) or "none"
+            prior = "n/a" if np.isnan(self.prior[c]) else f"{100 * self.prior[c]:.1f}%"
+            lines.append(
+                f"| C={c + 1} | {prior} | " + " | ".join(probs)
+                + f" | {names} | {100 * self.posterior_frequency[c]:.1f}% |"
+            )
+        return "\n".join(lines)
+
+
+def _prob_cell(p: float, eps: float | None) -> str:
+    if eps is not None and abs(p - eps) < 1e-3:
+        return "eps"
+    if eps is not None and abs(p - (1 - eps)) < 1e-3:
+        return "1-eps"
+    return f"{p:.3f}"
+
+
+def recategorization(
+    log_post,
+    logits,
+    true_category,
+    n_categories: int,
+    prior=None,
+    min_share: float = 0.1,
+) -> Recategorization:
+    """Section 6.5.2's analysis of a CA model's categorization on a set of frames.
+
+    ``log_post`` (B, N) and ``logits`` (B, N, K) are the model's factors on the frames,
+    ``true_category`` (B,) their true categories (-1 where unknown), ``prior`` (N,) the model's
+    P(C) if it has one. A true category is listed behind a learned one when it supplies at least
+    ``min_share`` of the learned category's frames.
+    """
+    log_post_t, logits_t = inference._as_tensors(log_post, logits)
+    q = _np(torch.softmax(log_post_t, dim=1))  # (B, N)
+    p1 = _np(torch.sigmoid(logits_t))  # (B, N, K)
+    n = q.shape[1]
+    mass = q.sum(0)  # (N,)
+    # CA-chain's P(A|C) is the same on every frame; CA-full's is averaged under the posterior
+    prob = np.einsum("bn,bnk->nk", q, p1) / np.maximum(mass, 1e-12)[:, None]  # (N, K)
+    prob = np.where(mass[:, None] > 1e-12, prob, p1.mean(0))
+    true = _np(true_category).astype(int)
+    if true.shape != (q.shape[0],):
+        raise CapError(f"true_category must be ({q.shape[0]},), got {true.shape}")
+    conf = confusion_matrix(true, q.argmax(1), n_categories, n)
+    signature = prob > 0.5
+    keys = [tuple(sig) for sig in signature.astype(int)]
+    # groups sorted by signature, so columns read like table 7: traversable first, then the rest
+    unique = sorted(set(keys), reverse=True)
+    groups = [[c for c in range(n) if keys[c] == key] for key in unique]
+    column_order = np.array([c for g in groups for c in g], dtype=int)
+    share = conf / np.maximum(conf.sum(0, keepdims=True), 1)  # (N_true, N)
+    correspondence = [[int(t) for t in np.argsort(-share[:, c]) if share[t, c] >= min_share] for c in range(n)]
+    col_pos = np.empty(n, dtype=int)
+    col_pos[column_order] = np.arange(n)
+    dest = np.where(conf.sum(1) > 0, col_pos[conf.argmax(1)], n)  # empty rows last
+    row_order = np.lexsort((np.arange(n_categories), dest))
+    pr = np.full(n, np.nan) if prior is None else _np(prior).astype(float).reshape(-1)
+    if pr.shape != (n,):
+        raise CapError(f"prior must have one entry per learned category ({n}), got shape {pr.shape}")
+    return Recategorization(
+        prior=pr,
+        affordance_prob=prob,
+        posterior_frequency=q.mean(0),
+        signature=signature,
+        groups=groups,
+        correspondence=correspondence,
+        confusion=conf,
+        column_order=column_order,
+        row_order=row_order,
+    )

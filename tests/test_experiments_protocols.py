@@ -1,0 +1,202 @@
+"""Protocol sampling (sections 6.3-6.7), new-affordance learners and the truth references."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cap_torch import features as ft
+from cap_torch.errors import CapError, ConfigError
+from cap_torch.experiments import learners as L
+from cap_torch.experiments import protocols as P
+from cap_torch.experiments import references as R
+from cap_torch.experiments.config import ExperimentsConfig
+from cap_torch.models.synthetic import synthetic_frames
+
+BASE = ft.BASE_AFFORDANCES
+
+
+@pytest.fixture(scope="module")
+def frames():
+    # every affordance measured, so the protocols decide what survives
+    return synthetic_frames(objects_per_category=6, frames_per_object=12, image_size=16,
+                            measured=ft.AFFORDANCES, seed=3)
+
+
+@pytest.fixture(scope="module")
+def split(frames):
+    return P.object_split(frames, 0.3, seed=0)
+
+
+def test_object_split_is_disjoint_and_keeps_rows(frames, split):
+    pool, test = split
+    assert not set(pool.object_id) & set(test.object_id)
+    assert len(pool) + len(test) == len(frames)
+    np.testing.assert_array_equal(frames.object_id[P.rows(test)], test.object_id)
+    # every category is on both sides
+    assert set(pool.gt_category) == set(test.gt_category) == set(range(7))
+
+
+def test_large_protocol(split):
+    pool, test = split
+    task = P.large(pool, test, affordances=BASE, per_category=20, label_fraction=0.5, seed=1)
+    tr = task.train
+    np.testing.assert_array_equal(np.bincount(tr.gt_category, minlength=7), [20] * 7)
+    cols = P.columns(tr, BASE)
+    assert tr.affordance_mask[:, cols].all()
+    assert not np.delete(tr.affordance_mask, cols, axis=1).any()  # new affordances hidden
+    assert (tr.affordance[~tr.affordance_mask] == ft.UNKNOWN_AFFORDANCE).all()
+    per_cat = [(tr.category[tr.gt_category == c] >= 0).sum() for c in range(7)]
+    assert per_cat == [10] * 7
+    labelled = tr.category >= 0
+    np.testing.assert_array_equal(tr.category[labelled], tr.gt_category[labelled])
+    # rows point back at the pool's source rows
+    assert len(set(task.train_index)) == 140
+    assert task.test is test
+
+
+def test_small_protocol_gives_one_outcome_each(split):
+    pool, test = split
+    task = P.small(pool, test, affordances=BASE, per_category=6, label_fraction=0.5, seed=2)
+    tr = task.train
+    assert len(tr) == 42
+    assert (tr.affordance_mask.sum(1) == 1).all()
+    counts = tr.affordance_mask[:, P.columns(tr, BASE)].sum(0)
+    assert counts.sum() == 42 and counts.max() - counts.min() <= 1  # a third each
+    assert (tr.category >= 0).sum() == 21
+
+
+def test_protocol_shortfall_is_noted(split):
+    pool, test = split
+    task = P.large(pool, test, affordances=BASE, per_category=10_000, label_fraction=0.5, seed=0)
+    assert len(task.train) == len(pool)
+    assert any("asked" in n for n in task.notes)
+
+
+def test_unbalanced_keeps_few_rare_labels(split):
+    pool, test = split
+    task = P.unbalanced(pool, test, affordances=BASE, rare="supportive", rare_labels=5, per_category=10,
+                        label_fraction=0.5, seed=0)
+    m = task.train.affordance_mask
+    assert m[:, ft.AFFORDANCES.index("supportive")].sum() == 5
+    assert m[:, ft.AFFORDANCES.index("traversable")].all()
+
+
+def test_new_affordance_draws(split):
+    pool, test = split
+    d = P.new_affordance_draws(pool, test, affordances=ft.NEW_AFFORDANCES, sizes=(5, 10, 10_000), draws=3, seed=0)
+    assert len(d.sets) == 3 * 2 * 3
+    assert any("10000" in n for n in d.notes)
+    for (name, size, _), idx in d.sets.items():
+        assert len(set(idx)) == size
+        sub = d.pool.subset(idx)
+        assert sub.affordance_mask[:, ft.AFFORDANCES.index(name)].all()
+        assert not sub.affordance_mask[:, : len(BASE)].any()  # base outcomes hidden
+        assert not set(sub.object_id) & set(test.object_id)
+    # independent draws differ
+    assert not np.array_equal(d.sets[("magnetic", 5, 0)], d.sets[("magnetic", 5, 1)])
+    again = P.new_affordance_draws(pool, test, affordances=ft.NEW_AFFORDANCES, sizes=(5, 10), draws=3, seed=0)
+    np.testing.assert_array_equal(again.sets[("lockable", 10, 2)], d.sets[("lockable", 10, 2)])
+
+
+def test_unknown_affordance_is_a_cap_error(split):
+    pool, test = split
+    with pytest.raises(CapError, match="no affordance"):
+        P.large(pool, test, affordances=("slippery",), per_category=2, label_fraction=0.5, seed=0)
+
+
+def test_chain_probability_eq67_hand_case():
+    q = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])
+    y = np.array([1.0, 0.0, 0.0])
+    # c0: 1 / 1.5; c1: 0 / 1.5 -> clamped to eps (eq. 68)
+    np.testing.assert_allclose(L.chain_probability(q=q, y=y, eps=0.05), [2 / 3, 0.05])
+    np.testing.assert_allclose(L.chain_probability(q=np.array([[1.0, 0.0]]), y=np.array([1.0]), eps=0.1), [0.9, 0.5])
+
+
+def _fake_base(frames, n=3, d=2, seed=0):
+    """A frozen categorization with fixed posteriors and features, as a Fitted."""
+    rng = np.random.default_rng(seed)
+    post = rng.dirichlet(np.ones(n), size=len(frames))
+    feats = rng.normal(size=(len(frames), d))
+    by_row = {int(r): i for i, r in enumerate(P.rows(frames))}
+
+    def pick(fr):
+        return np.array([by_row[int(r)] for r in P.rows(fr)])
+
+    return L.Fitted(L.Spec("classic", "F3"), BASE, "CLL", True,
+                    factors_fn=lambda fr: (np.log(post[pick(fr)]), np.zeros((len(fr), n, 3))),
+                    features_fn=lambda fr: feats[pick(fr)]), post, feats
+
+
+def test_new_affordance_learners_match_references(split):
+    pool, _ = split
+    d = P.new_affordance_draws(pool, pool, affordances=("flammable",), sizes=(60,), draws=1, seed=0)
+    train = d.pool.subset(d.sets[("flammable", 60, 0)])
+    base, post, feats = _fake_base(d.pool)
+    rows = np.flatnonzero(np.isin(P.rows(d.pool), P.rows(train)))
+    y = train.affordance[:, ft.AFFORDANCES.index("flammable")]
+    chain = L.learn_new_affordance("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
+    q = post[rows]
+    expected = np.clip((q * y[:, None]).sum(0) / q.sum(0), 0.05, 0.95)
+    np.testing.assert_allclose(chain.chain, expected)
+    lp, lg = chain.factors(train)
+    assert lg.shape == (60, 3, 1)
+    np.testing.assert_allclose(np.exp(lp), q)
+    # probe and CA-full against scikit-learn's weighted logistic regression (l2 = 1 / C)
+    from sklearn.linear_model import LogisticRegression
+
+    x = (feats[rows] - feats[rows].mean(0)) / (feats[rows].std(0) + 1e-6)
+    probe = L.learn_new_affordance("probe", base, train, "flammable", eps=0.05, l2=0.5)
+    ref = LogisticRegression(C=2.0, tol=1e-10, max_iter=1000).fit(x, y)
+    np.testing.assert_allclose(probe.coef[0, :-1], ref.coef_[0], atol=2e-3)
+    full = L.learn_new_affordance("ca_full", base, train, "flammable", eps=0.05, l2=0.5)
+    for c in range(3):
+        ref = LogisticRegression(C=2.0, tol=1e-10, max_iter=1000).fit(x, y, sample_weight=q[:, c])
+        np.testing.assert_allclose(full.coef[c, :-1], ref.coef_[0], atol=2e-3)
+
+
+def test_label_noise_and_oracle_hand_cases(frames):
+    noisy = replace(frames, affordance=frames.affordance.copy())
+    col = ft.AFFORDANCES.index("movable")
+    flip = np.flatnonzero(noisy.affordance_mask[:, col])[:9]
+    noisy.affordance[flip, col] = 1 - noisy.affordance[flip, col]
+    ln = R.label_noise(noisy)
+    assert ln["affordance"][col] == pytest.approx(9 / noisy.affordance_mask[:, col].sum())
+    assert ln["affordance"][0] == 0.0
+    assert ln["overall"] == pytest.approx(9 / noisy.affordance_mask.sum())
+    # oracle: chairs and boxes are mixed on "movable"; every other base affordance is set by the category
+    pool, test = P.object_split(frames, 0.3, seed=0)
+    o = R.oracle(pool, test, BASE)
+    assert o["affordance"][0] == 0.0 and o["affordance"][2] == 0.0
+    mixed = np.isin(test.gt_category, [0, 2])
+    assert o["affordance"][1] <= mixed.mean() + 1e-12
+    assert o["chain_error"] <= o["bound"]
+
+
+def test_true_categorization_utilities_prefer_seven_categories(frames):
+    t = R.true_categorization(frames, ft.AFFORDANCES)
+    assert t["7 categories"]["model"] > t["furniture / other"]["model"]
+    assert t["7 categories"]["gluck"] >= 0 and t["furniture / other"]["gluck"] >= 0
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"seeds": ()}, "seeds"),
+        ({"test_fraction": 1.0}, "test_fraction"),
+        ({"algorithms": ("C9",)}, "algorithms"),
+        ({"base_affordances": ("magnetic",)}, "both base and new"),
+        ({"new_affordance_base": "DP"}, "new_affordance_base"),
+    ],
+)
+def test_config_validation_names_the_value(kw, match):
+    with pytest.raises(ConfigError, match=match):
+        ExperimentsConfig(**kw)
+
+
+def test_quickened_shrinks_every_protocol():
+    q = ExperimentsConfig().quickened()
+    assert q.seeds == (0,) and q.large.per_category <= 12 and q.new_affordance.draws <= 2
+    assert max(q.new_affordance.sizes) <= 20 and q.fit.steps <= 10
