@@ -122,7 +122,12 @@ def relabel(frames: Frames, keep: np.ndarray, category: np.ndarray) -> Frames:
 
 
 def test_set(test: Frames, max_frames: int, rng: np.random.Generator) -> Frames:
-    """The test objects' frames, balanced down to ``max_frames`` if that is set."""
+    """The test objects' labelled frames, balanced down to ``max_frames`` if that is set.
+
+    Frames recorded far from any experiment carry no outcome and often show the object small
+    or not at all; like the seed's test images, the test set holds the frames near the object.
+    """
+    test = test.subset(test.labelled)
     if max_frames <= 0 or len(test) <= max_frames:
         return test
     n_cat = max(len(np.unique(test.gt_category)), 1)
