@@ -200,3 +200,40 @@ def test_quickened_shrinks_every_protocol():
     q = ExperimentsConfig().quickened()
     assert q.seeds == (0,) and q.large.per_category <= 12 and q.new_affordance.draws <= 2
     assert max(q.new_affordance.sizes) <= 20 and q.fit.steps <= 10
+
+
+def test_ca_full_new_affordance_is_the_classic_library(split):
+    """The experiments' CA-full and CA-chain give the classic library's own new-affordance answer."""
+    from cap_torch.classic import FeatureExtractor
+    from cap_torch.classic.algorithms import new_affordance_classifiers
+
+    pool, test = split
+    cfg = ExperimentsConfig().quickened()
+    cfg = replace(cfg, classic=replace(cfg.classic, n_restarts=1, max_iter=5))
+    base = L.fit(L.Spec("classic", "F3"), pool, BASE, cfg, seed=0)
+    assert base.raw.__class__.__name__ == "ClassicCA"
+    d = P.new_affordance_draws(pool, test, affordances=("flammable",), sizes=(40,), draws=1, seed=1)
+    train = d.pool.subset(d.sets[("flammable", 40, 0)])
+    col = ft.AFFORDANCES.index("flammable")
+    y = train.affordance[:, col].astype(np.float64)
+    # the library, called directly on the base's features
+    fx = FeatureExtractor(L._classic_cfg(cfg, BASE, 0)).fit(pool.images)
+    x_train, x_test = fx.transform(train.images), fx.transform(test.images)
+    lib = base.raw.learn_new_affordance(x_train, y, eps=0.05)
+    lp_ref, lg_ref = lib.factors(x_test)
+    full = L.learn_new_affordance("ca_full", base, train, "flammable", eps=0.05, l2=123.0)
+    lp, lg = full.factors(test)
+    assert lg.shape == (len(test), base.raw.cfg.n_categories, 1)
+    np.testing.assert_allclose(lp, lp_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(lg, lg_ref, rtol=1e-10, atol=1e-10)
+    # l2 is the library's own, not the experiments' argument: 123 would shrink the weights to ~0
+    q = np.exp(base.factors(train)[0])  # (F, N)
+    p_hat, need, coef = new_affordance_classifiers(x_train, q, y[:, None], np.ones((len(y), 1), bool), 0.05,
+                                                   base.raw.cfg)
+    assert need.any()
+    np.testing.assert_allclose(full.coef, coef[:, 0], rtol=1e-10, atol=1e-10)
+    # CA-chain: eqs. 67-68 by hand on the same posteriors
+    chain = L.learn_new_affordance("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
+    expected = np.clip((q * y[:, None]).sum(0) / q.sum(0), 0.05, 0.95)
+    np.testing.assert_allclose(chain.chain, expected, rtol=1e-6)
+    np.testing.assert_allclose(chain.chain, np.clip(p_hat[:, 0], 0.05, 0.95), rtol=1e-6)

@@ -84,12 +84,14 @@ class NewAffordanceConfig:
     learned_dp_steps: int = 100
     """Optimizer steps of each learned DP trained from scratch on a new affordance (0: ``fit.steps``)."""
     eps: float = 0.05
-    """Clamp of the chain probabilities P(A|C) into [eps, 1 - eps] (eq. 68)."""
+    """Clamp of the chain probabilities P(A|C) into [eps, 1 - eps] (eq. 68); also the libraries'
+    threshold for fitting a per-category classifier (section 6.6.4)."""
     l2: float = 1.0
-    """L2 penalty of the CA-full per-category and linear-probe logistic regressions."""
+    """L2 penalty of the linear probe. CA-full uses the libraries' own penalties (the classic
+    config's ``l2`` for a classic base, the learned library's default for a learned one)."""
     learners: tuple[str, ...] = NEW_AFFORDANCE_LEARNERS
-    """Which new-affordance learners run: ca_chain (eq. 67), ca_full (per-category logistic
-    regression, section 6.6.3), dp (trained from scratch), probe (logistic regression on the
+    """Which new-affordance learners run: ca_chain (eq. 67), ca_full (the libraries' two-step
+    method, section 6.6.4), dp (trained from scratch), probe (logistic regression on the
     frozen DP encoder; learned pipeline only)."""
 
     def __post_init__(self) -> None:

@@ -1,12 +1,12 @@
 """One interface over the classic algorithms and the learned models.
 
 ``fit(spec, train, cfg) -> Fitted``; ``fitted.factors(frames) -> (log_post (B, N), logits (B, N, K))``
-in NumPy, for any learner. New affordances (section 6.6) are learned the same way for both
-pipelines, on the frozen categorization's posterior p(c | x) and its appearance features (the
-classic 15-D features or the encoder's z):
+in NumPy, for any learner. New affordances (section 6.6) on a frozen categorization go through
+the libraries' own learners, so the figures are what a user of them gets:
 
-- CA-chain: P(A | C) from the posterior-weighted outcomes (eqs. 67-68);
-- CA-full: one logistic regression per category, each frame weighted by q_nc (eq. 39);
+- CA-chain: P(A | C) from the posterior-weighted outcomes (eqs. 67-68), step 1 of 6.6.4 alone;
+- CA-full: the two-step method of 6.6.4 (``ClassicCA.learn_new_affordance`` or
+  ``cap_torch.models.new_affordance.learn_new_affordance``);
 - probe: one logistic regression on the features of a frozen DP encoder;
 - DP from scratch: the pipeline's own DP trained on the new affordance alone.
 """
@@ -267,16 +267,23 @@ def _learned_history(history: list[dict]) -> list[dict]:
 
 
 # -- new affordances on a frozen categorization ---------------------------------------------------
+#
+# The CA learners are the libraries' own (what a user of ``ClassicCA.learn_new_affordance`` or
+# ``cap_torch.models.learn_new_affordance`` gets); this module only adapts them to ``Frames``.
 
 
 def chain_probability(*, q: np.ndarray, y: np.ndarray, eps: float) -> np.ndarray:
     """P(A = 1 | c) (N,) from posteriors ``q`` (F, N) and outcomes ``y`` (F,) (eqs. 67-68).
 
-    A category no training frame reaches gets 1/2.
+    A category no training frame reaches gets 1/2. Computed by the library's
+    ``cap_torch.models.new_affordance.clipped_rate``.
     """
-    mass = q.sum(0)  # (N,)
-    rate = np.where(mass > 0, (q * y[:, None]).sum(0) / np.where(mass > 0, mass, 1.0), 0.5)  # eq. 67
-    return np.clip(rate, eps, 1.0 - eps)  # eq. 68
+    from cap_torch.models.new_affordance import clipped_rate
+
+    q_t = torch.as_tensor(np.asarray(q, dtype=np.float64))  # (F, N)
+    y_t = torch.as_tensor(np.asarray(y, dtype=np.float64))  # (F,)
+    p, _, _ = clipped_rate(y_t, torch.ones(len(y_t), dtype=torch.bool), q_t, eps=eps)  # eqs. 67-68
+    return p.double().numpy()  # (N,)
 
 
 def _logistic(X: np.ndarray, y: np.ndarray, w: np.ndarray, l2: float) -> np.ndarray:
@@ -292,9 +299,25 @@ def _decision(X: np.ndarray, coef: np.ndarray) -> np.ndarray:
     return np.concatenate([X, np.ones((len(X), 1))], axis=1) @ coef.T  # (F, B)
 
 
+def _is_classic(base: Fitted | None) -> bool:
+    from cap_torch.classic import ClassicCA
+
+    return base is not None and isinstance(base.raw, ClassicCA)
+
+
+def _is_learned(base: Fitted | None) -> bool:
+    return base is not None and base.raw is not None and hasattr(base.raw, "category_head")
+
+
 @dataclass
 class NewAffordanceModel:
-    """A learned new affordance: ``factors(frames) -> (log_post (B, N), logits (B, N, 1))``."""
+    """A learned new affordance: ``factors(frames) -> (log_post (B, N), logits (B, N, 1))``.
+
+    ``library`` holds the library's own answer where one was used: a classic ``NewAffordance``
+    (its ``factors`` take the base's features) or a ``NewAffordanceHead`` (its ``factors`` take
+    images). ``chain`` is P(A = 1 | c) (N,) of eq. 68 and ``coef`` (N, D+1) the per-category
+    classifiers when the experiments hold them.
+    """
 
     kind: str
     base: Fitted | None
@@ -303,6 +326,7 @@ class NewAffordanceModel:
     chain: np.ndarray | None = None  # (N,)
     coef: np.ndarray | None = None  # (N, D+1) or (1, D+1)
     dp: Fitted | None = None
+    library: object = None
 
     def _x(self, frames: Frames) -> np.ndarray:
         return (self.base.features(frames) - self.mean) / self.scale
@@ -313,6 +337,15 @@ class NewAffordanceModel:
         if self.kind == "probe":
             logits = _decision(self._x(frames), self.coef)  # (B, 1)
             return np.zeros((len(frames), 1)), logits[:, :, None]
+        if self.library is not None:
+            from cap_torch.classic.estimator import NewAffordance
+
+            if isinstance(self.library, NewAffordance):
+                lp, lg = self.library.factors(self.base.features(frames))  # (B, N), (B, N, 1)
+            else:
+                with torch.no_grad():
+                    lp, lg = self.library.factors(frames.images)  # (B, N), (B, N, 1)
+            return _np(lp).astype(np.float64), _np(lg).astype(np.float64)
         log_post, _ = self.base.factors(frames)
         if self.kind == "ca_chain":
             logit = np.log(self.chain) - np.log1p(-self.chain)  # (N,)
@@ -323,24 +356,50 @@ class NewAffordanceModel:
 def learn_new_affordance(kind: str, base: Fitted | None, train: Frames, name: str, *, eps: float, l2: float,
                          standardise_on: Frames | None = None, dp_fit: Callable[[Frames], Fitted] | None = None
                          ) -> NewAffordanceModel:
-    """Learn affordance ``name`` from the measured frames of ``train`` with learner ``kind``."""
+    """Learn affordance ``name`` from the measured frames of ``train`` with learner ``kind``.
+
+    ``ca_full`` is the libraries' two-step method of section 6.6.4: ``ClassicCA.learn_new_affordance``
+    on the base's own features for a classic base, ``cap_torch.models.learn_new_affordance`` for a
+    learned one (both with their own regularisation; ``l2`` and ``standardise_on`` do not apply).
+    ``ca_chain`` is step 1 alone (eqs. 67-68): the learned library with ``classifiers=False``, and
+    :func:`chain_probability` (the library's clipping) on p(c | x) for a classic base. ``probe``
+    (``l2``, features standardised on ``standardise_on``) and ``dp`` are the experiments' own. A
+    base that is neither library model (tests) goes through the classic library's
+    ``new_affordance_classifiers`` on its standardised features with ``l2``.
+    """
     y, mask = targets(train, [name])
     known = mask[:, 0]
     if known.sum() < 1:
         raise CapError(f"no frame of the training set measures {name!r}")
     if kind == "dp":
         return NewAffordanceModel("dp", None, dp=dp_fit(train))
+    if kind not in ("ca_chain", "ca_full", "probe"):
+        raise CapError(f"unknown new-affordance learner {kind!r}; use ca_chain, ca_full, probe or dp")
     sub = train.subset(np.flatnonzero(known))
     yk = y[known, 0]
+    if kind in ("ca_chain", "ca_full") and _is_learned(base):
+        from cap_torch.models.new_affordance import learn_new_affordance as learned_new
+
+        head = learned_new(base.raw, sub, name, eps=eps, classifiers=kind == "ca_full")
+        return NewAffordanceModel(kind, base, chain=head.p.double().cpu().numpy(), library=head)
+    if kind == "ca_full" and _is_classic(base):
+        lib = base.raw.learn_new_affordance(base.features(sub), yk, eps=eps)
+        p = chain_probability(q=np.exp(base.factors(sub)[0]), y=yk, eps=eps)  # (N,) for reference only
+        return NewAffordanceModel("ca_full", base, chain=p, coef=lib.coef[:, 0], library=lib)
     if kind == "ca_chain":
         q = np.exp(base.factors(sub)[0])  # (F, N): p(c | x), nothing else is measured
         return NewAffordanceModel("ca_chain", base, chain=chain_probability(q=q, y=yk, eps=eps))
     ref = base.features(standardise_on if standardise_on is not None else sub)
     mean, scale = ref.mean(0), ref.std(0) + 1e-6
     x = (base.features(sub) - mean) / scale
-    if kind == "ca_full":
-        q = np.exp(base.factors(sub)[0])  # (F, N), eq. 39's weights
-        return NewAffordanceModel("ca_full", base, mean, scale, coef=_logistic(x, yk, q, l2))
     if kind == "probe":
         return NewAffordanceModel("probe", base, mean, scale, coef=_logistic(x, yk, np.ones((len(yk), 1)), l2))
-    raise CapError(f"unknown new-affordance learner {kind!r}")
+    # ca_full on a base that only exposes posteriors and features
+    from cap_torch.classic.algorithms import new_affordance_classifiers
+    from cap_torch.classic.config import ClassicConfig
+
+    q = np.exp(base.factors(sub)[0])  # (F, N), eq. 39's weights
+    ccfg = ClassicConfig(n_categories=q.shape[1], l2=l2, l2_bias=1e-3)
+    _, _, coef = new_affordance_classifiers(x, q, yk[:, None], np.ones((len(yk), 1), bool), eps, ccfg)
+    return NewAffordanceModel("ca_full", base, mean, scale, chain=chain_probability(q=q, y=yk, eps=eps),
+                              coef=coef[:, 0])

@@ -33,12 +33,14 @@ from cap_torch.experiments.references import label_noise, oracle, true_categoriz
 _PKG = Path(cap_torch.__file__).resolve().parent
 #: Sources whose change invalidates cached results.
 CODE_PATHS = ("classic", "models", "experiments", "metrics.py", "inference.py", "utility.py", "data.py")
+#: Bumped whenever what a cached unit means changes (2: new affordances by the libraries' learners).
+CACHE_SCHEMA = 2
 
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """Hash of the sources, taken once per process: the code that was imported computes the results."""
-    h = hashlib.sha256(cap_torch.__version__.encode())
+    h = hashlib.sha256(f"{cap_torch.__version__}/schema{CACHE_SCHEMA}".encode())
     for rel in CODE_PATHS:
         path = _PKG / rel
         for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
