@@ -108,31 +108,46 @@ DEFAULT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "ground": {"width": (1.6, 2.6), "depth": (1.8, 2.8), "height": (0.004, 0.012), "mass": (5.0, 30.0)},
 }
 
-#: Named colours (RGB in [0, 1]); several categories share entries so colour alone is ambiguous.
+#: Named colours (RGB in [0, 1]). The room (walls, floor) uses the unsaturated white, beige,
+#: grey and steel, so an object in those colours only stands out by its edges.
 PALETTE: dict[str, tuple[float, float, float]] = {
     "cardboard": (0.62, 0.47, 0.30),
     "oak": (0.58, 0.41, 0.24),
     "walnut": (0.36, 0.23, 0.13),
+    "mahogany": (0.46, 0.20, 0.12),
     "white": (0.88, 0.88, 0.86),
     "beige": (0.80, 0.74, 0.62),
     "grey": (0.52, 0.53, 0.55),
     "steel": (0.66, 0.68, 0.71),
     "black": (0.13, 0.13, 0.14),
+    "anthracite": (0.22, 0.24, 0.30),
     "blue": (0.22, 0.32, 0.58),
     "red": (0.62, 0.18, 0.16),
     "green": (0.25, 0.45, 0.30),
+    "sage": (0.44, 0.52, 0.40),
+    "petrol": (0.18, 0.36, 0.42),
+    "olive": (0.50, 0.48, 0.26),
+    "maple": (0.80, 0.66, 0.45),
+    "plum": (0.40, 0.24, 0.40),
+    "rosa": (0.82, 0.66, 0.64),
+    "verde": (0.36, 0.50, 0.44),
 }
 
+#: Colour families and their weights. Each category has a characteristic hue and saturation
+#: profile (cardboard boxes; sage or olive metal cabinets; saturated blue or red chairs;
+#: mahogany doors; dark shelves; white or light wooden tables; green, petrol or plum carpets;
+#: tinted marble) with some overlap between categories, so colour is informative about the
+#: category without deciding it.
 _COLOURS: dict[str, dict[str, float]] = {
-    "box": {"cardboard": 5, "white": 1, "blue": 1, "grey": 1, "oak": 1},
-    "cabinet": {"grey": 3, "beige": 2, "white": 1, "black": 1, "steel": 1},
-    "chair": {"black": 3, "blue": 2, "red": 1, "grey": 1, "oak": 1},
-    "door_office": {"oak": 3, "walnut": 2, "white": 1, "beige": 1},
+    "box": {"cardboard": 6, "oak": 1, "white": 1, "blue": 1},
+    "cabinet": {"sage": 2, "olive": 2, "grey": 1},
+    "chair": {"blue": 3, "red": 2, "black": 1},
+    "door_office": {"mahogany": 3, "walnut": 1, "oak": 1},
     "door_elevator": {"steel": 3, "grey": 1},
-    "shelf": {"grey": 2, "white": 1, "black": 1, "beige": 1, "steel": 1},
-    "table": {"oak": 3, "walnut": 1, "white": 2, "grey": 1},
-    "ground_carpet": {"grey": 2, "blue": 2, "red": 1, "beige": 1, "green": 1},
-    "ground_marble": {"white": 3, "beige": 2, "grey": 1},
+    "shelf": {"anthracite": 3, "black": 2, "steel": 1},
+    "table": {"white": 3, "maple": 2, "walnut": 1},
+    "ground_carpet": {"green": 2, "petrol": 2, "plum": 1},
+    "ground_marble": {"rosa": 2, "verde": 1, "white": 1},
 }
 
 
