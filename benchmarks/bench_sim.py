@@ -6,14 +6,22 @@
 Stages are timed inside one process on the same episodes, side by side: physics (mj_step
 in the experiments), rendering (64x64 frames plus camera noise), scene building (MJCF compile
 and render context), writing (``DatasetWriter.add_episode``, i.e. lerobot's ``add_frame`` /
-``save_episode``). End to end runs ``record`` with ``--workers`` processes, merging included.
-Figures are medians over ``--repeats``. Targets: >= 200 labelled frames/s with 2 workers at
-64x64; the default recipe (about 8,000 labelled frames) in under 120 s.
+``save_episode``). End to end runs ``record`` with ``--workers`` simulation processes while the
+calling process writes, then with one worker (everything in one process), merging included;
+chunks are the preset's (``chunk_episodes``). Figures are medians over ``--repeats``.
+
+On a shared machine wall time depends on what else runs, so each end-to-end run also reports
+the CPU seconds of the writing process and of the workers, and the rate two idle cores would
+allow from those: ``labelled / max(writer CPU, all CPU / 2)`` (startup latency not included).
+Targets: >= 200 labelled frames/s with 2 workers at 64x64; the default recipe (about 8,000
+labelled frames) in under 120 s.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import statistics
 import sys
@@ -64,18 +72,42 @@ def stages(cfg: SimConfig, episodes: int, seed: int) -> dict[str, float]:
     }
 
 
-def end_to_end(cfg: SimConfig, workers: int, seed: int) -> tuple[float, int, int, dict]:
-    """Wall seconds, frames and labelled frames of one ``record`` run (imports excluded)."""
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def end_to_end(cfg: SimConfig, workers: int, seed: int) -> dict:
+    """Wall and CPU seconds, frames and labelled frames of one ``record`` run (imports excluded)."""
     from cap_torch.sim.record import record
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
+    load = os.getloadavg()[0]
     try:
-        t0 = time.perf_counter()
+        t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
         counts = record(cfg, tmp / "ds", seed=seed, workers=workers, progress=False)
         wall = time.perf_counter() - t0
+        parent, children = time.process_time() - c0, _children_cpu() - k0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return wall, counts.frames, counts.labelled_frames, counts.timing
+    lab = counts.labelled_frames
+    return {
+        "wall": wall,
+        "fps": counts.frames / wall,
+        "lfps": lab / wall,
+        "parent_cpu": parent,
+        "worker_cpu": children,
+        "idle_lfps": lab / max(parent, (parent + children) / 2),
+        "merge": counts.timing.get("merging", 0.0),
+        "waiting": counts.timing.get("waiting", 0.0),
+        "load": load,
+        "frames": counts.frames,
+        "labelled": lab,
+    }
+
+
+def _median(runs: list[dict], key: str) -> float:
+    return statistics.median(r[key] for r in runs)
 
 
 def main() -> None:
@@ -89,8 +121,8 @@ def main() -> None:
     import cap_torch.data  # noqa: F401  (lerobot's import, a few seconds, stays out of the timings)
 
     cfg = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}", f"--episodes={args.episodes}"])
-    cfg.chunk_episodes = -(-args.episodes // args.workers)  # one chunk per worker
-    print(f"bench_sim: {args.episodes} episodes, {args.image_size}x{args.image_size}, {args.repeats} repeats")
+    print(f"bench_sim: {args.episodes} episodes, {args.image_size}x{args.image_size}, {args.repeats} repeats, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
 
     runs = [stages(cfg, min(args.episodes, 14), seed=r) for r in range(args.repeats)]
     print("\nper stage, one process (median over repeats):")
@@ -103,26 +135,30 @@ def main() -> None:
     print(f"{'sum':<12}{total:>14.2f}{1e3 / total:>12.0f}{1e3 / total * lab_share:>12.0f}")
     print(f"labelled share of frames: {lab_share:.1%}")
 
-    e2e = [end_to_end(cfg, args.workers, seed=r) for r in range(args.repeats)]
-    walls = [w for w, _, _, _ in e2e]
-    fps = [f / w for w, f, _, _ in e2e]
-    lfps = [lab / w for w, _, lab, _ in e2e]
-    merge = statistics.median(t.get("merging", 0.0) for _, _, _, t in e2e)
-    one = [end_to_end(cfg, 1, seed=r) for r in range(args.repeats)]
-    lfps1 = [lab / w for w, _, lab, _ in one]
-    print(f"\nend to end, record() with {args.workers} workers (median over repeats):")
-    print(f"  wall {statistics.median(walls):.1f} s, {statistics.median(fps):.0f} frames/s, "
-          f"{statistics.median(lfps):.0f} labelled frames/s (merge {merge:.1f} s)")
-    print(f"  with 1 worker: {statistics.median(lfps1):.0f} labelled frames/s; "
-          f"speed-up {statistics.median(lfps) / statistics.median(lfps1):.2f}x")
-    print(f"  target >= 200 labelled frames/s: {'met' if statistics.median(lfps) >= 200 else 'NOT met'}")
+    # the two settings alternate, so both see the same background load
+    multi, one = [], []
+    for r in range(args.repeats):
+        multi.append(end_to_end(cfg, args.workers, seed=r))
+        one.append(end_to_end(cfg, 1, seed=r))
+    for name, res in ((f"{args.workers} workers", multi), ("1 worker", one)):
+        print(f"\nend to end, record() with {name} (median over repeats):")
+        print(f"  wall {_median(res, 'wall'):.1f} s, {_median(res, 'fps'):.0f} frames/s, "
+              f"{_median(res, 'lfps'):.0f} labelled frames/s (merge {_median(res, 'merge'):.1f} s, "
+              f"writer waited {_median(res, 'waiting'):.1f} s for workers; load average {_median(res, 'load'):.1f})")
+        lab = _median(res, "labelled")
+        print(f"  CPU: writer {1e3 * _median(res, 'parent_cpu') / lab:.2f} ms, workers "
+              f"{1e3 * _median(res, 'worker_cpu') / lab:.2f} ms per labelled frame; "
+              f"two idle cores would allow {_median(res, 'idle_lfps'):.0f} labelled frames/s")
+    speedup = _median(multi, "lfps") / _median(one, "lfps")
+    print(f"\n  speed-up {args.workers} workers / 1 worker: {speedup:.2f}x")
+    print(f"  target >= 200 labelled frames/s: {'met' if _median(multi, 'lfps') >= 200 else 'NOT met'} (wall)")
 
     if args.full:
         full = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}"])
-        wall, frames, lab, _ = end_to_end(full, args.workers, seed=0)
-        print(f"\ndefault recipe: {full.episodes} episodes, {frames} frames, {lab} labelled, "
-              f"{wall:.1f} s with {args.workers} workers ({lab / wall:.0f} labelled frames/s); "
-              f"target < 120 s: {'met' if wall < 120 else 'NOT met'}")
+        res = end_to_end(full, args.workers, seed=0)
+        print(f"\ndefault recipe: {full.episodes} episodes, {res['frames']} frames, {res['labelled']} labelled, "
+              f"{res['wall']:.1f} s with {args.workers} workers ({res['lfps']:.0f} labelled frames/s, merge "
+              f"{res['merge']:.1f} s, load average {res['load']:.1f}); target < 120 s: {'met' if res['wall'] < 120 else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -148,3 +148,64 @@ def test_split_by_object_is_disjoint_and_balanced():
     assert all(np.array_equal(a.object_id, b.object_id) for a, b in zip(parts, again))
     with pytest.raises(CapError, match="sum to 1"):
         split_by_object(frames, (0.6, 0.6))
+
+
+def test_faster_save_episode_writes_the_bytes_lerobot_writes(tmp_path, monkeypatch):
+    """The replaced steps of lerobot's save_episode (batched embedding, per-value pixel counts,
+    frames from memory) leave every file byte for byte as lerobot's own code writes it."""
+    import hashlib
+    import shutil
+
+    from cap_torch import data
+
+    assert data._shim_applies(), (
+        f"installed lerobot/datasets are not {data._SHIM_VERSIONS}: check _faster_save_episode "
+        "against the new versions and update _SHIM_VERSIONS"
+    )
+    rng = np.random.default_rng(4)
+    # an episode past 100 frames makes lerobot sample a subset of its images for the statistics
+    episodes = [[_frame(rng, 12, 1, 7, labelled=i % 3 == 0) for i in range(n)] for n in (3, 120, 2)]
+    episodes[1][5][ft.IMAGE][..., 2] = 77  # a constant channel somewhere does not matter
+    root = tmp_path / "ds"
+    calls = []
+    batched = data._embed_images_batched
+    monkeypatch.setattr(data, "_embed_images_batched", lambda ds: calls.append(len(ds)) or batched(ds))
+
+    def write(shim: bool) -> dict[str, str]:
+        monkeypatch.setattr(data, "_shim_applies", lambda: shim)
+        w = DatasetWriter(root, fps=4, image_size=12, property_features={"mass": {"dtype": "float32"}}, overwrite=True)
+        for ep in episodes:
+            w.add_episode(ep)
+        w.finalize()
+        files = {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*") if p.is_file()}
+        shutil.rmtree(root)  # the same path both times: lerobot's parquet metadata depends on it
+        return files
+
+    own = write(shim=False)
+    assert calls == []
+    faster = write(shim=True)
+    assert calls == [3, 120, 2]
+    assert "data/chunk-000/file-000.parquet" in own and "meta/episodes/chunk-000/file-000.parquet" in own
+    assert faster == own
+
+
+@pytest.mark.parametrize("shape", [(50, 3), (7, 3), (300, 1)])
+def test_pixel_counts_give_lerobots_running_statistics(shape):
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+
+    from cap_torch.data import _uint8_update
+
+    rng = np.random.default_rng(shape[0])
+    batch = rng.integers(0, 256, shape).astype(np.uint8)
+    batch[:, 0] = np.minimum(batch[:, 0], 9)  # a narrow channel: few, close histogram bins
+    ref, fast = RunningQuantileStats(), RunningQuantileStats()
+    ref.update(batch)
+    _uint8_update(RunningQuantileStats.update)(fast, batch)
+    want, got = ref.get_statistics(), fast.get_statistics()
+    assert want.keys() == got.keys()
+    for key in want:
+        assert want[key].dtype == got[key].dtype and np.array_equal(want[key], got[key]), key
+    # a later batch, or any other dtype, is lerobot's own update
+    _uint8_update(RunningQuantileStats.update)(fast, batch[:3])
+    ref.update(batch[:3])
+    assert all(np.array_equal(v, fast.get_statistics()[k]) for k, v in ref.get_statistics().items())

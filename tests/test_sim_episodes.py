@@ -124,5 +124,7 @@ def test_missing_gl_backend_is_one_clear_error_and_leaves_no_folder(tmp_path):
     assert res.returncode == 2, res.stderr
     line = res.stderr.strip()
     assert line.startswith("error:") and "\n" not in line
-    assert "no_such_backend" in line and "apt-get install libegl1" in line and "apt-get install libosmesa6" in line
+    assert "no_such_backend" in line
+    # exactly the packages scripts/setup.sh installs
+    assert "apt-get install libegl1 libopengl0 libgl1-mesa-dri or apt-get install libosmesa6;" in line
     assert list(tmp_path.iterdir()) == []

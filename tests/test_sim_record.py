@@ -138,9 +138,9 @@ def test_killed_run_leaves_nothing_loadable_and_resume_finishes_identically(reco
     monkeypatch.setattr(rec, "record_chunk", real)
     calls = []
     monkeypatch.setattr(rec, "record_chunk", lambda c, *a: calls.append(c) or real(c, *a))
-    rec.record(CFG, out, seed=SEED, workers=1, progress=False, resume=True)
-    assert calls == [0, 1, 2]  # 0 and 1 were found complete
-    a, b = frames0, load_frames(out)  # 2 workers vs 1 worker plus a resume
+    rec.record(CFG, out, seed=SEED, workers=2, progress=False, resume=True)
+    assert calls == [0, 1, 2]  # 0 and 1 were found complete; the workers simulated chunk 2 only
+    a, b = frames0, load_frames(out)  # 2 workers vs 1 worker plus a resume with 2
     for name in ("images", "state", "action", "affordance", "affordance_mask", "category", "gt_affordance"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     with pytest.raises(CapError, match="already exists"):
@@ -182,7 +182,7 @@ def test_show_writes_a_contact_sheet(recorded, tmp_path):
     from PIL import Image
 
     out0, _, frames0 = recorded
-    png = tmp_path / "sheet.png"
+    png = tmp_path / "docs" / "sheet.png"  # a folder that does not exist yet
     res = _cli("show", str(out0), "--out", str(png), "--frames", "16")
     assert res.returncode == 0, res.stderr
     img = np.asarray(Image.open(png))
@@ -202,3 +202,29 @@ def test_image_statistics_equal_sorting_every_pixel(shape):
     stats = _image_stats(images)
     for key, want in ref.items():
         np.testing.assert_allclose(stats[key].ravel(), want, rtol=0, atol=1e-12, err_msg=key)
+
+
+def test_workers_simulate_without_lerobot_or_torch_and_match_this_process():
+    from cap_torch.sim.workers import EpisodeStream
+
+    renderer = OffscreenRenderer(CFG.image_size, CFG.image_size)
+    with EpisodeStream(CFG, SEED, workers=2, ahead=3) as stream:
+        assert stream.worker_modules() == [[], []]  # no lerobot, datasets, torch, pyarrow, pandas
+        episodes = list(stream.run([4, 1, 9]))
+    assert [ep.index for ep in episodes] == [4, 1, 9]  # in the order asked for
+    for ep in episodes:
+        here = run_episode(ep.index, SEED, CFG, renderer)
+        assert len(ep.frames) == len(here.frames)
+        for key in (ft.IMAGE, ft.STATE, ft.AFFORDANCE_MASK, ft.CATEGORY):
+            assert all(np.array_equal(a[key], b[key]) for a, b in zip(ep.frames, here.frames)), key
+    renderer.close()
+
+
+def test_a_dead_worker_is_an_error_not_a_hang():
+    from cap_torch.sim.workers import EpisodeStream
+
+    with EpisodeStream(CFG, SEED, workers=2) as stream:
+        stream._workers[0].proc.kill()
+        stream._workers[0].proc.wait()
+        with pytest.raises(CapError, match="simulation worker process .* exited"):
+            list(stream.run(range(4)))

@@ -17,7 +17,7 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", required=True, help="dataset folder to create")
     rec.add_argument("--episodes", type=int, default=None, help="episodes to record (default: the preset's)")
     rec.add_argument("--seed", type=int, default=0)
-    rec.add_argument("--workers", type=int, default=1, help="parallel recording processes")
+    rec.add_argument("--workers", type=int, default=1, help="simulation processes while this one writes (1: all in this one)")
     rec.add_argument("--image-size", type=int, default=None, help="image side in pixels, 16..128 (default 64)")
     rec.add_argument("--config", default="default", help="preset in configs/ (or a .toml path)")
     rec.add_argument("--overwrite", action="store_true", help="replace an existing --out (at the very end)")

@@ -109,7 +109,7 @@ class SimConfig:
     """Angular speed of point turns (rad/s)."""
 
     chunk_episodes: int = 144
-    """Episodes per chunk; a chunk is the unit of parallel work and of resuming."""
+    """Episodes per chunk: a chunk is the unit of resuming; several chunks are merged at the end."""
 
     def __post_init__(self) -> None:
         self.categories = tuple(self.categories)

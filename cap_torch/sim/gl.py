@@ -28,7 +28,7 @@ _PROBE = (
     "r.render()\n"
 )
 _INSTALL = {
-    "egl": "apt-get install libegl1 libgl1 (or libegl1-mesa-dev)",
+    "egl": "apt-get install libegl1 libopengl0 libgl1-mesa-dri",
     "osmesa": "apt-get install libosmesa6",
 }
 

@@ -1,21 +1,25 @@
-"""Record a dataset: episodes in parallel chunks, merged into one LeRobot dataset atomically.
+"""Record a dataset: episodes simulated in parallel, written in chunks, merged atomically.
 
 Episode ``i`` is seeded from ``(seed, i)`` and chunk ``c`` holds episodes
 ``[c * chunk_episodes, (c + 1) * chunk_episodes)``, so the result does not depend on how many
-workers record it. Each chunk is written by :class:`cap_torch.data.DatasetWriter` into
-``.<out>.chunks/chunk_NNNNN`` (a chunk folder exists only once complete), then lerobot's
-``aggregate_datasets`` merges the chunks into ``.<out>.merging`` and a final rename puts it at
-``out``. A killed run leaves only hidden work folders; ``resume`` skips the finished chunks.
+workers record it. With ``workers >= 2``, that many processes (:mod:`cap_torch.sim.workers`)
+run physics and rendering while this process writes the episodes in order through
+:class:`cap_torch.data.DatasetWriter`; with one worker everything runs here. Each chunk is
+written into ``.<out>.chunks/chunk_NNNNN`` (a chunk folder exists only once complete); lerobot's
+``aggregate_datasets`` merges several chunks into ``.<out>.merging`` and a final rename puts the
+result at ``out``. A killed run leaves only hidden work folders; ``resume`` skips finished chunks.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
-import multiprocessing as mp
 import os
 import shutil
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +29,9 @@ from cap_torch import features as ft
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.sim.config import SimConfig
+from cap_torch.sim.episodes import Timing, run_episode
 from cap_torch.sim.objects import PROPERTY_FEATURES
+from cap_torch.sim.workers import EpisodeStream
 
 _RENDERER = None  # one GL context per process
 
@@ -102,40 +108,56 @@ class Counts:
         return cls(**d)
 
 
-def record_chunk(chunk: int, cfg: SimConfig, seed: int, work: Path) -> Counts:
-    """Record chunk ``chunk`` into ``work/chunk_NNNNN`` (skipped if already complete)."""
-    from cap_torch.data import DatasetWriter
-    from cap_torch.sim.episodes import Timing, run_episode
+def _chunk_root(work: Path, chunk: int) -> Path:
+    return work / f"chunk_{chunk:05d}"
 
-    root = work / f"chunk_{chunk:05d}"
-    done = root / "meta" / "info.json"
-    if done.is_file():
-        return Counts.from_json(json.loads(done.read_text())["cap_torch"]["counts"])
+
+def _chunk_done(work: Path, chunk: int) -> bool:
+    return (_chunk_root(work, chunk) / "meta" / "info.json").is_file()
+
+
+def _chunk_episodes(cfg: SimConfig, chunk: int) -> range:
     first = chunk * cfg.chunk_episodes
-    last = min(cfg.episodes, first + cfg.chunk_episodes)
-    renderer = _renderer(cfg.image_size)
+    return range(first, min(cfg.episodes, first + cfg.chunk_episodes))
+
+
+def record_chunk(chunk: int, cfg: SimConfig, seed: int, work: Path, episodes: Iterator | None = None, bar=None) -> Counts:
+    """Record chunk ``chunk`` into ``work/chunk_NNNNN`` (skipped if already complete).
+
+    ``episodes`` yields the chunk's episodes in order (from :class:`~cap_torch.sim.workers.
+    EpisodeStream`); without it they are simulated here. ``bar`` is told each written episode.
+    """
+    from cap_torch.data import DatasetWriter  # lerobot: seconds to import, so only when writing
+
+    root = _chunk_root(work, chunk)
+    indices = _chunk_episodes(cfg, chunk)
+    if _chunk_done(work, chunk):
+        if bar is not None:
+            bar.update(len(indices))
+        return Counts.from_json(json.loads((root / "meta" / "info.json").read_text())["cap_torch"]["counts"])
+    if episodes is None:
+        renderer = _renderer(cfg.image_size)
+        episodes = (run_episode(i, seed, cfg, renderer) for i in indices)
     counts, timing = Counts(), Timing()
     writer = DatasetWriter(
         root, fps=cfg.fps, image_size=cfg.image_size, property_features=PROPERTY_FEATURES, repo_id=f"cap_torch/chunk_{chunk:05d}", overwrite=True
     )
     write_s = 0.0
-    for i in range(first, last):
-        ep = run_episode(i, seed, cfg, renderer)
+    for i, ep in zip(indices, itertools.islice(episodes, len(indices)), strict=True):
+        if ep.index != i:
+            raise RuntimeError(f"chunk {chunk} expected episode {i}, got {ep.index}")
         counts.add_episode(ep)
         timing.add(ep.timing)
         t0 = time.perf_counter()
         writer.add_episode(ep.frames)
         write_s += time.perf_counter() - t0
+        if bar is not None:
+            bar.update(1)
     t0 = time.perf_counter()
     counts.timing = {"physics": timing.physics, "rendering": timing.rendering, "scene": timing.scene}
     counts.timing["writing"] = write_s + (time.perf_counter() - t0)
     writer.finalize(extra_info={"counts": counts.to_json()})
     return counts
-
-
-def _chunk_job(args) -> tuple[int, dict]:
-    chunk, cfg, seed, work = args
-    return chunk, record_chunk(chunk, cfg, seed, work).to_json()
 
 
 def _manifest(cfg: SimConfig, seed: int) -> dict:
@@ -152,7 +174,13 @@ def record(
     resume: bool = False,
     progress: bool = True,
 ) -> Counts:
-    """Record ``cfg.episodes`` episodes into a LeRobot dataset at ``out``; returns the counts."""
+    """Record ``cfg.episodes`` episodes into a LeRobot dataset at ``out``; returns the counts.
+
+    ``workers >= 2`` simulates in that many processes while this one writes (and simulates
+    whatever they have not taken when it needs it); ``workers=1`` does everything here.
+    ``counts.timing`` holds seconds per stage, the seconds spent waiting for workers and the
+    number of episodes simulated in this process (``episodes_here``).
+    """
     from tqdm import tqdm
 
     out = Path(out)
@@ -177,29 +205,18 @@ def record(
     work.mkdir(parents=True, exist_ok=True)
     _write_json_atomic(work / "manifest.json", manifest)
     n_chunks = -(-cfg.episodes // cfg.chunk_episodes)
-    jobs = [(c, cfg, seed, work) for c in range(n_chunks)]
+    todo = [i for c in range(n_chunks) if not _chunk_done(work, c) for i in _chunk_episodes(cfg, c)]
     results: dict[int, Counts] = {}
-    tqdm.set_lock(threading.RLock())  # its default multiprocessing lock leaks under forkserver
+    tqdm.set_lock(threading.RLock())  # tqdm's default multiprocessing lock starts a resource tracker
     bar = tqdm(total=cfg.episodes, desc="episodes", unit="ep", disable=not progress)
     t0 = time.perf_counter()
-    if workers == 1 or n_chunks == 1:
-        for job in jobs:
-            c, d = _chunk_job(job)
-            results[c] = Counts.from_json(d)
-            bar.update(results[c].episodes)
-    else:
-        # never plain fork: the parent may hold a GL context or library threads
-        if "forkserver" in mp.get_all_start_methods():
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["cap_torch.sim.record", "cap_torch.sim.episodes", "cap_torch.data"])
-        else:
-            ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, n_chunks)) as pool:
-            for c, d in pool.imap_unordered(_chunk_job, jobs):
-                results[c] = Counts.from_json(d)
-                bar.update(results[c].episodes)
-            pool.close()
-            pool.join()
+    parallel = workers > 1 and len(todo) > 1
+    with EpisodeStream(cfg, seed, min(workers, len(todo))) if parallel else contextlib.nullcontext() as stream:
+        # this process simulates what no worker has taken yet rather than wait (see workers.py)
+        here = lambda i: run_episode(i, seed, cfg, _renderer(cfg.image_size))  # noqa: E731
+        source = stream.run(todo, here) if parallel else None
+        for c in range(n_chunks):
+            results[c] = record_chunk(c, cfg, seed, work, source, bar)
     bar.close()
     t1 = time.perf_counter()
     counts = Counts()
@@ -207,6 +224,8 @@ def record(
         counts.merge(results[c])
     _merge(work, n_chunks, out, cfg, seed, counts)
     counts.timing["merging"] = time.perf_counter() - t1
+    counts.timing["waiting"] = stream.waited if parallel else 0.0
+    counts.timing["episodes_here"] = stream.here if parallel else len(todo)
     counts.timing["total"] = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
     return counts

@@ -25,6 +25,9 @@ CUP_RADIUS, CUP_HALF_HEIGHT = 0.04, 0.05
 CUP_PARK = (-40.0, 0.0)
 MAX_BEARING = 1.0  # rad, widest angle off the approach axis at which the robot starts
 SURFACE_FRICTION = 0.3  # tops the cup stands on; friction angle atan(0.3) = 16.7 degrees
+# m between the floor plane's render subdivisions: software GL (llvmpipe) shades every vertex, and
+# 0.1 m made the floor ~80% of the render time; 0.5 m changes no pixel by more than 2 of 255
+FLOOR_GRID = 0.5
 
 
 @dataclass(frozen=True)
@@ -270,15 +273,19 @@ def build_scene(
     size = cfg.image_size
     joint = "<freejoint/>" if free else ""
     chassis_h = 0.49
+    # MuJoCo scales znear by the model's extent (~49 with a 14 m floor), which would clip
+    # everything within a metre of the camera: pin the extent to 1 so znear is 0.02 m. The
+    # camera sits over the chassis' front edge so the chassis stays out of the view.
     xml = f"""<mujoco model="office">
 <compiler angle="radian" balanceinertia="true"/>
+<statistic extent="1" center="0 0 1"/>
 <option timestep="{timestep}" integrator="implicitfast"/>
 <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/>
 <headlight ambient="{_f(amb, amb, amb)}" diffuse="{_f(head, head, head)}" specular="0.05 0.05 0.05"/><map znear="0.02"/></visual>
 {_assets(obj, rng, floor_rgb, int(rng.integers(0, 2)))}
 <worldbody>
 <light directional="true" castshadow="false" pos="0 0 4" dir="{_f(*ldir)}" diffuse="{_f(*tint)}" specular="0.1 0.1 0.1"/>
-<geom name="floor" type="plane" size="14 14 0.1" material="floor" contype="{_FLOOR}" conaffinity="{_OBJECT | _CUP}" friction="0.01 0.005 0.0001"/>
+<geom name="floor" type="plane" size="14 14 {FLOOR_GRID}" material="floor" contype="{_FLOOR}" conaffinity="{_OBJECT | _CUP}" friction="0.01 0.005 0.0001"/>
 {"".join(room.lines)}
 <body name="target" pos="{_f(cx, 0, 0)}">{joint}{_inertial(obj)}
 {"".join(body.lines)}
@@ -286,7 +293,7 @@ def build_scene(
 <body name="robot" pos="0 0 0">
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
 <geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="0.2 0.2 0.22 1"/>
-<camera name="front" pos="{_f(-0.1, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(pitch), 0, math.cos(pitch))}" fovy="{fovy:.4g}"/>
+<camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(pitch), 0, math.cos(pitch))}" fovy="{fovy:.4g}"/>
 </body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
 <geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="0.95 0.95 0.95 1" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>

@@ -72,7 +72,8 @@ def contact_sheet(dataset: str | Path, out: str | Path | None = None, *, n: int 
         draw.text((x + 2, y + TILE), head, fill=(0, 0, 0))
         draw.text((x + 2, y + TILE + 11), body, fill=(0, 0, 160) if body != "unlabelled" else (120, 120, 120))
     out = Path(out) if out else Path(dataset) / "contact_sheet.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp.png")
-    sheet.save(tmp)
+    sheet.save(tmp, optimize=True)
     os.replace(tmp, out)
     return out
