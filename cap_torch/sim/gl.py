@@ -51,7 +51,9 @@ def _probe(backend: str) -> str | None:
 def select_backend() -> str:
     """Set ``MUJOCO_GL`` to a working headless backend and return its name."""
     chosen = os.environ.get("CAP_TORCH_GL_OK")
-    if chosen:
+    # trusted only while MUJOCO_GL still names it: a child started with another MUJOCO_GL
+    # (or an inherited stale mark) probes again
+    if chosen and os.environ.get("MUJOCO_GL") == chosen:
         return chosen
     if "mujoco" in sys.modules:
         # too late to choose; trust whatever the importer set
