@@ -13,11 +13,16 @@ runs/NAME/<learner>/.
 
 from __future__ import annotations
 
+import os
+
+# Threads waiting for work sleep instead of spinning: on a machine whose cores are busy with
+# other jobs, spinning threads made every step several times slower. Set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -134,7 +139,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             "train_frames_per_s": frames_seen / seconds if seconds > 0 and history else None,
             "history": history,
         }
-        print(f"{learner}: trained in {seconds:.1f}s, test average error {100 * results[learner]['test']['error/average']:.1f}%")
+        fps = results[learner]["train_frames_per_s"]
+        print(f"{learner}: trained in {seconds:.1f}s ({fps or 0:.0f} frames/s), "
+              f"test average error {100 * results[learner]['test']['error/average']:.1f}%")
     # 4. report
     table = markdown_table(results, cfg.model.affordances)
     run_dir.mkdir(parents=True, exist_ok=True)

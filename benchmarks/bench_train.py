@@ -1,25 +1,69 @@
 """Training speed of CA-full on the large protocol of section 6.3: 1,400 training frames
-(200 per category, half with category labels, all three base affordances observed).
+(200 per category, from the training objects), half of them with category labels.
 
     .venv/bin/python benchmarks/bench_train.py [--dataset DIR] [--config default] [--key=value ...]
 
-Without ``--dataset`` the frames are synthetic (cap_torch.models.synthetic, 64x64); with it,
-1,400 training frames are drawn from the recorded dataset. Prints frames/s and the wall time
-at which the best validation error was reached.
+Without ``--dataset`` the frames are synthetic (cap_torch.models.synthetic, 64x64). With it, the
+labelled frames of ``DIR`` are split by object as ``train.py`` splits them; the 1,400 training
+frames are drawn from the training objects (frames with the most measured affordances first)
+and validation uses every labelled frame of the validation objects. Prints the median step time
+(one ``update`` with its batch), the training throughput of the whole run, the validation errors
+of the selected model and the wall time at which its step was reached.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import time
+import os
 
-import numpy as np
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads must not spin
 
-from cap_torch.config import load_config
-from cap_torch.models import JobConfig, fit
-from cap_torch.models.synthetic import synthetic_frames
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from cap_torch.config import load_config  # noqa: E402
+from cap_torch.models import CAPModel, JobConfig, fit, training  # noqa: E402
+from cap_torch.models.synthetic import synthetic_frames  # noqa: E402
+
+
+def large_protocol(frames, affordances, per_category: int, label_fraction: float, seed: int):
+    """``per_category`` frames of each true category, those with the most of ``affordances``
+    measured first; category labels kept on ``label_fraction`` of each category (the recorded
+    label where there is one, else the true category, as an annotator would give it)."""
+    rng = np.random.default_rng(seed)
+    cols = [list(frames.affordance_names).index(a) for a in affordances]
+    known = frames.affordance_mask[:, cols].sum(1)
+    take = []
+    for c in np.unique(frames.gt_category):
+        cand = rng.permutation(np.flatnonzero(frames.gt_category == c))
+        take.append(cand[np.argsort(-known[cand], kind="stable")][:per_category])
+    part = frames.subset(np.sort(np.concatenate(take)))
+    label = np.where(part.category >= 0, part.category, part.gt_category)
+    category = np.full(len(part), -1, dtype=np.int64)
+    for c in np.unique(part.gt_category):
+        idx = rng.permutation(np.flatnonzero(part.gt_category == c))
+        keep = idx[: int(round(label_fraction * len(idx)))]
+        category[keep] = label[keep]
+    return dataclasses.replace(part, category=category)
+
+
+def median_step_seconds(train, model_cfg, fit_cfg, repeats: int = 20) -> float:
+    """Median wall time of one training step (batch assembly, augmentation, update)."""
+    torch.manual_seed(fit_cfg.seed)
+    model = CAPModel(model_cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=fit_cfg.lr, weight_decay=fit_cfg.weight_decay)
+    data = training.frame_tensors(train, model_cfg)
+    times = []
+    for step in range(repeats + 3):
+        t0 = time.perf_counter()
+        idx = training.batch_indices(step, len(data), fit_cfg.batch_size, fit_cfg.seed)
+        training.update(model, training.make_batch(data, idx, model_cfg, step, fit_cfg.seed, "cpu"), opt, fit_cfg)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[3:])
 
 
 def main() -> None:
@@ -30,31 +74,41 @@ def main() -> None:
     args, overrides = ap.parse_known_args()
     cfg = load_config(JobConfig, "train", args.config, overrides)
     torch.set_num_threads(args.threads)
+    model_cfg = dataclasses.replace(cfg.model, learner="ca_full")
     if args.dataset:
         from cap_torch.data import load_frames, split_by_object
 
-        train, val, _ = split_by_object(load_frames(args.dataset), cfg.split, seed=cfg.split_seed)
-        if len(train) > 1400:
-            train = train.subset(np.sort(np.random.default_rng(0).permutation(len(train))[:1400]))
+        frames = load_frames(args.dataset)
+        frames = frames.subset(frames.labelled)
+        train, val, _ = split_by_object(frames, cfg.split, seed=cfg.split_seed)
+        train = large_protocol(train, model_cfg.affordances, per_category=200, label_fraction=0.5, seed=cfg.split_seed)
         source = args.dataset
     else:
         train = synthetic_frames(20, 10, image_size=64, seed=0, label_fraction=0.5)
         val = synthetic_frames(6, 10, image_size=64, seed=1, label_fraction=0.5)
         source = "synthetic 64x64"
-    model_cfg = dataclasses.replace(cfg.model, learner="ca_full")
-    fit_cfg = dataclasses.replace(cfg.fit, eval_every=min(cfg.fit.eval_every, 50), num_threads=args.threads)
-    print(f"data: {source}; {len(train)} training frames, {len(val)} validation frames; torch threads: {args.threads}")
+    if model_cfg.image_size == 0:
+        model_cfg = dataclasses.replace(model_cfg, image_size=int(train.images.shape[1]))
+    fit_cfg = dataclasses.replace(cfg.fit, num_threads=args.threads, device="cpu")
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"data: {source}; {len(train)} training frames ({int((train.category >= 0).sum())} with category labels), "
+          f"{len(val)} validation frames; torch threads: {args.threads}; load average before: {load}")
+    step_s = median_step_seconds(train, model_cfg, fit_cfg)
+    print(f"median training step: {1e3 * step_s:.1f} ms = {fit_cfg.batch_size / step_s:.0f} frames/s (batch {fit_cfg.batch_size})")
     t0 = time.perf_counter()
     model, history = fit(train, val, model_cfg, fit_cfg, progress=False)
     total = time.perf_counter() - t0
     best = [h for h in history if h.get("best")][-1]
-    frames = fit_cfg.steps * min(fit_cfg.batch_size, len(train))
-    print(f"steps: {fit_cfg.steps} x batch {fit_cfg.batch_size}; wall time {total:.1f} s (evaluations included)")
-    print(f"training throughput: {frames / total:.0f} frames/s")
+    frames_seen = fit_cfg.steps * min(fit_cfg.batch_size, len(train))
+    print(f"steps: {fit_cfg.steps} x batch {fit_cfg.batch_size}, evaluation every {fit_cfg.eval_every}; "
+          f"wall time {total:.1f} s (evaluations included)")
+    print(f"training throughput: {frames_seen / total:.0f} frames/s")
     print(f"best validation average error {100 * best['val/error/average']:.2f}% "
           f"(group {100 * best['val/error/group']:.2f}%, category {100 * best['val/error/category']:.2f}%) "
           f"reached at step {best['step']} after {best['time']:.1f} s")
-    print("validation average error by step: " + ", ".join(f"{h['step']}:{100 * h['val/error/average']:.1f}%" for h in history))
+    print("validation average / category error by step: "
+          + ", ".join(f"{h['step']}: {100 * h['val/error/average']:.1f}% / {100 * h['val/error/category']:.1f}%" for h in history))
+    print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":

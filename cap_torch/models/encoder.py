@@ -3,6 +3,8 @@ hand-made colour and edge histograms of section 6.1.2), plus the training-time a
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torchvision.ops import Conv2dNormActivation
@@ -12,6 +14,8 @@ from cap_torch.models.config import AugmentConfig
 #: Pixel statistics used to centre frames; fixed, so an exported model needs no dataset stats.
 PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
+#: Luma weights (ITU-R BT.601) of the grey a saturation change blends towards.
+LUMA = torch.tensor([0.299, 0.587, 0.114])
 
 
 class Encoder(nn.Module):
@@ -33,13 +37,14 @@ class Encoder(nn.Module):
         self.proj = nn.Linear(c_in, embed_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
+        # channels-last activations make the CPU convolutions about 15-20% faster
+        x = ((pixels - PIXEL_MEAN) / PIXEL_STD).contiguous(memory_format=torch.channels_last)  # (B, 3, H, W)
         x = self.features(x)  # (B, C, H', W')
         return self.proj(x.mean(dim=(2, 3)))  # (B, D)
 
 
 def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
-    """Randomly flip, shift and jitter a batch ``(B, 3, H, W)`` in [0, 1].
+    """Randomly flip, zoom, shift, turn the hue of and jitter a batch ``(B, 3, H, W)`` in [0, 1].
 
     All randomness comes from ``generator`` (a CPU generator), so a run is reproducible and a
     resumed run draws the same changes as an uninterrupted one.
@@ -50,6 +55,12 @@ def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator
     if cfg.flip:
         flip = torch.rand(b, generator=generator) < 0.5  # (B,)
         out = torch.where(flip.to(dev)[:, None, None, None], out.flip(-1), out)
+    if cfg.scale > 0:
+        log_zoom = math.log1p(cfg.scale) * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        theta = torch.zeros(b, 2, 3)
+        theta[:, 0, 0] = theta[:, 1, 1] = torch.exp(-log_zoom)  # sampling grid shrinks to zoom in
+        grid = nn.functional.affine_grid(theta.to(dev), [b, 3, h, w], align_corners=False)  # (B, H, W, 2)
+        out = nn.functional.grid_sample(out, grid, mode="bilinear", padding_mode="border", align_corners=False)
     if cfg.shift > 0:
         s = cfg.shift
         padded = nn.functional.pad(out, (s, s, s, s), mode="replicate")  # (B, 3, H+2s, W+2s)
@@ -58,10 +69,26 @@ def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator
         rows = (dy[:, None] + torch.arange(h, device=dev)[None]).view(b, 1, h, 1).expand(b, 3, h, w + 2 * s)
         cols = (dx[:, None] + torch.arange(w, device=dev)[None]).view(b, 1, 1, w).expand(b, 3, h, w)
         out = padded.gather(2, rows).gather(3, cols)  # (B, 3, H, W)
+    if cfg.hue > 0:
+        angle = cfg.hue * 2 * math.pi * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        out = torch.einsum("bij,bjhw->bihw", hue_rotation(angle).to(dev), out)  # (B, 3, H, W)
+    if cfg.saturation > 0:
+        amount = 1 + cfg.saturation * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        grey = (out * LUMA.to(dev).view(1, 3, 1, 1)).sum(1, keepdim=True)  # (B, 1, H, W)
+        out = grey + (out - grey) * amount.to(dev).view(b, 1, 1, 1)  # (B, 3, H, W)
     if cfg.brightness > 0 or cfg.contrast > 0:
         gain = 1 + cfg.brightness * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
         con = 1 + cfg.contrast * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
         mean = out.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
         out = (out - mean) * con.to(dev).view(b, 1, 1, 1) + mean
-        out = (out * gain.to(dev).view(b, 1, 1, 1)).clamp(0.0, 1.0)
-    return out
+        out = out * gain.to(dev).view(b, 1, 1, 1)
+    return out.clamp(0.0, 1.0)  # hue turns and gains can leave [0, 1]
+
+
+def hue_rotation(angle: torch.Tensor) -> torch.Tensor:
+    """RGB matrices ``(B, 3, 3)`` rotating colours by ``angle (B,)`` radians about the grey axis
+    (Rodrigues' formula), which turns hue and keeps every grey pixel grey."""
+    c, s = angle.cos().view(-1, 1, 1), angle.sin().view(-1, 1, 1)  # (B, 1, 1)
+    third = torch.full((3, 3), 1.0 / 3.0)
+    cross = torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]]) / math.sqrt(3.0)
+    return c * torch.eye(3) + s * cross + (1 - c) * third  # (B, 3, 3)
