@@ -10,7 +10,7 @@ setup:
 
 dataset: setup
 	@if [ ! -f $(DATASET)/meta/info.json ]; then \
-		$(PY) -m cap_torch.sim record --config $(CONFIG) --out $(DATASET); \
+		$(PY) -m cap_torch.sim record --config $(CONFIG) --out $(DATASET) --workers 2; \
 	fi
 
 train: dataset
