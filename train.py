@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
 from cap_torch.models import JobConfig, ModelConfig, evaluate, fit
@@ -95,12 +96,6 @@ def score(model, test, cfg: JobConfig) -> dict[str, float]:
     data = frame_tensors(test, model.config)
     ev = evaluate(model, data, batch_size=cfg.fit.eval_batch_size)
     return ev.as_dict(list(model.config.affordances))
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cap_torch import features as ft
+from cap_torch.atomic import write_text_atomic
 from cap_torch.errors import CapError
 
 # lerobot reaches for the Hub when a local dataset looks incomplete; cap_torch never downloads.
@@ -285,8 +286,8 @@ class DatasetWriter:
             "categories": list(ft.CATEGORIES),
             **dict(extra_info or {}),
         }
-        _write_text_atomic(info_path, json.dumps(info, indent=4))
-        _write_text_atomic(self.work / "README.md", card or default_card(self.repo_id, self.n_episodes, self.n_frames))
+        write_text_atomic(info_path, json.dumps(info, indent=4))
+        write_text_atomic(self.work / "README.md", card or default_card(self.repo_id, self.n_episodes, self.n_frames))
         if self.root.exists():
             trash = self.root.with_name(f".{self.root.name}.old")
             if trash.exists():
@@ -433,12 +434,6 @@ def default_card(repo_id: str, n_episodes: int, n_frames: int) -> str:
         f"Affordances (index order): {', '.join(ft.AFFORDANCES)}.\n"
         f"Categories (index order): {', '.join(ft.CATEGORIES)}.\n"
     )
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def check_dataset_root(root: str | Path) -> Path:

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from cap_torch.atomic import write_text_atomic
 from cap_torch.classic.algorithms import SPECS
 from cap_torch.classic.config import ClassicConfig
 from cap_torch.config import load_config, to_dict
@@ -48,10 +48,7 @@ def _summary(ev) -> dict:
 
 
 def write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(payload, indent=2))
 
 
 def run(cfg: ClassicConfig, dataset: Path, progress: bool = True) -> dict:

@@ -9,12 +9,12 @@ otherwise. Nothing here chooses data or seeds.
 
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from cap_torch.atomic import write_text_atomic
 from cap_torch.experiments import plots
 from cap_torch.experiments.runner import Results
 
@@ -357,9 +357,4 @@ def write_report(res: Results, out: Path, category_names, dataset: str) -> Path:
     if res.notes:
         md += ["## Notes on the draws", ""] + [f"- {n}" for n in dict.fromkeys(res.notes)] + [""]
     md += [f"New affordances: {', '.join(new)}."]
-    path = out / "report.md"
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".report.{os.getpid()}.tmp"
-    tmp.write_text("\n".join(md) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(out / "report.md", "\n".join(md) + "\n")

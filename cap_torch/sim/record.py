@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from cap_torch import features as ft
+from cap_torch.atomic import write_text_atomic
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.sim.config import SimConfig
@@ -271,7 +272,7 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
         "counts": counts.to_json(),
     }
     _write_json_atomic(info_path, info)
-    _write_text_atomic(merging / "README.md", dataset_card(out.name, cfg, seed, counts))
+    write_text_atomic(merging / "README.md", dataset_card(out.name, cfg, seed, counts))
     if out.exists():
         trash = out.with_name(f".{out.name}.old")
         shutil.rmtree(trash, ignore_errors=True)
@@ -335,11 +336,5 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts) -> str:
     )
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _write_json_atomic(path: Path, obj) -> None:
-    _write_text_atomic(path, json.dumps(obj, indent=2))
+    write_text_atomic(path, json.dumps(obj, indent=2))
