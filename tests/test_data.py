@@ -156,11 +156,11 @@ def test_faster_save_episode_writes_the_bytes_lerobot_writes(tmp_path, monkeypat
     import hashlib
     import shutil
 
-    from cap_torch import data
+    from cap_torch import lerobot_shim
 
-    assert data._shim_applies(), (
-        f"installed lerobot/datasets are not {data._SHIM_VERSIONS}: check _faster_save_episode "
-        "against the new versions and update _SHIM_VERSIONS"
+    assert lerobot_shim.shim_applies(), (
+        f"installed lerobot/datasets are not {lerobot_shim.SHIM_VERSIONS}: check faster_save_episode "
+        "against the new versions and update SHIM_VERSIONS"
     )
     rng = np.random.default_rng(4)
     # an episode past 100 frames makes lerobot sample a subset of its images for the statistics
@@ -168,11 +168,11 @@ def test_faster_save_episode_writes_the_bytes_lerobot_writes(tmp_path, monkeypat
     episodes[1][5][ft.IMAGE][..., 2] = 77  # a constant channel somewhere does not matter
     root = tmp_path / "ds"
     calls = []
-    batched = data._embed_images_batched
-    monkeypatch.setattr(data, "_embed_images_batched", lambda ds: calls.append(len(ds)) or batched(ds))
+    batched = lerobot_shim.embed_images_batched
+    monkeypatch.setattr(lerobot_shim, "embed_images_batched", lambda ds: calls.append(len(ds)) or batched(ds))
 
     def write(shim: bool) -> dict[str, str]:
-        monkeypatch.setattr(data, "_shim_applies", lambda: shim)
+        monkeypatch.setattr(lerobot_shim, "shim_applies", lambda: shim)
         w = DatasetWriter(root, fps=4, image_size=12, property_features={"mass": {"dtype": "float32"}}, overwrite=True)
         for ep in episodes:
             w.add_episode(ep)
@@ -193,19 +193,19 @@ def test_faster_save_episode_writes_the_bytes_lerobot_writes(tmp_path, monkeypat
 def test_pixel_counts_give_lerobots_running_statistics(shape):
     from lerobot.datasets.compute_stats import RunningQuantileStats
 
-    from cap_torch.data import _uint8_update
+    from cap_torch.lerobot_shim import uint8_update
 
     rng = np.random.default_rng(shape[0])
     batch = rng.integers(0, 256, shape).astype(np.uint8)
     batch[:, 0] = np.minimum(batch[:, 0], 9)  # a narrow channel: few, close histogram bins
     ref, fast = RunningQuantileStats(), RunningQuantileStats()
     ref.update(batch)
-    _uint8_update(RunningQuantileStats.update)(fast, batch)
+    uint8_update(RunningQuantileStats.update)(fast, batch)
     want, got = ref.get_statistics(), fast.get_statistics()
     assert want.keys() == got.keys()
     for key in want:
         assert want[key].dtype == got[key].dtype and np.array_equal(want[key], got[key]), key
     # a later batch, or any other dtype, is lerobot's own update
-    _uint8_update(RunningQuantileStats.update)(fast, batch[:3])
+    uint8_update(RunningQuantileStats.update)(fast, batch[:3])
     ref.update(batch[:3])
     assert all(np.array_equal(v, fast.get_statistics()[k]) for k, v in ref.get_statistics().items())
