@@ -114,6 +114,11 @@ def test_save_load_export_round_trip(learner, tmp_path):
         assert torch.equal(a, b)
     path = export_onnx(loaded, tmp_path / "m.onnx")
     assert check_onnx(model, path, imgs, atol=1e-5) <= 1e-5
+    # the check is not blind: a slightly different model's export is refused
+    with torch.no_grad():
+        next(p for n, p in loaded.named_parameters() if "head" in n).add_(1e-2)
+    with pytest.raises(CapError, match="differs from PyTorch"):
+        check_onnx(loaded, path, imgs, atol=1e-5)
 
 
 def test_bad_checkpoints_raise_clear_errors(tmp_path):

@@ -80,15 +80,23 @@ def check_onnx(model, path: str | Path, images, *, atol: float = 1e-5) -> float:
     """Largest difference between onnxruntime and PyTorch factors on ``images`` (uint8
     ``(B, H, W, 3)``); raises :class:`CapError` above ``atol``.
 
-    The difference is |onnx - torch| / (1 + |torch|): absolute for values near zero (logits,
-    probable categories) and relative for large log-densities, where float32 kernels that sum
-    in another order legitimately differ by more than 1e-5 in absolute terms.
+    Logits are compared as |onnx - torch| / (1 + |torch|): absolute near zero, relative when
+    large. The log posterior of eq. 49 is log p(z, c) - log p(z), a difference of two
+    log-densities that reach -1000 on unfamiliar frames such as the random ones checked here;
+    float32 loses about 1e-7 of their size to cancellation, so its difference is taken relative
+    to 1 + |log p(z)| of the frame.
     """
     sess = onnx_session(path)
     images = np.ascontiguousarray(images, dtype=np.uint8)
     lp_o, lg_o = sess.run(None, {"images": images})
     lp_t, lg_t = (t.numpy() for t in model.factors(images))
-    diff = max(float((np.abs(o - t) / (1.0 + np.abs(t))).max()) for o, t in ((lp_o, lp_t), (lg_o, lg_t)))
+    scale = np.ones((len(images), 1))
+    if model.has_categories:
+        scale = scale + np.abs(model.log_p_z(images).numpy().astype(np.float64))[:, None]  # (B, 1)
+    diff = max(
+        float((np.abs(lp_o - lp_t) / scale).max()),
+        float((np.abs(lg_o - lg_t) / (1.0 + np.abs(lg_t))).max()),
+    )
     if not diff <= atol:
         raise CapError(f"the ONNX export of {path} differs from PyTorch by {diff:.3g} (> {atol}); not kept")
     return diff
