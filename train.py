@@ -86,6 +86,8 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path):
         resume=cfg.resume,
     )
     seconds = time.perf_counter() - t0
+    if history and "time" in history[-1]:
+        seconds = history[-1]["time"]  # the fit's own clock: it runs on across a resume
     best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
     model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "selected_step": best.get("step")})
     export_onnx(model, out / "model" / "model.onnx")  # checked against PyTorch with onnxruntime
