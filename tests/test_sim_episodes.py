@@ -52,7 +52,7 @@ def test_scripted_episode_labels_frames_near_the_spot_before_the_outcome(rendere
     assert set(by_name) == set(ft.AFFORDANCES)
     for name, lab in by_name.items():
         dist = np.linalg.norm(pos - np.asarray(lab.spot), axis=1)
-        expect = (dist <= 1.5) & (np.arange(len(pos)) < lab.arrived)
+        expect = (dist <= 1.5) & (np.arange(len(pos)) < lab.arrived) & (ep.visible >= cfg.min_visible_fraction)
         assert (mask[:, K(name)] == expect).all(), name
     assert by_name["movable"].value and not by_name["traversable"].value and not by_name["supportive"].value
     assert (values[mask[:, K("movable")], K("movable")] == 1).all()
@@ -128,3 +128,45 @@ def test_missing_gl_backend_is_one_clear_error_and_leaves_no_folder(tmp_path):
     # exactly the packages scripts/setup.sh installs
     assert "apt-get install libegl1 libopengl0 libgl1-mesa-dri or apt-get install libosmesa6;" in line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("category", ["box", "chair", "door"])
+def test_visible_fraction_counts_the_objects_pixels(renderer, category):
+    """The segmentation count equals the pixels that change when the object is hidden."""
+    from cap_torch.sim.experiments import World
+    from cap_torch.sim.scene import build_scene
+
+    cfg = SimConfig(image_size=32)
+    obj = sample_instance(np.random.default_rng(3), category, 0, cfg)
+    scene = build_scene(obj, np.random.default_rng(3), cfg, clutter=False)
+    world = World(scene)
+    x, y = scene.spot
+    world.set_pose(x - 1.2, y, 0.0)
+    renderer.set_model(world.model, "front")
+    shown = renderer.render(world.data).astype(int)
+    frac = renderer.visible_fraction(world.object_geoms)
+    world.model.geom_rgba[world.object_geoms, 3] = 0.0  # the object, transparent
+    hidden = renderer.render(world.data).astype(int)
+    changed = float((np.abs(shown - hidden).max(-1) > 0).mean())
+    assert frac > 0.03
+    assert frac == pytest.approx(changed, abs=0.03)  # edges and colour coincidences differ slightly
+    if category == "door":  # the wall around the door is not the object
+        assert frac < 0.9
+    world.model.geom_rgba[world.object_geoms, 3] = 1.0
+    world.set_pose(x - 1.2, y, np.pi)  # facing away
+    renderer.render(world.data)
+    assert renderer.visible_fraction(world.object_geoms) == 0.0
+
+
+def test_frames_that_do_not_show_the_object_get_no_label(renderer):
+    cfg = SimConfig(image_size=32, min_visible_fraction=0.12)
+    box = sample_instance(np.random.default_rng(0), "box", 77, cfg)
+    ep = run_episode(0, 5, cfg, renderer, instance=box)
+    mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames]).any(1)  # (F,)
+    assert ep.visible.shape == (len(ep.frames),)
+    assert mask.any() and (ep.visible[mask] >= 0.12).all()
+    loose = run_episode(0, 5, dataclasses.replace(cfg, min_visible_fraction=0.0), renderer, instance=box)
+    loose_mask = np.stack([f[ft.AFFORDANCE_MASK] for f in loose.frames]).any(1)
+    np.testing.assert_array_equal(loose.visible, ep.visible)  # the same episode
+    assert (mask <= loose_mask).all() and (loose_mask & (ep.visible < 0.12)).any()
+    assert (mask == (loose_mask & (ep.visible >= 0.12))).all()

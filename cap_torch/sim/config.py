@@ -63,6 +63,10 @@ class SimConfig:
     association_radius: float = 1.5
     """Frames taken within this distance (m) of an experiment's spot receive its outcome (section 6.1.1)."""
 
+    min_visible_fraction: float = 0.05
+    """...and only if at least this fraction of their pixels shows the object (the attribution
+    problem of section 8.2.1): right at a low object the camera looks over it."""
+
     movable_box_fraction: float = 0.717
     """P(movable | box): the rest are bolted to the floor with visible brackets (table 10)."""
 
@@ -132,6 +136,7 @@ class SimConfig:
             "elevator_door_fraction",
             "carpet_fraction",
             "probe_error",
+            "min_visible_fraction",
         ):
             _check_fraction(name, getattr(self, name))
         if not 0.1 <= self.association_radius <= 10.0:

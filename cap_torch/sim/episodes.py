@@ -3,8 +3,9 @@
 The robot moves only straight forward/backward and by point turns (section 6.1.1). Free-space
 motion is kinematic; the experiments run in physics. Frames are taken every ``1/fps`` seconds
 throughout. An experiment's outcome arrives when it ends and is attached to every frame taken
-up to then while the robot was within ``association_radius`` of the experiment's spot; other
-frames stay unlabelled. Category labels are attached to labelled frames of strongly labelled
+up to then while the robot was within ``association_radius`` of the experiment's spot and the
+object covered at least ``min_visible_fraction`` of the image (MuJoCo's segmentation render);
+other frames stay unlabelled. Category labels are attached to labelled frames of strongly labelled
 episodes only (section 5.5). Truth (``gt.*``) is stored on every frame.
 """
 
@@ -67,6 +68,7 @@ class Episode:
     labels: list[Label]
     strong: bool
     truth: np.ndarray  # (K,) A(Y)
+    visible: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) fraction of pixels showing the object
     timing: Timing = field(default_factory=Timing)
 
 
@@ -79,6 +81,7 @@ class _Camera:
         self.images: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.actions: list[tuple[float, float]] = []
+        self.visible: list[float] = []
         self.phase = 0.0  # seconds since the last frame
 
     def __call__(self, world: World, action: tuple[float, float]) -> None:
@@ -86,6 +89,7 @@ class _Camera:
         img = self.renderer.render(world.data)  # (H, W, 3) uint8
         if self.noise > 0:
             img = np.clip(img + self.rng.normal(0.0, self.noise, img.shape), 0, 255).astype(np.uint8)
+        self.visible.append(self.renderer.visible_fraction(world.object_geoms))
         self.timing.rendering += time.perf_counter() - t0
         self.images.append(img)
         self.states.append(world.state())
@@ -128,11 +132,14 @@ def choose_measured(rng: np.random.Generator, cfg: SimConfig) -> tuple[str, ...]
     return tuple(a for a, u in zip(ft.AFFORDANCES, draws) if a in cfg.measured and u < cfg.measure_fraction)
 
 
-def associate(positions: np.ndarray, labels: list[Label], radius: float) -> tuple[np.ndarray, np.ndarray]:
+def associate(
+    positions: np.ndarray, labels: list[Label], radius: float, visible: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Outcomes per frame: (F, K) values with the unknown sentinel and (F, K) mask.
 
-    A label reaches frame ``i`` if ``i`` was taken before the label arrived and the robot was
-    within ``radius`` of the label's spot then (section 6.1.1). ``positions`` is (F, 2).
+    A label reaches frame ``i`` if ``i`` was taken before the label arrived, the robot was
+    within ``radius`` of the label's spot then (section 6.1.1) and, when ``visible`` (F,) bool is
+    given, the object was in view. ``positions`` is (F, 2).
     """
     n = len(positions)
     values = np.full((n, len(ft.AFFORDANCES)), ft.UNKNOWN_AFFORDANCE, dtype=np.float32)  # (F, K)
@@ -141,6 +148,8 @@ def associate(positions: np.ndarray, labels: list[Label], radius: float) -> tupl
         k = ft.AFFORDANCES.index(lab.affordance)
         near = np.linalg.norm(positions - np.asarray(lab.spot), axis=1) <= radius  # (F,)
         near[lab.arrived :] = False
+        if visible is not None:
+            near &= visible
         values[near, k] = float(lab.value)
         mask[near, k] = True
     return values, mask
@@ -198,7 +207,8 @@ def run_episode(
     cam.phase = 0.0  # the experiments took their own frames
     timing.physics += world.physics_seconds
 
-    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius)
+    visible = np.asarray(cam.visible)  # (F,)
+    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius, visible >= cfg.min_visible_fraction)
     truth = affordances(obj)
     props = property_values(obj)
     frames = []
@@ -219,4 +229,6 @@ def run_episode(
             }
         )
     timing.frames += len(frames)
-    return Episode(index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, timing=timing)
+    return Episode(
+        index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, visible=visible, timing=timing
+    )

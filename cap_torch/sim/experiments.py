@@ -26,7 +26,7 @@ import numpy as np
 from cap_torch import features as ft
 from cap_torch.sim.gl import import_mujoco
 from cap_torch.sim.objects import ROBOT, Instance, Robot, affordances
-from cap_torch.sim.scene import CUP_HALF_HEIGHT, CUP_PARK, Scene
+from cap_torch.sim.scene import CUP_HALF_HEIGHT, CUP_PARK, SURROUND, Scene
 
 PUSH_MARGIN = 0.1  # m an object must move for a push to count
 DRIVE_SPEED = 0.3  # m/s during experiments; slow, so impacts do not shove heavy objects
@@ -54,11 +54,26 @@ class World:
         self.robot_body = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY, "robot")
         self.cup_body = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY, "cup")
         self.target_body = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY, scene.object_body)
+        self.object_geoms = self._object_geoms()
         self.steps_per_frame = max(1, round(1.0 / (fps * self.model.opt.timestep)))
         self.physics_seconds = 0.0  # wall time spent in mj_step
         # visual-only geoms go to group 1 so the arm's range finder sees only solid surfaces
         self.model.geom_group[self.model.geom_contype == 0] = 1
         mj.mj_forward(self.model, self.data)
+
+    def _object_geoms(self) -> np.ndarray:
+        """Geom ids of the object: those of the target body and its children, but not the
+        surroundings built into it (``scene.SURROUND``)."""
+        m, mj = self.model, self.mj
+        ids = []
+        for g in range(m.ngeom):
+            b = int(m.geom_bodyid[g])
+            while b not in (0, self.target_body):
+                b = int(m.body_parentid[b])
+            name = mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, g) or ""
+            if b == self.target_body and not name.startswith(SURROUND):
+                ids.append(g)
+        return np.asarray(ids, dtype=np.int64)
 
     # robot state -------------------------------------------------------------------------
     def set_pose(self, x: float, y: float, theta: float, v: float = 0.0, omega: float = 0.0) -> None:

@@ -129,6 +129,32 @@ class OffscreenRenderer:
         mj.mjr_readPixels(out, None, self._rect, self._ctx)
         return out[::-1].copy()  # GL rows run bottom-up
 
+    def visible_fraction(self, geoms: np.ndarray) -> float:
+        """Fraction of the pixels of the last :meth:`render` that show one of ``geoms`` (geom ids).
+
+        Renders the same scene once more with MuJoCo's segmentation colours (each drawn geom in
+        a colour that encodes its index in the scene, background 0), so occlusion by other
+        geoms counts.
+        """
+        mj, scene = self._mj, self._scene
+        flags = (mj.mjtRndFlag.mjRND_SEGMENT, mj.mjtRndFlag.mjRND_IDCOLOR)
+        for f in flags:
+            scene.flags[f] = True
+        try:
+            mj.mjr_render(self._rect, scene, self._ctx)
+            rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+            mj.mjr_readPixels(rgb, None, self._rect, self._ctx)
+        finally:
+            for f in flags:
+                scene.flags[f] = False
+        seg = rgb[..., 0].astype(np.int64) | (rgb[..., 1].astype(np.int64) << 8) | (rgb[..., 2].astype(np.int64) << 16)
+        targets = {int(i) for i in geoms}
+        wanted = np.zeros(scene.ngeom + 2, dtype=bool)  # by segid + 1; 0 is the background
+        for g in scene.geoms[: scene.ngeom]:
+            if g.objtype == mj.mjtObj.mjOBJ_GEOM and g.segid >= 0 and g.objid in targets:
+                wanted[g.segid + 1] = True
+        return float(wanted[np.clip(seg, 0, len(wanted) - 1)].mean())
+
     def close(self) -> None:
         if self._ctx is not None:
             self._ctx.free()

@@ -28,6 +28,7 @@ SURFACE_FRICTION = 0.3  # tops the cup stands on; friction angle atan(0.3) = 16.
 # m between the floor plane's render subdivisions: software GL (llvmpipe) shades every vertex, and
 # 0.1 m made the floor ~80% of the render time; 0.5 m changes no pixel by more than 2 of 255
 FLOOR_GRID = 0.5
+SURROUND = "surround"  # name prefix of target-body geoms that are not the object (a door's wall)
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,15 @@ class _Xml:
 
     def __init__(self) -> None:
         self.lines: list[str] = []
+        self._surround = 0
 
-    def geom(self, typ, size, pos, rgba=None, *, collide=False, friction=None, euler=None, material=None, extra=""):
+    def geom(self, typ, size, pos, rgba=None, *, collide=False, friction=None, euler=None, material=None, extra="", surround=False):
+        """One geom; ``surround`` marks a part of the target's body that is not the object
+        itself (the wall around a door), named ``SURROUND*`` so visibility leaves it out."""
         attrs = [f'type="{typ}"', f'size="{_f(*size)}"', f'pos="{_f(*pos)}"']
+        if surround:
+            attrs.insert(0, f'name="{SURROUND}{self._surround}"')
+            self._surround += 1
         if material:
             attrs.append(f'material="{material}"')
         elif rgba is not None:
@@ -129,9 +136,9 @@ def _door(x: _Xml, o: Instance, rng, wall) -> None:
     frame = _shade(wall, 0.8) if not elevator else PALETTE["grey"]
     for sy in (-1, 1):
         x.geom("box", (d / 2 + 0.01, 0.04, h / 2 + 0.02), (0, sy * (w / 2 + 0.04), h / 2), frame)
-        x.geom("box", (0.05, 1.8, 1.4), (0.03, sy * (w / 2 + 0.08 + 1.8), 1.4), wall)
+        x.geom("box", (0.05, 1.8, 1.4), (0.03, sy * (w / 2 + 0.08 + 1.8), 1.4), wall, surround=True)
     x.geom("box", (d / 2 + 0.01, w / 2 + 0.08, 0.04), (0, 0, h + 0.04), frame)
-    x.geom("box", (0.05, w / 2 + 0.08, (2.8 - h) / 2), (0.03, 0, (2.8 + h) / 2 + 0.04), wall)
+    x.geom("box", (0.05, w / 2 + 0.08, (2.8 - h) / 2), (0.03, 0, (2.8 + h) / 2 + 0.04), wall, surround=True)
     if elevator:
         x.geom("box", (d / 2 + 0.003, 0.004, h / 2), (0, 0, h / 2), _shade(o.color, 0.5))  # seam
         x.geom("box", (0.01, 0.04, 0.07), (-0.06, w / 2 + 0.25, 1.1), PALETTE["black"])  # call buttons
