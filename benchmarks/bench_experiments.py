@@ -105,7 +105,16 @@ def main() -> None:
     total = len(cfg.seeds) * sum(per_seed.values())
     for k, v in per_seed.items():
         print(f"  projected per seed: {k:32s} {v:8.0f} s")
-    print(f"projected --protocol all ({len(cfg.seeds)} seeds): {total / 60:.1f} min (target 45 min)")
+    print(f"projected --protocol all ({len(cfg.seeds)} seeds), one process: {total / 60:.1f} min")
+    # experiments.jobs processes take (pipeline, seed) jobs, the learned ones first
+    jobs = sorted([per_seed["learned large+unbalanced+small"] + per_seed["learned new affordances"]] * len(cfg.seeds)
+                  + [per_seed["classic large+unbalanced+small"] + per_seed["classic new affordances"]] * len(cfg.seeds),
+                  reverse=True)
+    loads = [0.0] * cfg.jobs
+    for j in jobs:
+        loads[loads.index(min(loads))] += j
+    print(f"projected --protocol all ({len(cfg.seeds)} seeds), {cfg.jobs} processes: {max(loads) / 60:.1f} min "
+          "(target 45 min)")
 
     with tempfile.TemporaryDirectory() as tmp:
         qcfg = dataclasses.replace(cfg.quickened(), progress=False)

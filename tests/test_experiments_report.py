@@ -76,6 +76,31 @@ def test_second_run_comes_from_the_cache(quick_run, capsys):
     assert "(10 units computed, 4 from cache" in said, said
 
 
+def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, capsys):
+    """--jobs=2 splits the work by (seed, pipeline) over spawned processes; the cache entries and
+    the report are those of one process."""
+    common = ["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--progress=false",
+              "--seeds=0,1", "--protocol", "small,new_affordance"]
+    reports, caches = [], []
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        assert run_cli(main, [*common, "--out", str(out), f"--jobs={jobs}"]) == 0
+        assert "(32 units computed, 0 from cache" in capsys.readouterr().out  # by the workers when jobs=2
+        lines = (out / "report.md").read_text().splitlines()
+        reports.append([x for x in lines if "wall time" not in x])  # the one line that may differ
+        entries = {}
+        for f in sorted((out / "cache").glob("*.json")):
+            d = json.loads(f.read_text())
+            d.pop("seconds", None)
+            entries[f.name] = d
+        caches.append(entries)
+    assert len(caches[0]) == 2 * (10 + 4) + 2 * 2  # seeds x (small units + new-affordance grids)
+    assert caches[0].keys() == caches[1].keys()
+    for name in caches[0]:
+        assert caches[0][name] == caches[1][name], name
+    assert reports[0] == reports[1]
+
+
 def test_cached_results_are_json_with_the_metrics(quick_run):
     out, _, _ = quick_run
     docs = [json.loads(p.read_text()) for p in (out / "cache").glob("*.json")]

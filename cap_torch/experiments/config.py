@@ -191,6 +191,9 @@ class ExperimentsConfig:
     """The learned models' training loop."""
     progress: bool = True
     """Show tqdm progress bars."""
+    jobs: int = 1
+    """Worker processes that compute the units, one seed and one pipeline per job
+    (:mod:`cap_torch.experiments.parallel`); 1 computes them in this process. The report is the same."""
 
     def __post_init__(self) -> None:
         _need(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
@@ -198,6 +201,7 @@ class ExperimentsConfig:
         _need(0.0 < self.test_fraction < 1.0, f"experiments.test_fraction={self.test_fraction} must lie in (0, 1)")
         _need(self.max_test_frames >= 0, f"experiments.max_test_frames={self.max_test_frames} must be >= 0")
         _need(self.record_episodes >= 0, f"experiments.record_episodes={self.record_episodes} must be >= 0")
+        _need(1 <= self.jobs <= 64, f"experiments.jobs={self.jobs} must lie in 1..64 (worker processes)")
         _check_names("pipelines", self.pipelines, ("classic", "learned"))
         if "classic" in self.pipelines:
             _check_names("algorithms", self.algorithms, ALGORITHMS)

@@ -15,7 +15,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -214,6 +214,7 @@ class Runner:
         self.data_fp = fingerprint(frames)
         self.fitted: dict[str, L.Fitted] = {}  # in-process memo, so new affordances reuse base models
         self.features: dict = {}
+        self.on_unit = None  # called with each finished unit's label (the worker processes report)
 
     def specs(self) -> list[L.Spec]:
         out = []
@@ -246,9 +247,18 @@ class Runner:
             base.append(cfg.utility.source)
         specs = self.specs()
         n_units = len(cfg.seeds) * (len(base) * len(specs) + ("new_affordance" in protocols) * len(cfg.pipelines))
+        t_start = time.perf_counter()
+        if cfg.jobs > 1:
+            from cap_torch.experiments.parallel import fill_cache
+
+            computed = fill_cache(cfg, self.frames, self.out, protocols, n_units)
+            res = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out).run(protocols)  # all from the cache
+            res.computed, res.cached = computed, n_units - computed
+            res.config = to_dict(cfg)
+            res.timing["total_s"] = time.perf_counter() - t_start
+            return res
         res = Results(config=to_dict(cfg))
         bar = tqdm(total=n_units, desc="experiments", unit="unit", disable=not cfg.progress)
-        t_start = time.perf_counter()
         for seed in cfg.seeds:
             pool, test_all = P.object_split(self.frames, cfg.test_fraction, seed)
             test = P.test_set(test_all, cfg.max_test_frames, np.random.default_rng([seed, 7]))
@@ -269,7 +279,7 @@ class Runner:
                 for spec in specs:
                     bar.set_postfix_str(f"{name} {spec.label} seed {seed}")
                     res.units.setdefault(name, []).append(self._base_unit(spec, tasks[name], new_set, res))
-                    bar.update(1)
+                    self._done(bar, f"{name} {spec.label} seed {seed}")
             if "new_affordance" in protocols:
                 large = tasks.get("large") or self._task("large", pool, test, seed)
                 draws = P.new_affordance_draws(pool, test, affordances=new_names, sizes=cfg.new_affordance.sizes,
@@ -278,10 +288,15 @@ class Runner:
                 for pipeline in cfg.pipelines:
                     bar.set_postfix_str(f"new_affordance {pipeline} seed {seed}")
                     res.units.setdefault("new_affordance", []).append(self._new_unit(pipeline, large, draws, res))
-                    bar.update(1)
+                    self._done(bar, f"new_affordance {pipeline} seed {seed}")
         bar.close()
         res.timing["total_s"] = time.perf_counter() - t_start
         return res
+
+    def _done(self, bar, label: str) -> None:
+        bar.update(1)
+        if self.on_unit is not None:
+            self.on_unit(label)
 
     def _task(self, name: str, pool: Frames, test: Frames, seed: int) -> P.Task:
         cfg = self.cfg

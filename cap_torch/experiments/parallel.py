@@ -1,0 +1,80 @@
+"""Filling the results cache with several worker processes (``experiments.jobs``).
+
+The work splits into jobs of one seed and one pipeline. Jobs share no fitted model: a seed fixes
+the object split and every draw, and the new-affordance grid of a pipeline reuses only that
+pipeline's own large-set models. Each job runs the ordinary :class:`~.runner.Runner` restricted
+to its seed and pipeline in a spawned process, with one BLAS/OpenMP thread, and writes the same
+cache entries a single-process run would (cache keys do not depend on which seeds or pipelines a
+run lists). The caller then reads every unit back from the cache to write the report, so the
+report is the same whatever ``jobs`` is.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import replace
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from cap_torch.data import Frames
+from cap_torch.experiments.config import ExperimentsConfig
+
+#: Thread pools a worker limits to one thread: two processes on two cores, not four threads.
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+_frames: Frames | None = None
+_events = None
+
+
+def _init(frames: Frames, events) -> None:
+    global _frames, _events
+    _frames, _events = frames, events
+
+
+def _job(cfg: ExperimentsConfig, out: str, protocols: list[str]) -> int:
+    from cap_torch.experiments.runner import Runner
+
+    runner = Runner(cfg, _frames, Path(out))
+    runner.on_unit = _events.put
+    return runner.run(protocols).computed
+
+
+def jobs_of(cfg: ExperimentsConfig) -> list[ExperimentsConfig]:
+    """One config per (pipeline, seed), the learned pipeline's (the longer) first."""
+    order = sorted(cfg.pipelines, key=lambda p: p != "learned")
+    return [replace(cfg, seeds=(s,), pipelines=(p,), jobs=1, progress=False) for p in order for s in cfg.seeds]
+
+
+def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: list[str], n_units: int) -> int:
+    """Run every (seed, pipeline) job in ``cfg.jobs`` processes; returns the units computed."""
+    ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
+    events = ctx.Queue()
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the children when they start
+    bar = tqdm(total=n_units, desc=f"experiments ({cfg.jobs} processes)", unit="unit", disable=not cfg.progress)
+    computed = 0
+    try:
+        with ProcessPoolExecutor(cfg.jobs, mp_context=ctx, initializer=_init, initargs=(frames, events)) as pool:
+            pending = {pool.submit(_job, job, str(out), protocols) for job in jobs_of(cfg)}
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    computed += fut.result()  # a job's error is raised here, in the caller
+                while True:
+                    try:
+                        bar.set_postfix_str(events.get_nowait())
+                        bar.update(1)
+                    except queue.Empty:
+                        break
+    finally:
+        bar.close()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return computed
