@@ -76,7 +76,7 @@ def test_second_run_comes_from_the_cache(quick_run, capsys):
     assert "(10 units computed, 4 from cache" in said, said
 
 
-def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, capsys):
+def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, capsys, monkeypatch):
     """--jobs=2 splits the work by (seed, pipeline) over spawned processes; the cache entries and
     the report are those of one process."""
     common = ["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--progress=false",
@@ -99,6 +99,18 @@ def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, caps
     for name in caches[0]:
         assert caches[0][name] == caches[1][name], name
     assert reports[0] == reports[1]
+    # everything cached: no worker is started, and a changed classic setting reruns the classic jobs only
+    from cap_torch.experiments import parallel
+
+    started = []
+    fill = parallel.fill_cache
+    monkeypatch.setattr(parallel, "fill_cache", lambda *a: started.append(a[-1]) or fill(*a))
+    assert run_cli(main, [*common, "--out", str(tmp_path / "jobs2"), "--jobs=2"]) == 0
+    assert "(0 units computed, 32 from cache" in capsys.readouterr().out
+    assert started == []
+    assert run_cli(main, [*common, "--out", str(tmp_path / "jobs2"), "--jobs=2", "--classic.l2=2.0"]) == 0
+    assert "(22 units computed, 10 from cache" in capsys.readouterr().out
+    assert started == [{(0, "classic"), (1, "classic")}]
 
 
 def test_cached_results_are_json_with_the_metrics(quick_run):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue
+import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import replace
 from pathlib import Path
@@ -30,9 +31,10 @@ _frames: Frames | None = None
 _events = None
 
 
-def _init(frames: Frames, events) -> None:
+def _init(frames: Frames, events, filters) -> None:
     global _frames, _events
     _frames, _events = frames, events
+    warnings.filters[:] = filters  # the caller's warning filters (a benchmark silences them)
 
 
 def _job(cfg: ExperimentsConfig, out: str, protocols: list[str]) -> int:
@@ -43,33 +45,34 @@ def _job(cfg: ExperimentsConfig, out: str, protocols: list[str]) -> int:
     return runner.run(protocols).computed
 
 
-def jobs_of(cfg: ExperimentsConfig) -> list[ExperimentsConfig]:
-    """One config per (pipeline, seed), the learned pipeline's (the longer) first."""
+def jobs_of(cfg: ExperimentsConfig, needed: set[tuple[int, str]]) -> list[ExperimentsConfig]:
+    """One config per (seed, pipeline) in ``needed``, the learned pipeline's (the longer) first."""
     order = sorted(cfg.pipelines, key=lambda p: p != "learned")
-    return [replace(cfg, seeds=(s,), pipelines=(p,), jobs=1, progress=False) for p in order for s in cfg.seeds]
+    return [replace(cfg, seeds=(s,), pipelines=(p,), jobs=1, progress=False)
+            for p in order for s in cfg.seeds if (s, p) in needed]
 
 
-def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: list[str], n_units: int) -> int:
-    """Run every (seed, pipeline) job in ``cfg.jobs`` processes; returns the units computed."""
+def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: list[str],
+               needed: set[tuple[int, str]]) -> int:
+    """Run the (seed, pipeline) jobs in ``needed`` in ``cfg.jobs`` processes; returns the units computed."""
     ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
     events = ctx.Queue()
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the children when they start
+    jobs = jobs_of(cfg, needed)
+    n_units = sum(_units(j, protocols) for j in jobs)
     bar = tqdm(total=n_units, desc=f"experiments ({cfg.jobs} processes)", unit="unit", disable=not cfg.progress)
     computed = 0
     try:
-        with ProcessPoolExecutor(cfg.jobs, mp_context=ctx, initializer=_init, initargs=(frames, events)) as pool:
-            pending = {pool.submit(_job, job, str(out), protocols) for job in jobs_of(cfg)}
+        init = (frames, events, list(warnings.filters))
+        with ProcessPoolExecutor(min(cfg.jobs, len(jobs)), mp_context=ctx, initializer=_init, initargs=init) as pool:
+            pending = {pool.submit(_job, job, str(out), protocols) for job in jobs}
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 for fut in done:
                     computed += fut.result()  # a job's error is raised here, in the caller
-                while True:
-                    try:
-                        bar.set_postfix_str(events.get_nowait())
-                        bar.update(1)
-                    except queue.Empty:
-                        break
+                _drain(events, bar)
+        _drain(events, bar, wait_s=0.2)
     finally:
         bar.close()
         for k, v in saved.items():
@@ -78,3 +81,22 @@ def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: lis
             else:
                 os.environ[k] = v
     return computed
+
+
+def _units(job: ExperimentsConfig, protocols: list[str]) -> int:
+    """Units of one (seed, pipeline) job, counted as the runner counts them."""
+    from cap_torch.experiments.runner import base_protocols
+
+    specs = job.algorithms if job.pipelines == ("classic",) else job.learned
+    return len(base_protocols(job, protocols)) * len(specs) + ("new_affordance" in protocols)
+
+
+def _drain(events, bar, wait_s: float = 0.0) -> None:
+    """Move the finished units the workers reported onto the progress bar."""
+    while True:
+        try:
+            label = events.get(timeout=wait_s) if wait_s else events.get_nowait()
+        except queue.Empty:
+            return
+        bar.set_postfix_str(label)
+        bar.update(1)

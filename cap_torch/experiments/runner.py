@@ -204,6 +204,14 @@ class Results:
     computed: int = 0
 
 
+def base_protocols(cfg: ExperimentsConfig, protocols) -> list[str]:
+    """The protocols whose units train every learner: those asked for, and utility's source."""
+    base = [p for p in ("large", "small", "unbalanced") if p in protocols]
+    if "utility" in protocols and cfg.utility.source not in base:
+        base.append(cfg.utility.source)
+    return base
+
+
 class Runner:
     """Runs the requested protocols of ``cfg`` on ``frames``; results cached under ``out/cache``."""
 
@@ -215,6 +223,8 @@ class Runner:
         self.fitted: dict[str, L.Fitted] = {}  # in-process memo, so new affordances reuse base models
         self.features: dict = {}
         self.on_unit = None  # called with each finished unit's label (the worker processes report)
+        self.dry = False  # only look units up: a miss is noted in ``misses``, not computed
+        self.misses: set[tuple[int, str]] = set()  # (seed, pipeline) of the units a dry run missed
 
     def specs(self) -> list[L.Spec]:
         out = []
@@ -242,16 +252,17 @@ class Runner:
     def run(self, protocols) -> Results:
         cfg = self.cfg
         protocols = list(protocols)
-        base = [p for p in ("large", "small", "unbalanced") if p in protocols]
-        if "utility" in protocols and cfg.utility.source not in base:
-            base.append(cfg.utility.source)
+        base = base_protocols(cfg, protocols)
         specs = self.specs()
         n_units = len(cfg.seeds) * (len(base) * len(specs) + ("new_affordance" in protocols) * len(cfg.pipelines))
         t_start = time.perf_counter()
-        if cfg.jobs > 1:
+        if cfg.jobs > 1 and not self.dry:
             from cap_torch.experiments.parallel import fill_cache
 
-            computed = fill_cache(cfg, self.frames, self.out, protocols, n_units)
+            look = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out)
+            look.dry = True
+            look.run(protocols)
+            computed = fill_cache(cfg, self.frames, self.out, protocols, look.misses) if look.misses else 0
             res = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out).run(protocols)  # all from the cache
             res.computed, res.cached = computed, n_units - computed
             res.config = to_dict(cfg)
@@ -328,6 +339,9 @@ class Runner:
         if hit is not None:
             res.cached += 1
             return hit
+        if self.dry:
+            self.misses.add((task.seed, spec.pipeline))
+            return {}
         t0 = time.perf_counter()
         fitted = self._fit(spec, task)
         out = base_unit(fitted, task, new_set, cfg.new_affordance.affordances, cfg.new_affordance.eps)
@@ -366,6 +380,9 @@ class Runner:
         if hit is not None:
             res.cached += 1
             return hit
+        if self.dry:
+            self.misses.add((large.seed, pipeline))
+            return {}
         t0 = time.perf_counter()
         base = self._fit(base_spec, large)
         probe_base = self._fit(probe_spec, large) if pipeline == "learned" and "probe" in na.learners else None
