@@ -49,7 +49,7 @@ def learning_curves(units: list[dict], path: Path) -> Path | None:
     if not data:
         return None
     panels = [*affs, "average", "average (log-log)"]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.4), squeeze=False, layout="constrained")
     for label, per_aff in sorted(data.items()):
         for ax, panel in zip(axes[0], panels):
             if panel in per_aff:
@@ -93,7 +93,7 @@ def utilities(units: list[dict], path: Path) -> Path | None:
         return None
     names = list(by)
     sets = [("train", "training (base affordances)"), ("test", "test (base affordances)"), ("new", "new affordances")]
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(names) + 2), 3.6))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(names) + 2), 3.6), layout="constrained")
     width = 0.8 / len(sets)
     for j, (key, label) in enumerate(sets):
         vals = [[u["utility"][key]["gluck"] for u in by[n]] for n in names]
@@ -112,7 +112,7 @@ def utility_bound(units: list[dict], path: Path) -> Path | None:
     if not by:
         return None
     names = list(by)
-    fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 1.2 * len(names) + 4), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 1.2 * len(names) + 4), 3.6), squeeze=False, layout="constrained")
     for ax, split in zip(axes[0], ("train", "test")):
         bound = [np.mean([u["utility"][split]["bound"] for u in by[n]]) for n in names]
         err = [np.nanmean([u[split]["average"] for u in by[n]]) for n in names]
@@ -133,7 +133,7 @@ def new_utility(units: list[dict], path: Path) -> Path | None:
     if not by:
         return None
     names = list(by)
-    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.9 * len(names) + 2), 6.0))
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.9 * len(names) + 2), 6.0), layout="constrained")
     x = np.arange(len(names))
     ud = [np.mean([u["utility"]["new"]["empirical"] / u["utility"]["new"]["k"] for u in by[n]]) for n in names]
     avg = [np.nanmean([u["utility"]["new_error"]["average"] for u in by[n]]) for n in names]
@@ -164,7 +164,7 @@ def confusions(units: list[dict], path: Path, category_names, split: str = "test
     n = len(seen)
     cols = min(n, 5)
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.0 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.0 * rows), squeeze=False, layout="constrained")
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (name, u) in zip(axes.ravel(), seen.items()):
@@ -197,7 +197,7 @@ def histories(units: list[dict], path: Path) -> Path | None:
     if not seen:
         return None
     keys = [("ll", "LL"), ("cll", "CLL"), ("train_error", "training error")]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False, layout="constrained")
     for name, u in seen.items():
         h = u["history"]
         for ax, (k, title) in zip(axes[0], keys):

@@ -33,6 +33,8 @@ from cap_torch.experiments.references import label_noise, oracle, true_categoriz
 _PKG = Path(cap_torch.__file__).resolve().parent
 #: Sources whose change invalidates cached results.
 CODE_PATHS = ("classic", "models", "experiments", "metrics.py", "inference.py", "utility.py", "data.py")
+#: ...except those that only render cached results (tables and figures are remade on every run).
+RENDERING = ("experiments/report.py", "experiments/plots.py")
 #: Bumped whenever what a cached unit means changes (2: new affordances by the libraries' learners).
 CACHE_SCHEMA = 2
 
@@ -44,7 +46,7 @@ def code_version() -> str:
     for rel in CODE_PATHS:
         path = _PKG / rel
         for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
-            if f.is_file():
+            if f.is_file() and f.relative_to(_PKG).as_posix() not in RENDERING:
                 h.update(str(f.relative_to(_PKG)).encode())
                 h.update(f.read_bytes())
     return h.hexdigest()[:16]
