@@ -162,3 +162,27 @@ def test_error_table_formats_mean_and_std():
              for a in (0.1, 0.3)]
     table = Rep.error_table(units, "test", ft.BASE_AFFORDANCES).splitlines()
     assert table[2] == "| C3 | 20.0 ± 14.1% | 0.0 ± 0.0% | 50.0 ± 0.0% | 20.0 ± 14.1% | _ | 20.0 ± 0.0% | CLL | Yes |"
+
+
+def test_code_version_covers_the_unit_code_but_not_the_rendering(tmp_path, monkeypatch):
+    """Editing a learner invalidates the cache; editing the report or its figures does not."""
+    import shutil
+
+    from cap_torch.experiments import runner
+
+    pkg = tmp_path / "cap_torch"
+    shutil.copytree(runner._PKG, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(runner, "_PKG", pkg)
+
+    def version() -> str:
+        runner.code_version.cache_clear()
+        return runner.code_version()
+
+    before = version()
+    for rel in runner.RENDERING:
+        (pkg / rel).write_text((pkg / rel).read_text() + "\n# a comment\n")
+    assert version() == before
+    learners = pkg / "experiments" / "learners.py"
+    learners.write_text(learners.read_text() + "\n# a comment\n")
+    assert version() != before
+    runner.code_version.cache_clear()
