@@ -55,12 +55,13 @@ def jobs_of(cfg: ExperimentsConfig, needed: set[tuple[int, str]]) -> list[Experi
 def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: list[str],
                needed: set[tuple[int, str]]) -> int:
     """Run the (seed, pipeline) jobs in ``needed`` in ``cfg.jobs`` processes; returns the units computed."""
+    from cap_torch.experiments.runner import unit_count
     ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
     events = ctx.Queue()
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the children when they start
     jobs = jobs_of(cfg, needed)
-    n_units = sum(_units(j, protocols) for j in jobs)
+    n_units = sum(unit_count(j, protocols) for j in jobs)
     bar = tqdm(total=n_units, desc=f"experiments ({cfg.jobs} processes)", unit="unit", disable=not cfg.progress)
     computed = 0
     try:
@@ -81,14 +82,6 @@ def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: lis
             else:
                 os.environ[k] = v
     return computed
-
-
-def _units(job: ExperimentsConfig, protocols: list[str]) -> int:
-    """Units of one (seed, pipeline) job, counted as the runner counts them."""
-    from cap_torch.experiments.runner import base_protocols
-
-    specs = job.algorithms if job.pipelines == ("classic",) else job.learned
-    return len(base_protocols(job, protocols)) * len(specs) + ("new_affordance" in protocols)
 
 
 def _drain(events, bar, wait_s: float = 0.0) -> None:

@@ -214,6 +214,13 @@ def base_protocols(cfg: ExperimentsConfig, protocols) -> list[str]:
     return base
 
 
+def unit_count(cfg: ExperimentsConfig, protocols) -> int:
+    """Units a run of ``protocols`` under ``cfg`` goes through (computed or from the cache)."""
+    n_specs = len(cfg.algorithms) * ("classic" in cfg.pipelines) + len(cfg.learned) * ("learned" in cfg.pipelines)
+    per_seed = len(base_protocols(cfg, protocols)) * n_specs + ("new_affordance" in protocols) * len(cfg.pipelines)
+    return len(cfg.seeds) * per_seed
+
+
 class Runner:
     """Runs the requested protocols of ``cfg`` on ``frames``; results cached under ``out/cache``."""
 
@@ -256,29 +263,32 @@ class Runner:
         protocols = list(protocols)
         base = base_protocols(cfg, protocols)
         specs = self.specs()
-        n_units = len(cfg.seeds) * (len(base) * len(specs) + ("new_affordance" in protocols) * len(cfg.pipelines))
+        n_units = unit_count(cfg, protocols)
         t_start = time.perf_counter()
         if cfg.jobs > 1 and not self.dry:
             from cap_torch.experiments.parallel import fill_cache
 
             look = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out)
             look.dry = True
-            look.run(protocols)
-            computed = fill_cache(cfg, self.frames, self.out, protocols, look.misses) if look.misses else 0
-            res = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out).run(protocols)  # all from the cache
+            res = look.run(protocols)  # complete when nothing is missing
+            computed = 0
+            if look.misses:
+                computed = fill_cache(cfg, self.frames, self.out, protocols, look.misses)
+                res = Runner(replace(cfg, jobs=1, progress=False), self.frames, self.out).run(protocols)  # all cached
             res.computed, res.cached = computed, n_units - computed
             res.config = to_dict(cfg)
             res.timing["total_s"] = time.perf_counter() - t_start
             return res
         res = Results(config=to_dict(cfg))
         bar = tqdm(total=n_units, desc="experiments", unit="unit", disable=not cfg.progress)
+        noise = label_noise(self.frames)  # of the whole recording: the same for every seed
         for seed in cfg.seeds:
             pool, test_all = P.object_split(self.frames, cfg.test_fraction, seed)
             test = P.test_set(test_all, cfg.max_test_frames, np.random.default_rng([seed, 7]))
             new_names = cfg.new_affordance.affordances
             new_set = P.new_set(pool, affordances=new_names, per_category=cfg.utility.new_per_category, seed=seed)
             res.references[seed] = {
-                "label_noise": label_noise(self.frames),
+                "label_noise": noise,
                 "oracle": oracle(pool, test, cfg.base_affordances),
                 "oracle_new": oracle(pool, test, new_names),
                 "true_categorization": true_categorization(pool, tuple(cfg.base_affordances) + tuple(new_names)),
