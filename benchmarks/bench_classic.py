@@ -14,16 +14,7 @@ import time
 import warnings
 
 import numpy as np
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+from _timing import median_seconds
 
 
 def bench_gmm(X, n_components, max_iter, repeats):
@@ -46,7 +37,7 @@ def bench_gmm(X, n_components, max_iter, repeats):
             SkGMM(n_components, covariance_type="diag", reg_covar=1e-6, tol=0.0, max_iter=max_iter, weights_init=w0,
                   means_init=mu0, precisions_init=1.0 / var0).fit(X)
 
-    return median_time(ours, repeats), median_time(sk, repeats)
+    return median_seconds(ours, repeats, warmup=1), median_seconds(sk, repeats, warmup=1)
 
 
 def bench_logistic(X, y, w, n_iter, repeats, n_models=1):
@@ -67,7 +58,7 @@ def bench_logistic(X, y, w, n_iter, repeats, n_models=1):
                 LogisticRegression(C=1.0, solver="newton-cholesky", tol=0.0, max_iter=n_iter).fit(
                     X, Y[:, b], sample_weight=W[:, b])
 
-    return median_time(ours, repeats), median_time(sk, repeats)
+    return median_seconds(ours, repeats, warmup=1), median_seconds(sk, repeats, warmup=1)
 
 
 def bench_all_ten(repeats: int):

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import statistics
 import sys
 import tempfile
 import time
@@ -22,6 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from _timing import median_seconds  # noqa: E402
+
 from cap_torch import features as ft  # noqa: E402
 from cap_torch.experiments import learners as L  # noqa: E402
 from cap_torch.experiments import protocols as P  # noqa: E402
@@ -29,15 +30,6 @@ from cap_torch.experiments.__main__ import build_config  # noqa: E402
 from cap_torch.experiments.config import PROTOCOLS  # noqa: E402
 from cap_torch.experiments.runner import Runner  # noqa: E402
 from cap_torch.models.synthetic import synthetic_frames  # noqa: E402
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -57,20 +49,20 @@ def main() -> None:
           f"preset {args.config!r}; medians over {args.repeats} repeats")
 
     cache: dict = {}
-    t_feat = median_time(lambda: L._Features(large.train.images, cfg.classic)(large.train), args.repeats)
+    t_feat = median_seconds(lambda: L._Features(large.train.images, cfg.classic)(large.train), args.repeats)
     print(f"  classic features (fit + transform)   {t_feat:7.2f} s")
     classic = {}
     c1 = L.fit(L.Spec("classic", "C1"), large.train, cfg.base_affordances, cfg, seed=0, feature_cache=cache)
     for a in cfg.algorithms:
         init = c1 if L.needs_c1(L.Spec("classic", a)) else None
-        classic[a] = median_time(lambda a=a, init=init: L.fit(L.Spec("classic", a), large.train, cfg.base_affordances,
+        classic[a] = median_seconds(lambda a=a, init=init: L.fit(L.Spec("classic", a), large.train, cfg.base_affordances,
                                                                cfg, seed=0, feature_cache=cache, init=init), args.repeats)
         print(f"  classic {a:3s} on the large set          {classic[a]:7.2f} s")
     learned = {}
     steps = 100
     short = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, steps=steps, eval_every=steps))
     for m in cfg.learned:
-        learned[m] = median_time(lambda m=m: L.fit(L.Spec("learned", m), large.train, cfg.base_affordances, short,
+        learned[m] = median_seconds(lambda m=m: L.fit(L.Spec("learned", m), large.train, cfg.base_affordances, short,
                                                    seed=0), max(1, args.repeats // 2))
         print(f"  learned {m:12s} per {steps} steps      {learned[m]:7.2f} s")
     na = cfg.new_affordance
@@ -84,10 +76,10 @@ def main() -> None:
                 L.learn_new_affordance(kind, base, draws.pool.subset(idx), name, eps=na.eps, l2=na.l2,
                                        dp_fit=lambda fr, nm=name: L.fit(L.Spec("classic", "DP"), fr, (nm,), cfg, seed=0,
                                                                         features=base.features_fn))
-        per_draw[kind] = median_time(grid, 1)
+        per_draw[kind] = median_seconds(grid, 1)
         print(f"  classic new-affordance {kind:8s} one draw of every size  {per_draw[kind]:7.2f} s")
     name, size, _ = max(draws.sets, key=lambda k: k[1])
-    t_dp = median_time(lambda: L.fit(L.Spec("learned", "dp_shared"), draws.pool.subset(draws.sets[(name, size, 0)]),
+    t_dp = median_seconds(lambda: L.fit(L.Spec("learned", "dp_shared"), draws.pool.subset(draws.sets[(name, size, 0)]),
                                      (name,), cfg, seed=0, steps=na.learned_dp_steps), 1)
     print(f"  learned DP from scratch, {size} frames, {na.learned_dp_steps or cfg.fit.steps} steps  {t_dp:7.2f} s")
 

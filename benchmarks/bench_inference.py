@@ -10,28 +10,16 @@ over repeats, with the PyTorch eager model measured side by side for comparison.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _timing import median_seconds
 
 from cap_torch.config import load_config
 from cap_torch.models import CAPModel, JobConfig
 from cap_torch.models.export import export_onnx, onnx_session
-
-
-def median_seconds(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -58,10 +46,10 @@ def main() -> None:
         rng = np.random.default_rng(0)
         batch = rng.integers(0, 256, (args.batch, size, size, 3), dtype=np.uint8)
         one = batch[:1]
-        t_batch = median_seconds(lambda: sess.run(None, {"images": batch}), args.repeats)
-        t_one = median_seconds(lambda: sess.run(None, {"images": one}), args.repeats * 10)
-        t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3))
-        t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3)
+        t_batch = median_seconds(lambda: sess.run(None, {"images": batch}), args.repeats, warmup=3)
+        t_one = median_seconds(lambda: sess.run(None, {"images": one}), args.repeats * 10, warmup=3)
+        t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3), warmup=3)
+        t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3, warmup=3)
     c = model.config
     print(f"model: {c.learner}, {size}x{size}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
           f"D={c.embed_dim}, N={c.n_categories}, K={c.n_affordances}; threads: {args.threads}")
