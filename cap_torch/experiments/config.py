@@ -38,6 +38,12 @@ def _check_names(key: str, names, allowed) -> None:
           f"experiments.{key}={list(names)} must be distinct names from {list(allowed)}")
 
 
+def _check_draw(table: str, per_category: int, label_fraction: float) -> None:
+    """The training-set draw shared by the large, small and unbalanced protocols."""
+    _need(per_category >= 2, f"experiments.{table}.per_category={per_category} must be >= 2")
+    _need(0.0 <= label_fraction <= 1.0, f"experiments.{table}.label_fraction={label_fraction} must lie in [0, 1]")
+
+
 @dataclass
 class LargeConfig:
     """Section 6.3: a large training set with every base affordance measured."""
@@ -48,9 +54,7 @@ class LargeConfig:
     """Fraction of the training frames, per category, that keep their category label."""
 
     def __post_init__(self) -> None:
-        _need(self.per_category >= 2, f"experiments.large.per_category={self.per_category} must be >= 2")
-        _need(0.0 <= self.label_fraction <= 1.0,
-              f"experiments.large.label_fraction={self.label_fraction} must lie in [0, 1]")
+        _check_draw("large", self.per_category, self.label_fraction)
 
 
 @dataclass
@@ -63,9 +67,7 @@ class SmallConfig:
     """Fraction of the training frames, per category, that keep their category label."""
 
     def __post_init__(self) -> None:
-        _need(self.per_category >= 2, f"experiments.small.per_category={self.per_category} must be >= 2")
-        _need(0.0 <= self.label_fraction <= 1.0,
-              f"experiments.small.label_fraction={self.label_fraction} must lie in [0, 1]")
+        _check_draw("small", self.per_category, self.label_fraction)
 
 
 @dataclass
@@ -125,9 +127,7 @@ class UnbalancedConfig:
         _need(self.rare in ft.BASE_AFFORDANCES,
               f"experiments.unbalanced.rare={self.rare!r} must be one of {list(ft.BASE_AFFORDANCES)}")
         _need(self.rare_labels >= 1, f"experiments.unbalanced.rare_labels={self.rare_labels} must be >= 1")
-        _need(self.per_category >= 2, f"experiments.unbalanced.per_category={self.per_category} must be >= 2")
-        _need(0.0 <= self.label_fraction <= 1.0,
-              f"experiments.unbalanced.label_fraction={self.label_fraction} must lie in [0, 1]")
+        _check_draw("unbalanced", self.per_category, self.label_fraction)
 
 
 @dataclass
