@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from cap_torch.classic.irls import decision, irls
 from cap_torch.data import Frames
 from cap_torch.errors import CapError
 from cap_torch.experiments.config import ExperimentsConfig
@@ -288,15 +289,9 @@ def chain_probability(*, q: np.ndarray, y: np.ndarray, eps: float) -> np.ndarray
 
 def _logistic(X: np.ndarray, y: np.ndarray, w: np.ndarray, l2: float) -> np.ndarray:
     """Weighted logistic regressions, one per column of ``w`` (F, B): coef (B, D+1)."""
-    from cap_torch.classic.irls import irls
-
     y2 = np.broadcast_to(y[:, None], w.shape)
     coef, _ = irls(X=X, y=y2, w=w, l2=l2, l2_bias=1e-3, max_iter=50, warn_convergence=False)
     return coef
-
-
-def _decision(X: np.ndarray, coef: np.ndarray) -> np.ndarray:
-    return np.concatenate([X, np.ones((len(X), 1))], axis=1) @ coef.T  # (F, B)
 
 
 def _is_classic(base: Fitted | None) -> bool:
@@ -335,7 +330,7 @@ class NewAffordanceModel:
         if self.kind == "dp":
             return self.dp.factors(frames)
         if self.kind == "probe":
-            logits = _decision(self._x(frames), self.coef)  # (B, 1)
+            logits = decision(X=self._x(frames), coef=self.coef)  # (B, 1)
             return np.zeros((len(frames), 1)), logits[:, :, None]
         if self.library is not None:
             from cap_torch.classic.estimator import NewAffordance
@@ -350,7 +345,7 @@ class NewAffordanceModel:
         if self.kind == "ca_chain":
             logit = np.log(self.chain) - np.log1p(-self.chain)  # (N,)
             return log_post, np.broadcast_to(logit[None, :, None], (*log_post.shape, 1)).copy()
-        return log_post, _decision(self._x(frames), self.coef)[:, :, None]  # (B, N, 1)
+        return log_post, decision(X=self._x(frames), coef=self.coef)[:, :, None]  # (B, N, 1)
 
 
 def learn_new_affordance(kind: str, base: Fitted | None, train: Frames, name: str, *, eps: float, l2: float,
