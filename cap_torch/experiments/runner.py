@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
 import cap_torch
@@ -261,8 +262,6 @@ class Runner:
     def run(self, protocols) -> Results:
         cfg = self.cfg
         protocols = list(protocols)
-        base = base_protocols(cfg, protocols)
-        specs = self.specs()
         n_units = unit_count(cfg, protocols)
         t_start = time.perf_counter()
         if cfg.jobs > 1 and not self.dry:
@@ -279,6 +278,17 @@ class Runner:
             res.config = to_dict(cfg)
             res.timing["total_s"] = time.perf_counter() - t_start
             return res
+        # one BLAS thread in this process as in the workers: a BLAS that splits a product over
+        # threads rounds differently, and a restart's tie can then go the other way
+        with threadpool_limits(limits=1, user_api="blas"):
+            res = self._run(protocols, n_units)
+        res.timing["total_s"] = time.perf_counter() - t_start
+        return res
+
+    def _run(self, protocols: list[str], n_units: int) -> Results:
+        cfg = self.cfg
+        base = base_protocols(cfg, protocols)
+        specs = self.specs()
         res = Results(config=to_dict(cfg))
         bar = tqdm(total=n_units, desc="experiments", unit="unit", disable=not cfg.progress)
         noise = label_noise(self.frames)  # of the whole recording: the same for every seed
@@ -313,7 +323,6 @@ class Runner:
                     res.units.setdefault("new_affordance", []).append(self._new_unit(pipeline, large, draws, res))
                     self._done(bar, f"new_affordance {pipeline} seed {seed}")
         bar.close()
-        res.timing["total_s"] = time.perf_counter() - t_start
         return res
 
     def _done(self, bar, label: str) -> None:
