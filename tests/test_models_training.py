@@ -221,3 +221,114 @@ def test_continuous_affordance_regression_fits_eq87(trained, splits):
     torch.testing.assert_close(head.predict(train.images[:3]), mixture_prediction(log_post=lp, values=head.values(z)).detach())
     with pytest.raises(CapError, match=r"\[0, 1\]"):
         learn_continuous_affordance(model, train.images, truth + 2)
+
+
+def test_select_by_scores_records():
+    rec = {"step": 30, "train/error/average": 0.2, "val/error/average": 0.1}
+    assert training.SelectBy("val").score(rec) == 0.1
+    assert training.SelectBy("train").score(rec) == 0.2
+    assert training.SelectBy("last").score(rec) < training.SelectBy("last").score({**rec, "step": 20})
+    assert training.SelectBy("val").score({"step": 1, "train/error/average": 0.3}) == float("inf")
+
+
+def test_resume_refuses_another_identity_naming_the_keys(splits, tmp_path):
+    train, val, _ = splits
+    ident = {"dataset": "a", "split_seed": 0}
+    fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path, identity=ident)
+    meta = json.loads((tmp_path / "last" / "config.json").read_text())
+    assert meta["identity"] == ident
+    with pytest.raises(CapError, match=r"identity\.split_seed: checkpoint has 0, this run 1"):
+        fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path, identity={**ident, "split_seed": 1})
+    # the same identity resumes a finished run without new steps
+    _, hist = fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path, identity=ident)
+    assert hist[-1]["step"] == FAST["steps"]
+
+
+def test_non_finite_loss_stops_at_once_and_keeps_the_good_checkpoint(splits, tmp_path, monkeypatch):
+    train, val, _ = splits
+    tcfg = TrainConfig(**FAST)
+    real_forward, calls = CAPModel.forward, []
+
+    def poisoned(self, batch, **kw):
+        calls.append(1)
+        loss, info = real_forward(self, batch, **kw)
+        return (loss * float("nan") if len(calls) == 5 else loss), info
+
+    monkeypatch.setattr(CAPModel, "forward", poisoned)
+    with pytest.raises(CapError, match=r"diverged at step 5: the loss is nan.*kept in"):
+        fit(train, val, ModelConfig(**TINY), tcfg, progress=False, checkpoint_dir=tmp_path)
+    state = torch.load(tmp_path / "last" / STATE_FILE, weights_only=True)
+    assert state["step"] == 4  # written at step 4, never overwritten by the diverged run
+    from safetensors.torch import load_file
+
+    weights = load_file(str(tmp_path / "last" / WEIGHTS_FILE))
+    assert all(torch.isfinite(v).all() for k, v in weights.items() if k != "ood_threshold")  # -inf until calibrated
+
+
+def test_weights_that_go_non_finite_are_never_saved(splits, tmp_path):
+    train, val, _ = splits
+    with pytest.raises(CapError, match="diverged at step"):
+        fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "lr": float("inf"), "warmup_steps": 0}), progress=False, checkpoint_dir=tmp_path)
+    assert not (tmp_path / "last").exists()
+
+
+def test_ema_run_resumes_bit_identically(splits, tmp_path, monkeypatch):
+    train, val, _ = splits
+    mcfg, tcfg = ModelConfig(**TINY), TrainConfig(**{**FAST, "ema_decay": 0.9})
+    ref, ref_hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "a")
+    plain, _ = fit(train, val, mcfg, TrainConfig(**FAST), progress=False)
+    assert not torch.equal(ref.encoder.proj.weight, plain.encoder.proj.weight)  # the average is what is kept
+    real_update, calls = training.update, []
+
+    def dying_update(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(training, "update", dying_update)
+    with pytest.raises(KeyboardInterrupt):
+        fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "b")
+    monkeypatch.setattr(training, "update", real_update)
+    resumed, hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "b")
+    for k, v in ref.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
+    assert [h["val/error/average"] for h in hist] == [h["val/error/average"] for h in ref_hist]
+
+
+def test_temperatures_minimise_the_held_out_nll_against_a_grid():
+    from cap_torch.models.calibration import fit_temperatures, temperature_nll
+
+    g = torch.Generator().manual_seed(0)
+    b, n, k = 400, 3, 2
+    log_post = torch.log_softmax(3 * torch.randn(b, n, generator=g), 1)
+    logits = 4 * torch.randn(b, n, k, generator=g)
+    # outcomes drawn from a flatter model than the over-confident factors
+    p = (torch.softmax(log_post / 2.5, 1).unsqueeze(-1) * torch.sigmoid(logits / 3.0)).sum(1)
+    y = (torch.rand(b, k, generator=g) < p).double()
+    m = torch.ones(b, k, dtype=torch.float64)
+    m[:50, 1] = 0
+    tc, ta = fit_temperatures(log_post, logits, y, m)
+    best = min(
+        (float(temperature_nll(log_post.double(), logits.double(), y, m, log_t_category=torch.tensor(a).log(),
+                               log_t_affordance=torch.tensor([c, d]).log())), a, c, d)
+        for a in torch.linspace(0.5, 6, 23).tolist() for c in torch.linspace(0.5, 6, 12).tolist() for d in torch.linspace(0.5, 6, 12).tolist()
+    )
+    fitted = float(temperature_nll(log_post.double(), logits.double(), y, m, log_t_category=torch.tensor(tc).log().double(),
+                                   log_t_affordance=ta.double().log()))
+    assert fitted <= best[0] + 1e-6  # no grid point beats the L-BFGS optimum
+    assert tc > 1.2 and (ta > 1.2).all()  # an over-confident model is cooled
+    tc1, ta1 = fit_temperatures(log_post, logits, y, m, categories=False)
+    assert tc1 == 1.0
+
+
+def test_calibrated_model_stores_its_temperatures_and_exports_them(splits, tmp_path):
+    train, val, _ = splits
+    model, _ = fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "calibrate": True}), progress=False)
+    assert float(model.category_temperature) != 1.0 and not torch.equal(model.affordance_temperature, torch.ones(3))
+    model.save_pretrained(tmp_path / "m")
+    loaded = CAPModel.from_pretrained(tmp_path / "m")
+    torch.testing.assert_close(loaded.affordance_temperature, model.affordance_temperature)
+    imgs = val.images[:5]
+    path = export_onnx(loaded, tmp_path / "m.onnx")
+    assert check_onnx(model, path, imgs, atol=1e-5) <= 1e-5

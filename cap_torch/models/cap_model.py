@@ -76,6 +76,9 @@ class CAPModel(nn.Module):
             )
         # frames with log p(z) below this are flagged out of distribution (set by fit)
         self.register_buffer("ood_threshold", torch.tensor(float("-inf")))
+        # temperature scaling (cap_torch.models.calibration): 1 until fitted on held-out frames
+        self.register_buffer("category_temperature", torch.tensor(1.0))
+        self.register_buffer("affordance_temperature", torch.ones(k))
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -90,9 +93,10 @@ class CAPModel(nn.Module):
         return self.encoder(pixels)  # (B, D)
 
     def factors_from_z(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.heads(z)  # (B, N, K)
+        logits = self.heads(z) / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
-            return self.category_head.log_posterior(z), logits  # (B, N) eq. 49
+            log_post = torch.log_softmax(self.category_head.log_joint(z) / self.category_temperature, dim=1)  # (B, N) eq. 49
+            return log_post, logits
         return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
 
     def factors_from_pixels(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -156,6 +156,12 @@ class TrainConfig:
     categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
     density_weight: float = 0.0
     """Weight of (1/B) sum log p(z) added to the CLL (1 = LL of eq. 27 via eq. 29 in z space)."""
+    ema_decay: float = 0.0
+    """Evaluate, select and save an exponential moving average of the weights with this decay
+    per step (e.g. 0.99; 0 = the raw weights)."""
+    calibrate: bool = False
+    """After training, fit temperatures of the category scores and affordance logits on the
+    validation frames' observed outcomes (:mod:`cap_torch.models.calibration`)."""
     eval_every: int = 100
     """Steps between evaluations on the validation (and training) frames."""
     checkpoint_every: int = 100
@@ -178,6 +184,8 @@ class TrainConfig:
         for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("lr", self.lr)
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"fit.ema_decay={self.ema_decay!r} must be in [0, 1)")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ConfigError(f"min_lr_ratio={self.min_lr_ratio!r} must be in [0, 1]")
         if not 0.0 <= self.label_warmup <= 1.0:

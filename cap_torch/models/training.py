@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import enum
+import json
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +25,17 @@ from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
+from cap_torch.models.calibration import fit_temperature
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
 from cap_torch.models.encoder import augment
 
 #: TrainConfig keys that may differ between a run and its resumption.
 _RESUME_FREE = ("device", "num_threads", "eval_batch_size")
+
+
+class NonFiniteLoss(CapError):
+    """The training loss became NaN or infinite (raised by :func:`update` before the step)."""
 
 
 @dataclass
@@ -123,6 +131,8 @@ def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainC
     """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
     loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight)
+    if not torch.isfinite(loss):
+        raise NonFiniteLoss(f"the loss is {float(loss.detach())}")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if cfg.grad_clip > 0:
@@ -153,14 +163,131 @@ def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_si
     )
 
 
-def _resume_mismatch(meta: dict, model_cfg: ModelConfig, train_cfg: TrainConfig) -> str | None:
-    want = {"model": to_dict(model_cfg), "fit": {k: v for k, v in to_dict(train_cfg).items() if k not in _RESUME_FREE}}
-    have = {"model": meta.get("model", {}), "fit": {k: v for k, v in meta.get("fit", {}).items() if k not in _RESUME_FREE}}
+class SelectBy(enum.StrEnum):
+    """Which evaluated model :func:`fit` keeps (``TrainConfig.select_by``)."""
+
+    VAL = "val"  # least validation average error
+    TRAIN = "train"  # least training average error (section 6.2's post-training selection)
+    LAST = "last"  # the last evaluated model
+
+    def score(self, record: dict) -> float:
+        """Lower is better; ties keep the earlier (fewer steps) model."""
+        if self is SelectBy.VAL:
+            return record.get("val/error/average", math.inf)
+        if self is SelectBy.TRAIN:
+            return record["train/error/average"]
+        return -record["step"]
+
+
+@dataclass
+class RunState:
+    """Everything of a run that a resume must restore besides the weights and the optimizer."""
+
+    step: int = 0
+    history: list = field(default_factory=list)
+    best_score: float = math.inf
+    best_state: dict | None = None
+    elapsed: float = 0.0
+
+    def as_training_state(self, optimizer, ema) -> dict:
+        state = {"step": self.step, "optimizer": optimizer.state_dict(), "history": self.history,
+                 "best_score": self.best_score, "elapsed": self.elapsed}
+        if ema is not None:
+            state["ema"] = ema.state_dict()
+        return state
+
+
+def _resume_mismatch(meta: dict, model_cfg: ModelConfig, train_cfg: TrainConfig, identity: Mapping | None) -> str | None:
+    want = {"model": to_dict(model_cfg), "fit": {k: v for k, v in to_dict(train_cfg).items() if k not in _RESUME_FREE},
+            "identity": json.loads(json.dumps(dict(identity or {}), default=str))}
+    have = {"model": meta.get("model", {}), "fit": {k: v for k, v in meta.get("fit", {}).items() if k not in _RESUME_FREE},
+            "identity": meta.get("identity", {})}
+    diffs = []
     for section in want:
         for key in sorted(set(want[section]) | set(have[section])):
             if want[section].get(key) != have[section].get(key):
-                return f"{section}.{key}: checkpoint has {have[section].get(key)!r}, this run {want[section].get(key)!r}"
-    return None
+                diffs.append(f"{section}.{key}: checkpoint has {have[section].get(key)!r}, this run {want[section].get(key)!r}")
+    return "; ".join(diffs) or None
+
+
+def make_ema(model: CAPModel, decay: float):
+    """An exponential moving average of the weights (and BatchNorm statistics), or ``None``."""
+    if decay <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
+def restore(last: Path | None, model: CAPModel, optimizer, ema, model_cfg: ModelConfig, train_cfg: TrainConfig, *,
+            identity: Mapping | None, device) -> RunState:
+    """The state of ``last`` (a ``checkpoints/last`` folder) loaded into ``model``, ``optimizer``
+    and ``ema``, or a fresh state when there is none. A checkpoint of another run is refused."""
+    if last is None or not (last / ckpt.CONFIG_FILE).exists():
+        return RunState(best_state=copy.deepcopy(_selected(model, ema).state_dict()))
+    _, meta = ckpt.read_config(last)
+    why = _resume_mismatch(meta, model_cfg, train_cfg, identity)
+    if why:
+        raise CapError(f"checkpoint {last} was written by another config or data ({why}); pass --resume=false with a new --name, or restore the settings")
+    best_state, state, _ = ckpt.load_checkpoint(last, model, map_location=str(device))
+    optimizer.load_state_dict(state["optimizer"])
+    if ema is not None:
+        if "ema" not in state:
+            raise CapError(f"checkpoint {last} holds no weight average although fit.ema_decay > 0; start a new run (--resume=false)")
+        ema.load_state_dict(state["ema"])
+    return RunState(step=int(state["step"]), history=list(state["history"]), best_score=float(state["best_score"]),
+                    best_state=best_state, elapsed=float(state.get("elapsed", 0.0)))
+
+
+def _selected(model: CAPModel, ema) -> CAPModel:
+    """The model that is evaluated, selected and saved: the weight average when there is one."""
+    return model if ema is None else ema.module
+
+
+def evaluate_and_select(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, run: RunState,
+                        select_by: SelectBy, running: dict[str, list[float]], elapsed: float, eval_batch_size: int):
+    """One history record at ``run.step``: mean loss terms since the last one, training and
+    validation errors; keeps the weights in ``run.best_state`` when they score best so far."""
+    names = list(model.config.affordances)
+    record = {"step": run.step, "time": elapsed}
+    record.update({f"train/{k}": float(np.nanmean(v)) for k, v in running.items()})
+    tr = evaluate(model, data, truth="labels", batch_size=eval_batch_size)
+    record.update({f"train/{k}": v for k, v in tr.as_dict(names).items()})
+    ev = evaluate(model, vdata, batch_size=eval_batch_size) if vdata is not None else None
+    if ev is not None:
+        record.update({f"val/{k}": v for k, v in ev.as_dict(names).items()})
+    score = select_by.score(record)
+    if score < run.best_score:  # strict: ties keep the earlier (fewer steps) model
+        run.best_score, run.best_state = score, copy.deepcopy(model.state_dict())
+        record["best"] = True
+    run.history.append(record)
+    return record, ev
+
+
+def check_finite(model: CAPModel, step: int, last: Path | None) -> None:
+    """Stop a run whose weights went non-finite before anything is saved from it."""
+    bad = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
+    if bad:
+        kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
+        raise CapError(f"training diverged at step {step}: {bad[0]} holds NaN or infinite weights (lower --fit.lr){kept}")
+
+
+def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, model_cfg: ModelConfig,
+              train_cfg: TrainConfig) -> None:
+    """Post-training calibration of the selected model: the out-of-distribution threshold on
+    log p(z) of the training frames and, with ``fit.calibrate``, temperatures fitted on the
+    observed validation outcomes (:func:`fit_temperature`)."""
+    if model.has_categories:
+        lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
+        model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
+    if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
+        fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
+
+
+def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:
+    """Write ``checkpoints/last`` (atomically: a kill leaves the previous one)."""
+    if last is not None:
+        ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
 
 
 def fit(
@@ -173,14 +300,17 @@ def fit(
     progress: bool = True,
     checkpoint_dir: str | Path | None = None,
     resume: bool = True,
+    identity: Mapping | None = None,
 ) -> tuple[CAPModel, list[dict]]:
     """Train a model on ``train`` (a :class:`~cap_torch.data.Frames`), select it on ``val``.
 
     With ``checkpoint_dir``, ``checkpoint_dir/last`` is written every ``checkpoint_every``
-    steps and at the end, and (``resume=True``) a run continues from it. Returns the selected
-    model in eval mode and the history: one dict per evaluation with the step, the elapsed
-    seconds, the mean training loss terms since the last evaluation, and ``train/...`` and
-    ``val/...`` errors.
+    steps and at the end, and (``resume=True``) a run continues from it when the checkpoint
+    has the same settings and the same ``identity`` (what the caller says makes a run the same
+    one: the dataset's fingerprint, the split, ...); otherwise it is refused, naming the keys.
+    Returns the selected model in eval mode and the history: one dict per evaluation with the
+    step, the elapsed seconds, the mean training loss terms since the last evaluation, and
+    ``train/...`` and ``val/...`` errors.
     """
     if train_cfg.num_threads:
         torch.set_num_threads(train_cfg.num_threads)
@@ -192,81 +322,65 @@ def fit(
     if len(used) < 2:
         raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
     vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
-    select_by = train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train"
+    select_by = SelectBy(train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train")
 
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-    step, history, best_score, best_state, elapsed0 = 0, [], math.inf, copy.deepcopy(model.state_dict()), 0.0
+    ema = make_ema(model, train_cfg.ema_decay)
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
-    extra = {"fit": to_dict(train_cfg)}
-    if last is not None and resume and (last / ckpt.CONFIG_FILE).exists():
-        _, meta = ckpt.read_config(last)
-        why = _resume_mismatch(meta, model_cfg, train_cfg)
-        if why:
-            raise CapError(f"checkpoint {last} was written by another config ({why}); pass --resume=false with a new --name, or restore the config")
-        best_state, state, _ = ckpt.load_checkpoint(last, model, map_location=str(device))
-        optimizer.load_state_dict(state["optimizer"])
-        step, history, best_score = int(state["step"]), list(state["history"]), float(state["best_score"])
-        elapsed0 = float(state.get("elapsed", 0.0))
+    run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
+    extra = {"fit": to_dict(train_cfg), "identity": dict(identity or {})}
 
     writer = None
     if log_dir is not None:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(log_dir), purge_step=step or None)
+        writer = SummaryWriter(str(log_dir), purge_step=run.step or None)
     warm_label_steps = int(train_cfg.label_warmup * train_cfg.steps) if not model_cfg.fixed_labels else 0
-    t0 = time.perf_counter() - elapsed0
+    t0 = time.perf_counter() - run.elapsed
     running: dict[str, list[float]] = {}
-
-    def save() -> None:
-        if last is not None:
-            state = {"step": step, "optimizer": optimizer.state_dict(), "history": history, "best_score": best_score,
-                     "elapsed": time.perf_counter() - t0}
-            ckpt.save_checkpoint(last, model, best_state=best_state, training_state=state, extra=extra)
-
-    bar = tqdm(total=train_cfg.steps, initial=step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
-    while step < train_cfg.steps:
+    bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
+    while run.step < train_cfg.steps:
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(step, train_cfg)
-        idx = used[batch_indices(step, len(used), train_cfg.batch_size, train_cfg.seed)]
-        batch = make_batch(data, idx, model_cfg, step, train_cfg.seed, device)
-        terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if step < warm_label_steps else None)
-        step += 1
+            group["lr"] = learning_rate(run.step, train_cfg)
+        idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
+        batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
+        try:
+            terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if run.step < warm_label_steps else None)
+        except NonFiniteLoss as exc:
+            check_finite(model, run.step, last)  # names the weights when they went first
+            kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
+            raise CapError(f"training diverged at step {run.step + 1}: {exc} (lower --fit.lr){kept}") from None
+        if ema is not None:
+            ema.update_parameters(model)
+        run.step += 1
         bar.update(1)
         for k, v in terms.items():
             running.setdefault(k, []).append(v)
-        if writer is not None and step % 10 == 0:
+        if writer is not None and run.step % 10 == 0:
             for k, v in terms.items():
-                writer.add_scalar(f"train/{k}", v, step)
-            writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
-        if step % train_cfg.eval_every == 0 or step == train_cfg.steps:
-            record = {"step": step, "time": time.perf_counter() - t0}
-            record.update({f"train/{k}": float(np.nanmean(v)) for k, v in running.items()})
+                writer.add_scalar(f"train/{k}", v, run.step)
+            writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], run.step)
+        at_end = run.step == train_cfg.steps
+        if run.step % train_cfg.eval_every == 0 or at_end:
+            check_finite(model, run.step, last)
+            record, ev = evaluate_and_select(_selected(model, ema), data, vdata, run, select_by, running,
+                                             time.perf_counter() - t0, train_cfg.eval_batch_size)
             running = {}
-            tr = evaluate(model, data, truth="labels", batch_size=train_cfg.eval_batch_size)
-            record.update({f"train/{k}": v for k, v in tr.as_dict(list(model_cfg.affordances)).items()})
-            ev = evaluate(model, vdata, batch_size=train_cfg.eval_batch_size) if vdata is not None else None
-            if ev is not None:
-                record.update({f"val/{k}": v for k, v in ev.as_dict(list(model_cfg.affordances)).items()})
-            score = {"val": record.get("val/error/average", math.inf), "train": record["train/error/average"], "last": -step}[select_by]
-            if score < best_score:  # strict: ties keep the earlier (fewer steps) model
-                best_score, best_state = score, copy.deepcopy(model.state_dict())
-                record["best"] = True
-            history.append(record)
             bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
             if writer is not None:
-                _log_eval(writer, record, ev, step, model_cfg)
-        if step % train_cfg.checkpoint_every == 0 or step == train_cfg.steps:
-            save()
+                _log_eval(writer, record, ev, run.step, model_cfg)
+        if run.step % train_cfg.checkpoint_every == 0 or at_end:
+            check_finite(model, run.step, last)
+            run.elapsed = time.perf_counter() - t0
+            save_state(last, model, optimizer, ema, run, extra)
     bar.close()
     if writer is not None:
         writer.close()
-    model.load_state_dict(best_state)
-    if model.has_categories:
-        lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
-        model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
-    return model.eval(), history
+    model.load_state_dict(run.best_state)
+    calibrate(model, data, vdata, model_cfg, train_cfg)
+    return model.eval(), run.history
 
 
 def _log_eval(writer, record: dict, ev, step: int, cfg: ModelConfig) -> None:

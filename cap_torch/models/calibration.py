@@ -1,0 +1,75 @@
+"""Temperature scaling of a trained model's two factors, fitted on held-out outcomes.
+
+A model trained to near-zero training loss on a few dozen objects is over-confident on new
+ones. Temperature scaling divides the category scores and the affordance logits by positive
+scalars fitted to minimise the negative log-likelihood of held-out measured outcomes under
+eq. 60's marginal; it keeps the fitted weights and, for DP, every decision (a logit's sign does
+not change). The temperatures are buffers of :class:`~cap_torch.models.CAPModel`, so they travel
+in the checkpoint and in the ONNX export.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+#: Temperatures are kept within [1 / LIMIT, LIMIT].
+LIMIT = 20.0
+
+
+def scaled_marginal_log_prob(log_post: torch.Tensor, logits: torch.Tensor, *, log_t_category: torch.Tensor,
+                             log_t_affordance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """log p(a^k = 1 | x) and log p(a^k = 0 | x) (eq. 60) with the scores of ``log_post (B, N)``
+    divided by exp(``log_t_category``) and ``logits (B, N, K)`` by exp(``log_t_affordance``) (K,)."""
+    lp = torch.log_softmax(log_post / log_t_category.exp(), dim=1).unsqueeze(-1)  # (B, N, 1)
+    lg = logits / log_t_affordance.exp()  # (B, N, K)
+    return torch.logsumexp(lp + F.logsigmoid(lg), dim=1), torch.logsumexp(lp + F.logsigmoid(-lg), dim=1)  # (B, K) x2
+
+
+def temperature_nll(log_post, logits, targets, mask, *, log_t_category, log_t_affordance) -> torch.Tensor:
+    """Mean negative log-likelihood of the observed outcomes ``targets (B, K)`` where ``mask``."""
+    log1, log0 = scaled_marginal_log_prob(log_post, logits, log_t_category=log_t_category, log_t_affordance=log_t_affordance)
+    ll = torch.where(targets > 0.5, log1, log0)  # (B, K)
+    return -(ll * mask).sum() / mask.sum().clamp_min(1)
+
+
+def fit_temperatures(log_post: torch.Tensor, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, *,
+                     categories: bool = True, max_iter: int = 100) -> tuple[float, torch.Tensor]:
+    """The category temperature and the per-affordance temperatures ``(K,)`` minimising
+    :func:`temperature_nll` (L-BFGS in log space). ``categories=False`` keeps the category
+    temperature at 1 (DP, whose single category makes it meaningless)."""
+    lp, lg = log_post.detach().double(), logits.detach().double()
+    y, m = targets.detach().double(), mask.detach().double()
+    k = lg.shape[-1]
+    log_tc = torch.zeros((), dtype=torch.float64, requires_grad=categories)
+    log_ta = torch.zeros(k, dtype=torch.float64, requires_grad=True)
+    params = [log_ta, log_tc] if categories else [log_ta]
+    opt = torch.optim.LBFGS(params, lr=0.5, max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = temperature_nll(lp, lg, y, m, log_t_category=log_tc, log_t_affordance=log_ta)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    bound = float(torch.log(torch.tensor(LIMIT)))
+    tc = float(log_tc.detach().clamp(-bound, bound).exp())
+    ta = log_ta.detach().clamp(-bound, bound).exp()
+    # an affordance never observed has no gradient and keeps 1
+    ta = torch.where(m.sum(0) > 0, ta, torch.ones_like(ta))
+    return tc, ta.float()
+
+
+@torch.no_grad()
+def fit_temperature(model, data, *, batch_size: int = 512) -> tuple[float, torch.Tensor]:
+    """Fit and store ``model``'s temperatures on ``data`` (a ``FrameTensors`` of held-out frames,
+    scored on its observed outcomes). Returns ``(category_temperature, affordance_temperature (K,))``."""
+    model.category_temperature.fill_(1.0)
+    model.affordance_temperature.fill_(1.0)
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    with torch.enable_grad():
+        tc, ta = fit_temperatures(log_post, logits, data.affordance, data.mask.float(), categories=model.has_categories)
+    model.category_temperature.fill_(tc)
+    model.affordance_temperature.copy_(ta.to(model.affordance_temperature))
+    return tc, ta
