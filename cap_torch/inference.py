@@ -117,3 +117,48 @@ def joint_map(log_post, logits, batch_size: int = 512) -> tuple[torch.Tensor, to
     if not best:
         return torch.zeros(0, k, dtype=logits.dtype), torch.zeros(0, dtype=logits.dtype)
     return torch.cat(best), torch.cat(best_lp)
+
+
+def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float = 0.0):
+    """One prediction per object track from the frames that show it (beyond the frame-by-frame
+    prediction of section 5.6).
+
+    A track is the frames ``t = 1..T`` of one object (for a recording: one episode's labelled
+    frames). The object has one category ``c`` and one affordance set ``a``. If its frames were
+    independent given ``c``, Bayes' rule with p(x_t | c) = p(c | x_t) p(x_t) / p(c) gives
+
+        log p(c | x_1..x_T) = log p(c) + sum_t [log p(c | x_t) - log p(c)] + const.
+
+    Frames of one approach are far from independent (the same object from nearby poses), so
+    each frame's evidence is tempered by w = 1 / (1 + rho (T - 1)): the equicorrelated-samples
+    correction that makes T frames with pairwise correlation ``rho`` count as
+    T / (1 + rho (T - 1)) independent ones (``correlation=0``: independent frames, ``1``: the
+    frames are copies, and the fused posterior is the normalised geometric mean of theirs).
+
+    Given the category, each frame's affordance logits are that frame's estimate of one fixed
+    property of the object; the fused logit of ``(c, k)`` is their average weighted by
+    p(c | x_t), so frames that do not look like ``c`` say little about ``c``'s classifier (for
+    CA-chain the logits are constants and stay so; for DP, N = 1, it is the plain mean). The
+    fused factors then go through eqs. 60-62 like a frame's.
+
+    ``log_post (B, N)``, ``logits (B, N, K)``, ``track (B,)`` integer ids, ``log_prior (N,)``
+    (default uniform). Returns ``(tracks (G,), log_post (G, N), logits (G, N, K))`` with the
+    tracks in ascending id order.
+    """
+    log_post, logits = _as_tensors(log_post, logits)
+    track = torch.as_tensor(track).long().flatten()
+    if track.shape[0] != log_post.shape[0]:
+        raise CapError(f"track must hold one id per frame ({log_post.shape[0]}), got {track.shape[0]}")
+    if not 0.0 <= correlation <= 1.0:
+        raise CapError(f"correlation={correlation!r} must be in [0, 1]")
+    n = log_post.shape[1]
+    lp = torch.zeros(n, dtype=log_post.dtype) if log_prior is None else torch.log_softmax(torch.as_tensor(log_prior, dtype=log_post.dtype), 0)
+    ids, inverse, counts = torch.unique(track, return_inverse=True, return_counts=True)
+    g = len(ids)
+    w = 1.0 / (1.0 + correlation * (counts.to(log_post.dtype) - 1))  # (G,)
+    evidence = torch.zeros(g, n, dtype=log_post.dtype).index_add_(0, inverse, log_post - lp)  # (G, N)
+    fused_post = torch.log_softmax(lp + w[:, None] * evidence, dim=1)  # (G, N)
+    q = log_post.exp() + 1e-12  # (B, N)
+    num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
+    den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
+    return ids, fused_post, num / den.unsqueeze(-1)

@@ -279,3 +279,78 @@ def recategorization(
         column_order=column_order,
         row_order=row_order,
     )
+
+
+def calibration_error(prob, truth, mask=None, n_bins: int = 10) -> float:
+    """Expected calibration error of binary predictions ``prob (B, K)`` = p(a^k = 1 | x).
+
+    Over every known (frame, affordance) pair, the predicted label's confidence
+    max(p, 1 - p) is binned into ``n_bins`` equal-width bins on [0.5, 1]; the error is the
+    count-weighted mean of |accuracy - mean confidence| over the bins.
+    """
+    p, y = _np(prob).astype(float), _np(truth).astype(bool)
+    m = np.ones_like(y, dtype=bool) if mask is None else _np(mask).astype(bool)
+    if p.shape != y.shape or m.shape != y.shape:
+        raise CapError(f"prob {p.shape}, truth {y.shape} and mask {m.shape} must match")
+    p, y = p[m], y[m]
+    if not len(p):
+        return float("nan")
+    conf = np.maximum(p, 1 - p)
+    correct = (p > 0.5) == y
+    bins = np.clip(((conf - 0.5) * 2 * n_bins).astype(int), 0, n_bins - 1)
+    total = 0.0
+    for b in range(n_bins):
+        sel = bins == b
+        if sel.any():
+            total += sel.sum() * abs(correct[sel].mean() - conf[sel].mean())
+    return float(total / len(p))
+
+
+def auroc(positive_scores, negative_scores) -> float:
+    """Area under the ROC curve of a score that should be higher for the positives: the
+    probability that a random positive outscores a random negative, ties counting one half
+    (the Mann-Whitney statistic, from ranks)."""
+    from scipy.stats import rankdata
+
+    pos, neg = _np(positive_scores).astype(float).ravel(), _np(negative_scores).astype(float).ravel()
+    if not len(pos) or not len(neg):
+        return float("nan")
+    ranks = rankdata(np.concatenate([pos, neg]))
+    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def track_truth(track, truth, mask=None, true_category=None):
+    """Per-track truth from per-frame truth: ``(tracks (G,), truth (G, K), mask (G, K),
+    category (G,))``. A track's affordance is known where any of its frames knows it; frames of
+    one object must agree (the truth is a property of the object), which is checked."""
+    track = _np(track).astype(np.int64).ravel()
+    y = _np(truth).astype(float)
+    m = np.ones_like(y, dtype=bool) if mask is None else _np(mask).astype(bool)
+    ids, inverse = np.unique(track, return_inverse=True)
+    g, k = len(ids), y.shape[1]
+    t_out, m_out = np.zeros((g, k)), np.zeros((g, k), dtype=bool)
+    for j in range(k):
+        known = m[:, j]
+        t_out[inverse[known], j] = y[known, j]
+        m_out[inverse[known], j] = True
+        again = np.zeros(g)
+        np.add.at(again, inverse[known], (y[known, j] != t_out[inverse[known], j]).astype(float))
+        if again.any():
+            raise CapError(f"affordance column {j} changes within a track; tracks must be frames of one object")
+    cat = None
+    if true_category is not None:
+        c = _np(true_category).astype(np.int64).ravel()
+        cat = np.full(g, -1, dtype=np.int64)
+        cat[inverse] = c
+        if (cat[inverse] != c).any():
+            raise CapError("the true category changes within a track; tracks must be frames of one object")
+    return ids, t_out, m_out, cat
+
+
+def evaluate_tracks(log_post, logits, track, truth, mask=None, true_category=None, *, log_prior=None, correlation: float = 0.0,
+                    n_categories: int | None = None, match_categories: bool = False) -> Evaluation:
+    """:func:`evaluate` at the object level: the frames of each track fused by
+    :func:`cap_torch.inference.fuse_tracks`, one prediction and one truth per track."""
+    ids, fused_post, fused_logits = inference.fuse_tracks(log_post, logits, track, log_prior=log_prior, correlation=correlation)
+    _, t, m, cat = track_truth(track, truth, mask, true_category)
+    return evaluate(fused_post, fused_logits, t, m, true_category=cat, n_categories=n_categories, match_categories=match_categories)

@@ -2,6 +2,7 @@
 
     python -m cap_torch.predict runs/default/model frame.png other.png
     python -m cap_torch.predict runs/default/model datasets/default --limit 5 --measured movable=1
+    python -m cap_torch.predict runs/default/model datasets/new_objects --per-episode --limit 10
 
 Prints, per frame, p(a^k = 1 | x) for each affordance (eq. 60; with ``--measured`` the
 prediction given those outcomes, eq. 61), the jointly most likely affordance set (eq. 62) and
@@ -121,6 +122,44 @@ def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: 
     return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood)
 
 
+def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
+    """One prediction per object track: the frames of each episode of the dataset folders (or
+    :class:`cap_torch.data.Frames`) in ``inputs`` fused by :func:`cap_torch.inference.fuse_tracks`
+    with the model's calibrated frame correlation, then eqs. 60 and 62. ``limit`` keeps at most
+    that many episodes per folder. Only frames that carry a label are used, as in training's
+    splits, when the folder has any: those are the frames that show the episode's object."""
+    from cap_torch.data import Frames, load_frames
+
+    cfg = model.config
+    parts = []
+    for item in [inputs] if isinstance(inputs, (str, Path, Frames)) else inputs:
+        frames = item if isinstance(item, Frames) else load_frames(Path(item))
+        if frames.labelled.any():
+            frames = frames.subset(frames.labelled)
+        episodes = np.unique(frames.episode)[: limit or None]
+        frames = frames.subset(np.isin(frames.episode, episodes))
+        parts.append((str(item) if not isinstance(item, Frames) else "frames", frames))
+    if not parts or not any(len(f) for _, f in parts):
+        raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
+    log_posts, logits_all, tracks, names = [], [], [], []
+    for i, (label, frames) in enumerate(parts):
+        lp, lg = model.factors(frames.images)
+        log_posts.append(lp)
+        logits_all.append(lg)
+        tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
+    has_cats = getattr(model, "has_categories", False)
+    prior = model.category_head.log_prior().detach().cpu() if has_cats else None
+    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks), log_prior=prior,
+                                                  correlation=float(getattr(model, "track_correlation", 0.5)))
+    counts = torch.unique(torch.cat(tracks), return_counts=True)[1]
+    for tid, n in zip(ids.tolist(), counts.tolist()):
+        names.append(f"{parts[tid >> 32][0]} episode {tid & 0xFFFFFFFF} ({n} frames)")
+    prob = inference.marginal(log_post, logits)  # eq. 60 on the fused factors
+    joint, lpj = inference.joint_map(log_post, logits)  # eq. 62
+    cats = tuple(cfg.categories) if has_cats else ("-",)
+    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(), log_post.exp().numpy(), None)
+
+
 def format_table(pred: Prediction, top: int = 3) -> str:
     """A readable block per frame."""
     lines = []
@@ -158,9 +197,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--resize", action="store_true", help="rescale images of another size to the model's")
     ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")
     ap.add_argument("--json", action="store_true", help="print JSON records instead of a table")
+    ap.add_argument("--per-episode", action="store_true",
+                    help="dataset folders: one prediction per episode, its frames fused (--limit counts episodes)")
     args = ap.parse_args(argv)
     model = CAPModel.from_pretrained(args.checkpoint)
-    pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
+    if args.per_episode:
+        if args.measured:
+            raise CapError("--measured is not supported with --per-episode; predict the frames one by one to condition on it")
+        pred = predict_tracks(model, args.inputs, limit=args.limit)
+    else:
+        pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
     print(json.dumps(pred.records(), indent=2) if args.json else format_table(pred))
 
 

@@ -73,3 +73,31 @@ def fit_temperature(model, data, *, batch_size: int = 512) -> tuple[float, torch
     model.category_temperature.fill_(tc)
     model.affordance_temperature.copy_(ta.to(model.affordance_temperature))
     return tc, ta
+
+
+#: Candidate frame correlations for :func:`fit_track_correlation`.
+CORRELATIONS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
+
+
+def track_nll(log_post, logits, track, targets, mask, *, log_prior, correlation: float) -> float:
+    """Mean negative log-likelihood of every frame's observed outcomes under its track's fused
+    marginals (:func:`cap_torch.inference.fuse_tracks`, then eq. 60)."""
+    from cap_torch import inference
+
+    ids, fp, fl = inference.fuse_tracks(log_post, logits, track, log_prior=log_prior, correlation=correlation)
+    p = inference.marginal(fp, fl).clamp(1e-12, 1 - 1e-12)[torch.searchsorted(ids, torch.as_tensor(track).long())]  # (B, K)
+    y, m = torch.as_tensor(targets, dtype=p.dtype), torch.as_tensor(mask).to(p.dtype)
+    ll = torch.where(y > 0.5, p.log(), (1 - p).log())
+    return float(-(ll * m).sum() / m.sum().clamp_min(1))
+
+
+@torch.no_grad()
+def fit_track_correlation(model, data, *, batch_size: int = 512) -> float:
+    """Choose ``model.track_correlation`` among :data:`CORRELATIONS` by the held-out track NLL
+    (:func:`track_nll`) of ``data`` (a ``FrameTensors``); ties keep the smaller correlation."""
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    log_prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
+    scores = [track_nll(log_post, logits, data.track, data.affordance, data.mask, log_prior=log_prior, correlation=r) for r in CORRELATIONS]
+    best = CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], i))]
+    model.track_correlation.fill_(best)
+    return best

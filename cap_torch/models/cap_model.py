@@ -79,6 +79,8 @@ class CAPModel(nn.Module):
         # temperature scaling (cap_torch.models.calibration): 1 until fitted on held-out frames
         self.register_buffer("category_temperature", torch.tensor(1.0))
         self.register_buffer("affordance_temperature", torch.ones(k))
+        # frame correlation within an object's track (cap_torch.inference.fuse_tracks)
+        self.register_buffer("track_correlation", torch.tensor(0.5))
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 

@@ -25,7 +25,7 @@ from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
-from cap_torch.models.calibration import fit_temperature
+from cap_torch.models.calibration import fit_temperature, fit_track_correlation
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
 from cap_torch.models.encoder import augment
@@ -49,6 +49,7 @@ class FrameTensors:
     gt_affordance: torch.Tensor  # (F, K) float
     gt_mask: torch.Tensor  # (F, K) bool, where the truth is known
     gt_category: torch.Tensor  # (F,) long, -1 where the true category is not a model slot
+    track: torch.Tensor  # (F,) long, the episode: the frames of one object's track
 
     def __len__(self) -> int:
         return len(self.images)
@@ -87,6 +88,7 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
         gt_affordance=torch.from_numpy(np.clip(gt, 0, 1)),
         gt_mask=torch.from_numpy(np.isfinite(gt) & (gt >= 0)),
         gt_category=torch.from_numpy(cmap[np.asarray(frames.gt_category, dtype=np.int64)]),
+        track=torch.from_numpy(np.asarray(frames.episode, dtype=np.int64)),
     )
 
 
@@ -276,12 +278,14 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
               train_cfg: TrainConfig) -> None:
     """Post-training calibration of the selected model: the out-of-distribution threshold on
     log p(z) of the training frames and, with ``fit.calibrate``, temperatures fitted on the
-    observed validation outcomes (:func:`fit_temperature`)."""
+    observed validation outcomes (:func:`fit_temperature`) and the frame correlation of
+    object tracks (:func:`fit_track_correlation`)."""
     if model.has_categories:
         lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
         model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
     if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
         fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
+        fit_track_correlation(model, vdata, batch_size=train_cfg.eval_batch_size)
 
 
 def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:

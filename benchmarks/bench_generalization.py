@@ -1,0 +1,293 @@
+"""Generalisation to objects never seen in training: the learned CA models and DP on the
+object-disjoint test split of the training recording and on recordings of new objects.
+
+    .venv/bin/python benchmarks/bench_generalization.py                       # main table, 3 seeds
+    .venv/bin/python benchmarks/bench_generalization.py --variants baseline ema wd
+    .venv/bin/python benchmarks/bench_generalization.py --curve 5 10 25 50 100 200
+    .venv/bin/python benchmarks/bench_generalization.py --report          # tables + PNGs from the cache
+
+Each run trains one learner of the ``[train]`` preset (plus a variant's overrides) with
+``split_seed = fit.seed = seed`` and scores it on:
+
+- ``test``: the test split of the training recording (its objects are not in training);
+- ``new``: a recording of new objects (same recipe, sim seed 1), recorded on first use;
+- ``shifted``: new objects seen by a camera placed lower and pitched down, with 3x sensor
+  noise (sim seed 3), for the out-of-distribution flag (AUROC of -log p(z), shifted frames
+  against the ``new`` frames) and the error under that shift.
+
+Frame-level errors are eq. 60 / 62 per frame; object-level errors fuse each episode's frames
+(:func:`cap_torch.inference.fuse_tracks`). ECE is the 10-bin calibration error of p(a | x)
+on the new objects. The learning curve trains on ``--curve`` objects per category drawn from
+a larger recording (sim seed 2) and selects on the validation objects of the default one.
+Results are cached per run in ``results/generalization/`` (delete a file to recompute it);
+``--report`` writes ``docs/results/generalization.md`` and its PNGs from whatever is cached.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads must not spin
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from cap_torch import metrics  # noqa: E402
+from cap_torch.atomic import write_text_atomic  # noqa: E402
+from cap_torch.config import load_config, to_dict  # noqa: E402
+from cap_torch.data import load_frames, split_by_object  # noqa: E402
+from cap_torch.models import JobConfig, fit  # noqa: E402
+from cap_torch.models.training import frame_tensors  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+#: Recordings: folder, sim seed, episodes (None = the preset's), extra sim overrides.
+RECORDINGS = {
+    "default": ("datasets/default", 0, None, []),
+    "new": ("datasets/new_objects", 1, None, []),
+    "shifted": ("datasets/shifted", 3, 140, ["--camera_height=0.7", "--camera_pitch_deg=50,62", "--camera_noise_std=14"]),
+    "many": ("datasets/many_objects", 2, 1400, []),
+}
+#: Named changes to the [train] preset, the ablation's rows (overrides as on train.py's command line).
+VARIANTS: dict[str, list[str]] = {
+    "baseline": [],
+    "ema": ["--fit.ema_decay=0.99"],
+    "wd": ["--fit.weight_decay=0.05"],
+    "zoom": ["--model.augment.scale=0.25"],
+    "calibrated": ["--fit.calibrate=true"],
+    "shallow": ["--model.blocks_per_stage=0"],
+    "long": ["--fit.steps=2400"],
+}
+CACHE = ROOT / "results" / "generalization"
+
+
+def recording(name: str, preset: str = "default") -> Path:
+    """The folder of recording ``name``, recorded first when missing."""
+    folder, seed, episodes, extra = RECORDINGS[name]
+    root = ROOT / folder
+    if not (root / "meta" / "info.json").is_file():
+        cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root), "--seed", str(seed),
+               "--workers", "2", "--quiet", *(["--episodes", str(episodes)] if episodes else []), *extra]
+        print("recording: " + " ".join(cmd[1:]), file=sys.stderr)
+        subprocess.run(cmd, check=True)
+    return root
+
+
+def labelled(root: Path):
+    frames = load_frames(root)
+    return frames.subset(frames.labelled)
+
+
+def objects_per_category(frames, n: int, seed: int):
+    """The frames of ``n`` objects of each true category, drawn at random."""
+    rng = np.random.default_rng(seed)
+    keep = []
+    for c in np.unique(frames.gt_category):
+        objs = np.unique(frames.object_id[frames.gt_category == c])
+        if len(objs) < n:
+            raise SystemExit(f"the curve's recording has only {len(objs)} objects of category {c}; record more episodes")
+        keep.extend(rng.choice(objs, n, replace=False).tolist())
+    return frames.subset(np.isin(frames.object_id, keep))
+
+
+def score(model, frames, batch_size: int) -> dict:
+    """Frame- and object-level errors, ECE and log p(z) of ``model`` on ``frames``."""
+    data = frame_tensors(frames, model.config)
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    names = list(model.config.affordances)
+    cat = data.gt_category.numpy() if model.has_categories else None
+    kw = dict(true_category=cat, n_categories=model.config.n_categories, match_categories=not model.config.fixed_labels)
+    frame = metrics.evaluate(log_post, logits, data.gt_affordance.numpy(), data.gt_mask.numpy(), **kw)
+    prior = model.category_head.log_prior().detach() if model.has_categories else None
+    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy(),
+                                  log_prior=prior, correlation=float(model.track_correlation), **kw)
+    from cap_torch import inference
+
+    prob = inference.marginal(log_post, logits)
+    out = {"frame": frame.as_dict(names), "object": obj.as_dict(names), "n_frames": len(data), "n_objects": int(len(np.unique(data.track))),
+           "ece": metrics.calibration_error(prob, data.gt_affordance.numpy(), data.gt_mask.numpy())}
+    if model.has_categories:
+        out["log_p_z"] = model.log_p_z(data.images, batch_size=batch_size).numpy().tolist()
+    return out
+
+
+def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | None, curve: int | None) -> dict:
+    """Train one learner and score it (cached)."""
+    tag = f"curve{curve}" if curve else variant
+    path = CACHE / tag / f"{learner}-seed{seed}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    overrides = [*VARIANTS[variant], f"--split_seed={seed}", f"--fit.seed={seed}", "--fit.num_threads=2"]
+    if steps:
+        overrides.append(f"--fit.steps={steps}")
+    cfg = load_config(JobConfig, "train", preset, overrides)
+    model_cfg = dataclasses.replace(cfg.model, learner=learner)
+    default = labelled(recording("default", preset))
+    train, val, test = split_by_object(default, cfg.split, seed=seed)
+    if curve:
+        train = objects_per_category(labelled(recording("many", preset)), curve, seed)
+    t0 = time.perf_counter()
+    model, history = fit(train, val, model_cfg, cfg.fit, progress=sys.stderr.isatty())
+    seconds = time.perf_counter() - t0
+    bs = cfg.fit.eval_batch_size
+    result = {
+        "variant": tag, "learner": learner, "seed": seed, "overrides": overrides, "fit": to_dict(cfg.fit),
+        "n_train": len(train), "n_train_objects": int(len(np.unique(train.object_id))),
+        "seconds": seconds, "train_frames_per_s": cfg.fit.steps * min(cfg.fit.batch_size, len(train)) / seconds,
+        "selected_step": next((h["step"] for h in reversed(history) if h.get("best")), None),
+        "train_error": history[-1].get("train/error/average"),
+        "track_correlation": float(model.track_correlation),
+        "temperature": [float(model.category_temperature), *model.affordance_temperature.tolist()],
+        "test": score(model, test, bs), "new": score(model, labelled(recording("new", preset)), bs),
+        "shifted": score(model, labelled(recording("shifted", preset)), bs),
+    }
+    if model.has_categories:
+        new_lpz, shift_lpz = result["new"].pop("log_p_z"), result["shifted"].pop("log_p_z")
+        result["test"].pop("log_p_z")
+        result["ood_auroc"] = metrics.auroc(-np.asarray(shift_lpz), -np.asarray(new_lpz))
+        result["ood_flagged"] = {"new": float(np.mean(np.asarray(new_lpz) < float(model.ood_threshold))),
+                                 "shifted": float(np.mean(np.asarray(shift_lpz) < float(model.ood_threshold)))}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(result, indent=1, default=float))
+    return result
+
+
+# -- the report ---------------------------------------------------------------------------------
+
+COLUMNS = [("new", "frame", "average"), ("new", "frame", "group"), ("new", "frame", "category"), ("new", "object", "group"),
+           ("new", "object", "category"), ("test", "frame", "group"), ("shifted", "frame", "group")]
+
+
+def _get(r: dict, where: str, level: str, what: str) -> float:
+    return float(r[where][level].get(f"error/{what}", float("nan")))
+
+
+def _cell(values) -> str:
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=float)
+    if not len(v):
+        return "-"
+    return f"{100 * v.mean():.1f} ± {100 * v.std():.1f}" if len(v) > 1 else f"{100 * v[0]:.1f}"
+
+
+def load_cache() -> dict[str, dict[str, list[dict]]]:
+    out: dict[str, dict[str, list[dict]]] = {}
+    for f in sorted(CACHE.glob("*/*.json")):
+        r = json.loads(f.read_text())
+        out.setdefault(r["variant"], {}).setdefault(r["learner"], []).append(r)
+    return out
+
+
+def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
+    head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "ECE new", "OOD AUROC", "frames/s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for variant in names:
+        for learner, runs in rows.get(variant, {}).items():
+            cells = [_cell([_get(r, *c) for r in runs]) for c in COLUMNS]
+            ece = np.mean([r["new"]["ece"] for r in runs])
+            auroc = np.mean([r["ood_auroc"] for r in runs]) if "ood_auroc" in runs[0] else float("nan")
+            fps = np.median([r["train_frames_per_s"] for r in runs])
+            lines.append(f"| {variant} | {learner} | {len(runs)} | " + " | ".join(cells)
+                         + f" | {ece:.3f} | {'-' if not np.isfinite(auroc) else f'{auroc:.3f}'} | {fps:.0f} |")
+    return "\n".join(lines)
+
+
+def curve_plot(rows, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = sorted(int(v[5:]) for v in rows if v.startswith("curve"))
+    if not points:
+        return []
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), layout="constrained")
+    lines = ["| objects per category | learner | seeds | new frame average | new frame group | new object group | new frame category |",
+             "|---|---|---|---|---|---|---|"]
+    for learner in ("ca_full", "ca_chain", "dp"):
+        xs, ys = [], {m: [] for m in ("frame-average", "frame-group", "object-group")}
+        for n in points:
+            runs = rows[f"curve{n}"].get(learner)
+            if not runs:
+                continue
+            xs.append(n)
+            for m in ys:
+                level, what = m.split("-")
+                ys[m].append(100 * np.mean([_get(r, "new", level, what) for r in runs]))
+            lines.append(f"| {n} | {learner} | {len(runs)} | " + " | ".join(
+                _cell([_get(r, "new", lv, w) for r in runs]) for lv, w in (("frame", "average"), ("frame", "group"), ("object", "group"), ("frame", "category"))) + " |")
+        for ax, (m, y) in zip(axes, ys.items()):
+            ax.plot(xs, y, marker="o", label=learner)
+            ax.set_xscale("log")
+            ax.set_title(f"new objects: {m.replace('-', ' ')} error (%)")
+            ax.set_xlabel("training objects per category")
+    axes[0].legend()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return lines
+
+
+def report(out_dir: Path) -> Path:
+    rows = load_cache()
+    variants = [v for v in VARIANTS if v in rows]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = out_dir / "figures"
+    figures.mkdir(exist_ok=True)
+    curve_lines = curve_plot(rows, figures / "learning_curve.png")
+    text = [
+        "# Generalisation to new objects",
+        "",
+        "Made by `.venv/bin/python benchmarks/bench_generalization.py` (runs cached in `results/generalization/`;",
+        "`--report` rewrites this page). Errors in %, mean ± std over seeds (each seed its own object split and",
+        "initialisation). `new`: a recording of objects never seen (sim seed 1); `test`: the test split of the",
+        "training recording; `shifted`: new objects under a lower, steeper, noisier camera (sim seed 3).",
+        "`frame`: one prediction per frame (eqs. 60, 62); `object`: the frames of each object's track fused",
+        "(`cap_torch.inference.fuse_tracks`). ECE: 10-bin calibration error of p(a|x) on `new`. OOD AUROC:",
+        "-log p(z) separating `shifted` from `new` frames.",
+        "",
+        table(rows, variants),
+        "",
+    ]
+    if curve_lines:
+        text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",
+                 "selection on the default recording's validation objects; scored on `new`.", "",
+                 *curve_lines, "", "![learning curve](figures/learning_curve.png)", ""]
+    path = out_dir / "generalization.md"
+    write_text_atomic(path, "\n".join(text))
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", nargs="*", default=["baseline"], choices=list(VARIANTS))
+    ap.add_argument("--learners", nargs="*", default=["ca_full", "ca_chain", "dp"])
+    ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
+    ap.add_argument("--curve", nargs="*", type=int, default=[], help="objects per category for the learning curve")
+    ap.add_argument("--steps", type=int, default=None, help="override fit.steps")
+    ap.add_argument("--config", default="default")
+    ap.add_argument("--report", action="store_true", help="only write the report from the cache")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    if not args.report:
+        jobs = [(v, lr, s, None) for v in args.variants for s in args.seeds for lr in args.learners]
+        jobs += [("baseline", lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
+        for i, (v, lr, s, n) in enumerate(jobs):
+            r = run_one(v, lr, s, args.config, args.steps, n)
+            print(f"[{i + 1}/{len(jobs)}] {r['variant']} {lr} seed {s}: new frame avg/group/category "
+                  f"{100 * _get(r, 'new', 'frame', 'average'):.1f}/{100 * _get(r, 'new', 'frame', 'group'):.1f}/"
+                  f"{100 * _get(r, 'new', 'frame', 'category'):.1f}%, object group {100 * _get(r, 'new', 'object', 'group'):.1f}%, "
+                  f"ECE {r['new']['ece']:.3f}, {r['train_frames_per_s']:.0f} frames/s", flush=True)
+    print(f"wrote {report(Path(args.out))}")
+    rows = load_cache()
+    print(table(rows, [v for v in VARIANTS if v in rows]))
+
+
+if __name__ == "__main__":
+    main()
