@@ -17,7 +17,9 @@ Each run trains one learner of the ``[train]`` preset (plus a variant's override
 
 Frame-level errors are eq. 60 / 62 per frame; object-level errors fuse each episode's frames
 (:func:`cap_torch.inference.fuse_tracks`). ECE is the 10-bin calibration error of p(a | x)
-on the new objects. The learning curve trains on ``--curve`` objects per category drawn from
+on the new objects. Every run is scored as trained and after the calibration of
+``fit.calibrate`` (temperatures and the tracks' frame correlation fitted on the validation
+objects); the tables show the one the run's config delivers, ECE both. The learning curve trains on ``--curve`` objects per category drawn from
 a larger recording (sim seed 2) and selects on the validation objects of the default one.
 Results are cached per run in ``results/generalization/`` (delete a file to recompute it);
 ``--report`` writes ``docs/results/generalization.md`` and its PNGs from whatever is cached.
@@ -45,7 +47,7 @@ from cap_torch.atomic import write_text_atomic  # noqa: E402
 from cap_torch.config import load_config, to_dict  # noqa: E402
 from cap_torch.data import load_frames, split_by_object  # noqa: E402
 from cap_torch.models import JobConfig, fit  # noqa: E402
-from cap_torch.models.training import frame_tensors  # noqa: E402
+from cap_torch.models.training import calibrate, frame_tensors  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Recordings: folder, sim seed, episodes (None = the preset's), extra sim overrides.
@@ -61,8 +63,9 @@ VARIANTS: dict[str, list[str]] = {
     "ema": ["--fit.ema_decay=0.99"],
     "wd": ["--fit.weight_decay=0.05"],
     "zoom": ["--model.augment.scale=0.25"],
-    "calibrated": ["--fit.calibrate=true"],
     "shallow": ["--model.blocks_per_stage=0"],
+    "residual": ["--model.residual=true"],
+    "dropout": ["--model.dropout=0.3"],
     "long": ["--fit.steps=2400"],
 }
 CACHE = ROOT / "results" / "generalization"
@@ -115,6 +118,7 @@ def score(model, frames, batch_size: int) -> dict:
            "ece": metrics.calibration_error(prob, data.gt_affordance.numpy(), data.gt_mask.numpy())}
     if model.has_categories:
         out["log_p_z"] = model.log_p_z(data.images, batch_size=batch_size).numpy().tolist()
+    out["feature_score"] = model.feature_score(data.images, batch_size=batch_size).numpy().tolist()
     return out
 
 
@@ -134,9 +138,15 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     if curve:
         train = objects_per_category(labelled(recording("many", preset)), curve, seed)
     t0 = time.perf_counter()
-    model, history = fit(train, val, model_cfg, cfg.fit, progress=sys.stderr.isatty())
+    model, history = fit(train, val, model_cfg, dataclasses.replace(cfg.fit, calibrate=False), progress=sys.stderr.isatty())
     seconds = time.perf_counter() - t0
     bs = cfg.fit.eval_batch_size
+    sets = {"test": test, "new": labelled(recording("new", preset)), "shifted": labelled(recording("shifted", preset))}
+    # the model as trained (frame correlation 0.5 for the object level), then calibrated on
+    # validation as fit.calibrate does: both are scored, the table shows what the config delivers
+    raw = {name: score(model, frames, bs) for name, frames in sets.items()}
+    calibrate(model, frame_tensors(train, model.config), frame_tensors(val, model.config), model.config,
+              dataclasses.replace(cfg.fit, calibrate=True))
     result = {
         "variant": tag, "learner": learner, "seed": seed, "overrides": overrides, "fit": to_dict(cfg.fit),
         "n_train": len(train), "n_train_objects": int(len(np.unique(train.object_id))),
@@ -145,15 +155,22 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         "train_error": history[-1].get("train/error/average"),
         "track_correlation": float(model.track_correlation),
         "temperature": [float(model.category_temperature), *model.affordance_temperature.tolist()],
-        "test": score(model, test, bs), "new": score(model, labelled(recording("new", preset)), bs),
-        "shifted": score(model, labelled(recording("shifted", preset)), bs),
+        "delivered": "calibrated" if cfg.fit.calibrate else "raw",
+        "raw": raw, "calibrated": {name: score(model, frames, bs) for name, frames in sets.items()},
     }
+    sets_scores: dict[str, np.ndarray] = {}
+    for part in ("raw", "calibrated"):
+        for name in sets:
+            result[part][name].pop("log_p_z", None)
+            feats = np.asarray(result[part][name].pop("feature_score"))
+            if part == "calibrated":
+                sets_scores[name] = feats
+    # model.out_of_distribution's flag is the feature density; log p(z) is reported beside it
+    result["ood"] = {"features": metrics.auroc(-sets_scores["shifted"], -sets_scores["new"]),
+                     "flagged": {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in sets_scores.items()}}
     if model.has_categories:
-        new_lpz, shift_lpz = result["new"].pop("log_p_z"), result["shifted"].pop("log_p_z")
-        result["test"].pop("log_p_z")
-        result["ood_auroc"] = metrics.auroc(-np.asarray(shift_lpz), -np.asarray(new_lpz))
-        result["ood_flagged"] = {"new": float(np.mean(np.asarray(new_lpz) < float(model.ood_threshold))),
-                                 "shifted": float(np.mean(np.asarray(shift_lpz) < float(model.ood_threshold)))}
+        lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
+        result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
     return result
@@ -166,7 +183,7 @@ COLUMNS = [("new", "frame", "average"), ("new", "frame", "group"), ("new", "fram
 
 
 def _get(r: dict, where: str, level: str, what: str) -> float:
-    return float(r[where][level].get(f"error/{what}", float("nan")))
+    return float(r[r["delivered"]][where][level].get(f"error/{what}", float("nan")))
 
 
 def _cell(values) -> str:
@@ -174,6 +191,10 @@ def _cell(values) -> str:
     if not len(v):
         return "-"
     return f"{100 * v.mean():.1f} ± {100 * v.std():.1f}" if len(v) > 1 else f"{100 * v[0]:.1f}"
+
+
+def _auc(v: float) -> str:
+    return "-" if not np.isfinite(v) else f"{v:.3f}"
 
 
 def load_cache() -> dict[str, dict[str, list[dict]]]:
@@ -185,16 +206,17 @@ def load_cache() -> dict[str, dict[str, list[dict]]]:
 
 
 def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
-    head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "ECE new", "OOD AUROC", "frames/s"]
+    head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "ECE new (raw → calibrated)", "OOD AUROC features", "OOD AUROC log p(z)", "frames/s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for variant in names:
         for learner, runs in rows.get(variant, {}).items():
             cells = [_cell([_get(r, *c) for r in runs]) for c in COLUMNS]
-            ece = np.mean([r["new"]["ece"] for r in runs])
-            auroc = np.mean([r["ood_auroc"] for r in runs]) if "ood_auroc" in runs[0] else float("nan")
+            ece = f"{np.mean([r['raw']['new']['ece'] for r in runs]):.3f} → {np.mean([r['calibrated']['new']['ece'] for r in runs]):.3f}"
+            auroc = np.mean([r["ood"]["features"] if "ood" in r else np.nan for r in runs])
+            lpz = np.mean([r["ood"].get("log_p_z", np.nan) if "ood" in r else r.get("ood_auroc", np.nan) for r in runs])
             fps = np.median([r["train_frames_per_s"] for r in runs])
             lines.append(f"| {variant} | {learner} | {len(runs)} | " + " | ".join(cells)
-                         + f" | {ece:.3f} | {'-' if not np.isfinite(auroc) else f'{auroc:.3f}'} | {fps:.0f} |")
+                         + f" | {ece} | {_auc(auroc)} | {_auc(lpz)} | {fps:.0f} |")
     return "\n".join(lines)
 
 
@@ -249,7 +271,8 @@ def report(out_dir: Path) -> Path:
         "training recording; `shifted`: new objects under a lower, steeper, noisier camera (sim seed 3).",
         "`frame`: one prediction per frame (eqs. 60, 62); `object`: the frames of each object's track fused",
         "(`cap_torch.inference.fuse_tracks`). ECE: 10-bin calibration error of p(a|x) on `new`. OOD AUROC:",
-        "-log p(z) separating `shifted` from `new` frames.",
+        "the feature-density flag (`CAPModel.out_of_distribution`) and -log p(z), each separating `shifted`",
+        "from `new` frames.",
         "",
         table(rows, variants),
         "",
@@ -283,7 +306,7 @@ def main() -> None:
             print(f"[{i + 1}/{len(jobs)}] {r['variant']} {lr} seed {s}: new frame avg/group/category "
                   f"{100 * _get(r, 'new', 'frame', 'average'):.1f}/{100 * _get(r, 'new', 'frame', 'group'):.1f}/"
                   f"{100 * _get(r, 'new', 'frame', 'category'):.1f}%, object group {100 * _get(r, 'new', 'object', 'group'):.1f}%, "
-                  f"ECE {r['new']['ece']:.3f}, {r['train_frames_per_s']:.0f} frames/s", flush=True)
+                  f"ECE {r['raw']['new']['ece']:.3f} -> {r['calibrated']['new']['ece']:.3f}, {r['train_frames_per_s']:.0f} frames/s", flush=True)
     print(f"wrote {report(Path(args.out))}")
     rows = load_cache()
     print(table(rows, [v for v in VARIANTS if v in rows]))

@@ -24,6 +24,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _timing import median_seconds  # noqa: E402
 
 from cap_torch.config import load_config  # noqa: E402
 from cap_torch.models import CAPModel, JobConfig, fit, training  # noqa: E402
@@ -66,11 +67,53 @@ def median_step_seconds(train, model_cfg, fit_cfg, repeats: int = 20) -> float:
     return statistics.median(times[3:])
 
 
+def compare_settings(train, model_cfg, fit_cfg) -> None:
+    """Step times of a few settings measured in turn, twice each (ABAB), medians and ratios."""
+    from cap_torch.models import encoder
+
+    settings = {"as configured": (fit_cfg.batch_size, True), "batch x2": (2 * fit_cfg.batch_size, True),
+                "contiguous memory": (fit_cfg.batch_size, False)}
+    times: dict[str, list[float]] = {k: [] for k in settings}
+    for _ in range(2):
+        for name, (bs, channels_last) in settings.items():
+            encoder.CHANNELS_LAST = channels_last
+            s = median_step_seconds(train, model_cfg, dataclasses.replace(fit_cfg, batch_size=bs), repeats=10)
+            times[name].append(bs / s)
+    encoder.CHANNELS_LAST = True
+    base = statistics.median(times["as configured"])
+    for name, fps in times.items():
+        print(f"  {name:>18}: {statistics.median(fps):.0f} frames/s ({statistics.median(fps) / base:.2f}x)")
+
+
+def training_flops(model_cfg, fit_cfg) -> float:
+    """Floating-point operations of one training step (forward + backward), counted by
+    ``torch.utils.flop_counter`` (convolutions and matrix products)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = CAPModel(model_cfg)
+    b = fit_cfg.batch_size
+    batch = {"pixels": torch.rand(b, 3, model_cfg.image_size, model_cfg.image_size), "affordance": torch.zeros(b, model_cfg.n_affordances),
+             "affordance_mask": torch.ones(b, model_cfg.n_affordances, dtype=torch.bool), "category": torch.zeros(b, dtype=torch.long)}
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = model(batch)
+        loss.backward()
+    return float(counter.get_total_flops())
+
+
+def matmul_bound(threads: int, n: int = 1024) -> float:
+    """FLOP/s of a large float32 matrix product on ``threads`` threads: what the cores can do."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    s = median_seconds(lambda: torch.mm(a, b), repeats=15, warmup=3)
+    return 2 * n**3 / s
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", default=None)
     ap.add_argument("--config", default="default")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--compare", action="store_true", help="also time other batch sizes and memory formats side by side")
     args, overrides = ap.parse_known_args()
     cfg = load_config(JobConfig, "train", args.config, overrides)
     torch.set_num_threads(args.threads)
@@ -95,6 +138,11 @@ def main() -> None:
           f"{len(val)} validation frames; torch threads: {args.threads}; load average before: {load}")
     step_s = median_step_seconds(train, model_cfg, fit_cfg)
     print(f"median training step: {1e3 * step_s:.1f} ms = {fit_cfg.batch_size / step_s:.0f} frames/s (batch {fit_cfg.batch_size})")
+    flops, bound = training_flops(model_cfg, fit_cfg), matmul_bound(args.threads)
+    print(f"training step: {flops / 1e9:.2f} GFLOP; {flops / step_s / 1e9:.1f} GFLOP/s = {100 * flops / step_s / bound:.0f}% "
+          f"of the {bound / 1e9:.1f} GFLOP/s float32 matmul bound on {args.threads} threads")
+    if args.compare:
+        compare_settings(train, model_cfg, fit_cfg)
     t0 = time.perf_counter()
     model, history = fit(train, val, model_cfg, fit_cfg, progress=False)
     total = time.perf_counter() - t0

@@ -262,7 +262,7 @@ def test_non_finite_loss_stops_at_once_and_keeps_the_good_checkpoint(splits, tmp
     from safetensors.torch import load_file
 
     weights = load_file(str(tmp_path / "last" / WEIGHTS_FILE))
-    assert all(torch.isfinite(v).all() for k, v in weights.items() if k != "ood_threshold")  # -inf until calibrated
+    assert all(torch.isfinite(v).all() for k, v in weights.items() if not k.endswith("threshold"))  # -inf until calibrated
 
 
 def test_weights_that_go_non_finite_are_never_saved(splits, tmp_path):

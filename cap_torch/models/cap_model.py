@@ -64,10 +64,10 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout)
             n = c.n_categories
             self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d)
         if c.learner != "dp":
@@ -81,6 +81,11 @@ class CAPModel(nn.Module):
         self.register_buffer("affordance_temperature", torch.ones(k))
         # frame correlation within an object's track (cap_torch.inference.fuse_tracks)
         self.register_buffer("track_correlation", torch.tensor(0.5))
+        # the feature-density flag (cap_torch.models.ood), fitted by fit() on the training frames
+        f = sum(c.channels)
+        self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories, f))
+        self.register_buffer("ood_feature_chol", torch.eye(f))
+        self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -170,8 +175,19 @@ class CAPModel(nn.Module):
             raise CapError("a DP model has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
         return self._batched(images, lambda p: self.category_head.log_p_z(self.embed_pixels(p)), batch_size)
 
+    def feature_score(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """Log density ``(B,)`` of the frames' pooled multi-scale encoder features under the
+        Gaussians fitted to the training frames (:mod:`cap_torch.models.ood`); low = unfamiliar."""
+        from cap_torch.models import ood
+
+        enc = self.encoders[0] if self.separate else self.encoder
+        return self._batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
+
     def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
-        """``(B,)`` bool: log p(z) below the threshold calibrated on the training frames."""
+        """``(B,)`` bool: frames unlike the training frames. The feature density (below its
+        threshold calibrated on the training frames) once fitted, else log p(z) below its one."""
+        if torch.isfinite(self.ood_feature_threshold):
+            return self.feature_score(images, batch_size=batch_size) < self.ood_feature_threshold.cpu()
         return self.log_p_z(images, batch_size=batch_size) < self.ood_threshold.cpu()
 
     # -- growing the model -------------------------------------------------------------------------

@@ -81,6 +81,10 @@ class ModelConfig:
     """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
     blocks_per_stage: int = 1
     """Extra stride-1 conv blocks after each stride-2 block (0 = one conv per stage)."""
+    residual: bool = False
+    """The stride-1 blocks are residual blocks (two conv-BatchNorm layers and a shortcut)."""
+    dropout: float = 0.0
+    """Dropout on the pooled encoder features during training (0 disables it)."""
     embed_dim: int = 16
     """Dimension D of the embedding z on which the mixtures and heads work."""
     n_components: int = 2
@@ -117,6 +121,8 @@ class ModelConfig:
             )
         _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
         _positive("embed_dim", self.embed_dim)
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"model.dropout={self.dropout!r} must be in [0, 1)")
         _positive("n_components", self.n_components)
         _positive("reg_covar", self.reg_covar)
         _positive("init_scale", self.init_scale)

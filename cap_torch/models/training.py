@@ -283,9 +283,27 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
     if model.has_categories:
         lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
         model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
+    fit_feature_density(model, data, quantile=model_cfg.ood_quantile, batch_size=train_cfg.eval_batch_size)
     if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
         fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
         fit_track_correlation(model, vdata, batch_size=train_cfg.eval_batch_size)
+
+
+@torch.no_grad()
+def fit_feature_density(model: CAPModel, data: FrameTensors, *, quantile: float, batch_size: int = 512) -> None:
+    """Fit the feature-density flag (:mod:`cap_torch.models.ood`) on the training frames: a
+    Gaussian per model category (posterior argmax; one for DP), and its threshold at
+    ``quantile`` of the training frames' scores."""
+    from cap_torch.models import ood
+
+    enc = model.encoders[0] if model.separate else model.encoder
+    feats = model._batched(data.images, lambda p: ood.stage_features(enc, p), batch_size)  # (F, C)
+    labels = model.factors(data.images, batch_size=batch_size)[0].argmax(1)  # (F,)
+    mean, chol = ood.fit_gaussians(feats, labels, model.config.n_categories)
+    model.ood_feature_mean.copy_(mean)
+    model.ood_feature_chol.copy_(chol)
+    scores = ood.gaussian_score(feats, mean, chol)
+    model.ood_feature_threshold.fill_(float(torch.quantile(scores.double(), quantile)))
 
 
 def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:

@@ -1,0 +1,57 @@
+"""Out-of-distribution scores of a trained encoder: the Gaussian density of its multi-scale
+features, a stronger flag than log p(z) alone.
+
+log p(z) under the category mixtures (eq. 49's densities) is trained to separate categories
+in the low-dimensional z, so shifts that keep z inside some category (a lower camera, more
+sensor noise) go unnoticed. The features of every encoder stage, mean-pooled over the image,
+keep what z throws away: noise energy, scale and layout statistics. After training, one
+Gaussian per category with a shared covariance (the model's own categories, assigned by the
+posterior argmax; one Gaussian for DP) is fitted to the training frames' pooled features; a
+frame's score is its log density under the closest Gaussian, -1/2 min_c (f - mu_c)^T S^-1
+(f - mu_c), computed through the Cholesky factor of S (no explicit inverse).
+"""
+
+from __future__ import annotations
+
+import torch
+
+#: Shrinkage of the shared covariance towards its mean diagonal (keeps it well conditioned).
+SHRINKAGE = 0.05
+
+
+def stage_features(encoder, pixels: torch.Tensor) -> torch.Tensor:
+    """Mean-pooled activations after every stride-2 stage of ``encoder``: ``(B, sum(channels))``."""
+    x = (pixels - 0.5) / 0.25  # as Encoder.forward
+    pooled = []
+    blocks = list(encoder.features)
+    per_stage = len(blocks) // len(encoder.stage_channels)
+    for i, block in enumerate(blocks):
+        x = block(x)
+        if (i + 1) % per_stage == 0:
+            pooled.append(x.mean(dim=(2, 3)))  # (B, C_s)
+    return torch.cat(pooled, dim=1)  # (B, F)
+
+
+def fit_gaussians(features: torch.Tensor, labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Class means ``(N, F)`` and the Cholesky factor ``(F, F)`` of the shared, shrunk covariance."""
+    f = features.double()
+    means = torch.zeros(n_classes, f.shape[1], dtype=torch.float64)
+    centred = torch.empty_like(f)
+    overall = f.mean(0)
+    for c in range(n_classes):
+        sel = labels == c
+        means[c] = f[sel].mean(0) if sel.any() else overall
+        centred[sel] = f[sel] - means[c]
+    cov = centred.T @ centred / max(1, len(f) - n_classes)  # (F, F)
+    scale = cov.diagonal().mean().clamp_min(1e-12)
+    cov = (1 - SHRINKAGE) * cov + SHRINKAGE * scale * torch.eye(len(cov), dtype=cov.dtype)
+    return means.float(), torch.linalg.cholesky(cov).float()
+
+
+def gaussian_score(features: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """-1/2 min_c Mahalanobis^2(f, mu_c) under the shared covariance ``chol chol^T``: ``(B,)``."""
+    diff = (features.unsqueeze(1) - means.unsqueeze(0)).to(chol.dtype)  # (B, N, F)
+    b, n, f = diff.shape
+    white = torch.linalg.solve_triangular(chol, diff.reshape(b * n, f).T, upper=False)  # (F, B * N)
+    d2 = white.square().sum(0).reshape(b, n)  # (B, N)
+    return -0.5 * d2.min(dim=1).values

@@ -1,0 +1,44 @@
+"""The feature-density out-of-distribution flag against direct linear algebra."""
+
+import numpy as np
+import torch
+
+from cap_torch.models import CAPModel, ModelConfig
+from cap_torch.models import ood
+from cap_torch.models.training import fit_feature_density, frame_tensors
+from cap_torch.models.synthetic import synthetic_frames
+
+
+def test_gaussian_score_is_the_closest_mahalanobis_distance():
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(300, 5)) @ rng.normal(size=(5, 5))
+    labels = rng.integers(0, 3, 300)
+    f[labels == 1] += 4
+    means, chol = ood.fit_gaussians(torch.tensor(f), torch.tensor(labels), 3)
+    mu = np.stack([f[labels == c].mean(0) for c in range(3)])
+    np.testing.assert_allclose(means.numpy(), mu, rtol=1e-5, atol=1e-5)
+    centred = f - mu[labels]
+    cov = centred.T @ centred / (300 - 3)
+    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.trace(cov) / 5 * np.eye(5)
+    np.testing.assert_allclose((chol @ chol.T).numpy(), cov, rtol=1e-4, atol=1e-4)
+    x = rng.normal(size=(7, 5)) * 3
+    inv = np.linalg.inv(cov)  # the reference may invert; the library solves with the Cholesky factor
+    ref = -0.5 * np.min([np.einsum("bi,ij,bj->b", x - m, inv, x - m) for m in mu], axis=0)
+    np.testing.assert_allclose(ood.gaussian_score(torch.tensor(x, dtype=torch.float32), means, chol).numpy(), ref, rtol=1e-4)
+
+
+def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3)
+    model = CAPModel(cfg).eval()
+    frames = synthetic_frames(4, 6, image_size=16, seed=0)
+    pixels = torch.from_numpy(frames.images[:5]).permute(0, 3, 1, 2).float() / 255
+    feats = ood.stage_features(model.encoder, pixels)
+    assert feats.shape == (5, 12)
+    x = model.encoder.features[:2](((pixels - 0.5) / 0.25))
+    torch.testing.assert_close(feats[:, :4], x.mean(dim=(2, 3)))
+    data = frame_tensors(frames, cfg)
+    fit_feature_density(model, data, quantile=0.01)
+    assert model.out_of_distribution(frames.images).float().mean() <= 0.05  # ~1% of training frames
+    noisy = np.clip(frames.images.astype(int) + np.random.default_rng(1).normal(0, 60, frames.images.shape), 0, 255).astype(np.uint8)
+    assert model.out_of_distribution(noisy).float().mean() > 0.5  # an untrained tiny encoder already sees the noise
