@@ -8,7 +8,10 @@ Steps: 1. read the config; 2. load the dataset and split it by object; 3. for ev
 train (resuming from runs/NAME/.../checkpoints/last when present), keep the selected model and
 score it on the test split; 4. write eval.json / eval.md and print the comparison.
 Outputs: runs/NAME/{model (safetensors + model.onnx), checkpoints/last, tb/, eval.json, eval.md}; baselines under
-runs/NAME/<learner>/.
+runs/NAME/<learner>/. One process at a time writes a run folder (a second fails at once, naming
+the first's PID), and a checkpoint resumes only the same run: same settings, same dataset
+content, same split (:func:`run_identity`). A missing dataset is recorded first with
+``--record-missing`` (the preset's ``[sim]`` table); without it the error gives the command.
 """
 
 from __future__ import annotations
@@ -33,16 +36,48 @@ import numpy as np
 from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
+from cap_torch.locks import exclusive
 from cap_torch.models import JobConfig, ModelConfig, evaluate, fit
+from cap_torch.models.checkpoint import recover_folder
 from cap_torch.models.export import export_onnx
 from cap_torch.models.training import frame_tensors
 
 
-def parse(argv: Sequence[str] | None) -> JobConfig:
+def parse(argv: Sequence[str] | None) -> tuple[JobConfig, argparse.Namespace]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Any config key may be overridden: --key=value")
     ap.add_argument("--config", default="default", help="preset in configs/ (default: default)")
+    ap.add_argument("--record-missing", action="store_true", help="record the dataset first when it does not exist (the preset's [sim] table)")
     args, overrides = ap.parse_known_args(argv)
-    return load_config(JobConfig, "train", args.config, overrides)
+    return load_config(JobConfig, "train", args.config, overrides), args
+
+
+def ensure_dataset(cfg: JobConfig, preset: str, record_missing: bool) -> Path:
+    """The dataset folder, recorded first (as ``python -m cap_torch.experiments`` does) when it
+    is missing and ``record_missing``; otherwise a missing one is an error giving the command."""
+    from cap_torch.data import check_dataset_root, record_command
+    from cap_torch.experiments.__main__ import ensure_dataset as record_if_missing
+    from cap_torch.experiments.config import ExperimentsConfig
+    from cap_torch.sim.config import SimConfig
+
+    root = Path(cfg.dataset)
+    if not root.exists():
+        if not record_missing:
+            raise CapError(f"no dataset at {root}; record it with `{record_command(root, preset)}`, "
+                           "or rerun this command with --record-missing (`make dataset` records the default one)")
+        episodes = load_config(SimConfig, "sim", preset).episodes
+        record_if_missing(ExperimentsConfig(dataset=root, record_episodes=episodes), preset)
+    return check_dataset_root(root)
+
+
+def run_identity(cfg: JobConfig) -> dict:
+    """What a checkpoint must share with this run to be resumed: the dataset's path and content
+    fingerprint and the split; ``fit`` compares it with the one stored in ``checkpoints/last``."""
+    from cap_torch.data import dataset_identity
+
+    ds = dataset_identity(cfg.dataset)
+    return {"dataset": ds["path"], "dataset_frames": ds["frames"], "dataset_episodes": ds["episodes"],
+            "dataset_sha256": ds["sha256"], "split": list(cfg.split), "split_seed": cfg.split_seed,
+            "max_train_frames": cfg.max_train_frames}
 
 
 def load_splits(cfg: JobConfig):
@@ -74,22 +109,26 @@ def learner_dir(run_dir: Path, cfg: JobConfig, learner: str) -> Path:
     return run_dir if learner == cfg.learners[0] else run_dir / learner
 
 
-def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path):
+def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, identity: dict):
     """Fit one learner (resuming when possible) and save its selected model."""
     model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
     out = learner_dir(run_dir, cfg, learner)
+    for folder in (out / "checkpoints" / "last", out / "model"):
+        recover_folder(folder)  # what a writer killed mid-swap left
     t0 = time.perf_counter()
     model, history = fit(
         train, val, model_cfg, cfg.fit,
         log_dir=run_dir / "tb" / learner,
         checkpoint_dir=out / "checkpoints",
         resume=cfg.resume,
+        identity=identity,
     )
     seconds = time.perf_counter() - t0
     if history and "time" in history[-1]:
         seconds = history[-1]["time"]  # the fit's own clock: it runs on across a resume
     best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
-    model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "selected_step": best.get("step")})
+    model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "identity": identity,
+                                                "selected_step": best.get("step")})
     export_onnx(model, out / "model" / "model.onnx")  # checked against PyTorch with onnxruntime
     return model, history, seconds, out / "model"
 
@@ -114,11 +153,19 @@ def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     # 1. config
-    cfg = parse(argv)
+    cfg, args = parse(argv)
     run_dir = cfg.out_dir / cfg.name
+    ensure_dataset(cfg, args.config, args.record_missing)
+    with exclusive(run_dir, "train.py run", "wait for it to finish or choose another --name"):
+        run(cfg, run_dir)
+
+
+def run(cfg: JobConfig, run_dir: Path) -> None:
+    """Steps 2-4, with ``run_dir`` held by this process."""
     if run_dir.exists() and not cfg.resume and any(run_dir.iterdir()):
         raise CapError(f"{run_dir} already holds a run; pass --resume=true to continue it or choose another --name")
     # 2. data
+    identity = run_identity(cfg)
     train, val, test = load_splits(cfg)
     if len(test) == 0:
         print("warning: the test split is empty; scoring on the validation split", file=sys.stderr)
@@ -127,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # 3. every learner on the same split
     results: dict[str, dict] = {}
     for learner in cfg.learners:
-        model, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir)
+        model, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity)
         frames_seen = cfg.fit.steps * min(cfg.fit.batch_size, len(train))
         results[learner] = {
             "test": score(model, test, cfg),
@@ -142,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # 4. report
     table = markdown_table(results, cfg.model.affordances)
     run_dir.mkdir(parents=True, exist_ok=True)
-    payload = {"config": to_dict(cfg), "n_frames": {"train": len(train), "val": len(val), "test": len(test)}, "results": results}
+    payload = {"config": to_dict(cfg), "identity": identity, "n_frames": {"train": len(train), "val": len(val), "test": len(test)}, "results": results}
     write_text_atomic(run_dir / "eval.json", json.dumps(payload, indent=2, default=float))
     write_text_atomic(run_dir / "eval.md", f"# Test error, run {cfg.name}\n\n{table}\n")
     print("\n" + table + "\n")

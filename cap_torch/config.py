@@ -4,14 +4,19 @@ A preset is ``configs/NAME.toml``. Each entry point reads its own table of it (`
 ``[train]``, ``[classic]``, ``[experiments]``); a missing table means that entry point's defaults.
 Overrides address dataclass fields by name, nested ones with dots (``--model.embed_dim=32``);
 ``-`` and ``_`` are interchangeable. Unknown keys and values of the wrong type raise
-:class:`~cap_torch.errors.ConfigError` naming the key; range checks live in each dataclass's
-``__post_init__``.
+:class:`~cap_torch.errors.ConfigError` naming the key, and so do two checks every dataclass
+gets for free: a ``float`` setting must be a finite number (``nan`` and ``inf`` are refused),
+and an integer setting named ``seed``, ``*_seed`` or ``seeds`` must lie in ``0..2**32 - 1``.
+Range checks live in each dataclass's ``__post_init__``; :func:`check_positive`,
+:func:`check_range` and :func:`check_finite` word them the same way everywhere
+(``fit.lr=-1.0 must be > 0``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import types
 import typing
@@ -50,6 +55,39 @@ def load_preset(name: str, section: str, config_dir: Path = CONFIG_DIR) -> dict[
     if not isinstance(table, dict):
         raise ConfigError(f"preset {path}: [{section}] must be a table, got {table!r}")
     return table
+
+
+#: Seeds go to NumPy's and torch's generators, which take ``0..2**32 - 1`` everywhere.
+MAX_SEED = 2**32 - 1
+
+
+def _label(section: str, name: str) -> str:
+    return f"{section}.{name}" if section else name
+
+
+def check_finite(section: str, name: str, value: float) -> None:
+    """Raise a :class:`ConfigError` naming ``section.name`` unless ``value`` is a finite number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{_label(section, name)}={value!r} must be a finite number")
+
+
+def check_positive(section: str, name: str, value: float, *, allow_zero: bool = False) -> None:
+    """Raise a :class:`ConfigError` unless ``value`` is a finite number > 0 (>= 0 with ``allow_zero``)."""
+    check_finite(section, name, value)
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ConfigError(f"{_label(section, name)}={value!r} must be {'>= 0' if allow_zero else '> 0'}")
+
+
+def check_range(section: str, name: str, value: float, low: float, high: float, unit: str = "") -> None:
+    """Raise a :class:`ConfigError` unless ``low <= value <= high`` (and finite)."""
+    check_finite(section, name, value)
+    if not low <= value <= high:
+        raise ConfigError(f"{_label(section, name)}={value!r} must lie in {low}..{high}{' ' + unit if unit else ''}")
+
+
+def _is_seed(key: str) -> bool:
+    last = key.rsplit(".", 1)[-1].replace("-", "_")
+    return last in ("seed", "seeds") or last.endswith("_seed")
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -119,23 +157,32 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}={value!r}: expected an integer")
         if isinstance(value, int):
-            return value
-        try:
-            return int(str(value))
-        except ValueError:
-            raise ConfigError(f"{key}={value!r}: expected an integer") from None
+            number = value
+        else:
+            try:
+                number = int(str(value))
+            except ValueError:
+                raise ConfigError(f"{key}={value!r}: expected an integer") from None
+        if _is_seed(key) and not 0 <= number <= MAX_SEED:
+            raise ConfigError(f"{key}={number}: a seed must lie in 0..{MAX_SEED}")
+        return number
     if tp is float:
         if isinstance(value, bool):
             raise ConfigError(f"{key}={value!r}: expected a number")
         try:
-            return float(value)
-        except (TypeError, ValueError):
+            number = float(value)
+        except (TypeError, ValueError, OverflowError):
             raise ConfigError(f"{key}={value!r}: expected a number") from None
+        if not math.isfinite(number):
+            raise ConfigError(f"{key}={value!r}: expected a finite number (nan and inf are not settings)")
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}={value!r}: expected a string")
         return value
     if tp is Path:
+        if not isinstance(value, (str, Path)):
+            raise ConfigError(f"{key}={value!r}: expected a path")
         return Path(value)
     raise ConfigError(f"{key}: unsupported config type {tp!r}")
 

@@ -3,9 +3,13 @@
 :class:`DatasetWriter` records episodes through lerobot's own ``LeRobotDataset.create`` /
 ``add_frame`` / ``save_episode`` / ``finalize`` into a hidden work folder, fixes the image
 statistics, writes the dataset card and only then moves the folder into place, so a killed run
-never leaves a folder that loads as if complete. :func:`load_frames` reads one back with
-``LeRobotDataset(repo_id, root=...)`` into NumPy arrays (:class:`Frames`), after checking the
-files lerobot would otherwise try to fetch from the network.
+never leaves a folder that loads as if complete; a failed write (a full disk) removes the work
+folder, keeps whatever was at the destination and ends in one line naming the free space.
+:func:`load_frames` reads one back into NumPy arrays (:class:`Frames`) from the LeRobot v3
+files themselves (``meta/info.json`` and the parquet files under ``data/``, read with pyarrow,
+which is what ``LeRobotDataset`` reads; ``tests/test_data.py`` compares the two). Reading the
+files directly needs no copy in the ``datasets`` cache of the home folder, and every damaged
+file is reported by name. :func:`dataset_identity` fingerprints a dataset for resuming.
 
 Writing goes through lerobot's own ``save_episode``, with three of its per-frame steps replaced,
 only while :meth:`DatasetWriter.add_episode` saves an episode and only for the lerobot and
@@ -15,6 +19,8 @@ are byte for byte those of lerobot's own code.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -27,7 +33,7 @@ import numpy as np
 
 from cap_torch import features as ft
 from cap_torch import lerobot_shim
-from cap_torch.atomic import write_text_atomic
+from cap_torch.atomic import brief, os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.errors import CapError
 
 # lerobot reaches for the Hub when a local dataset looks incomplete; cap_torch never downloads.
@@ -191,9 +197,11 @@ def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
 class DatasetWriter:
     """Record episodes into a LeRobot dataset at ``root``, atomically.
 
-    Frames go to ``<root>.partial`` first; :meth:`finalize` closes lerobot's writers, rewrites
+    Frames go to ``.<root>.partial`` first; :meth:`finalize` closes lerobot's writers, rewrites
     the image statistics, writes the dataset card and renames the folder to ``root``.
-    ``overwrite=True`` replaces an existing dataset only at that final rename.
+    ``overwrite=True`` replaces an existing dataset only at that final rename, which checks
+    again that ``root`` did not appear meanwhile. A write that fails (a full disk) removes the
+    work folder and raises a :class:`CapError`; ``root`` is left as it was.
     """
 
     def __init__(
@@ -218,21 +226,24 @@ class DatasetWriter:
             )
         if not (8 <= image_size <= 512):
             raise CapError(f"image_size={image_size} is outside 8..512")
+        self.overwrite = overwrite
         self.work = self.root.with_name(f".{self.root.name}.partial")
-        if self.work.exists():
-            shutil.rmtree(self.work)
-        self.work.parent.mkdir(parents=True, exist_ok=True)
         self.repo_id = repo_id or f"cap_torch/{self.root.name}"
         self.image_size = image_size
         self.features = lerobot_features(image_size, property_features)
-        self._dataset = LeRobotDataset.create(
-            repo_id=self.repo_id,
-            fps=int(round(fps)),
-            features=self.features,
-            root=self.work,
-            robot_type=robot_type,
-            use_videos=False,
-        )
+        with self._writing():
+            recover_swap(self.root)
+            if self.work.exists():
+                shutil.rmtree(self.work)
+            self.work.parent.mkdir(parents=True, exist_ok=True)
+            self._dataset = LeRobotDataset.create(
+                repo_id=self.repo_id,
+                fps=int(round(fps)),
+                features=self.features,
+                root=self.work,
+                robot_type=robot_type,
+                use_videos=False,
+            )
         self._all_images: list[np.ndarray] = []
         self.n_frames = 0
         self.n_episodes = 0
@@ -259,7 +270,7 @@ class DatasetWriter:
                 else:
                     row[key] = np.asarray(value, dtype=spec["dtype"]).reshape(spec["shape"])
             self._dataset.add_frame(row)
-        with warnings.catch_warnings(), lerobot_shim.faster_save_episode(self._all_images[-len(frames) :]):
+        with self._writing(), warnings.catch_warnings(), lerobot_shim.faster_save_episode(self._all_images[-len(frames) :]):
             # lerobot's histogram of the bool mask casts to uint8 and says so on every episode
             warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
             self._dataset.save_episode()
@@ -268,10 +279,28 @@ class DatasetWriter:
 
     def finalize(self, card: str = "", extra_info: Mapping[str, object] | None = None) -> Path:
         """Close the dataset, fix its statistics, write the card, move it into place."""
-        from lerobot.datasets.utils import write_stats
-
         if self.n_episodes == 0:
             raise CapError("no episodes were recorded; nothing to finalize")
+        with self._writing():
+            self._finalize(card, extra_info)
+        self._all_images.clear()
+        return self.root
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """Turn a failed write into one line, removing the half-written work folder."""
+        try:
+            yield
+        except Exception as exc:
+            cause = os_error_in(exc)
+            if cause is None or isinstance(exc, CapError):
+                raise
+            remove_tree(self.work)
+            raise write_error(self.work, cause, f"nothing at {self.root} was changed; free some space and record again") from None
+
+    def _finalize(self, card: str, extra_info: Mapping[str, object] | None) -> None:
+        from lerobot.datasets.utils import write_stats
+
         self._dataset.finalize()
         # the PNGs lerobot wrote while recording are embedded in the parquet files by now
         shutil.rmtree(self.work / "images", ignore_errors=True)
@@ -287,17 +316,42 @@ class DatasetWriter:
         }
         write_text_atomic(info_path, json.dumps(info, indent=4))
         write_text_atomic(self.work / "README.md", card or default_card(self.repo_id, self.n_episodes, self.n_frames))
-        if self.root.exists():
-            trash = self.root.with_name(f".{self.root.name}.old")
-            if trash.exists():
-                shutil.rmtree(trash)
-            os.replace(self.root, trash)
-            os.replace(self.work, self.root)
-            shutil.rmtree(trash)
+        move_into_place(self.work, self.root, overwrite=self.overwrite)
+
+
+def recover_swap(root: str | Path) -> None:
+    """Finish what a process killed inside :func:`move_into_place` left: put ``.<root>.old``
+    back when ``root`` is missing, else remove it."""
+    root = Path(root)
+    trash = root.with_name(f".{root.name}.old")
+    if trash.exists():
+        if root.exists():
+            shutil.rmtree(trash, ignore_errors=True)
         else:
-            os.replace(self.work, self.root)
-        self._all_images.clear()
-        return self.root
+            os.replace(trash, root)
+
+
+def move_into_place(work: Path, root: Path, *, overwrite: bool) -> None:
+    """Rename the finished folder ``work`` to ``root`` (replacing it only with ``overwrite``).
+
+    ``root`` is checked again here, at the very end: a folder that appeared there while this
+    one was written is never replaced without ``overwrite``.
+    """
+    if root.exists() and not overwrite:
+        remove_tree(work)
+        raise CapError(
+            f"{root} appeared while this recording ran (another writer?) and was kept; this recording "
+            "was discarded. Choose another --out, or pass --overwrite to replace it"
+        )
+    if root.exists():
+        trash = root.with_name(f".{root.name}.old")
+        if trash.exists():
+            shutil.rmtree(trash)
+        os.replace(root, trash)
+        os.replace(work, root)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(work, root)
 
 
 def _quiet_datasets() -> None:
@@ -314,15 +368,74 @@ def default_card(repo_id: str, n_episodes: int, n_frames: int) -> str:
     )
 
 
+#: Hidden work folders a recording of ``root`` leaves while it runs, with what they hold.
+_WORK_FOLDERS = (
+    (".{}.chunks", "an unfinished recording; finish it with the same command plus --resume"),
+    (".{}.merging", "an unfinished merge; rerun the recording with --resume"),
+    (".{}.partial", "an unfinished recording"),
+)
+
+
+def _unfinished(root: Path) -> str:
+    for pattern, what in _WORK_FOLDERS:
+        work = root.with_name(pattern.format(root.name))
+        if work.exists():
+            return f" ({what}: {work})"
+    return ""
+
+
+def record_command(root: str | Path, preset: str = "default") -> str:
+    """The command that records a dataset at ``root`` with preset ``preset``'s ``[sim]`` table."""
+    return f"python -m cap_torch.sim record --config {preset} --out {root}"
+
+
+def read_json(path: Path, fix: str) -> dict:
+    """A JSON object from ``path``; a missing, unreadable or damaged file is one :class:`CapError`."""
+    try:
+        data = json.loads(path.read_bytes())
+    except OSError as exc:
+        raise CapError(f"cannot read {path}: {exc.strerror or brief(exc)}; {fix}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise CapError(f"{path} is not valid JSON ({brief(exc, 80)}); {fix}") from None
+    if not isinstance(data, dict):
+        raise CapError(f"{path} must hold a JSON object, got {type(data).__name__}; {fix}")
+    return data
+
+
+def _info_problem(info: dict) -> str | None:
+    """What makes ``meta/info.json`` unusable, or ``None``."""
+    version = info.get("codebase_version")
+    if not isinstance(version, str) or not version.startswith("v3"):
+        return f"codebase_version={version!r} (cap_torch reads LeRobot v3 datasets)"
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6:
+        return f"fps={fps!r} is not a positive number"
+    for key in ("total_frames", "total_episodes"):
+        v = info.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            return f"{key}={v!r} is not a count"
+    feats = info.get("features")
+    if not isinstance(feats, dict):
+        return "it has no 'features' table"
+    for key, spec in feats.items():
+        if not isinstance(spec, dict) or not isinstance(spec.get("dtype"), str):
+            return f"feature {key!r} has no dtype"
+        shape = spec.get("shape")
+        if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= 4096 for d in shape):
+            return f"feature {key!r} has shape {shape!r}"
+        names = spec.get("names")
+        if names is not None and not (isinstance(names, (list, dict))):
+            return f"feature {key!r} has names {names!r}"
+    return None
+
+
 def check_dataset_root(root: str | Path) -> Path:
     """Raise a :class:`CapError` unless ``root`` holds a complete cap_torch dataset."""
     root = Path(root)
     if not root.is_dir():
-        partial = root.with_name(f".{root.name}.partial")
-        hint = f" (an unfinished recording is in {partial})" if partial.exists() else ""
         raise CapError(
-            f"no dataset at {root}{hint}; record one with `python -m cap_torch.sim record --out {root}` "
-            "or `make dataset`"
+            f"no dataset at {root}{_unfinished(root)}; record one with `{record_command(root)}` "
+            "(or `make dataset`)"
         )
     missing = [p for p in _REQUIRED_FILES if not (root / p).is_file()]
     missing += [p for p in _REQUIRED_DIRS if not (root / p).is_dir()]
@@ -331,8 +444,13 @@ def check_dataset_root(root: str | Path) -> Path:
             f"dataset at {root} is incomplete (missing {', '.join(missing)}); it was not finalized. "
             "Record it again with `python -m cap_torch.sim record --overwrite ...`"
         )
-    info = json.loads((root / "meta" / "info.json").read_text())
-    absent = [k for k in ft.REQUIRED_FEATURES if k not in info.get("features", {})]
+    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    info = read_json(root / "meta" / "info.json", again)
+    problem = _info_problem(info)
+    if problem:
+        raise CapError(f"{root / 'meta' / 'info.json'} is damaged: {problem}; {again}")
+    read_json(root / "meta" / "stats.json", again)
+    absent = [k for k in ft.REQUIRED_FEATURES if k not in info["features"]]
     if absent:
         raise CapError(
             f"dataset at {root} has no feature(s) {absent}; it was not recorded by cap_torch.sim "
@@ -341,26 +459,83 @@ def check_dataset_root(root: str | Path) -> Path:
     return root
 
 
+def _read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path, columns=list(columns) if columns is not None else None)
+        table.column_names  # noqa: B018 - a damaged schema fails here, with the file still known
+        return table
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
+        raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
+
+
+def _column(table, key: str, spec: Mapping, n: int, where: str) -> np.ndarray:
+    """Column ``key`` as a NumPy array ``(n, *shape)`` of the feature's dtype."""
+    import pyarrow as pa
+
+    shape = tuple(spec["shape"])
+    if key not in table.column_names:
+        raise CapError(f"{where} has no column {key!r} although meta/info.json lists it")
+    col = table.column(key).combine_chunks()
+    if col.null_count:
+        raise CapError(f"{where}: column {key!r} has {col.null_count} missing value(s)")
+    while pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
+        col = col.flatten()
+        if col.null_count:
+            raise CapError(f"{where}: column {key!r} has missing values")
+    try:
+        values = np.asarray(col.to_numpy(zero_copy_only=False)).astype(spec["dtype"])
+    except (pa.ArrowException, TypeError, ValueError) as exc:
+        raise CapError(f"{where}: column {key!r} cannot be read as {spec['dtype']} ({brief(exc)})") from None
+    size = int(np.prod(shape))
+    if values.size != n * size:
+        raise CapError(f"{where}: column {key!r} holds {values.size} values, {n} frames of shape {list(shape)} need {n * size}")
+    return values.reshape(n, *shape)
+
+
 def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
-    """Read every frame of the dataset at ``root`` with ``LeRobotDataset``, offline."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    """Read every frame of the dataset at ``root``, offline, into :class:`Frames`.
+
+    ``repo_id`` is accepted for symmetry with ``LeRobotDataset`` and not needed. Any damaged
+    file ends in a :class:`CapError` that names it.
+    """
+    import pyarrow as pa
 
     root = check_dataset_root(root)
-    _quiet_datasets()
+    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    feats = info["features"]
+    for meta_file in [root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))]:
+        _read_parquet(meta_file, again)
+    paths = sorted((root / "data").glob("*/*.parquet"))
+    if not paths:
+        raise CapError(f"dataset at {root} has no parquet files under data/; {again}")
+    keys = [k for k, spec in feats.items() if spec["dtype"] != "video"]
+    tables = [_read_parquet(p, again) for p in paths]
+    for p, t in zip(paths, tables):
+        lost = [k for k in keys if k not in t.column_names]
+        if lost:
+            raise CapError(f"{p} has no column(s) {lost} although meta/info.json lists them; {again}")
     try:
-        ds = LeRobotDataset(repo_id or f"cap_torch/{root.name}", root=root)
-    except Exception as exc:  # lerobot raises many types for a damaged dataset
-        raise CapError(f"lerobot could not open the dataset at {root}: {exc}") from None
-    hf = ds.hf_dataset.with_format("numpy")
-    info = ds.meta.info
-    cols = {}
-    for key in hf.column_names:
-        if key == ft.IMAGE:
-            continue
-        cols[key] = np.asarray(hf[key])
-    images = _decode_images(ds.hf_dataset, ft.IMAGE)
-    names = info["features"][ft.AFFORDANCE].get("names") or list(ft.AFFORDANCES)
-    cat_names = info["features"][ft.CATEGORY].get("names") or list(ft.CATEGORIES)
+        table = pa.concat_tables([t.select(keys) for t in tables], promote_options="none")
+    except (pa.ArrowException, ValueError) as exc:
+        raise CapError(f"the parquet files under {root / 'data'} do not share one schema ({brief(exc, 120)}); {again}") from None
+    n = table.num_rows
+    if n != info["total_frames"]:
+        raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
+    where = f"dataset at {root}"
+    cols = {k: _column(table, k, feats[k], n, where) for k in keys if feats[k]["dtype"] != "image"}
+    images = _decode_images(table.column(ft.IMAGE), tuple(feats[ft.IMAGE]["shape"]), where)
+    names = _names(feats[ft.AFFORDANCE], ft.AFFORDANCES, where)
+    cat_names = _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
+    for key in (ft.AFFORDANCE, ft.AFFORDANCE_MASK, ft.GT_AFFORDANCE):
+        if cols[key].shape[1:] != (len(names),):
+            raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
+    for key in (ft.CATEGORY, ft.GT_CATEGORY, ft.GT_OBJECT_ID, "episode_index"):
+        if key not in cols or cols[key].size != n:
+            raise CapError(f"{where}: {key} must hold one value per frame; {again}")
     props = {
         k[len("gt.") :]: cols[k]
         for k in cols
@@ -370,10 +545,10 @@ def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
         images=images,
         state=cols[ft.STATE].astype(np.float32),
         action=cols[ft.ACTION].astype(np.float32),
-        affordance=cols[ft.AFFORDANCE].astype(np.float32),
-        affordance_mask=cols[ft.AFFORDANCE_MASK].astype(bool),
+        affordance=cols[ft.AFFORDANCE].reshape(n, -1).astype(np.float32),
+        affordance_mask=cols[ft.AFFORDANCE_MASK].reshape(n, -1).astype(bool),
         category=cols[ft.CATEGORY].reshape(-1).astype(np.int64),
-        gt_affordance=cols[ft.GT_AFFORDANCE].astype(np.float32),
+        gt_affordance=cols[ft.GT_AFFORDANCE].reshape(n, -1).astype(np.float32),
         gt_category=cols[ft.GT_CATEGORY].reshape(-1).astype(np.int64),
         object_id=cols[ft.GT_OBJECT_ID].reshape(-1).astype(np.int64),
         episode=cols["episode_index"].reshape(-1).astype(np.int64),
@@ -384,24 +559,119 @@ def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
     )
 
 
-def _decode_images(hf_dataset, key: str) -> np.ndarray:
-    """Decode the PNG column of a datasets.Dataset into (F, H, W, 3) uint8."""
-    import io
-
-    from PIL import Image
-
-    raw = hf_dataset.with_format(None).cast_column(key, _image_feature(decode=False))[key]
-    out = None
-    for i, item in enumerate(raw):
-        data = item["bytes"] if item.get("bytes") is not None else Path(item["path"]).read_bytes()
-        img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-        if out is None:
-            out = np.empty((len(raw), *img.shape), dtype=np.uint8)
-        out[i] = img
-    return out if out is not None else np.zeros((0, 1, 1, 3), dtype=np.uint8)
+def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
+    names = spec.get("names") or list(default)
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names) or len(set(names)) != len(names):
+        raise CapError(f"{where}: meta/info.json has bad feature names {names!r}")
+    return names
 
 
-def _image_feature(decode: bool):
+def dataset_identity(root: str | Path) -> dict[str, object]:
+    """What makes the dataset at ``root`` this dataset: its resolved path, its frame and episode
+    counts and a SHA-256 over its content (``meta/info.json`` without the recorder's timings,
+    ``meta/stats.json`` and the ``data/`` parquet files). Two recordings with the same seed and
+    config have the same fingerprint."""
+    root = check_dataset_root(root)
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    timing = info.get("cap_torch", {}).get("counts", {}) if isinstance(info.get("cap_torch"), dict) else {}
+    if isinstance(timing, dict):
+        timing.pop("timing", None)
+    h = hashlib.sha256(json.dumps(info, sort_keys=True).encode())
+    for path in [root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))]:
+        h.update(path.relative_to(root).as_posix().encode())
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return {
+        "path": str(root.resolve()),
+        "frames": int(info["total_frames"]),
+        "episodes": int(info["total_episodes"]),
+        "sha256": h.hexdigest(),
+    }
+
+
+#: Features whose episode buffer lerobot keeps as one value per frame (not ``(F, 1)``).
+_FLAT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def exact_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """``meta/stats.json`` of the dataset at ``root`` as one uninterrupted recording writes it.
+
+    lerobot's ``aggregate_datasets`` averages the chunks' statistics: quantiles come out
+    approximate and ``index`` / ``episode_index`` keep each chunk's own numbering. This
+    recomputes every episode's statistics as ``save_episode`` does and aggregates them in the
+    same order, and the image statistics over every pixel, so the file does not depend on how
+    the recording was chunked.
+    """
+    import pyarrow as pa
+    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
+
+    root = check_dataset_root(root)
+    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    feats = info["features"]
+    paths = sorted((root / "data").glob("*/*.parquet"))
+    table = pa.concat_tables([_read_parquet(p, again) for p in paths])
+    n = table.num_rows
+    numeric = {k: v for k, v in feats.items() if v["dtype"] not in ("image", "video", "string")}
+    cols = {}
+    for k, spec in numeric.items():
+        col = _column(table, k, spec, n, f"dataset at {root}")
+        cols[k] = col.reshape(n) if k in _FLAT_FEATURES else col
+    # lerobot's add_frame computes the timestamp as frame_index / fps in float64 and takes the
+    # statistics of that, before the parquet file rounds it to float32
+    cols["timestamp"] = cols["frame_index"] / info["fps"]
+    episode = cols["episode_index"]
+    stats = None
+    with warnings.catch_warnings():
+        # lerobot's histogram of the bool mask casts to uint8 and says so on every episode
+        warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
+        for e in np.unique(episode):  # in episode order, as they were saved
+            sel = episode == e
+            ep_stats = compute_episode_stats({k: v[sel] for k, v in cols.items()}, numeric)
+            stats = aggregate_stats([stats, ep_stats]) if stats is not None else ep_stats
+    stats = dict(stats or {})
+    stats[ft.IMAGE] = _image_stats(_decode_images(table.column(ft.IMAGE), tuple(feats[ft.IMAGE]["shape"]), f"dataset at {root}"))
+    return stats
+
+
+@contextlib.contextmanager
+def datasets_cache(folder: Path):
+    """Point the ``datasets`` library's cache at ``folder`` (removed afterwards) instead of the
+    home folder, where every new dataset path would add a copy of the dataset."""
     import datasets
 
-    return datasets.Image(decode=decode)
+    before = datasets.config.HF_DATASETS_CACHE
+    datasets.config.HF_DATASETS_CACHE = Path(folder)
+    try:
+        yield
+    finally:
+        datasets.config.HF_DATASETS_CACHE = before
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Decode a parquet column of PNG structs (``{bytes, path}``) into (F, H, W, 3) uint8."""
+    import io
+
+    import pyarrow as pa
+    from PIL import Image, UnidentifiedImageError
+
+    col = column.combine_chunks()
+    if not pa.types.is_struct(col.type) or col.type.get_field_index("bytes") < 0:
+        raise CapError(f"{where}: column {ft.IMAGE!r} is {col.type}, not embedded images")
+    raw = col.field("bytes").to_pylist()
+    out = None  # allocated once the first image has shown the shape is true
+    for i, data in enumerate(raw):
+        if data is None:
+            raise CapError(f"{where}: frame {i} has no embedded image (recorded by another tool?)")
+        try:
+            img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+            raise CapError(f"{where}: the image of frame {i} is damaged ({brief(exc)})") from None
+        if img.shape != shape:
+            raise CapError(f"{where}: the image of frame {i} is {img.shape}, meta/info.json says {list(shape)}")
+        if out is None:
+            out = np.empty((len(raw), *shape), dtype=np.uint8)
+        out[i] = img
+    return out if out is not None else np.zeros((0, *shape), dtype=np.uint8)

@@ -142,7 +142,7 @@ def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
     if not parts or not any(len(f) for _, f in parts):
         raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
     log_posts, logits_all, tracks, names = [], [], [], []
-    for i, (label, frames) in enumerate(parts):
+    for i, (_, frames) in enumerate(parts):
         lp, lg = model.factors(frames.images)
         log_posts.append(lp)
         logits_all.append(lg)
@@ -200,6 +200,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--per-episode", action="store_true",
                     help="dataset folders: one prediction per episode, its frames fused (--limit counts episodes)")
     args = ap.parse_args(argv)
+    if args.limit < 0:
+        raise CapError(f"--limit={args.limit} must be 0 (every frame) or a positive count")
     model = CAPModel.from_pretrained(args.checkpoint)
     if args.per_episode:
         if args.measured:

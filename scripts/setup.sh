@@ -28,12 +28,18 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-    echo "installing cap_torch into .venv (first time: a few minutes, about 8 GB with torch)"
     log=.venv/install.log
-    if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install -e '.[dev]'; } >"$log" 2>&1; then
+    echo "installing cap_torch and its dependencies into .venv (first time: about 4 minutes and 8 GB, most of it torch);"
+    echo "  each package is named below as pip reaches it; the whole log is in $log"
+    : >"$log"
+    # pip's own lines go to the log; the user sees one line per package collected and the result
+    if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install --progress-bar off -e '.[dev]'; } 2>&1 \
+            | tee -a "$log" | { grep --line-buffered -E '^(Collecting|Successfully installed)' || true; } \
+            | sed -u -e 's/^Collecting /  collecting /' -e 's/^Successfully installed .*/  installed/'; then
         tail -n 30 "$log" >&2
         echo "error: installing cap_torch failed; the whole pip log is in $log" >&2
         exit 1
     fi
     touch "$stamp"
+    echo "cap_torch is installed in .venv"
 fi

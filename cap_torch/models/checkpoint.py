@@ -7,14 +7,20 @@
   step, history), loaded with ``torch.load(weights_only=True)``, which refuses arbitrary objects.
 
 Every folder is built next to its destination and renamed into place, so a killed process
-leaves either the old folder or the new one, never a mix.
+leaves either the old folder or the new one, never a mix; the next write removes what a killed
+writer left (``.<name>.tmp-PID``, ``.<name>.old-PID``) and puts back a folder it had moved
+aside. A failed write (a full disk) keeps the previous folder and ends in one line naming the
+free space. Weights are read only after the shapes in the safetensors header match the model
+the config describes, which is worked out without allocating it.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
+import struct
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -24,6 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 import cap_torch
+from cap_torch.atomic import brief, remove_tree, stale_work_folders, write_error
 from cap_torch.config import from_dict, to_dict
 from cap_torch.errors import CapError, ConfigError
 from cap_torch.models.config import ModelConfig
@@ -36,17 +43,44 @@ BEST_FILE = "best.safetensors"
 STATE_FILE = "training_state.pt"
 
 
-def write_folder_atomic(path: str | Path, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a fresh sibling folder, then swap it into ``path``."""
+#: What to do after a failed checkpoint write; the previous folder is still in place.
+RESUME_HINT = "the previous folder is kept; free some space and run again with --resume=true to continue"
+
+
+def recover_folder(path: str | Path) -> list[Path]:
+    """Clean up after writers of ``path`` that were killed; returns what was removed.
+
+    A writer killed between moving the old folder aside and renaming the new one into place
+    leaves ``path`` missing and the old folder as ``.<name>.old-PID``: that one is put back.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    stale = stale_work_folders(path, ("tmp", "old"))
+    olds = [p for p in stale if ".old-" in p.name]
+    if olds and not path.exists():
+        os.replace(olds[-1], path)
+        stale.remove(olds[-1])
+    for p in stale:
+        remove_tree(p)
+    return stale
+
+
+def write_folder_atomic(path: str | Path, write: Callable[[Path], None], then: str = RESUME_HINT) -> Path:
+    """Call ``write(tmp)`` on a fresh sibling folder, then swap it into ``path``.
+
+    Any failure to write (``OSError``, a safetensors or torch serialisation error on a full
+    disk) removes the sibling, keeps ``path`` as it was and raises a :class:`CapError` that ends
+    with ``then``.
+    """
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     old = path.with_name(f".{path.name}.old-{os.getpid()}")
-    for p in (tmp, old):
-        if p.exists():
-            shutil.rmtree(p)
-    tmp.mkdir()
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recover_folder(path)
+        for p in (tmp, old):
+            if p.exists():
+                shutil.rmtree(p)
+        tmp.mkdir()
         write(tmp)
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
@@ -54,6 +88,10 @@ def write_folder_atomic(path: str | Path, write: Callable[[Path], None]) -> Path
         if path.exists():
             os.replace(path, old)
         os.replace(tmp, path)
+    except (OSError, SafetensorError, RuntimeError) as exc:
+        if old.exists() and not path.exists():
+            os.replace(old, path)
+        raise write_error(path, exc, then) from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
@@ -83,7 +121,7 @@ def save_model(model, path: str | Path, *, extra: Mapping[str, Any] | None = Non
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
         save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT})
 
-    return write_folder_atomic(path, write)
+    return write_folder_atomic(path, write, then="nothing was replaced; free some space and run the command again")
 
 
 def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
@@ -97,28 +135,107 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     try:
         meta = json.loads(cfg_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CapError(f"{cfg_path} is corrupt ({exc}); re-export the model or train it again") from None
+        raise CapError(f"{cfg_path} is corrupt ({brief(exc)}); re-export the model or train it again") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CapError(f"{cfg_path} is not a {FORMAT} config (format={meta.get('format') if isinstance(meta, dict) else None!r})")
-    if meta.get("format_version", 0) > FORMAT_VERSION:
-        raise CapError(f"{path} was written by a newer cap_torch (format {meta['format_version']}); upgrade cap_torch")
+    version = meta.get("format_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CapError(f"{cfg_path} has format_version={version!r}; expected an integer (the file is damaged)")
+    if version > FORMAT_VERSION:
+        raise CapError(f"{path} was written by a newer cap_torch (format {version}); upgrade cap_torch")
+    model_meta = meta.get("model", {})
+    if not isinstance(model_meta, dict):
+        raise CapError(f"{cfg_path}: 'model' must be a table of settings, got {model_meta!r}")
     try:
-        cfg = from_dict(ModelConfig, meta.get("model", {}))
+        cfg = from_dict(ModelConfig, model_meta)
     except ConfigError as exc:
         raise CapError(f"{cfg_path} holds an invalid model config: {exc}") from None
     return cfg, meta
 
 
-def load_weights(file: Path, model: torch.nn.Module, map_location: str = "cpu") -> None:
-    """Load a safetensors file into ``model``, refusing missing, extra or reshaped tensors."""
+_DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1}
+#: A header past this size is not one this code wrote (a model's header is a few KB).
+MAX_HEADER_BYTES = 16 * 1024 * 1024
+
+
+def read_header(file: str | Path) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes a safetensors file declares, checked against the file's size.
+
+    Reads only the header: a damaged or hostile file is refused before any tensor is read.
+    """
+    file = Path(file)
+
+    def bad(why: str) -> CapError:
+        return CapError(f"{file} is corrupt or truncated ({why}); restore it or train again")
+
     try:
-        state = load_file(str(file), device=map_location)
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CapError(f"{file} is corrupt or truncated ({exc}); restore it or train again") from None
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    extra = sorted(set(state) - set(expected))
-    reshaped = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+        size = file.stat().st_size
+        with open(file, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise bad(f"{size} bytes, too short for a safetensors header")
+            (n,) = struct.unpack("<Q", head)
+            if n > min(MAX_HEADER_BYTES, size - 8):
+                raise bad(f"header claims {n} bytes in a {size}-byte file")
+            raw = f.read(n)
+    except OSError as exc:
+        raise CapError(f"cannot read {file}: {exc.strerror or brief(exc)}") from None
+    try:
+        header = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise bad("the header is not JSON") from None
+    if not isinstance(header, dict):
+        raise bad("the header is not a table")
+    data_bytes = size - 8 - n
+    shapes: dict[str, tuple[int, ...]] = {}
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            dtype, shape, (begin, end) = entry["dtype"], entry["shape"], entry["data_offsets"]
+            if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in (*shape, begin, end)):
+                raise TypeError
+            want = math.prod(shape) * _DTYPE_BYTES[dtype]
+        except (KeyError, TypeError, ValueError):
+            raise bad(f"tensor {name!r} has a malformed entry") from None
+        if not begin <= end <= data_bytes or end - begin != want:
+            raise bad(f"tensor {name!r} of shape {shape} does not fit bytes {begin}..{end} of {data_bytes}")
+        shapes[name] = tuple(shape)
+    return shapes
+
+
+#: Settings that make the model build one module per unit, with the most a checkpoint may
+#: claim: past these a damaged or hostile config.json would take minutes just to be built.
+MAX_MODULE_COUNTS = {"blocks_per_stage": 64, "affordances": 64, "categories": 1024, "n_components": 1024}
+
+
+def expected_shapes(cfg: ModelConfig, source: str | Path = "the config") -> dict[str, tuple[int, ...]]:
+    """The state-dict shapes of a model built from ``cfg``, without allocating its tensors."""
+    from cap_torch.models.cap_model import CAPModel
+
+    for name, most in MAX_MODULE_COUNTS.items():
+        value = getattr(cfg, name)
+        count = value if isinstance(value, int) else len(value)
+        if count > most:
+            raise CapError(f"{source} claims model.{name} of {count}; at most {most} is plausible, so the file is damaged")
+
+    try:
+        with torch.device("meta"):
+            model = CAPModel(cfg)
+    except CapError:
+        raise
+    except (TypeError, ValueError, RuntimeError, OverflowError, MemoryError) as exc:
+        raise CapError(f"{source} describes a model that cannot be built ({brief(exc, 120)}); it is damaged or "
+                       "from another version") from None
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
+
+
+def check_shapes(file: Path, expected: Mapping[str, tuple[int, ...]]) -> None:
+    """Refuse ``file`` unless its header declares exactly the tensors ``expected`` names."""
+    found = read_header(file)
+    missing = sorted(set(expected) - set(found))
+    extra = sorted(set(found) - set(expected))
+    reshaped = sorted(k for k in set(found) & set(expected) if tuple(found[k]) != tuple(expected[k]))
     if missing or extra or reshaped:
         detail = "; ".join(
             f"{label}: {keys[:4]}" for label, keys in (("missing", missing), ("unexpected", extra), ("other shape", reshaped)) if keys
@@ -127,17 +244,35 @@ def load_weights(file: Path, model: torch.nn.Module, map_location: str = "cpu") 
             f"{file} does not match its config.json (a checkpoint from another config?): {detail}. "
             "Load it with the config it was saved with"
         )
-    model.load_state_dict(state)
+
+
+def _load_tensors(file: Path, map_location: str) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(file), device=map_location)
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CapError(f"{file} is corrupt or truncated ({brief(exc)}); restore it or train again") from None
+
+
+def load_weights(file: Path, model: torch.nn.Module, map_location: str = "cpu") -> None:
+    """Load a safetensors file into ``model``, refusing missing, extra or reshaped tensors
+    (checked from the header, before the tensors are read)."""
+    check_shapes(file, {k: tuple(v.shape) for k, v in model.state_dict().items()})
+    model.load_state_dict(_load_tensors(file, map_location))
 
 
 def load_model(path: str | Path, *, map_location: str = "cpu"):
-    """Rebuild a :class:`CAPModel` from folder ``path``, in eval mode."""
+    """Rebuild a :class:`CAPModel` from folder ``path``, in eval mode.
+
+    The weights file's header is checked against the shapes ``config.json`` implies before the
+    model is allocated, so a config claiming a huge model fails at once with one line.
+    """
     from cap_torch.models.cap_model import CAPModel
 
     path = Path(path)
     cfg, _ = read_config(path)
+    check_shapes(path / WEIGHTS_FILE, expected_shapes(cfg, path / CONFIG_FILE))
     model = CAPModel(cfg)
-    load_weights(path / WEIGHTS_FILE, model, map_location)
+    model.load_state_dict(_load_tensors(path / WEIGHTS_FILE, map_location))
     return model.to(map_location).eval()
 
 
@@ -172,11 +307,13 @@ def load_checkpoint(path: str | Path, model, *, map_location: str = "cpu") -> tu
     path = Path(path)
     _, meta = read_config(path)
     load_weights(path / WEIGHTS_FILE, model, map_location)
+    if (path / BEST_FILE).is_file():
+        check_shapes(path / BEST_FILE, {k: tuple(v.shape) for k, v in model.state_dict().items()})
     try:
         best = load_file(str(path / BEST_FILE), device=map_location)
         state = torch.load(path / STATE_FILE, map_location=map_location, weights_only=True)
     except FileNotFoundError as exc:
         raise CapError(f"training checkpoint {path} is incomplete ({exc.filename} missing); delete it to start over") from None
     except Exception as exc:  # an unpickling refusal or a truncated file
-        raise CapError(f"training checkpoint {path} is corrupt ({exc}); delete it to start over") from None
+        raise CapError(f"training checkpoint {path} is corrupt ({brief(exc)}); delete it to start over") from None
     return best, state, meta

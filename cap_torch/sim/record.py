@@ -8,6 +8,11 @@ run physics and rendering while this process writes the episodes in order throug
 written into ``.<out>.chunks/chunk_NNNNN`` (a chunk folder exists only once complete); lerobot's
 ``aggregate_datasets`` merges several chunks into ``.<out>.merging`` and a final rename puts the
 result at ``out``. A killed run leaves only hidden work folders; ``resume`` skips finished chunks.
+
+One recording at a time writes into an ``out``: the folder is locked
+(:func:`cap_torch.locks.exclusive`) from the first check to the final rename, which checks once
+more that ``out`` did not appear meanwhile. A failed write (a full disk) ends in one line naming
+the free space; finished chunks stay for ``--resume`` and the half-written ones are removed.
 """
 
 from __future__ import annotations
@@ -26,9 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from cap_torch import features as ft
-from cap_torch.atomic import write_text_atomic
-from cap_torch.config import to_dict
+from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error, write_text_atomic
+from cap_torch.config import MAX_SEED, to_dict
 from cap_torch.errors import CapError
+from cap_torch.locks import exclusive
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Timing, run_episode
 from cap_torch.sim.objects import PROPERTY_FEATURES
@@ -182,20 +188,57 @@ def record(
     ``counts.timing`` holds seconds per stage, the seconds spent waiting for workers and the
     number of episodes simulated in this process (``episodes_here``).
     """
-    from tqdm import tqdm
-
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise CapError(f"output folder {out} already exists; choose another --out, or pass --overwrite to replace it")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise CapError(f"--seed={seed!r} must be an integer in 0..{MAX_SEED}")
     if workers < 1:
         raise CapError(f"--workers={workers} must be at least 1")
+    if out.exists() and not overwrite:
+        raise CapError(f"output folder {out} already exists; choose another --out, or pass --overwrite to replace it")
     from cap_torch.sim.gl import select_backend
 
     select_backend()  # fail before any folder is made
-    work = out.with_name(f".{out.name}.chunks")
+    with exclusive(out, "recording", "wait for it to finish or choose another --out"):
+        from cap_torch.data import recover_swap
+
+        recover_swap(out)
+        if out.exists() and not overwrite:
+            raise CapError(f"output folder {out} already exists; choose another --out, or pass --overwrite to replace it")
+        work = out.with_name(f".{out.name}.chunks")
+        try:
+            return _record_locked(cfg, out, work, seed=seed, workers=workers, overwrite=overwrite, resume=resume, progress=progress)
+        except WriteFailed as exc:
+            raise write_error(out, exc, _resume_hint(work)) from None
+        except Exception as exc:
+            cause = os_error_in(exc)
+            if cause is None or isinstance(exc, CapError):
+                raise
+            raise write_error(out, cause, _resume_hint(work)) from None
+        finally:
+            remove_tree(out.with_name(f".{out.name}.merging"))
+            if work.exists():
+                for partial in work.glob(".*.partial"):
+                    remove_tree(partial)
+
+
+def _resume_hint(work: Path) -> str:
+    done = sorted(work.glob("chunk_*")) if work.exists() else []
+    if not done:
+        return "nothing was kept; free some space and run the command again"
+    return (f"the {len(done)} finished chunk(s) are kept in {work}; free some space and run the same "
+            "command with --resume to continue (or delete that folder)")
+
+
+def _record_locked(cfg: SimConfig, out: Path, work: Path, *, seed: int, workers: int, overwrite: bool, resume: bool,
+                   progress: bool) -> Counts:
+    from tqdm import tqdm
+
     manifest = _manifest(cfg, seed)
     if work.exists():
-        old = json.loads((work / "manifest.json").read_text()) if (work / "manifest.json").is_file() else None
+        try:
+            old = json.loads((work / "manifest.json").read_text())
+        except (OSError, ValueError):  # missing or damaged: not a recording that can be resumed
+            old = None
         if not resume:
             shutil.rmtree(work)
         elif old != manifest:
@@ -223,7 +266,7 @@ def record(
     counts = Counts()
     for c in sorted(results):
         counts.merge(results[c])
-    _merge(work, n_chunks, out, cfg, seed, counts)
+    _merge(work, n_chunks, out, cfg, seed, counts, overwrite=overwrite)
     counts.timing["merging"] = time.perf_counter() - t1
     counts.timing["waiting"] = stream.waited if parallel else 0.0
     counts.timing["episodes_here"] = stream.here if parallel else len(todo)
@@ -232,15 +275,16 @@ def record(
     return counts
 
 
-def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, counts: Counts) -> None:
+def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool) -> None:
     """Aggregate the chunks into ``out`` through a hidden folder and one rename."""
-    import contextlib
     import io
     import logging
 
     from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.utils import write_stats
 
     import datasets
+    from cap_torch.data import datasets_cache, exact_stats, move_into_place
 
     datasets.disable_progress_bars()
     merging = out.with_name(f".{out.name}.merging")
@@ -253,7 +297,8 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
         level = logging.getLogger().level
         logging.getLogger().setLevel(logging.WARNING)
         try:
-            with contextlib.redirect_stderr(io.StringIO()):  # lerobot's own progress bars
+            # lerobot's own progress bars; the datasets cache it fills goes with the work folder
+            with contextlib.redirect_stderr(io.StringIO()), datasets_cache(work / "datasets_cache"):
                 aggregate_datasets(
                     repo_ids=[f"cap_torch/chunk_{c:05d}" for c in range(n_chunks)],
                     aggr_repo_id=f"cap_torch/{out.name}",
@@ -262,6 +307,7 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
                 )
         finally:
             logging.getLogger().setLevel(level)
+        write_stats(exact_stats(merging), merging)
     info_path = merging / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     info["cap_torch"] = {
@@ -273,14 +319,7 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
     }
     _write_json_atomic(info_path, info)
     write_text_atomic(merging / "README.md", dataset_card(out.name, cfg, seed, counts))
-    if out.exists():
-        trash = out.with_name(f".{out.name}.old")
-        shutil.rmtree(trash, ignore_errors=True)
-        os.replace(out, trash)
-        os.replace(merging, out)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(merging, out)
+    move_into_place(merging, out, overwrite=overwrite)
 
 
 def summary_lines(counts: Counts) -> list[str]:
@@ -332,8 +371,29 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts) -> str:
             "",
             *summary_lines(counts),
             "",
+            *validator_notes(cfg, counts),
+            "",
         ]
     )
+
+
+def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
+    """What a dataset-quality validator for policy learning will warn about, and why it is expected."""
+    per_episode = counts.frames / max(counts.episodes, 1)
+    return [
+        "## What dataset-quality validators will warn about",
+        "",
+        "The episodes are scripted experiments for learning affordances and categories from images, not "
+        "demonstrations for imitation; three warnings are expected:",
+        "",
+        f"- constant actions: `action` is the scripted velocity command (straight drives at {cfg.speed} m/s, "
+        f"point turns at {cfg.turn_rate} rad/s, standing still), so most frames repeat the previous frame's action;",
+        f"- short episodes: {per_episode:.0f} frames per episode on average at {cfg.fps} Hz, shorter than the "
+        "action chunks of some policies (ACT's default chunk_size is 100);",
+        "- near-duplicate episodes: episodes of one category follow the same script and differ in the object "
+        "instance, start pose, camera pitch and pixel noise; split by object (`cap_torch.data.split_by_object`), "
+        "never by frame or episode.",
+    ]
 
 
 def _write_json_atomic(path: Path, obj) -> None:
