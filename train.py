@@ -37,10 +37,11 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
-from cap_torch.models import JobConfig, ModelConfig, evaluate, fit
+from cap_torch.models import JobConfig, ModelConfig, fit
 from cap_torch.models.checkpoint import recover_folder
 from cap_torch.models.export import export_onnx
 from cap_torch.models.training import frame_tensors
+from cap_torch.models.training import score as score_frames
 
 
 def parse(argv: Sequence[str] | None) -> tuple[JobConfig, argparse.Namespace]:
@@ -134,19 +135,20 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, ident
 
 
 def score(model, test, cfg: JobConfig) -> dict[str, float]:
-    data = frame_tensors(test, model.config)
-    ev = evaluate(model, data, batch_size=cfg.fit.eval_batch_size)
-    return ev.as_dict(list(model.config.affordances))
+    """Frame- and object-level test errors and ECE (:func:`cap_torch.models.training.score`)."""
+    return score_frames(model, frame_tensors(test, model.config), batch_size=cfg.fit.eval_batch_size)
 
 
 def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
-    cols = [*affordances, "average", "group", "category"]
-    lines = ["| learner | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    cols = [*[f"error/{a}" for a in affordances], "error/average", "error/group", "error/category",
+            "object/error/group", "object/error/category", "ece"]
+    head = [c.replace("object/error/", "object ").replace("error/", "") for c in cols]
+    lines = ["| learner | " + " | ".join(head) + " |", "|---" * (len(cols) + 1) + "|"]
     for learner, r in results.items():
         cells = []
         for c in cols:
-            v = r["test"].get(f"error/{c}", math.nan)
-            cells.append("-" if not math.isfinite(v) else f"{100 * v:.1f}%")
+            v = r["test"].get(c, math.nan)
+            cells.append("-" if not math.isfinite(v) else (f"{v:.3f}" if c == "ece" else f"{100 * v:.1f}%"))
         lines.append(f"| {learner} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -48,6 +48,7 @@ from cap_torch.config import load_config, to_dict  # noqa: E402
 from cap_torch.data import load_frames, split_by_object  # noqa: E402
 from cap_torch.models import JobConfig, fit  # noqa: E402
 from cap_torch.models.training import calibrate, frame_tensors  # noqa: E402
+from cap_torch.models.training import score as score_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Recordings: folder, sim seed, episodes (None = the preset's), extra sim overrides.
@@ -101,21 +102,12 @@ def objects_per_category(frames, n: int, seed: int):
 
 
 def score(model, frames, batch_size: int) -> dict:
-    """Frame- and object-level errors, ECE and log p(z) of ``model`` on ``frames``."""
+    """Frame- and object-level errors, ECE (train.py's figures) and the two OOD scores."""
     data = frame_tensors(frames, model.config)
-    log_post, logits = model.factors(data.images, batch_size=batch_size)
-    names = list(model.config.affordances)
-    cat = data.gt_category.numpy() if model.has_categories else None
-    kw = dict(true_category=cat, n_categories=model.config.n_categories, match_categories=not model.config.fixed_labels)
-    frame = metrics.evaluate(log_post, logits, data.gt_affordance.numpy(), data.gt_mask.numpy(), **kw)
-    prior = model.category_head.log_prior().detach() if model.has_categories else None
-    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy(),
-                                  log_prior=prior, correlation=float(model.track_correlation), **kw)
-    from cap_torch import inference
-
-    prob = inference.marginal(log_post, logits)
-    out = {"frame": frame.as_dict(names), "object": obj.as_dict(names), "n_frames": len(data), "n_objects": int(len(np.unique(data.track))),
-           "ece": metrics.calibration_error(prob, data.gt_affordance.numpy(), data.gt_mask.numpy())}
+    figures = score_model(model, data, batch_size=batch_size)
+    out = {"frame": {k: v for k, v in figures.items() if k.startswith("error/")},
+           "object": {k[len("object/"):]: v for k, v in figures.items() if k.startswith("object/")},
+           "ece": figures["ece"], "n_frames": len(data), "n_objects": int(len(np.unique(data.track)))}
     if model.has_categories:
         out["log_p_z"] = model.log_p_z(data.images, batch_size=batch_size).numpy().tolist()
     out["feature_score"] = model.feature_score(data.images, batch_size=batch_size).numpy().tolist()
@@ -172,6 +164,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
     path.parent.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(path.with_suffix(""))  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
     return result
 

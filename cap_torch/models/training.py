@@ -165,6 +165,27 @@ def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_si
     )
 
 
+def score(model: CAPModel, data: FrameTensors, *, batch_size: int = 512) -> dict[str, float]:
+    """Every figure of ``model`` on held-out frames against the truth: frame-level errors
+    (``error/...``: eqs. 60, 62), object-level errors of each track's fused prediction
+    (``object/error/...``: :func:`cap_torch.inference.fuse_tracks` with the model's frame
+    correlation) and the 10-bin calibration error of p(a | x) (``ece``)."""
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    names = list(model.config.affordances)
+    truth, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
+    kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories,
+              match_categories=not model.config.fixed_labels)
+    out = metrics.evaluate(log_post, logits, truth, known, **kw).as_dict(names)
+    prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
+    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, log_prior=prior,
+                                  correlation=float(model.track_correlation), **kw)
+    out.update({f"object/{k}": v for k, v in obj.as_dict(names).items()})
+    from cap_torch import inference
+
+    out["ece"] = metrics.calibration_error(inference.marginal(log_post, logits), truth, known)
+    return out
+
+
 class SelectBy(enum.StrEnum):
     """Which evaluated model :func:`fit` keeps (``TrainConfig.select_by``)."""
 
