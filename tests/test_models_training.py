@@ -332,3 +332,18 @@ def test_calibrated_model_stores_its_temperatures_and_exports_them(splits, tmp_p
     imgs = val.images[:5]
     path = export_onnx(loaded, tmp_path / "m.onnx")
     assert check_onnx(model, path, imgs, atol=1e-5) <= 1e-5
+
+
+def test_training_error_on_a_fixed_subset(splits):
+    train, val, _ = splits
+    _, full = fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False)
+    _, sub = fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "train_eval_frames": 5}), progress=False)
+    # the same training run (the subset changes only what is measured): same validation figures
+    assert [h["val/error/average"] for h in sub] == [h["val/error/average"] for h in full]
+    data = training.frame_tensors(train, ModelConfig(**TINY))
+    used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
+    pick = used[torch.randperm(len(used), generator=torch.Generator().manual_seed(0))[:5].sort().values]
+    n_known = int(data.mask[pick].sum())
+    for h in sub:  # an error rate over the subset's n_known labels
+        assert h["train/error/average"] * n_known == pytest.approx(round(h["train/error/average"] * n_known), abs=1e-6)
+    assert n_known < int(data.mask[used].sum())

@@ -183,11 +183,14 @@ class TrainConfig:
     """CPU threads for torch (0 keeps torch's default)."""
     eval_batch_size: int = 512
     """Frames per forward pass at evaluation."""
+    train_eval_frames: int = 0
+    """Training error is measured on this many training frames (a fixed random subset; 0 = all):
+    on a large recording, scoring every training frame at every evaluation costs more than it tells."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "eval_every", "checkpoint_every", "eval_batch_size"):
             _positive(name, getattr(self, name))
-        for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads"):
+        for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads", "train_eval_frames"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("lr", self.lr)
         if not 0.0 <= self.ema_decay < 1.0:

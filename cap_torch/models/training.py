@@ -54,6 +54,10 @@ class FrameTensors:
     def __len__(self) -> int:
         return len(self.images)
 
+    def subset(self, idx: torch.Tensor) -> FrameTensors:
+        """The frames at indices ``idx``."""
+        return FrameTensors(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+
 
 def _category_map(names, model_names) -> np.ndarray:
     """Dataset category index -> model slot (-1 when the model has no slot of that name)."""
@@ -366,6 +370,10 @@ def fit(
         raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
     vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
     select_by = SelectBy(train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train")
+    tdata = data  # the frames the training error is measured on
+    if 0 < train_cfg.train_eval_frames < len(used):
+        pick = torch.randperm(len(used), generator=torch.Generator().manual_seed(train_cfg.seed))[: train_cfg.train_eval_frames]
+        tdata = data.subset(used[pick.sort().values])
 
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
@@ -408,7 +416,7 @@ def fit(
         at_end = run.step == train_cfg.steps
         if run.step % train_cfg.eval_every == 0 or at_end:
             check_finite(model, run.step, last)
-            record, ev = evaluate_and_select(_selected(model, ema), data, vdata, run, select_by, running,
+            record, ev = evaluate_and_select(_selected(model, ema), tdata, vdata, run, select_by, running,
                                              time.perf_counter() - t0, train_cfg.eval_batch_size)
             running = {}
             bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
