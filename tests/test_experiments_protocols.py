@@ -13,6 +13,7 @@ from cap_torch.experiments import learners as L
 from cap_torch.experiments import protocols as P
 from cap_torch.experiments import references as R
 from cap_torch.experiments.config import ExperimentsConfig
+from cap_torch.interface import FittedModel
 from cap_torch.models.synthetic import synthetic_frames
 
 BASE = ft.BASE_AFFORDANCES
@@ -125,9 +126,15 @@ def _fake_base(frames, n=3, d=2, seed=0):
     def pick(fr):
         return np.array([by_row[int(r)] for r in P.rows(fr)])
 
-    return L.Fitted(L.Spec("classic", "F3"), BASE, "CLL", True,
-                    factors_fn=lambda fr: (np.log(post[pick(fr)]), np.zeros((len(fr), n, 3))),
-                    features_fn=lambda fr: feats[pick(fr)]), post, feats
+    class Frozen:  # a cap_torch.interface.FittedModel whose inputs are row indices
+        affordances, n_categories, prior, chain_probability = BASE, n, None, None
+
+        def factors(self, idx):
+            return np.log(post[idx]), np.zeros((len(idx), n, 3))
+
+    assert isinstance(Frozen(), FittedModel)
+    return L.Fitted(L.Spec("classic", "F3"), Frozen(), inputs=pick, appearance_fn=lambda fr: feats[pick(fr)],
+                    objective="CLL", fixed=True), post, feats
 
 
 def test_new_affordance_learners_match_references(split):
@@ -211,25 +218,25 @@ def test_ca_full_new_affordance_is_the_classic_library(split):
     cfg = ExperimentsConfig().quickened()
     cfg = replace(cfg, classic=replace(cfg.classic, n_restarts=1, max_iter=5))
     base = L.fit(L.Spec("classic", "F3"), pool, BASE, cfg, seed=0)
-    assert base.raw.__class__.__name__ == "ClassicCA"
+    assert base.model.__class__.__name__ == "ClassicCA" and isinstance(base.model, FittedModel)
     d = P.new_affordance_draws(pool, test, affordances=("flammable",), sizes=(40,), draws=1, seed=1)
     train = d.pool.subset(d.sets[("flammable", 40, 0)])
     col = ft.AFFORDANCES.index("flammable")
     y = train.affordance[:, col].astype(np.float64)
     # the library, called directly on the base's features
-    fx = FeatureExtractor(L._classic_cfg(cfg, BASE, 0)).fit(pool.images)
+    fx = FeatureExtractor(L.classic_config(cfg, BASE, 0)).fit(pool.images)
     x_train, x_test = fx.transform(train.images), fx.transform(test.images)
-    lib = base.raw.learn_new_affordance(x_train, y, eps=0.05)
+    lib = base.model.learn_new_affordance(x_train, y, eps=0.05)
     lp_ref, lg_ref = lib.factors(x_test)
     full = L.learn_new_affordance("ca_full", base, train, "flammable", eps=0.05, l2=123.0)
     lp, lg = full.factors(test)
-    assert lg.shape == (len(test), base.raw.cfg.n_categories, 1)
+    assert lg.shape == (len(test), base.model.cfg.n_categories, 1)
     np.testing.assert_allclose(lp, lp_ref, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(lg, lg_ref, rtol=1e-10, atol=1e-10)
     # l2 is the library's own, not the experiments' argument: 123 would shrink the weights to ~0
     q = np.exp(base.factors(train)[0])  # (F, N)
     p_hat, need, coef = new_affordance_classifiers(x_train, q, y[:, None], np.ones((len(y), 1), bool), 0.05,
-                                                   base.raw.cfg)
+                                                   base.model.cfg)
     assert need.any()
     np.testing.assert_allclose(full.coef, coef[:, 0], rtol=1e-10, atol=1e-10)
     # CA-chain: eqs. 67-68 by hand on the same posteriors

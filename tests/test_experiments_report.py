@@ -104,7 +104,7 @@ def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, caps
 
     started = []
     fill = parallel.fill_cache
-    monkeypatch.setattr(parallel, "fill_cache", lambda *a: started.append(a[-1]) or fill(*a))
+    monkeypatch.setattr(parallel, "fill_cache", lambda *a, **k: started.append(a[4]) or fill(*a, **k))
     assert run_cli(main, [*common, "--out", str(tmp_path / "jobs2"), "--jobs=2"]) == 0
     assert "(0 units computed, 32 from cache" in capsys.readouterr().out
     assert started == []
@@ -168,21 +168,21 @@ def test_code_version_covers_the_unit_code_but_not_the_rendering(tmp_path, monke
     """Editing a learner invalidates the cache; editing the report or its figures does not."""
     import shutil
 
-    from cap_torch.experiments import runner
+    from cap_torch.experiments import cache
 
     pkg = tmp_path / "cap_torch"
-    shutil.copytree(runner._PKG, pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    monkeypatch.setattr(runner, "_PKG", pkg)
+    shutil.copytree(cache._PKG, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(cache, "_PKG", pkg)
 
     def version() -> str:
-        runner.code_version.cache_clear()
-        return runner.code_version()
+        cache.code_version.cache_clear()
+        return cache.code_version()
 
     before = version()
-    for rel in runner.RENDERING:
+    for rel in cache.RENDERING:
         (pkg / rel).write_text((pkg / rel).read_text() + "\n# a comment\n")
     assert version() == before
     learners = pkg / "experiments" / "learners.py"
     learners.write_text(learners.read_text() + "\n# a comment\n")
     assert version() != before
-    runner.code_version.cache_clear()
+    cache.code_version.cache_clear()

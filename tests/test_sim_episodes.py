@@ -133,7 +133,7 @@ def test_missing_gl_backend_is_one_clear_error_and_leaves_no_folder(tmp_path):
 @pytest.mark.parametrize("category", ["box", "chair", "door"])
 def test_visible_fraction_counts_the_objects_pixels(renderer, category):
     """The segmentation count equals the pixels that change when the object is hidden."""
-    from cap_torch.sim.experiments import World
+    from cap_torch.sim.probes import World
     from cap_torch.sim.scene import build_scene
 
     cfg = SimConfig(image_size=32)

@@ -26,7 +26,7 @@ Public API (used by ``cap_torch.experiments``)::
 
     fit_all(X, affordance, mask, category, cfg)           # {algorithm: ClassicCA}, one shared C1 fit
 
-Modules: ``features`` (section 6.1.2), ``gmm`` (P(X|C), eqs. 36-37), ``irls`` (section 5.2.3),
+Modules: ``histograms`` (the features of section 6.1.2), ``gmm`` (P(X|C), eqs. 36-37), ``irls`` (section 5.2.3),
 ``discriminative`` (subset gradient ascent, eqs. 47 and 52), ``models`` (CA-chain eqs. 67-68,
 CA-full, direct search eq. 53), ``dp`` (direct perception), ``algorithms`` (Table 4 and
 section 6.2's selection and restarts), ``estimator`` (``ClassicCA``), ``checks`` (named warnings),
@@ -44,7 +44,7 @@ from cap_torch.classic.checks import (
 )
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.classic.estimator import ClassicCA, NewAffordance, fit_all
-from cap_torch.classic.features import FeatureExtractor
+from cap_torch.classic.histograms import FeatureExtractor
 
 __all__ = [
     "ALGORITHMS",

@@ -54,7 +54,7 @@ def write_json_atomic(path: Path, payload: dict) -> None:
 def run(cfg: ClassicConfig, dataset: Path, progress: bool = True) -> dict:
     """Load, split by object, extract features, fit ``cfg.algorithms``, evaluate; returns the figures."""
     from cap_torch.classic.estimator import fit_all
-    from cap_torch.classic.features import FeatureExtractor
+    from cap_torch.classic.histograms import FeatureExtractor
     from cap_torch.data import load_frames, split_by_object
 
     frames = load_frames(dataset)

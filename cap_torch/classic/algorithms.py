@@ -28,14 +28,16 @@ from cap_torch.classic.checks import EmptyCategoryWarning, SmallCategoryWarning,
 from cap_torch.classic.config import ClassicConfig
 from cap_torch.classic.discriminative import Target, subset_sweep
 from cap_torch.classic.dp import run_dp
-from cap_torch.classic.gmm import VAR_FLOOR, GaussianMixture, Mixture, log_joint, m_step
+from cap_torch.classic.gmm import VAR_FLOOR, GaussianMixture, Mixture, log_joint, log_posterior, m_step
 from cap_torch.classic.logspace import logsumexp, softmax
 from cap_torch.classic.models import (
     CAState,
     affordance_terms,
     chain_m_step,
+    chain_rate,
     direct_chain_update,
     full_m_step,
+    log_marginal,
 )
 from cap_torch.metrics import average_error
 
@@ -115,7 +117,7 @@ def stats(X, y, mask, category, state: CAState, fix_log: np.ndarray, cfg: Classi
     # Appendix D: every (frame, affordance) label scored as its own frame
     approx = float(((logsumexp(terms + (L + fix_log)[..., None], axis=1) - lse_x[:, None]) * mask).sum())
     log_post = L - lse_x[:, None]  # (F, N)
-    log_p1 = logsumexp(log_post[..., None] - np.logaddexp(0.0, -logits), axis=1)  # (F, K) eq. 60
+    log_p1 = log_marginal(log_post=log_post, logits=logits)  # (F, K) eq. 60
     err = average_error(log_p1 > np.log(0.5), y, mask)  # eq. 63
     lab = category >= 0
     cat_err = float((log_post[lab].argmax(1) != category[lab]).mean()) if lab.any() else float("nan")
@@ -209,8 +211,7 @@ def run_ca(X, y, mask, category, state0: CAState, spec: Spec, cfg: ClassicConfig
         if spec.direct:  # Algorithm 4
             mix, _, steps = subset_sweep(X=X, mix=state.mix, target=Target(log_h=log_h + fix_log), steps=steps,
                                          order=order, n_sweeps=cfg.subset_steps, min_log_var=cfg.min_log_var)
-            L2, _ = log_joint(X=X, mix=mix)
-            log_g = L2 - logsumexp(L2, axis=1, keepdims=True)  # eq. 50
+            log_g = log_posterior(X=X, mix=mix)  # eq. 50
             pairs = [(c, k) for c in order for k in rng.permutation(y.shape[1])]
             chain = direct_chain_update(log_g=log_g, chain_logit=state.chain_logit, y=y, mask=mask, eps=cfg.eps,
                                         allowed=np.isfinite(fix_log), order=pairs)  # eq. 53
@@ -269,9 +270,7 @@ def new_affordance_classifiers(X, q, y, mask, eps: float, cfg: ClassicConfig):
 
     Returns ``(p_hat (N, K), classifier (N, K) bool, coef (N, K, D+1))``.
     """
-    num = q.T @ (y * mask)  # (N, K)
-    den = q.T @ mask.astype(np.float64)
-    p_hat = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.5)  # eq. 67
+    p_hat, den = chain_rate(q=q, y=y, mask=mask)  # eq. 67
     p = np.clip(p_hat, eps, 1.0 - eps)  # eq. 68
     need = (p_hat > eps) & (p_hat < 1.0 - eps) & (den > 0)  # (N, K)
     coef = np.zeros(p.shape + (X.shape[1] + 1,))

@@ -31,7 +31,9 @@ class ClassicConfig:
     l2_bias: float = 1e-3
     """L2 penalty on logistic-regression intercepts; keeps one-class fits finite."""
     reg_covar: float = 1e-6
-    """Added to every variance after each mixture M-step (scikit-learn's ``reg_covar``)."""
+    """Added to every diagonal variance estimate of a mixture component (scikit-learn's
+    ``reg_covar``): the variance a component uses is its M-step estimate plus this. The learned
+    category head (``model.reg_covar``) means the same, with its estimate ``exp(log_var)``."""
     min_log_var: float = -9.0
     """Floor of the log-variances during gradient search, so that no component collapses."""
     # --- training -----------------------------------------------------------------------------

@@ -15,14 +15,8 @@ from cap_torch.classic.algorithms import SPECS, Run, fit_restarts, new_affordanc
 from cap_torch.classic.checks import check_features, check_targets
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.classic.dp import DPState, run_dp
-from cap_torch.classic.gmm import Mixture, log_joint
-from cap_torch.classic.logspace import logsumexp
+from cap_torch.classic.gmm import Mixture, log_posterior
 from cap_torch.errors import CapError
-
-
-def _log_post(X: np.ndarray, mix: Mixture) -> np.ndarray:
-    L, _ = log_joint(X=X, mix=mix)
-    return L - logsumexp(L, axis=1, keepdims=True)  # (F, N) eq. 49
 
 
 @dataclass
@@ -41,7 +35,7 @@ class NewAffordance:
         X = check_features(X)
         if self.dp is not None:
             return self.dp.factors(X)
-        return _log_post(X, self.mix), np.einsum("fd,nkd->fnk", np.c_[X, np.ones(len(X))], self.coef)
+        return log_posterior(X=X, mix=self.mix), np.einsum("fd,nkd->fnk", np.c_[X, np.ones(len(X))], self.coef)
 
     def predict_proba(self, X) -> np.ndarray:
         """p(a^k = 1 | x), eq. 60: (F, K')."""
@@ -86,7 +80,7 @@ class ClassicCA:
     def fit_frames(self, frames, affordances=None, *, init: ClassicCA | None = None) -> ClassicCA:
         """Fit on a ``cap_torch.data.Frames``: features from its images (PCA fitted here), the named
         ``affordances`` columns (default ``cfg.affordances``) and its category labels."""
-        from cap_torch.classic.features import FeatureExtractor
+        from cap_torch.classic.histograms import FeatureExtractor
 
         cols = self._columns(frames, affordances)
         if init is not None and init.extractor is not None:
@@ -132,6 +126,31 @@ class ClassicCA:
         self._check_fitted()
         return self.runs_[0].selected
 
+    # -- the fitted-model interface (cap_torch.interface.FittedModel) ----------------------------------
+    @property
+    def affordances(self) -> tuple[str, ...]:
+        """The K affordances: the columns ``fit_frames`` chose, else ``cfg.affordances``."""
+        return tuple(getattr(self, "affordance_names", None) or self.cfg.affordances)
+
+    @property
+    def n_categories(self) -> int:
+        """N, the width of ``log_post`` (1 for DP)."""
+        return 1 if self.spec.model == "dp" else self.cfg.n_categories
+
+    @property
+    def prior(self) -> np.ndarray | None:
+        """P(C) ``(N,)`` of the kept model; None for DP."""
+        if self.spec.model == "dp":
+            return None
+        return np.exp(np.asarray(self.state_.mix.log_prior, dtype=np.float64)).reshape(-1)
+
+    @property
+    def chain_probability(self) -> np.ndarray | None:
+        """P(a^k = 1 | c) ``(N, K)`` of a kept CA-chain model; None for CA-full and DP."""
+        if self.spec.model != "chain":
+            return None
+        return 1.0 / (1.0 + np.exp(-np.asarray(self.state_.chain_logit, dtype=np.float64)))
+
     def factors(self, X) -> tuple[np.ndarray, np.ndarray]:
         """``(log_post (F, N), logits (F, N, K))`` for ``cap_torch.inference``/``metrics.evaluate``;
         DP gives ``log_post`` (F, 1) zeros."""
@@ -171,7 +190,7 @@ class ClassicCA:
             best = int(np.argmin([h["train_error"] for h in history]))
             return NewAffordance(None, np.full((1, yy.shape[1]), np.nan), np.ones((1, yy.shape[1]), bool), None,
                                  dp=states[best])
-        q = np.exp(_log_post(X, self.state_.mix))  # (F, N) p(c | x)
+        q = np.exp(log_posterior(X=X, mix=self.state_.mix))  # (F, N) p(c | x)
         p_hat, need, coef = new_affordance_classifiers(X, q, yy, mm, eps, self.cfg)
         return NewAffordance(self.state_.mix.copy(), p_hat, need, coef)
 

@@ -6,6 +6,11 @@ log p(c) + log p(x | c) for every frame and category; ``m_step`` is the weighted
 eqs. 36-37. :class:`GaussianMixture` is the single-mixture estimator (N = 1) with
 scikit-learn's contract (``_e_step -> (log_prob_norm, log_resp)``, ``tol``, ``max_iter``,
 ``n_init``), used to start each category from its labelled frames.
+
+``reg_covar`` has one meaning in both pipelines: the variance a component uses is its estimate
+plus ``reg_covar``. Here the M-step adds it and ``log_var`` stores the sum; the learned category
+head keeps the estimate in ``log_var`` and adds ``reg_covar`` in its density. A test pins this
+module's EM to ``cap_torch.models.category_head.fit_diag_gmm`` (tests/test_pinned_equations.py).
 """
 
 from __future__ import annotations
@@ -76,6 +81,12 @@ def log_joint(*, X: np.ndarray, mix: Mixture) -> tuple[np.ndarray, np.ndarray]:
     """``(log p(c, x) (F, N), log p(m | x, c) (F, N, M))``; eq. 49's numerator in log space."""
     log_px, log_resp = category_log_density(X=X, mix=mix)
     return mix.log_prior[None] + log_px, log_resp
+
+
+def log_posterior(*, X: np.ndarray, mix: Mixture) -> np.ndarray:
+    """log p(c | x) (F, N): eq. 49 in log space."""
+    L, _ = log_joint(X=X, mix=mix)
+    return L - logsumexp(L, axis=1, keepdims=True)  # eq. 49
 
 
 def m_step(*, X: np.ndarray, weights: np.ndarray, log_resp: np.ndarray, mix: Mixture, reg_covar: float,

@@ -14,12 +14,15 @@ import numpy as np
 from scipy.special import logit as _logit
 
 from cap_torch.classic import irls
-from cap_torch.classic.gmm import Mixture, log_joint
+from cap_torch.classic.gmm import Mixture, log_posterior
 from cap_torch.classic.logspace import logsumexp
 
 
 def log_bernoulli(*, logits: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """log p(a = y) for Bernoulli logits (eq. 42): same shape as ``logits``; ``y`` broadcasts."""
+    """log p(a = y) for Bernoulli logits (eq. 42): same shape as ``logits``; ``y`` broadcasts.
+
+    ``cap_torch.inference.log_affordance_terms`` in NumPy (a test pins the two together).
+    """
     return -np.logaddexp(0.0, -(2.0 * y - 1.0) * logits)
 
 
@@ -53,8 +56,7 @@ class CAState:
 
     def factors(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(log p(c | x) (F, N), logits (F, N, K))`` (eq. 49 and eq. 41)."""
-        L, _ = log_joint(X=X, mix=self.mix)
-        return L - logsumexp(L, axis=1, keepdims=True), self.logits(X)
+        return log_posterior(X=X, mix=self.mix), self.logits(X)
 
     def penalty(self, l2: float, l2_bias: float) -> float:
         """The IRLS L2 penalty of the CA-full coefficients (0 for CA-chain)."""
@@ -63,14 +65,31 @@ class CAState:
         return 0.5 * (l2 * (self.coef[..., :-1] ** 2).sum() + l2_bias * (self.coef[..., -1] ** 2).sum())
 
 
-def chain_probabilities(*, q: np.ndarray, y: np.ndarray, mask: np.ndarray, eps: float) -> np.ndarray:
-    """P(a^k = 1 | c) from posteriors q (F, N): eq. 67, clipped into [eps, 1 - eps] by eq. 68; (N, K).
+def log_marginal(*, log_post: np.ndarray, logits: np.ndarray) -> np.ndarray:
+    """log p(a^k = 1 | x) = log sum_c p(c | x) p(a^k = 1 | c, x) (eq. 60): (F, N), (F, N, K) -> (F, K).
 
-    A (category, affordance) pair with no weighted example gets 1/2.
+    ``cap_torch.inference.marginal`` in NumPy (a test pins the two together).
+    """
+    return logsumexp(log_post[..., None] - np.logaddexp(0.0, -logits), axis=1)  # (F, K) eq. 60
+
+
+def chain_rate(*, q: np.ndarray, y: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 67 unclipped: ``(p_hat (N, K), weight (N, K))`` from posteriors q (F, N).
+
+    ``weight`` is sum over S_k of q_nc; a (category, affordance) pair with none gets 1/2.
     """
     num = q.T @ (y * mask)  # (N, K) sum over a_n^k = 1 of q_nc
     den = q.T @ mask.astype(np.float64)  # (N, K) sum over S_k of q_nc
-    p_hat = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.5)  # eq. 67
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.5), den  # eq. 67
+
+
+def chain_probabilities(*, q: np.ndarray, y: np.ndarray, mask: np.ndarray, eps: float) -> np.ndarray:
+    """P(a^k = 1 | c) from posteriors q (F, N): eq. 67, clipped into [eps, 1 - eps] by eq. 68; (N, K).
+
+    A (category, affordance) pair with no weighted example gets 1/2. The learned pipeline's
+    ``cap_torch.models.new_affordance.clipped_rate`` is pinned to this by a test.
+    """
+    p_hat, _ = chain_rate(q=q, y=y, mask=mask)  # eq. 67
     return np.clip(p_hat, eps, 1.0 - eps)  # eq. 68
 
 

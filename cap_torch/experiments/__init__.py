@@ -4,9 +4,12 @@
 
 - :mod:`.protocols`: the named protocols drawn from a recorded dataset (``large``, ``small``,
   ``new_affordance``, ``unbalanced``; ``utility`` measures the categorizations of ``small``);
-- :mod:`.learners`: one ``fit`` / ``factors`` interface over the classic and learned models,
-  and new-affordance learning on a frozen categorization;
-- :mod:`.runner`: seeds, the results cache, progress; :mod:`.report` and :mod:`.plots`.
+- :mod:`.learners`: one ``fit`` / ``factors`` interface over every learner, and the registry of
+  pipelines (:mod:`.classic_learners`, :mod:`.learned_learners`; types in :mod:`.fitted`);
+- :mod:`.new_affordances`: new-affordance learning on a frozen categorization;
+- :mod:`.runner`: seeds and progress, as plain functions; :mod:`.units` (what a unit computes),
+  :mod:`.cache` (its key and storage), :mod:`.parallel` (worker processes);
+- :mod:`.report`, :mod:`.claims` (one function per verdict) and :mod:`.plots`.
 """
 
 from cap_torch.experiments.config import PROTOCOLS, ExperimentsConfig

@@ -80,12 +80,11 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from cap_torch.data import load_frames
     from cap_torch.experiments.report import write_report
-    from cap_torch.experiments.runner import Runner
+    from cap_torch.experiments.runner import run as run_protocols
 
     root = ensure_dataset(cfg, args.config)
     frames = load_frames(root)
-    runner = Runner(cfg, frames, Path(args.out))
-    results = runner.run(protocols)
+    results = run_protocols(cfg, frames, Path(args.out), protocols)
     path = write_report(results, Path(args.out), frames.category_names, str(root))
     print(f"wrote {path} ({results.computed} units computed, {results.cached} from cache, "
           f"{results.timing['total_s']:.0f} s)")

@@ -16,6 +16,7 @@ from pathlib import Path
 from cap_torch import features as ft
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.errors import ConfigError
+from cap_torch.experiments import registry
 from cap_torch.models.config import ModelConfig, TrainConfig
 
 PROTOCOLS: tuple[str, ...] = ("large", "small", "new_affordance", "unbalanced", "utility")
@@ -162,7 +163,8 @@ class ExperimentsConfig:
     max_test_frames: int = 0
     """Evaluate on at most this many test frames, balanced over categories (0: all)."""
     pipelines: tuple[str, ...] = ("classic", "learned")
-    """Which pipelines run: the classic algorithms of table 4 and/or the learned models."""
+    """Which pipelines run: the classic algorithms of table 4 and/or the learned models (or one
+    added with ``cap_torch.experiments.learners.register``)."""
     algorithms: tuple[str, ...] = ALGORITHMS
     """Classic algorithms run in every protocol."""
     learned: tuple[str, ...] = LEARNED
@@ -202,7 +204,7 @@ class ExperimentsConfig:
         _need(self.max_test_frames >= 0, f"experiments.max_test_frames={self.max_test_frames} must be >= 0")
         _need(self.record_episodes >= 0, f"experiments.record_episodes={self.record_episodes} must be >= 0")
         _need(1 <= self.jobs <= 64, f"experiments.jobs={self.jobs} must lie in 1..64 (worker processes)")
-        _check_names("pipelines", self.pipelines, ("classic", "learned"))
+        _check_names("pipelines", self.pipelines, registry.known())
         if "classic" in self.pipelines:
             _check_names("algorithms", self.algorithms, ALGORITHMS)
         if "learned" in self.pipelines:

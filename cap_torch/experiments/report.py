@@ -2,9 +2,7 @@
 references from the simulator's truth, and a verdict per claim.
 
 Numbers are means +- standard deviations over seeds (over seeds x draws for learning curves).
-Verdicts follow one rule for every claim: *supported* when the predicted ordering holds by more
-than the sum of the two standard errors, *not supported* when it is reversed, *inconclusive*
-otherwise. Nothing here chooses data or seeds.
+The verdicts are :mod:`.claims`'. Nothing here chooses data or seeds.
 """
 
 from __future__ import annotations
@@ -14,44 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
+from cap_torch import features as ft
 from cap_torch.atomic import write_text_atomic
 from cap_torch.experiments import plots
+from cap_torch.experiments.claims import claims, verdict
+from cap_torch.experiments.claims import pm as _pm
 from cap_torch.experiments.runner import Results
+
+__all__ = ["claims", "error_table", "new_affordance_table", "references", "utility_table", "verdict", "write_report"]
 
 SHORT = {"traversable": "Traverse", "movable": "Move", "supportive": "Support", "magnetic": "Magnetic",
          "lockable": "Lockable", "flammable": "Flammable"}
-
-
-def _pm(vals, pct: bool = True, digits: int = 1) -> str:
-    v = np.asarray([x for x in vals if x is not None and np.isfinite(x)], dtype=float)
-    if v.size == 0:
-        return "_"
-    f = 100.0 if pct else 1.0
-    unit = "%" if pct else ""
-    if v.size == 1:
-        return f"{f * v[0]:.{digits}f}{unit}"
-    return f"{f * v.mean():.{digits}f} ± {f * v.std(ddof=1):.{digits}f}{unit}"
-
-
-def _stats(vals) -> tuple[float, float, int]:
-    v = np.asarray([x for x in vals if x is not None and np.isfinite(x)], dtype=float)
-    if v.size == 0:
-        return float("nan"), float("nan"), 0
-    se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else 0.0
-    return float(v.mean()), float(se), int(v.size)
-
-
-def verdict(lower, higher) -> str:
-    """Whether values ``lower`` are really below values ``higher`` (see module docstring)."""
-    a, sa, na = _stats(lower)
-    b, sb, nb = _stats(higher)
-    if na == 0 or nb == 0:
-        return "not measured"
-    if a < b - (sa + sb):
-        return "supported" if na > 1 and nb > 1 else "supported (one seed: no spread)"
-    if a >= b:
-        return "not supported"
-    return "inconclusive (within noise)"
 
 
 def _by_learner(units: list[dict]) -> dict[str, list[dict]]:
@@ -73,10 +44,6 @@ def error_table(units: list[dict], split: str, affordances) -> str:
         cells += [us[0]["objective"], "_" if fixed is None else ("Yes" if fixed else "No")]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def _vals(units, learner, split, key):
-    return [u[split][key] for u in units if u["learner"] == learner]
 
 
 def new_affordance_table(units: list[dict]) -> str:
@@ -152,151 +119,12 @@ def references(res: Results, names, oracle_key: str = "oracle", protocols: bool 
 
 
 def _col(res: Results, name: str) -> int:
-    from cap_torch import features as ft
-
     return list(ft.AFFORDANCES).index(name)
 
 
-def claims(res: Results) -> list[tuple[str, str, str]]:
-    """(claim, evidence, verdict) for each claim of chapters VI-VII that the runs measured."""
-    out = []
-    u = res.units
-    base = res.config["base_affordances"]
-    # the comparisons are those of sections 6.3-6.7, fixed in advance: never the best-on-test of many models
-    plan = (("classic", "DP", ("C3", "C4", "C5"), ("C3", "C4", "C5", "F3", "F4")),
-            ("learned", "CNN-dp_separate", ("CNN-ca_chain",), ("CNN-ca_chain", "CNN-ca_full")))
-    for pipe, dp, scarce, group in plan:
-        small = [x for x in u.get("small", []) if x["pipeline"] == pipe]
-        names = {x["learner"] for x in small}
-        if dp in names and names & set(scarce):
-            a = [v for c in scarce for v in _vals(small, c, "test", "average")]
-            d = _vals(small, dp, "test", "average")
-            out.append((f"[{pipe}] With scarce data (section 6.4) {'/'.join(scarce)} beat DP in average test error.",
-                        f"{_pm(a)} vs {dp} {_pm(d)}", verdict(a, d)))
-        for proto in ("large", "small"):
-            rows = [x for x in u.get(proto, []) if x["pipeline"] == pipe]
-            names = {x["learner"] for x in rows}
-            if dp not in names or not names & set(group):
-                continue
-            ga = [v for c in group for v in _vals(rows, c, "test", "group")]
-            gd = _vals(rows, dp, "test", "group")
-            cas = sorted(n for n in names if n != dp and not n.startswith("CNN-dp"))
-            below = sum(np.nanmean(_vals(rows, c, "test", "group")) < np.nanmean(gd) for c in cas)
-            out.append((f"[{pipe}] Categories make group predictions consistent: {'/'.join(group)} have a lower "
-                        f"group error than DP ({proto} set).",
-                        f"{_pm(ga)} vs {dp} {_pm(gd)}; {below} of {len(cas)} CA models below DP", verdict(ga, gd)))
-            ind = [x["test"]["independent"] for x in rows if x["learner"] == dp]
-            gap = abs(np.nanmean(gd) - np.nanmean(ind))
-            out.append((f"[{pipe}] DP's group error is close (within 3 points) to the independent-error estimate "
-                        f"of eq. 66 ({proto} set).", f"measured {_pm(gd)}, eq. 66 estimate {_pm(ind)}",
-                        "supported" if gap < 0.03 else "not supported"))
-            if proto == "large":
-                cas_avg = {c: np.nanmean(_vals(rows, c, "test", "average")) for c in cas}
-                best = min(cas_avg, key=cas_avg.get)
-                dpa = np.nanmean(_vals(rows, dp, "test", "average"))
-                out.append((f"[{pipe}] With a large training set DP is as good as the best CA model in average "
-                            "error: at most 1 point worse (section 6.3).", f"{dp} {_pm(_vals(rows, dp, 'test', 'average'))}, best CA "
-                            f"{best} {_pm(_vals(rows, best, 'test', 'average'))}",
-                            "supported" if dpa - cas_avg[best] < 0.01 else "not supported"))
-        for proto in ("large", "small"):
-            rows = [x for x in u.get(proto, []) if x["pipeline"] == "classic"]
-            names = {x["learner"] for x in rows}
-            for gen, dis in ((("C1", "C2"), ("C3", "C4")), (("F1", "F2"), ("F3", "F4"))):
-                if pipe == "classic" and names >= set(gen + dis):
-                    g = [x["test"]["average"] for x in rows if x["learner"] in gen]
-                    d = [x["test"]["average"] for x in rows if x["learner"] in dis]
-                    out.append((f"[classic] Discriminative training beats generative ({'/'.join(dis)} vs {'/'.join(gen)}, {proto} set).",
-                                f"{_pm(d)} vs {_pm(g)} average test error", verdict(d, g)))
-    na = u.get("new_affordance", [])
-    for pipe in sorted({x["pipeline"] for x in na}):
-        curves = [x["curves"] for x in na if x["pipeline"] == pipe]
-        sizes = sorted({int(s) for c in curves for aff in c.get("ca_chain", {}).values() for s in aff})
-        if not sizes or not any("dp" in c for c in curves):
-            continue
-        small_s = [s for s in sizes if s <= 30] or sizes[:1]
-
-        def pooled(kind, ss, curves=curves):
-            return [np.mean(v) for c in curves for aff in c.get(kind, {}).values() for s in ss for v in [aff.get(str(s), [])] if v]
-
-        a, d = pooled("ca_chain", small_s), pooled("dp", small_s)
-        out.append((f"[{pipe}] A new affordance is learned from a handful of examples: CA-chain beats DP at {small_s} frames (section 6.6).",
-                    f"CA-chain {_pm(a)} vs DP {_pm(d)}", verdict(a, d)))
-        if any("probe" in c for c in curves):
-            pr = pooled("probe", small_s)
-            out.append((f"[{pipe}] At {small_s} frames CA-chain on the frozen categorization beats a linear probe "
-                        "on the frozen DP encoder.", f"CA-chain {_pm(a)} vs probe {_pm(pr)}", verdict(a, pr)))
-        big = sizes[-1:]
-        out.append((f"[{pipe}] With more data CA-full overtakes CA-chain ({big[0]} frames, section 6.6.3).",
-                    f"CA-full {_pm(pooled('ca_full', big))} vs CA-chain {_pm(pooled('ca_chain', big))}",
-                    verdict(pooled("ca_full", big), pooled("ca_chain", big))))
-    util_units = [x for x in u.get(res.config["utility"]["source"], []) if "utility" in x]
-    if util_units:
-        g = [x["utility"][s]["gluck"] for x in util_units for s in ("train", "test", "new")]
-        out.append(("Claim 1: no categorization is less predictive than the base utility (Gluck utility >= 0).",
-                    f"min Gluck utility over {len(g)} measurements: {min(g):.4f}",
-                    "supported" if min(g) >= -1e-9 else "not supported"))
-        chain = [x for x in util_units if x["family"] == "chain"]
-        ok = [x["test"]["average"] <= x["utility"]["test"]["bound"] + 1e-9 for x in chain]
-        if chain:
-            out.append(("Claim 2 / figure 22: for CA-chain models the test error stays below 1 - U_D/K.",
-                        f"{sum(ok)} of {len(ok)} CA-chain runs below their bound",
-                        "supported" if all(ok) else "not supported"))
-        pairs = [(x["utility"]["eq86_test"], x["utility"]["hard_test"]) for x in util_units if "eq86_test" in x["utility"]]
-        if pairs:
-            rel = max(abs(a - b) / max(abs(b), 1e-12) for a, b in pairs)
-            out.append(("Claim 4 / eq. 86: the confusion matrix and the true P, S give the empirical utility of the "
-                        "hard test assignments (agreement within 2%).",
-                        f"largest relative difference over {len(pairs)} categorizations: {100 * rel:.2f}%",
-                        "supported" if rel < 0.02 else "not supported"))
-        c5 = [x["utility"]["new"]["gluck"] for x in util_units if x["learner"] == "C5"]
-        rest = [x["utility"]["new"]["gluck"] for x in util_units if x["learner"] in ("C1", "C2", "C3", "C4")]
-        if c5 and rest:
-            out.append(("Section 7.1.4: C5's re-categorization generalizes worse to the new affordances (lower utility than C1-C4).",
-                        f"Gluck utility on the new set: C5 {_pm(c5, pct=False, digits=3)} vs C1-C4 {_pm(rest, pct=False, digits=3)}",
-                        verdict(c5, rest)))
-    refs = list(res.references.values())
-    if refs:
-        o = [r["oracle"] for r in refs]
-        out.append(("Claim 2 on the true categorization: the chain error is at most 1 - U_M/K (eq. 74).",
-                    f"chain error {_pm([x['chain_error'] for x in o])} vs bound {_pm([x['bound'] for x in o])}",
-                    "supported" if all(x["chain_error"] <= x["bound"] + 1e-12 for x in o) else "not supported"))
-        t = [r["true_categorization"] for r in refs]
-        seven = [x["7 categories"]["model"] for x in t]
-        two = [x["furniture / other"]["model"] for x in t]
-        out.append(("Table 10: the 7 categories have a higher model utility than furniture / non-furniture (6 affordances).",
-                    f"U_M {_pm(seven, pct=False, digits=2)} vs {_pm(two, pct=False, digits=2)}", verdict(two, seven)))
-    ub = [x for x in u.get("unbalanced", []) if "two_step" in x]
-    if ub:
-        rare = res.config["unbalanced"]["rare"]
-        k = list(base).index(rare)
-        for x_name in sorted({x["learner"] for x in ub}):
-            two = [x["two_step"]["ca_chain"] for x in ub if x["learner"] == x_name]
-            two_full = [x["two_step"]["ca_full"] for x in ub if x["learner"] == x_name]
-            joint = [x["test"]["affordance"][k] for x in ub if x["learner"] == x_name]
-            dp_name = "DP" if not x_name.startswith("CNN") else "CNN-dp_separate"
-            dp = [x["test"]["affordance"][k] for x in u["unbalanced"] if x["learner"] == dp_name]
-            out.append((f"Section 6.7: a rare affordance ({rare}) learned as a new one on {x_name}'s categorization beats DP.",
-                        f"two-step CA-chain {_pm(two)} (CA-full {_pm(two_full)}; trained jointly {_pm(joint)}) "
-                        f"vs {dp_name} {_pm(dp)}", verdict(two, dp)))
-    return out
-
-
-def write_report(res: Results, out: Path, category_names, dataset: str) -> Path:
-    """Write ``out/report.md`` and its figures under ``out/figures`` (atomically, file by file)."""
-    out = Path(out)
-    figs = out / "figures"
-    base = list(res.config["base_affordances"])
-    new = list(res.config["new_affordance"]["affordances"])
-    md = ["# cap_torch experiments", "",
-          f"Dataset `{dataset}`; seeds {res.config['seeds']}; pipelines {res.config['pipelines']}. "
-          f"Units computed {res.computed}, from cache {res.cached}; wall time {res.timing.get('total_s', 0):.0f} s.",
-          "Errors are test errors against the simulator's truth unless marked training; "
-          "mean ± standard deviation over seeds.", ""]
-    md += ["## References from the simulator's truth", "", references(res, base), "",
-           "New affordances:", "", references(res, new, "oracle_new", protocols=False), "",
-           "Label noise: fraction of measured (frame, affordance) outcomes that differ from the truth. "
-           "Oracle: each test frame's true category, affordances predicted by P(A|C) estimated on the "
-           "training objects' truth — the CA-chain ceiling.", ""]
+def _error_sections(res: Results, figs: Path, category_names, base) -> list[str]:
+    """Tables 5 and 6 and the unbalanced protocol's errors, with their figures."""
+    md = []
     for proto, table in (("large", "Table 5 (section 6.3, large training set)"), ("small", "Table 6 (section 6.4, small training set)"),
                          ("unbalanced", f"Section 6.7, unbalanced ({res.config['unbalanced']['rare']} rare)")):
         units = res.units.get(proto, [])
@@ -315,6 +143,12 @@ def write_report(res: Results, out: Path, category_names, dataset: str) -> Path:
         p = plots.histories(units, figs / f"history_{proto}.png")
         if p:
             md += [f"LL / CLL per iteration (appendix C): ![history {proto}](figures/{p.name})", ""]
+    return md
+
+
+def _categorization_sections(res: Results, figs: Path, category_names) -> list[str]:
+    """Table 7 (re-categorization), table 9 (new affordances), category utility and table 10."""
+    md = []
     src = res.units.get("small") or res.units.get("large") or []
     c5 = [x for x in src if x["learner"] == "C5" and "recat_train" in x] or [x for x in src if "recat_train" in x and x["family"] == "chain"]
     if c5:
@@ -349,6 +183,27 @@ def write_report(res: Results, out: Path, category_names, dataset: str) -> Path:
             md.append(f"| {key} | {_pm([x[key]['model'] for x in t], pct=False, digits=2)} | "
                       f"{_pm([x[key]['gluck'] for x in t], pct=False, digits=2)} |")
         md.append("")
+    return md
+
+
+def write_report(res: Results, out: Path, category_names, dataset: str) -> Path:
+    """Write ``out/report.md`` and its figures under ``out/figures`` (atomically, file by file)."""
+    out = Path(out)
+    figs = out / "figures"
+    base = list(res.config["base_affordances"])
+    new = list(res.config["new_affordance"]["affordances"])
+    md = ["# cap_torch experiments", "",
+          f"Dataset `{dataset}`; seeds {res.config['seeds']}; pipelines {res.config['pipelines']}. "
+          f"Units computed {res.computed}, from cache {res.cached}; wall time {res.timing.get('total_s', 0):.0f} s.",
+          "Errors are test errors against the simulator's truth unless marked training; "
+          "mean ± standard deviation over seeds.", ""]
+    md += ["## References from the simulator's truth", "", references(res, base), "",
+           "New affordances:", "", references(res, new, "oracle_new", protocols=False), "",
+           "Label noise: fraction of measured (frame, affordance) outcomes that differ from the truth. "
+           "Oracle: each test frame's true category, affordances predicted by P(A|C) estimated on the "
+           "training objects' truth — the CA-chain ceiling.", ""]
+    md += _error_sections(res, figs, category_names, base)
+    md += _categorization_sections(res, figs, category_names)
     md += ["## Claims", "", "| Claim | Evidence | Verdict |", "|---|---|---|"]
     md += [f"| {c} | {e} | {v} |" for c, e, v in claims(res)]
     md += ["", "Verdict rule: supported when the ordering holds by more than the sum of the two standard errors "

@@ -26,6 +26,9 @@ category slot i is ``ModelConfig.categories[i]``.
 
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import AugmentConfig, JobConfig, ModelConfig, TrainConfig
+from cap_torch.models.export import check_onnx, export_onnx
+from cap_torch.models.new_affordance import NewAffordanceHead, learn_new_affordance
+from cap_torch.models.regression import RegressionHead, learn_continuous_affordance
 from cap_torch.models.training import evaluate, fit, update
 
 __all__ = [
@@ -33,8 +36,14 @@ __all__ = [
     "CAPModel",
     "JobConfig",
     "ModelConfig",
+    "NewAffordanceHead",
+    "RegressionHead",
     "TrainConfig",
+    "check_onnx",
     "evaluate",
+    "export_onnx",
     "fit",
+    "learn_continuous_affordance",
+    "learn_new_affordance",
     "update",
 ]

@@ -232,3 +232,31 @@ class CAPModel(nn.Module):
         from cap_torch.models.checkpoint import load_model
 
         return load_model(path, map_location=map_location)
+
+    # -- the fitted-model interface (cap_torch.interface.FittedModel) ------------------------------
+
+    @property
+    def affordances(self) -> tuple[str, ...]:
+        """The K affordances, in the order of the last axis of ``logits``."""
+        return tuple(self.config.affordances)
+
+    @property
+    def n_categories(self) -> int:
+        """N, the width of ``log_post`` (1 for DP)."""
+        return self.category_head.n_categories if self.has_categories else 1
+
+    @property
+    def prior(self) -> np.ndarray | None:
+        """P(C) ``(N,)`` as float64; None for DP."""
+        if not self.has_categories:
+            return None
+        return torch.exp(self.category_head.log_prior()).detach().cpu().numpy().astype(np.float64)
+
+    @property
+    def chain_probability(self) -> np.ndarray | None:
+        """P(a^k = 1 | c) ``(N, K)`` as float64 for CA-chain (eq. 18); None otherwise."""
+        if self.config.learner != "ca_chain":
+            return None
+        with torch.no_grad():
+            z0 = torch.zeros(1, self.config.embed_dim)  # the chain's logits do not depend on z
+            return torch.sigmoid(self.factors_from_z(z0)[1])[0].cpu().numpy().astype(np.float64)  # (N, K), calibrated logits

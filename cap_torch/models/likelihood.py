@@ -9,7 +9,8 @@ Unobserved affordances never enter a sum, so their gradient is exactly zero.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+
+from cap_torch import inference
 
 
 def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -19,10 +20,14 @@ def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: tor
     observed set of each frame (the S_k of eq. 40, seen from the frame's side).
     """
     mask = mask.bool()
-    t = torch.where(mask, targets.to(logits.dtype), torch.zeros((), dtype=logits.dtype, device=logits.device))  # (B, K)
-    ll = -F.binary_cross_entropy_with_logits(logits, t.unsqueeze(1).expand_as(logits), reduction="none")  # (B, N, K) eq. 42
+    ll = inference.log_affordance_terms(logits, _observed(targets, mask, logits))  # (B, N, K) eq. 42
     ll = torch.where(mask.unsqueeze(1), ll, torch.zeros((), dtype=ll.dtype, device=ll.device))  # (B, N, K)
     return ll.sum(-1)  # (B, N)
+
+
+def _observed(targets: torch.Tensor, mask: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """``targets`` where observed and 0 elsewhere (whatever they held), in the logits' dtype: ``(B, K)``."""
+    return torch.where(mask, targets.to(logits.dtype), torch.zeros((), dtype=logits.dtype, device=logits.device))
 
 
 def cll_per_frame(*, log_post: torch.Tensor, aff_ll: torch.Tensor) -> torch.Tensor:
@@ -50,8 +55,7 @@ def marginal_nll(*, log_post: torch.Tensor, logits: torch.Tensor, targets: torch
     NaN for an affordance observed nowhere in the batch. A diagnostic, not a training term.
     """
     mask = mask.bool()
-    t = torch.where(mask, targets.to(logits.dtype), torch.zeros((), dtype=logits.dtype, device=logits.device))
-    ll = -F.binary_cross_entropy_with_logits(logits, t.unsqueeze(1).expand_as(logits), reduction="none")  # (B, N, K)
+    ll = inference.log_affordance_terms(logits, _observed(targets, mask, logits))  # (B, N, K) eq. 42
     lp = torch.logsumexp(log_post.unsqueeze(-1) + ll, dim=1)  # (B, K)
     lp = torch.where(mask, lp, torch.zeros((), dtype=lp.dtype, device=lp.device))
     n = mask.sum(0)  # (K,)

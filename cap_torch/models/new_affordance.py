@@ -22,6 +22,7 @@ def clipped_rate(y: torch.Tensor, observed: torch.Tensor, q: torch.Tensor, *, ep
     ``y (S,)`` in {0, 1}, ``observed (S,)`` bool (the set S_k of eq. 40), ``q (S, N)`` category
     posteriors. Returns ``(p (N,), p_hat (N,), weight (N,))``: the clipped estimate of eq. 68,
     the raw one of eq. 67 (0.5 where a category has no weight) and sum_n q_nc over S_k.
+    The classic ``cap_torch.classic.models.chain_probabilities`` is pinned to this by a test.
     """
     obs = observed.bool()
     w = q[obs].double()  # (S_k, N)
@@ -37,7 +38,9 @@ def fit_logistic(z: torch.Tensor, y: torch.Tensor, w: torch.Tensor, *, l2: float
     """Weighted L2-regularised logistic regression by IRLS (Newton steps, eq. 43).
 
     ``z (S, D)``, ``y (S,)`` in {0, 1}, ``w (S,)`` >= 0. Returns ``(weight (D,), bias ())``.
-    Each Newton system is solved by a Cholesky factorisation, never an explicit inverse.
+    Each Newton system is solved by a Cholesky factorisation, never an explicit inverse. This is
+    ``cap_torch.classic.irls.irls`` with ``l2 * max(sum w, 1)`` on the weights and 1e-8 on the bias
+    (a test pins the two together).
     """
     x = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)  # (S, D+1)
     y, w = y.double(), w.double()
@@ -91,6 +94,23 @@ class NewAffordanceHead(nn.Module):
         return self.base._batched(images, fn, batch_size)
 
 
+def _posterior(model, frames, sel: np.ndarray, col: int, log_post: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """p(c | x_n, a_n) ``(S, N)`` from the outcomes of the model's own affordances measured on
+    rows ``sel`` of ``frames`` (never column ``col``, the new one); p(c | x_n) where there are none."""
+    names = list(frames.affordance_names)
+    known = [(j, names.index(a)) for j, a in enumerate(model.config.affordances) if a in names and names.index(a) != col]
+    if not known:
+        return log_post.exp()
+    m = np.zeros((len(sel), model.config.n_affordances), dtype=bool)
+    v = np.zeros_like(m, dtype=np.float32)
+    for j, c in known:
+        m[:, j] = np.asarray(frames.affordance_mask)[sel, c]
+        v[:, j] = np.where(m[:, j], np.asarray(frames.affordance)[sel, c], 0.0)
+    if not m.any():
+        return log_post.exp()
+    return inference.category_posterior(log_post, logits, torch.from_numpy(v), torch.from_numpy(m)).float()  # eq. 61's weights
+
+
 def learn_new_affordance(
     model,
     frames,
@@ -134,17 +154,7 @@ def learn_new_affordance(
     images = np.asarray(frames.images)[sel]
     z = model.embed(images)  # (S, D)
     log_post, logits = model.factors(images)  # (S, N), (S, N, K)
-    q = log_post.exp()
-    if use_known_affordances:
-        known = [(j, names.index(a)) for j, a in enumerate(model.config.affordances) if a in names and names.index(a) != col]
-        if known:
-            m = np.zeros((len(sel), model.config.n_affordances), dtype=bool)
-            v = np.zeros_like(m, dtype=np.float32)
-            for j, c in known:
-                m[:, j] = np.asarray(frames.affordance_mask)[sel, c]
-                v[:, j] = np.where(m[:, j], np.asarray(frames.affordance)[sel, c], 0.0)
-            if m.any():
-                q = inference.category_posterior(log_post, logits, torch.from_numpy(v), torch.from_numpy(m)).float()
+    q = _posterior(model, frames, sel, col, log_post, logits) if use_known_affordances else log_post.exp()
     p, p_hat, weight = clipped_rate(y, torch.ones_like(y, dtype=torch.bool), q, eps=eps)  # step 1
     n, d = q.shape[1], z.shape[1]
     use = classifiers & (p_hat > eps) & (p_hat < 1 - eps) & (weight >= min_weight)  # step 2 (6.6.4)

@@ -1,4 +1,4 @@
-"""The office simulator: object instances with physical properties, experiments in MuJoCo,
+"""The office simulator: object instances with physical properties, affordance probes in MuJoCo,
 episodes recorded as LeRobot datasets.
 
 ``python -m cap_torch.sim record --out DIR --episodes N --seed S`` records a dataset,

@@ -19,9 +19,9 @@ import numpy as np
 
 from cap_torch import features as ft
 from cap_torch.sim.config import SimConfig
-from cap_torch.sim.experiments import World, drive, place_cup, probe
 from cap_torch.sim.gl import OffscreenRenderer
 from cap_torch.sim.objects import Instance, affordances, property_values, sample_instance
+from cap_torch.sim.probes import World, drive, place_cup, probe
 from cap_torch.sim.scene import MAX_BEARING, build_scene
 
 PHYSICAL = ("traversable", "movable", "supportive")

@@ -1,4 +1,4 @@
-"""The robot's experiments, run in MuJoCo physics, and the probes for the other affordances.
+"""The robot's affordance probes, run in MuJoCo physics (the seed's "experiments").
 
 - :func:`drive`: the robot drives forward along its heading with a force-limited drive. It
   is a drive-over test (traversable: it covers the distance and the object stays put) and a

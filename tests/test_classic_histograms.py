@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cap_torch.classic import ClassicConfig, FeatureExtractor
-from cap_torch.classic.features import PCA, edge_code_histogram, edge_codes, hs_histogram
+from cap_torch.classic.histograms import PCA, edge_code_histogram, edge_codes, hs_histogram
 from cap_torch.errors import CapError
 
 

@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cap_torch.sim.experiments import PUSH_MARGIN, World, drive, place_cup, probe
 from cap_torch.sim.objects import ROBOT, affordances, sample_instance
+from cap_torch.sim.probes import PUSH_MARGIN, World, drive, place_cup, probe
 from cap_torch.sim.scene import build_scene
 
 

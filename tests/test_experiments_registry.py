@@ -1,0 +1,96 @@
+"""Adding a learner: one module implementing the Pipeline protocol plus one registry line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_experiments_report import dataset  # noqa: F401  (a small recorded dataset)
+
+from cap_torch.errors import ConfigError, run_cli
+from cap_torch.experiments import learners as L
+from cap_torch.experiments.__main__ import main
+from cap_torch.experiments.config import ExperimentsConfig
+from cap_torch.experiments.fitted import Fitted, Spec, targets
+from cap_torch.interface import FittedModel
+
+
+class BaseRate:
+    """DP that predicts each affordance's training frequency for every frame."""
+
+    def __init__(self, affordances, rate: np.ndarray) -> None:
+        self.affordances, self.n_categories, self.prior, self.chain_probability = affordances, 1, None, None
+        self.logit = np.log(rate) - np.log1p(-rate)  # (K,)
+
+    def factors(self, images):
+        return np.zeros((len(images), 1)), np.broadcast_to(self.logit, (len(images), 1, len(self.logit)))
+
+
+class ToyPipeline:
+    scratch, probe_base = "base_rate", None
+
+    def names(self, cfg):
+        return ("base_rate",)
+
+    def label(self, name):
+        return f"toy-{name}"
+
+    def family(self, name):
+        return "dp"
+
+    def settings(self, cfg):
+        return {}
+
+    def starts_from(self, name):
+        return None
+
+    def new_affordance_base(self, cfg):
+        return "base_rate"
+
+    def scratch_draws(self, cfg):
+        return None
+
+    def fit(self, spec, train, affordances, cfg, *, seed, feature_cache, init, features, steps):
+        y, mask = targets(train, affordances)
+        rate = np.clip((y * mask).sum(0) / np.maximum(mask.sum(0), 1), 0.01, 0.99)
+        return Fitted(spec, BaseRate(affordances, rate), inputs=lambda fr: fr.images,
+                      appearance_fn=lambda fr: fr.images.reshape(len(fr), -1)[:, :4] / 255.0, objective="CLL", fixed=None)
+
+
+@pytest.fixture
+def toy(monkeypatch):
+    monkeypatch.setitem(L.PIPELINES, "toy", ToyPipeline())
+    yield
+    assert "toy" in L.PIPELINES
+
+
+def test_a_registered_learner_runs_through_the_quick_protocols(toy, dataset, tmp_path, capsys):  # noqa: F811
+    out = tmp_path / "toy"
+    argv = ["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--out", str(out),
+            "--progress=false", "--pipelines=toy", "--protocol", "large,small"]
+    assert run_cli(main, argv) == 0
+    assert "(2 units computed, 0 from cache" in capsys.readouterr().out
+    md = (out / "report.md").read_text()
+    assert "| toy-base_rate |" in md
+    units = [json.loads(p.read_text()) for p in (out / "cache").glob("*.json")]
+    assert sorted(u["protocol"] for u in units) == ["large", "small"]
+    assert all(u["pipeline"] == "toy" and u["family"] == "dp" for u in units)
+    assert run_cli(main, argv) == 0
+    assert "(0 units computed, 2 from cache" in capsys.readouterr().out
+
+
+def test_the_builtin_models_implement_the_interface():
+    from cap_torch.classic import ClassicCA
+    from cap_torch.models import CAPModel
+
+    for cls in (ClassicCA, CAPModel):
+        for name in ("factors", "affordances", "n_categories", "prior", "chain_probability"):
+            assert hasattr(cls, name), (cls, name)
+    assert isinstance(BaseRate(("a",), np.array([0.5])), FittedModel)
+
+
+def test_an_unregistered_pipeline_is_a_config_error():
+    with pytest.raises(ConfigError, match="pipelines"):
+        ExperimentsConfig(pipelines=("toy",))
+    assert Spec("classic", "C3").label == "C3" and L.starts_from(Spec("classic", "C3")) == Spec("classic", "C1")
