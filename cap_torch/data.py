@@ -5,11 +5,15 @@
 statistics, writes the dataset card and only then moves the folder into place, so a killed run
 never leaves a folder that loads as if complete; a failed write (a full disk) removes the work
 folder, keeps whatever was at the destination and ends in one line naming the free space.
-:func:`load_frames` reads one back into NumPy arrays (:class:`Frames`) from the LeRobot v3
-files themselves (``meta/info.json`` and the parquet files under ``data/``, read with pyarrow,
-which is what ``LeRobotDataset`` reads; ``tests/test_data.py`` compares the two). Reading the
-files directly needs no copy in the ``datasets`` cache of the home folder, and every damaged
-file is reported by name. :func:`dataset_identity` fingerprints a dataset for resuming.
+:func:`load_frames` reads one back into NumPy arrays (:class:`Frames`) through lerobot's own
+``LeRobotDataset``, offline. It first checks the files cheaply with pyarrow (``meta/info.json``,
+``meta/stats.json``, the parquet files under ``meta/`` and ``data/``, every listed column, the
+frame count, the feature names and shapes; the images are not decoded there), so every damaged
+file is reported by name; whatever lerobot still refuses ends in one error naming the dataset.
+The copy lerobot makes in the ``datasets`` cache goes to a temporary folder, removed
+afterwards, never to the home folder; ``tests/test_data.py`` compares the arrays with what
+``LeRobotDataset`` returns frame by frame. :func:`dataset_identity` fingerprints a dataset
+for resuming.
 
 Writing goes through lerobot's own ``save_episode``, with three of its per-frame steps replaced,
 only while :meth:`DatasetWriter.add_episode` saves an episode and only for the lerobot and
@@ -496,16 +500,54 @@ def _column(table, key: str, spec: Mapping, n: int, where: str) -> np.ndarray:
 
 
 def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
-    """Read every frame of the dataset at ``root``, offline, into :class:`Frames`.
+    """Read every frame of the dataset at ``root`` with ``LeRobotDataset``, offline, into
+    :class:`Frames`.
 
-    ``repo_id`` is accepted for symmetry with ``LeRobotDataset`` and not needed. Any damaged
-    file ends in a :class:`CapError` that names it.
+    The files are checked first (:func:`_check_files`), so a damaged one ends in a
+    :class:`CapError` that names it; whatever lerobot still refuses ends in one that names
+    ``root``. ``repo_id`` is the id lerobot is given (``cap_torch/<folder name>`` by default).
+    """
+    root = check_dataset_root(root)
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    feats = info["features"]
+    keys = _check_files(root, info)
+    cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats)
+    n = len(images)
+    props = {
+        k[len("gt.") :]: cols[k]
+        for k in cols
+        if k.startswith("gt.") and k not in (ft.GT_AFFORDANCE, ft.GT_CATEGORY, ft.GT_OBJECT_ID)
+    }
+    return Frames(
+        images=images,
+        state=cols[ft.STATE].astype(np.float32),
+        action=cols[ft.ACTION].astype(np.float32),
+        affordance=cols[ft.AFFORDANCE].reshape(n, -1).astype(np.float32),
+        affordance_mask=cols[ft.AFFORDANCE_MASK].reshape(n, -1).astype(bool),
+        category=cols[ft.CATEGORY].reshape(-1).astype(np.int64),
+        gt_affordance=cols[ft.GT_AFFORDANCE].reshape(n, -1).astype(np.float32),
+        gt_category=cols[ft.GT_CATEGORY].reshape(-1).astype(np.int64),
+        object_id=cols[ft.GT_OBJECT_ID].reshape(-1).astype(np.int64),
+        episode=cols["episode_index"].reshape(-1).astype(np.int64),
+        properties=props,
+        affordance_names=tuple(_names(feats[ft.AFFORDANCE], ft.AFFORDANCES, f"dataset at {root}")),
+        category_names=tuple(_names(feats[ft.CATEGORY], ft.CATEGORIES, f"dataset at {root}")),
+        fps=float(info["fps"]),
+    )
+
+
+def _check_files(root: Path, info: dict) -> list[str]:
+    """Check the parquet files of a dataset that passed :func:`check_dataset_root`; return the
+    feature keys stored in ``data/``.
+
+    Every file is read with pyarrow and every listed column is checked (present, no missing
+    values, of its dtype and shape), so a damaged file is named here rather than somewhere
+    inside lerobot. The images are only checked to be embedded; they are decoded once, from
+    what lerobot reads.
     """
     import pyarrow as pa
 
-    root = check_dataset_root(root)
     again = f"record the dataset again with `{record_command(root)} --overwrite`"
-    info = json.loads((root / "meta" / "info.json").read_bytes())
     feats = info["features"]
     for meta_file in [root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))]:
         _read_parquet(meta_file, again)
@@ -527,36 +569,50 @@ def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
         raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
     where = f"dataset at {root}"
     cols = {k: _column(table, k, feats[k], n, where) for k in keys if feats[k]["dtype"] != "image"}
-    images = _decode_images(table.column(ft.IMAGE), tuple(feats[ft.IMAGE]["shape"]), where)
+    _embedded_images(table.column(ft.IMAGE), where)
     names = _names(feats[ft.AFFORDANCE], ft.AFFORDANCES, where)
-    cat_names = _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
+    _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
     for key in (ft.AFFORDANCE, ft.AFFORDANCE_MASK, ft.GT_AFFORDANCE):
         if cols[key].shape[1:] != (len(names),):
             raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
     for key in (ft.CATEGORY, ft.GT_CATEGORY, ft.GT_OBJECT_ID, "episode_index"):
         if key not in cols or cols[key].size != n:
             raise CapError(f"{where}: {key} must hold one value per frame; {again}")
-    props = {
-        k[len("gt.") :]: cols[k]
-        for k in cols
-        if k.startswith("gt.") and k not in (ft.GT_AFFORDANCE, ft.GT_CATEGORY, ft.GT_OBJECT_ID)
-    }
-    return Frames(
-        images=images,
-        state=cols[ft.STATE].astype(np.float32),
-        action=cols[ft.ACTION].astype(np.float32),
-        affordance=cols[ft.AFFORDANCE].reshape(n, -1).astype(np.float32),
-        affordance_mask=cols[ft.AFFORDANCE_MASK].reshape(n, -1).astype(bool),
-        category=cols[ft.CATEGORY].reshape(-1).astype(np.int64),
-        gt_affordance=cols[ft.GT_AFFORDANCE].reshape(n, -1).astype(np.float32),
-        gt_category=cols[ft.GT_CATEGORY].reshape(-1).astype(np.int64),
-        object_id=cols[ft.GT_OBJECT_ID].reshape(-1).astype(np.int64),
-        episode=cols["episode_index"].reshape(-1).astype(np.int64),
-        properties=props,
-        affordance_names=tuple(names),
-        category_names=tuple(cat_names),
-        fps=float(info["fps"]),
-    )
+    return keys
+
+
+def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The columns ``keys`` of the dataset at ``root`` as ``LeRobotDataset`` reads them: the
+    numeric ones as ``(F, *shape)`` arrays of their dtype, the images decoded to (F, H, W, 3) uint8.
+
+    lerobot copies the parquet files into the ``datasets`` cache; that copy goes to a temporary
+    folder, removed afterwards, so loading leaves nothing in the home folder.
+    """
+    import tempfile
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import datasets
+
+    _quiet_datasets()
+    where = f"dataset at {root}"
+    numeric = [k for k in keys if feats[k]["dtype"] != "image"]
+    verbosity = datasets.logging.get_verbosity()
+    # a file datasets cannot cast is logged before it raises; the CapError below says it once
+    datasets.logging.set_verbosity(datasets.logging.CRITICAL)
+    try:
+        with datasets_cache(Path(tempfile.mkdtemp(prefix="cap_torch-datasets-"))):
+            hf = LeRobotDataset(repo_id, root=root).hf_dataset
+            n = len(hf)
+            table = hf.with_format("numpy", columns=numeric)[:]
+            cols = {k: np.asarray(table[k]).astype(feats[k]["dtype"]).reshape(n, *feats[k]["shape"]) for k in numeric}
+            raw = hf.select_columns([ft.IMAGE]).cast_column(ft.IMAGE, datasets.Image(decode=False)).with_format(None)[:][ft.IMAGE]
+            pngs = [item["bytes"] if isinstance(item, dict) else None for item in raw]
+    except Exception as exc:  # noqa: BLE001 - lerobot raises many types for a dataset it cannot open
+        raise CapError(f"lerobot could not open the dataset at {root}: {brief(exc, 200)}") from None
+    finally:
+        datasets.logging.set_verbosity(verbosity)
+    return cols, _decode_pngs(pngs, tuple(feats[ft.IMAGE]["shape"]), where)
 
 
 def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
@@ -650,19 +706,33 @@ def datasets_cache(folder: Path):
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
-    """Decode a parquet column of PNG structs (``{bytes, path}``) into (F, H, W, 3) uint8."""
-    import io
-
+def _embedded_images(column, where: str):
+    """The ``bytes`` field of a parquet column of PNG structs (``{bytes, path}``), every frame's present."""
     import pyarrow as pa
-    from PIL import Image, UnidentifiedImageError
 
     col = column.combine_chunks()
     if not pa.types.is_struct(col.type) or col.type.get_field_index("bytes") < 0:
         raise CapError(f"{where}: column {ft.IMAGE!r} is {col.type}, not embedded images")
-    raw = col.field("bytes").to_pylist()
+    data = col.field("bytes")
+    if data.null_count or col.null_count:
+        i = int(np.flatnonzero(np.asarray(data.is_null().to_numpy(zero_copy_only=False)) | np.asarray(col.is_null().to_numpy(zero_copy_only=False)))[0])
+        raise CapError(f"{where}: frame {i} has no embedded image (recorded by another tool?)")
+    return data
+
+
+def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Decode a parquet column of PNG structs (``{bytes, path}``) into (F, H, W, 3) uint8."""
+    return _decode_pngs(_embedded_images(column, where).to_pylist(), shape, where)
+
+
+def _decode_pngs(pngs: Sequence[bytes | None], shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Decode one PNG per frame into (F, H, W, 3) uint8; each must have ``shape``."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
     out = None  # allocated once the first image has shown the shape is true
-    for i, data in enumerate(raw):
+    for i, data in enumerate(pngs):
         if data is None:
             raise CapError(f"{where}: frame {i} has no embedded image (recorded by another tool?)")
         try:
@@ -672,6 +742,6 @@ def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
         if img.shape != shape:
             raise CapError(f"{where}: the image of frame {i} is {img.shape}, meta/info.json says {list(shape)}")
         if out is None:
-            out = np.empty((len(raw), *shape), dtype=np.uint8)
+            out = np.empty((len(pngs), *shape), dtype=np.uint8)
         out[i] = img
     return out if out is not None else np.zeros((0, *shape), dtype=np.uint8)

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from cap_torch import features as ft
-from cap_torch.data import DatasetWriter, Frames, check_dataset_root, load_frames, split_by_object
+from cap_torch.data import (
+    DatasetWriter,
+    Frames,
+    check_dataset_root,
+    datasets_cache,
+    load_frames,
+    split_by_object,
+)
 from cap_torch.errors import CapError
 
 
@@ -69,7 +76,37 @@ def test_image_stats_are_exact(recorded):
     np.testing.assert_allclose(np.ravel(stats["std"]), imgs.reshape(-1, 3).std(0), rtol=1e-12)
 
 
-def test_plain_lerobot_reads_it(recorded):
+def test_load_frames_gives_what_lerobot_returns(recorded, tmp_path):
+    """Every array of load_frames equals what LeRobotDataset.__getitem__ returns, frame by frame."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root, _ = recorded
+    frames = load_frames(root)
+    with datasets_cache(tmp_path / "cache"):
+        ds = LeRobotDataset("x/y", root=root)
+        items = [ds[i] for i in range(len(ds))]
+    assert len(frames) == len(items) == 42
+
+    def stacked(key):
+        return np.stack([item[key].numpy() for item in items])
+
+    # lerobot returns images as float (3, H, W) in [0, 1], the uint8 pixels divided by 255
+    pixels = np.round(stacked(ft.IMAGE).transpose(0, 2, 3, 1) * 255)
+    np.testing.assert_array_equal(frames.images, pixels.astype(np.uint8))
+    for got, key in [
+        (frames.state, ft.STATE), (frames.action, ft.ACTION), (frames.affordance, ft.AFFORDANCE),
+        (frames.affordance_mask, ft.AFFORDANCE_MASK), (frames.category, ft.CATEGORY),
+        (frames.gt_affordance, ft.GT_AFFORDANCE), (frames.gt_category, ft.GT_CATEGORY),
+        (frames.object_id, ft.GT_OBJECT_ID), (frames.episode, "episode_index"),
+        (frames.properties["mass"], "gt.mass"),
+    ]:
+        want = stacked(key)
+        assert got.size == want.size and np.array_equal(got.reshape(want.shape), want), key
+    assert frames.fps == ds.fps
+    assert not any((tmp_path / "cache").glob("*")), "the datasets cache folder is removed afterwards"
+
+
+def test_plain_lerobot_reads_it(recorded, tmp_path):
     root, _ = recorded
     code = (
         "import sys; from lerobot.datasets.lerobot_dataset import LeRobotDataset;"
@@ -77,7 +114,7 @@ def test_plain_lerobot_reads_it(recorded):
         "assert 'cap_torch' not in sys.modules;"
         "print(len(ds), tuple(item['observation.images.front'].shape), item['affordance'].tolist())"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"HF_HUB_OFFLINE": "1", "PATH": ""})
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"HF_HUB_OFFLINE": "1", "PATH": "", "HF_DATASETS_CACHE": str(tmp_path / "cache")})
     assert out.returncode == 0, out.stderr
     n, shape = out.stdout.split(" (")[0], out.stdout.split("(")[1].split(")")[0]
     assert n == "42" and shape == "3, 12, 12"

@@ -616,10 +616,14 @@ def _mutate_bytes(data: bytes, rng: np.random.Generator) -> bytes:
     return bytes(b)
 
 
+class _Overran(BaseException):
+    """A load past its deadline; not an ``Exception``, so no loader's handler can hide the hang."""
+
+
 @contextlib.contextmanager
 def _deadline(seconds: float):
     def hang(signum, frame):
-        raise TimeoutError(f"a load took longer than {seconds} s")
+        raise _Overran(f"a load took longer than {seconds} s")
 
     old = signal.signal(signal.SIGALRM, hang)
     signal.setitimer(signal.ITIMER_REAL, seconds)
@@ -630,18 +634,21 @@ def _deadline(seconds: float):
         signal.signal(signal.SIGALRM, old)
 
 
-def _fuzz(folder: Path, files: list[tuple[str, float]], load, check, seed: int) -> dict[str, int]:
+def _fuzz(folder: Path, files: list[tuple], load, check, seed: int) -> dict[str, int]:
     """Mutate one file of ``folder`` at a time, ``FUZZ_CASES`` times; ``load(folder)`` must
-    raise :class:`CapError` or return something ``check`` accepts."""
+    raise :class:`CapError` or return something ``check`` accepts.
+
+    ``files`` holds ``(name, weight)`` or ``(name, weight, json_share)``: how often a file is
+    picked, and for a JSON file how often it is mutated as JSON rather than as bytes (0.6)."""
     rng = np.random.default_rng(seed)
-    original = {name: (folder / name).read_bytes() for name, _ in files}
-    weights = np.array([w for _, w in files])
+    original = {entry[0]: (folder / entry[0]).read_bytes() for entry in files}
+    weights = np.array([entry[1] for entry in files])
     outcome = {"error": 0, "loaded": 0}
     failures: list[str] = []
     for case in range(FUZZ_CASES):
-        name = files[int(rng.choice(len(files), p=weights / weights.sum()))][0]
+        name, _, *share = files[int(rng.choice(len(files), p=weights / weights.sum()))]
         data = original[name]
-        use_json = name.endswith(".json") and rng.random() < 0.6
+        use_json = name.endswith(".json") and rng.random() < (share[0] if share else 0.6)
         (folder / name).write_bytes(_mutate_json(data, rng) if use_json else _mutate_bytes(data, rng))
         try:
             with _deadline(FUZZ_SECONDS_PER_INPUT):
@@ -651,7 +658,7 @@ def _fuzz(folder: Path, files: list[tuple[str, float]], load, check, seed: int) 
         except CapError as exc:
             assert str(exc) and "\n" not in str(exc).strip(), str(exc)
             outcome["error"] += 1
-        except Exception:  # noqa: BLE001 - the point of the test: report any other exception
+        except (Exception, _Overran):  # noqa: BLE001 - the point of the test: report any other exception
             failures.append(f"case {case}, {name}: {traceback.format_exc(limit=4)}")
         finally:
             (folder / name).write_bytes(data)
@@ -664,7 +671,11 @@ def test_fuzz_dataset_loader(tmp_path):
     good = load_frames(root)
     data_file = str(sorted(root.glob("data/*/*.parquet"))[0].relative_to(root))
     episodes_file = str(sorted(root.glob("meta/episodes/*/*.parquet"))[0].relative_to(root))
-    files = [("meta/info.json", 4), ("meta/stats.json", 1), (data_file, 4), (episodes_file, 1), ("meta/tasks.parquet", 1)]
+    # A load that passes the file checks opens the dataset through lerobot (about 0.4 s); the
+    # mutations favour what the checks must catch, which a JSON mutation of meta/stats.json
+    # (read by lerobot only) or of an info.json key outside the feature table never is, and
+    # still let about one input in seven through to lerobot.
+    files = [("meta/info.json", 4, 0.25), ("meta/stats.json", 1, 0.1), (data_file, 1), (episodes_file, 2), ("meta/tasks.parquet", 2)]
 
     def check(frames):
         assert isinstance(frames, Frames) and len(frames) == len(good)
@@ -675,6 +686,7 @@ def test_fuzz_dataset_loader(tmp_path):
     seconds = time.perf_counter() - t0
     print(f"dataset loader: {FUZZ_CASES} mutated inputs in {seconds:.1f} s ({outcome})")
     assert outcome["error"] > FUZZ_CASES // 4  # the mutations do reach the checks
+    assert outcome["loaded"] > 0  # and some leave a dataset lerobot reads
     assert seconds < 60
 
 
