@@ -2,9 +2,11 @@
 
     nice -n 19 .venv/bin/python benchmarks/bench_nav.py [--steps N] [--repeats R]
 
-The loop (render, project, classify, update, plan at its replanning rate, steer, physics) runs
-in a tall-grass world with the online learner; the rate is loop steps per wall second (the loop
-ticks at 20 Hz of simulated time, so >= 20 means it keeps up). Planning is timed on a
+The loop (physics and steering every step; render, project, classify and update every
+``perceive_every`` steps; plan at its replanning rate) runs in a tall-grass world with the online
+learner; the rate is loop steps per wall second over the whole stretch (the loop ticks at 20 Hz
+of simulated time, so >= 20 means it keeps up; the median step mixes steps with and without a
+camera frame, so the mean is the figure to read). Planning is timed on a
 1000 x 1000 cell grid (0.1 m cells) with random obstacles, from one corner to the other.
 """
 
@@ -42,6 +44,7 @@ def bench_loop(steps: int, seed: int) -> dict:
         pass
     dt = np.diff(walls)
     out = {k: statistics.median(v) for k, v in nav.times.items() if v}
+    out["perceive_every"], out["replan_every"] = cfg.perceive_every, cfg.planner.replan_every
     out["loop_hz"] = 1.0 / float(np.median(dt)) if len(dt) else float("nan")
     out["loop_hz_mean"] = (len(dt)) / (walls[-1] - walls[0]) if len(dt) else float("nan")
     return out
@@ -76,11 +79,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args()
     loop = bench_loop(a.steps, a.seed)
-    print("loop stages (median ms per call; plan runs every 4th step):")
+    print(f"loop stages (median ms per call; render and perceive run every {loop['perceive_every']} steps, "
+          f"plan every {loop['replan_every']}):")
     for k in ("physics+label", "render", "perceive", "plan", "control", "step"):
         if k in loop:
             print(f"  {k:14s} {loop[k]:7.2f}")
-    print(f"  end-to-end      {loop['loop_hz']:7.1f} Hz median, {loop['loop_hz_mean']:.1f} Hz mean (target >= 20)")
+    print(f"  end-to-end      {loop['loop_hz_mean']:7.1f} Hz mean (target >= 20), {loop['loop_hz']:.1f} Hz median step")
     p = bench_plan(a.repeats)
     print(f"planning 100 x 100 m (1000 x 1000 cells): {p['plan_1000x1000_ms']:.1f} ms median "
           f"(target < 50), path found {p['path_found']} ({p['path_cells']} cells); cost-map inflation "

@@ -1,6 +1,7 @@
 """cap_torch.nav entry point: smoke run, recording, and bad input."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -75,3 +76,11 @@ def test_world_without_a_path_is_a_reported_failure_not_a_hang():
     r = run_world(world, cfg, "height")
     assert not r.success and r.reason in ("no path", "timeout")
     assert time.perf_counter() - t0 < 30
+
+
+def test_seeded_worlds_are_the_same_in_every_interpreter():
+    code = ("from cap_torch.nav.config import WorldConfig; from cap_torch.nav.world import make_world; "
+            "w = make_world(WorldConfig(layout='grass'), 3); print(int(w.terrain.astype(int).sum()), w.goal)")
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                           env={**os.environ, "PYTHONHASHSEED": h}).stdout for h in ("1", "2")}
+    assert len(outs) == 1 and outs.pop().strip()

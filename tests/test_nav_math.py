@@ -203,3 +203,91 @@ def test_empty_demonstration_is_a_clear_error():
         demo_labels(FeatureMap((10, 10), 0.1), [np.zeros((0, 2))], PreferenceConfig())
     with pytest.raises(CapError, match="empty"):
         learn_from_demo([[]], PreferenceConfig(), (10, 10), 0.1, CameraConfig())
+
+
+def test_chroma_histogram_bins_and_ignores_shading():
+    from cap_torch.nav.features import CHROMA_BINS, CHROMA_G, CHROMA_R, chroma_histogram
+
+    # (R, G, B) = (2, 3, 5) / 10 * 255: chromaticity r = 0.2, g = 0.3
+    px = np.array([51.0, 76.5, 127.5], np.float32)
+    r_bin = int((0.2 - CHROMA_R[0]) / (CHROMA_R[1] - CHROMA_R[0]) * CHROMA_BINS)
+    g_bin = int((0.3 - CHROMA_G[0]) / (CHROMA_G[1] - CHROMA_G[0]) * CHROMA_BINS)
+    assert (r_bin, g_bin) == (1, 2)
+    patch = np.stack([px, 0.5 * px, 0.25 * px, np.array([255.0, 0.0, 0.0], np.float32)])[None]  # (1, 4, 3)
+    h = chroma_histogram(patch)[0]
+    assert h.sum() == pytest.approx(1.0)
+    # the three shades of one colour share a bin; pure red (r = 1 > range) clips to the last r bin
+    assert h[r_bin * CHROMA_BINS + g_bin] == pytest.approx(0.75)
+    assert h[(CHROMA_BINS - 1) * CHROMA_BINS + 0] == pytest.approx(0.25)
+    # two patches of disjoint colours are at the chi-square maximum of 2
+    other = chroma_histogram(np.array([[[255.0, 0.0, 0.0]] * 4], np.float32))[0]
+    one = chroma_histogram(np.array([[px] * 4], np.float32))[0]
+    assert chi_square(one, other, parts_=(slice(0, len(one)),), weights=(1.0,)) == pytest.approx(2.0)
+
+
+def test_predicted_obstacles_are_expensive_and_only_hits_are_lethal():
+    from cap_torch.nav.planner import learner_costs
+
+    cfg = PlannerConfig(radius=0.1, unknown_tall=2.0, predicted_obstacle=25.0)
+    cm = np.array([[TRAV, NONTRAV, UNKNOWN, UNKNOWN, NONTRAV, TRAV, TRAV]], np.int8)
+    tall = np.array([[True, True, True, False, True, True, False]])
+    hits = np.array([[False, False, False, False, True, False, False]])
+    lethal, base = learner_costs(cm, tall, hits, cfg, cell=0.1)
+    # cell 1 predicted (and its neighbours within radius 0.1 m), 2 unknown tall, 3 unknown flat,
+    # 4 hit: lethal whatever it is predicted, not an extra soft obstacle
+    np.testing.assert_array_equal(lethal, hits)
+    np.testing.assert_allclose(base, [[25.0, 25.0, 25.0, 1.0, 1.0, 1.0, 1.0]])
+    # a corridor closed by a predicted obstacle is still passable; closed by a hit it is not
+    corridor = np.full((3, 9), TRAV, np.int8)
+    corridor[:, 4] = NONTRAV
+    no_hits, flat = np.zeros((3, 9), bool), np.zeros((3, 9), bool)
+    lethal, base = learner_costs(corridor, flat, no_hits, PlannerConfig(radius=0.05), cell=0.1)
+    path, c = astar(np.where(lethal, np.inf, base), (0, 1), (8, 1))
+    assert path is not None and (4, 1) in path and c == pytest.approx(6 + 2 * (1 + 25) / 2)
+    hit_col = no_hits.copy()
+    hit_col[:, 4] = True
+    lethal, base = learner_costs(corridor, flat, hit_col, PlannerConfig(radius=0.05), cell=0.1)
+    assert astar(np.where(lethal, np.inf, base), (0, 1), (8, 1))[0] is None
+
+
+@pytest.mark.parametrize("ratio, blocked", [(1.29, False), (1.31, True)])
+def test_baseline_detour_verdict_around_its_threshold(ratio, blocked):
+    from cap_torch.nav.experiments import DETOUR_LIMIT, baseline_blocked
+    from cap_torch.nav.loop import RunResult
+
+    assert DETOUR_LIMIT == pytest.approx(1.3)
+    r = RunResult(True, "goal", 20.0, ratio * 10.0, 0, np.zeros((2, 3)), 10.0)
+    assert baseline_blocked(r) is blocked
+    assert baseline_blocked(RunResult(False, "no path", 5.0, 2.0, 0, np.zeros((2, 3)), 10.0))
+
+
+@pytest.mark.parametrize("success, grass_m, expect", [(True, 0.99, False), (True, 1.01, True), (False, 5.0, False)])
+def test_through_grass_verdict_around_its_threshold(success, grass_m, expect):
+    from cap_torch.nav.experiments import GRASS_MIN_M, through_grass
+
+    assert GRASS_MIN_M == pytest.approx(1.0)
+    assert through_grass(success, grass_m) is expect
+
+
+@pytest.mark.parametrize("labels, expect", [([0, 1, 0], 1), ([1, -1], -1), ([0, 0], 0)])
+def test_recorded_frame_keeps_the_strongest_label_and_peak_signals(labels, expect):
+    from cap_torch.nav.loop import frame_record
+    from cap_torch.nav.robot import Signals
+
+    steps = [(lab, Signals(bumper=float(i), current=0.1 * i, slip=0.5 - 0.1 * i, speed=1.0))
+             for i, lab in enumerate(labels)]
+    f = frame_record(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2)), (1.0, 2.0, 0.5), (0.3, 0.1), steps)
+    assert f["label"] == expect
+    assert f["bumper"] == len(labels) - 1 and f["current"] == pytest.approx(0.1 * (len(labels) - 1))
+    assert f["slip"] == pytest.approx(0.5)
+
+
+def test_coarsen_block_costs_hand_worked():
+    from cap_torch.nav.planner import coarsen
+
+    inf = np.inf
+    cost = np.array([[1, 3, inf, inf], [1, 3, inf, inf], [2, 2, 1, 1], [2, inf, 1, 1]], float)
+    # block mean of finite cells, times 1 + (blocked share): 3 of 4 finite -> 2 * 1.25
+    np.testing.assert_array_equal(coarsen(cost, 2), [[2.0, inf], [2.5, 1.0]])
+    # a ragged edge is padded with lethal cells: the corner block holds one finite cell of four
+    np.testing.assert_array_equal(coarsen(np.ones((3, 3)), 2), [[1.0, 1.5], [1.5, 1.75]])

@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     else:
         results = [run_world(world, cfg, cfg.method, record=cfg.record)]
     if cfg.record:
-        write_dataset(cfg.out, [r.frames for r in results], cfg.fps, overwrite=cfg.overwrite)
+        write_dataset(cfg.out, [r.frames for r in results], cfg.fps / cfg.perceive_every, overwrite=cfg.overwrite)
     for r in results:
         print(json.dumps({"success": r.success, "reason": r.reason, "time_s": round(r.time, 2),
                           "path_m": round(r.path_length, 2), "collisions": r.collisions,

@@ -132,12 +132,13 @@ class LearnerConfig:
     height_edges: tuple[float, ...] = (0.15, 0.4, 0.65, 0.9)
     """Inner edges of the 5-bin height histogram, metres above ground."""
     use_colour: bool = True
-    """Append a chromaticity histogram to the height and texture parts."""
-    weights: tuple[float, float, float] = (1.0, 0.5, 1.0)
-    """Weights of the height, texture and colour parts in the distance of eq. 2."""
-    new_cluster: float = 0.25
+    """Append a pixel chromaticity histogram to the height and texture parts."""
+    weights: tuple[float, float, float] = (0.5, 0.25, 1.0)
+    """Weights of the height, texture and colour parts in the distance of eq. 2 (stereo height
+    histograms of one object vary with the view, so height gets less weight than colour)."""
+    new_cluster: float = 0.4
     """A labelled sample farther than this from every cluster of its label starts a new one."""
-    match_radius: float = 0.5
+    match_radius: float = 1.0
     """Clusters within this distance vote on an observation; none within it means unknown."""
     max_clusters: int = 120
     """Clusters kept per label (beyond it a sample joins its nearest cluster)."""
@@ -208,9 +209,13 @@ class PlannerConfig:
     """Cost added next to obstacles, falling to 0 at ``radius + margin``."""
     height_threshold: float = 0.3
     """Stereo height above which the baseline calls a cell an obstacle, metres."""
-    unknown_tall: float = 6.0
-    """Cost of a tall cell the learner cannot classify yet (finite: worth a try if needed)."""
-    replan_every: int = 4
+    unknown_tall: float = 4.0
+    """Cost of a tall cell the learner cannot classify yet (finite: worth a try when the way
+    round is long)."""
+    predicted_obstacle: float = 25.0
+    """Cost of a cell the learner predicts non-traversable but the robot never hit (finite:
+    a prediction can be wrong and is tested when the way round is long; a hit is lethal)."""
+    replan_every: int = 6
     """Loop steps between replans (a blocked path replans at once)."""
     lookahead: float = 1.0
     """Pure-pursuit lookahead distance, metres."""
@@ -218,7 +223,10 @@ class PlannerConfig:
     """Distance to the goal that counts as arrived, metres."""
 
     def __post_init__(self) -> None:
-        _positive(self, "block", "corridor", "radius", "replan_every", "lookahead", "goal_tolerance", "unknown_tall")
+        _positive(self, "block", "corridor", "radius", "replan_every", "lookahead", "goal_tolerance")
+        if not 1 <= self.unknown_tall <= self.predicted_obstacle:
+            raise ConfigError(f"planner.unknown_tall={self.unknown_tall!r} and predicted_obstacle="
+                              f"{self.predicted_obstacle!r} must satisfy 1 <= unknown_tall <= predicted_obstacle")
         if self.margin < 0 or self.margin_cost < 0:
             raise ConfigError(f"planner.margin={self.margin!r} and margin_cost={self.margin_cost!r} must be >= 0")
 
@@ -239,8 +247,10 @@ class NavConfig:
     """Preferability from examples."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """Cost map, A* and path following."""
-    method: Literal["learned", "height"] = "learned"
-    """Traversability for ``run``: the online learner or the fixed height threshold."""
+    method: Literal["learned", "height", "untrained"] = "learned"
+    """Traversability for ``run``: the online learner, the fixed height threshold, or the
+    learner's cost rule with learning switched off (every tall cell stays unclassified; an
+    ablation showing what the learning adds)."""
     seed: int = 0
     """World seed of ``run``; experiments use seeds ``seed .. seed + worlds - 1``."""
     worlds: int = 10
@@ -248,7 +258,10 @@ class NavConfig:
     experiments: tuple[str, ...] = EXPERIMENTS
     """Which experiments ``report`` runs."""
     fps: float = 20.0
-    """Loop rate in simulated time, Hz (render, project, classify, update, plan)."""
+    """Loop rate in simulated time, Hz (physics, labels, steering)."""
+    perceive_every: int = 2
+    """Loop steps per camera frame (render, project, classify, update; also the recording rate);
+    2 gives 10 Hz, above the seed's 4 Hz stereo."""
     physics_dt: float = 0.01
     """Physics step, seconds."""
     time_factor: float = 3.0
@@ -263,10 +276,13 @@ class NavConfig:
     """Replace an existing output dataset."""
 
     def __post_init__(self) -> None:
-        _positive(self, "worlds", "fps", "physics_dt", "time_factor", "no_path_limit")
+        _positive(self, "worlds", "fps", "perceive_every", "physics_dt", "time_factor", "no_path_limit")
         bad = [e for e in self.experiments if e not in EXPERIMENTS]
         if bad:
             raise ConfigError(f"experiments={list(self.experiments)!r}: unknown {bad}; choose from {list(EXPERIMENTS)}")
+        if abs(self.fps / self.perceive_every - round(self.fps / self.perceive_every)) > 1e-9:
+            raise ConfigError(f"fps={self.fps!r} / perceive_every={self.perceive_every!r} must be a whole number "
+                              "of camera frames per second (a recording's frame rate)")
         if self.physics_dt > 0.5 / self.fps:
             raise ConfigError(f"physics_dt={self.physics_dt!r} must be at most half the loop period 1/fps")
 

@@ -1,7 +1,9 @@
 """The three experiments of chapter III over seeded worlds, and the verdicts the report prints.
 
 * ``traverse`` (figure 4): reach a goal behind tall grass with the online learner and with the
-  fixed height-threshold classifier, in the same world.
+  fixed height-threshold classifier, in the same world; in about half the worlds a gap at one
+  side gives the baseline a long way round. The learner's cost rule without learning
+  (``untrained``) runs too, to show what the learning itself adds.
 * ``mulch`` (figures 7-8): a short rough route against a longer mulch road, planned without and
   with the preferability learned from a demonstration on another mulch road.
 * ``trail`` (figures 9-10): a narrow muddy trail followed with the preferability learned from
@@ -21,6 +23,7 @@ from cap_torch.nav.world import T, World, make_world
 
 DETOUR_LIMIT = 1.3  # a baseline path longer than this times the straight line counts as a detour
 TRAVERSE_TARGET = 0.8  # learner success where the baseline fails or detours
+GRASS_MIN_M = 1.0  # a run went "through tall grass" when it drove at least this far on it, m
 ROAD_SHARE = 0.5  # a run "takes the road" when at least this share of its path is on the road
 ROAD_AFTER_TARGET, ROAD_BEFORE_LIMIT = 0.8, 0.2
 TRAIL_TARGET = 0.7  # share of the path on the trail
@@ -41,6 +44,16 @@ def share_on(world: World, traj: np.ndarray, terrain: int) -> float:
 def baseline_blocked(r: RunResult) -> bool:
     """The height baseline failed or detoured by more than ``DETOUR_LIMIT``."""
     return (not r.success) or r.path_length > DETOUR_LIMIT * r.straight
+
+
+def detoured(r: RunResult) -> bool:
+    """Reached the goal, but by a path longer than ``DETOUR_LIMIT`` times the straight line."""
+    return r.success and baseline_blocked(r)
+
+
+def through_grass(success: bool, grass_m: float) -> bool:
+    """Reached the goal having driven at least ``GRASS_MIN_M`` on tall grass (figure 4's claim)."""
+    return bool(success) and grass_m >= GRASS_MIN_M
 
 
 def meets(value: float, target: float, *, at_most: bool = False) -> bool:
@@ -72,20 +85,28 @@ def run_traverse(cfg: NavConfig, seeds, bar=None) -> ExperimentResult:
     out = ExperimentResult("traverse")
     for s in seeds:
         w = _world(cfg, "grass", s, "traverse")
-        res = {m: run_world(w, cfg, m) for m in ("learned", "height")}
+        res = {m: run_world(w, cfg, m) for m in ("learned", "height", "untrained")}
         for m, r in res.items():
+            grass = share_on(w, r.trajectory, T["tall_grass"]) * r.path_length
             out.rows.append({"seed": s, "method": m, "success": r.success, "reason": r.reason,
-                             "path_m": r.path_length, "time_s": r.time, "collisions": r.collisions,
-                             "straight_m": r.straight, "hz": r.steps / max(r.wall, 1e-9)})
-        out.rows[-2]["baseline_blocked"] = out.rows[-1]["baseline_blocked"] = baseline_blocked(res["height"])
-        if len(out.examples) < 3:
+                             "path_m": r.path_length, "detour": r.path_length / r.straight, "grass_m": grass,
+                             "through_grass": through_grass(r.success, grass), "time_s": r.time,
+                             "collisions": r.collisions, "straight_m": r.straight, "hz": r.steps / max(r.wall, 1e-9)})
+        for row in out.rows[-len(res) :]:
+            row["baseline_blocked"] = baseline_blocked(res["height"])
+        # figures: the first two worlds and the first where the baseline goes the long way round
+        if len(out.examples) < 2 or (detoured(res["height"]) and not any(detoured(e[1]["height"]) for e in out.examples)):
             out.examples.append((w, res))
         if bar is not None:
             bar.update(1)
     blocked = [r for r in out.rows if r["method"] == "learned" and r["baseline_blocked"]]
-    rate = float(np.mean([r["success"] for r in blocked])) if blocked else float("nan")
-    out.summary = {"worlds": len(seeds), "baseline_blocked": len(blocked), "learned_success_there": rate,
-                   "target": TRAVERSE_TARGET, "met": bool(blocked) and meets(rate, TRAVERSE_TARGET)}
+    rate = float(np.mean([r["through_grass"] for r in blocked])) if blocked else float("nan")
+    ablated = [r for r in out.rows if r["method"] == "untrained" and r["baseline_blocked"]]
+    ablated_rate = float(np.mean([r["through_grass"] for r in ablated])) if ablated else float("nan")
+    detours = [r for r in out.rows if r["method"] == "height" and r["success"] and r["baseline_blocked"]]
+    out.summary = {"worlds": len(seeds), "baseline_blocked": len(blocked), "baseline_detoured": len(detours),
+                   "learned_success_there": rate, "untrained_success_there": ablated_rate, "target": TRAVERSE_TARGET,
+                   "met": bool(blocked) and meets(rate, TRAVERSE_TARGET)}
     return out
 
 

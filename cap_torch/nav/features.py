@@ -3,8 +3,11 @@
 A frame is cut into ``patch x patch`` pixel patches. Each patch with enough depth returns gives
 one observation of the ground cell under the median of its back-projected points: a 5-bin
 histogram of point heights, an 8-bin histogram of which of eight Laws' masks responds most at
-each pixel, and (optionally) the patch's mean colour (as 4 bins summing to one). Every part sums to one, so the
-chi-square distance of eq. 2 applies to each part.
+each pixel, and (optionally) a histogram of pixel chromaticity ``(R, G) / (R + G + B)`` on a
+``CHROMA_BINS x CHROMA_BINS`` grid. Chromaticity drops brightness, so shading and texture grain
+move a pixel little while a change of material moves it to other bins: two patches of different
+colour get a chi-square distance near 2, not the few hundredths two mean colours would give.
+Every part sums to one, so the chi-square distance of eq. 2 applies to each part.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ _R5 = np.array([1, -4, 6, -4, 1], np.float32)
 # eight zero-mean masks (outer products of Laws' 1D vectors): edges, spots, ripples, both ways
 LAWS = tuple(np.outer(a, b) for a, b in ((_L5, _E5), (_E5, _L5), (_L5, _S5), (_S5, _L5), (_E5, _E5),
                                           (_S5, _S5), (_L5, _R5), (_R5, _L5)))
-N_HEIGHT, N_TEXTURE, N_COLOUR = 5, 8, 4
+CHROMA_BINS = 12
+CHROMA_R, CHROMA_G = (0.15, 0.63), (0.20, 0.68)  # chromaticity ranges binned (outside: edge bins)
+N_HEIGHT, N_TEXTURE, N_COLOUR = 5, 8, CHROMA_BINS * CHROMA_BINS
 
 
 def parts(cfg: LearnerConfig) -> tuple[slice, ...]:
@@ -43,6 +48,20 @@ def laws_argmax(gray: np.ndarray) -> np.ndarray:
     """(H, W) index of the Laws mask with the largest absolute response at each pixel."""
     resp = np.stack([np.abs(cv2.filter2D(gray, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT)) for k in LAWS])
     return resp.argmax(0)
+
+
+def chroma_histogram(rgb: np.ndarray) -> np.ndarray:
+    """(P, CHROMA_BINS**2) normalised histogram of pixel chromaticity of patches ``rgb`` (P, N, 3)."""
+    s = np.maximum(rgb.sum(-1), 1.0)
+    idx = []
+    for ch, (lo, hi) in ((0, CHROMA_R), (1, CHROMA_G)):
+        c = rgb[..., ch] / s
+        idx.append(np.clip(((c - lo) / (hi - lo) * CHROMA_BINS).astype(np.int64), 0, CHROMA_BINS - 1))
+    flat = idx[0] * CHROMA_BINS + idx[1]  # (P, N)
+    P, N = flat.shape
+    h = np.zeros((P, N_COLOUR), np.float32)
+    np.add.at(h, (np.repeat(np.arange(P), N), flat.reshape(-1)), 1.0)
+    return h / N
 
 
 def height_histogram(z: np.ndarray, edges, valid: np.ndarray) -> np.ndarray:
@@ -95,8 +114,7 @@ def patch_features(rgb: np.ndarray, points: np.ndarray, cfg: LearnerConfig, *, c
     t = np.stack([(tex[k] == j).sum(1) for j in range(N_TEXTURE)], 1).astype(np.float32)
     feats.append(t / t.sum(1, keepdims=True))
     if cfg.use_colour:
-        m = col[k].mean(1) / (3 * 255.0)  # (P, 3): mean colour; a 4th bin keeps the darkness
-        feats.append(np.concatenate([m, 1 - m.sum(1, keepdims=True)], 1))
+        feats.append(chroma_histogram(col[k]))
     cells = (iy[k] * nx + ix[k]).astype(np.int64)
     rng = np.hypot(mx[k] - robot_xy[0], my[k] - robot_xy[1]).astype(np.float32)
     return PatchObservations(np.concatenate(feats, 1).astype(np.float32), cells, rng, k)

@@ -1,11 +1,12 @@
 """The perception-learning-planning loop of one run, at ``fps`` in simulated time.
 
 Each step: drive one period and read the robot's signals (:meth:`Navigator.drive`), turn them
-into traversability labels (:meth:`Navigator.label`), render and project the camera
-(:meth:`Navigator.perceive`), rebuild the cost map and replan when due (:meth:`Navigator.plan`),
-and steer along the path (:meth:`Navigator.steer`). ``method="learned"`` plans with the online
+into traversability labels (:meth:`Navigator.label`), render and project the camera every
+``perceive_every`` steps (:meth:`Navigator.perceive`), rebuild the cost map and replan when due
+(:meth:`Navigator.plan`), and steer along the path (:meth:`Navigator.steer`). ``method="learned"`` plans with the online
 learner of section 3.3; ``method="height"`` with a fixed stereo height threshold (the baseline of
-figure 4). Either may add the preferability of eq. 3 from a model learned from a demonstration.
+figure 4); ``method="untrained"`` with the learner's cost rule but no observations learnt, so
+only bumps and stalls inform it. Either may add the preferability of eq. 3 from a model learned from a demonstration.
 """
 
 from __future__ import annotations
@@ -20,10 +21,10 @@ from cap_torch.nav.camera import Camera, backproject
 from cap_torch.nav.config import NavConfig
 from cap_torch.nav.controller import pursue
 from cap_torch.nav.features import patch_features
-from cap_torch.nav.planner import inflate, plan
+from cap_torch.nav.planner import inflate, learner_costs, plan
 from cap_torch.nav.preferability import ColourBayes, FeatureMap, colour_bins
 from cap_torch.nav.robot import Robot, StopDetector
-from cap_torch.nav.traversability import NONTRAV, TRAV, UNKNOWN, TraversabilityLearner
+from cap_torch.nav.traversability import NONTRAV, TRAV, TraversabilityLearner
 from cap_torch.nav.world import World, check_goal, load_model
 
 LABEL_DROVE, LABEL_STOPPED = 1, -1
@@ -48,7 +49,7 @@ class RunResult:
     stage_ms: dict = field(default_factory=dict)  # median ms per stage
     steps: int = 0
     wall: float = 0.0
-    frames: list = field(default_factory=list)  # per-step records when recording
+    frames: list = field(default_factory=list)  # per-camera-frame records when recording
 
 
 class Navigator:
@@ -154,13 +155,11 @@ class Navigator:
         pc, cfg = self.cfg.planner, self.cfg
         ny, nx = self.world.shape
         tall = self.height > pc.height_threshold
-        base = np.ones((ny, nx))
         if self.method == "height":
-            lethal = self.hits | tall
+            lethal, base = self.hits | tall, np.ones((ny, nx))
         else:
-            cm = self.learner.cell_map.reshape(ny, nx)
-            lethal = self.hits | (cm == NONTRAV)
-            base[tall & (cm == UNKNOWN)] = pc.unknown_tall
+            lethal, base = learner_costs(self.learner.cell_map.reshape(ny, nx), tall, self.hits, pc,
+                                         self.world.cfg.cell)
         if self.pref_table is not None:
             p = np.full((ny, nx), cfg.preference.unseen)
             seen = self.fmap.seen
@@ -218,6 +217,8 @@ class Navigator:
         dt = 1 / cfg.fps
         traj = [self.robot.pose.copy()]
         reason = "timeout"
+        rgb = depth = None
+        pending: list = []  # (label, signals) of the loop steps since the last camera frame
         wall0 = time.perf_counter()
         while self.t < t_max:
             t0 = time.perf_counter()
@@ -227,7 +228,10 @@ class Navigator:
             self.times["physics+label"].append((t1 - t0) * 1e3)
             self.t += dt
             self.step_i += 1
-            rgb, depth = self.perceive()
+            pending.append((lab, signals))
+            fresh = rgb is None or self.step_i % cfg.perceive_every == 0
+            if fresh:
+                rgb, depth = self.perceive()
             pose = self.robot.pose
             traj.append(pose.copy())
             if np.hypot(self.goal[0] - pose[0], self.goal[1] - pose[1]) < cfg.planner.goal_tolerance:
@@ -244,10 +248,10 @@ class Navigator:
             self.steer()
             self.times["control"].append((time.perf_counter() - t2) * 1e3)
             self.times["step"].append((time.perf_counter() - t0) * 1e3)
-            if self.record:
-                self.frames.append({"rgb": rgb, "depth": depth, "pose": pose.copy(), "cmd": np.array(self.cmd),
-                                    "label": lab, "bumper": signals.bumper, "current": signals.current,
-                                    "slip": signals.slip})
+            if fresh:
+                if self.record:
+                    self.frames.append(frame_record(rgb, depth, pose, self.cmd, pending))
+                pending = []
             if progress is not None:
                 progress(self)
         traj = np.array(traj)
@@ -266,6 +270,17 @@ class Navigator:
             stage_ms={k: float(np.median(v)) for k, v in self.times.items() if v}, steps=self.step_i,
             wall=time.perf_counter() - wall0, frames=self.frames,
         )
+
+
+def frame_record(rgb, depth, pose, cmd, steps: list) -> dict:
+    """One recorded camera frame with the robot's signals of the loop ``steps`` (label, Signals)
+    since the previous frame: the label is -1 if any step was stopped, else 1 if any drove
+    freely, else 0; bumper force, current and slip are their peaks."""
+    labs = [lab for lab, _ in steps]
+    label = LABEL_STOPPED if LABEL_STOPPED in labs else LABEL_DROVE if LABEL_DROVE in labs else 0
+    return {"rgb": rgb, "depth": depth, "pose": np.asarray(pose).copy(), "cmd": np.array(cmd), "label": label,
+            "bumper": max(s.bumper for _, s in steps), "current": max(s.current for _, s in steps),
+            "slip": max(s.slip for _, s in steps)}
 
 
 def run_world(world: World, cfg: NavConfig, method: str = "learned", pref: ColourBayes | None = None,

@@ -38,6 +38,25 @@ def inflate(lethal: np.ndarray, base: np.ndarray, cfg: PlannerConfig, cell: floa
     return cost
 
 
+def learner_costs(cell_map: np.ndarray, tall: np.ndarray, hits: np.ndarray, cfg: PlannerConfig,
+                  cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lethal, base) grids (ny, nx) of the online learner's cost map.
+
+    Only cells the robot was stopped by (``hits``) are lethal. A cell the learner predicts
+    non-traversable (``cell_map == 0``) costs ``predicted_obstacle``, grown by ``radius`` so the
+    chassis keeps clear of it; a tall cell it cannot classify (``cell_map == -1``) costs
+    ``unknown_tall``; everything else 1. Predictions stay finite because section 3.3's robot
+    learns by trying: a wrong prediction must be testable, or it is never corrected.
+    """
+    base = np.ones(cell_map.shape)
+    base[tall & (cell_map == -1)] = cfg.unknown_tall
+    predicted = (cell_map == 0) & ~hits
+    if predicted.any():
+        near = cv2.distanceTransform((~predicted).astype(np.uint8), cv2.DIST_L2, 5) * cell <= cfg.radius
+        base[near] = np.maximum(base[near], cfg.predicted_obstacle)
+    return hits.copy(), base
+
+
 def graph(cost: np.ndarray, cells: np.ndarray | None = None):
     """(cells, CSR matrix) of the move graph among ``cells`` (flat indices; all by default).
 
@@ -139,11 +158,11 @@ def coarsen(cost: np.ndarray, k: int) -> np.ndarray:
     """(ceil(ny/k), ceil(nx/k)) block costs: mean of the finite cells, inf if all lethal."""
     ny, nx = cost.shape
     py, px = -ny % k, -nx % k
-    c = np.pad(cost, ((0, py), (0, px)), constant_values=np.inf)
-    c = c.reshape(c.shape[0] // k, k, c.shape[1] // k, k).swapaxes(1, 2).reshape(c.shape[0] // k, c.shape[1] // k, -1)
+    c = np.pad(cost, ((0, py), (0, px)), constant_values=np.inf) if py or px else cost
     fin = np.isfinite(c)
-    n = fin.sum(-1)
-    s = np.where(fin, c, 0).sum(-1)
+    blocks = (c.shape[0] // k, k, c.shape[1] // k, k)  # summed in place of a (by, bx, k*k) copy
+    n = fin.reshape(blocks).sum((1, 3))
+    s = np.where(fin, c, 0).reshape(blocks).sum((1, 3))
     with np.errstate(invalid="ignore", divide="ignore"):
         out = s / n * (1 + (k * k - n) / (k * k))  # blocks half blocked cost about 1.5x
     out[n == 0] = np.inf

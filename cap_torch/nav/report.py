@@ -37,7 +37,7 @@ def figure_traverse(ex: E.ExperimentResult, out: Path) -> list[str]:
     for world, res in ex.examples:
         fig, ax = plt.subplots(1, 3, figsize=(12, 5.5))
         ax[0].imshow(_terrain_rgb(world), origin="lower", extent=_extent(world))
-        for m, col in (("learned", "tab:blue"), ("height", "tab:red")):
+        for m, col in (("learned", "tab:blue"), ("height", "tab:red"), ("untrained", "tab:gray")):
             tr = res[m].trajectory
             ax[0].plot(tr[:, 0], tr[:, 1], color=col, lw=2, label=f"{m}: {res[m].reason}")
         ax[0].plot(*world.goal, "w*", ms=14)
@@ -106,7 +106,7 @@ def write_report(cfg: NavConfig, out: Path, progress: bool = True) -> Path:
     t0 = time.perf_counter()
     parts = ["# Outdoor navigation: chapter III experiments", "",
              f"{cfg.worlds} seeded worlds per experiment (seeds {seeds[0]}..{seeds[-1]}); loop at {cfg.fps:g} Hz "
-             "simulated time. Regenerate with `python -m cap_torch.nav report --out docs/nav`.", ""]
+             f"simulated time, camera and learner at {cfg.fps / cfg.perceive_every:g} Hz. Regenerate with `python -m cap_torch.nav report --out docs/nav`.", ""]
     for name in cfg.experiments:
         bar = tqdm(total=len(seeds), desc=name, disable=not progress)
         ex = E.RUNNERS[name](cfg, seeds, bar)
@@ -116,13 +116,23 @@ def write_report(cfg: NavConfig, out: Path, progress: bool = True) -> Path:
             figs = figure_traverse(ex, out)
             parts += ["## (a) Figure 4: a goal behind tall grass", "",
                       f"Baseline (height threshold {cfg.planner.height_threshold} m) failed or detoured by more than "
-                      f"{E.DETOUR_LIMIT - 1:.0%} in {s['baseline_blocked']} of {s['worlds']} worlds; there the online "
-                      f"learner reached the goal in {s['learned_success_there']:.0%} (target >= "
-                      f"{E.TRAVERSE_TARGET:.0%}): {_verdict(s['met'])}.", ""]
-            lr = [r for r in ex.rows if r["method"] == "learned"]
-            hr = [r for r in ex.rows if r["method"] == "height"]
-            for label, rr in (("online learner", lr), ("height threshold", hr)):
-                parts.append(f"- {label}: success {np.mean([r['success'] for r in rr]):.0%}, mean path "
+                      f"{E.DETOUR_LIMIT - 1:.0%} in {s['baseline_blocked']} of {s['worlds']} worlds (of them "
+                      f"{s['baseline_detoured']} reached the goal by the long way round a gap in the grass); there the "
+                      f"online learner reached the goal through tall grass (>= {E.GRASS_MIN_M:g} m driven on it) in "
+                      f"{s['learned_success_there']:.0%} (target >= {E.TRAVERSE_TARGET:.0%}): {_verdict(s['met'])}.",
+                      "", "The learner starts with no clusters and learns only from its own drives (traversable) and "
+                      "bumps or stalls (non-traversable). Only cells it was stopped by are lethal; a cell it predicts "
+                      f"non-traversable costs {cfg.planner.predicted_obstacle:g} and an unclassified tall cell "
+                      f"{cfg.planner.unknown_tall:g} (open ground 1). The baseline plans with the fixed stereo height "
+                      "threshold and its own bumps.", ""]
+            parts += [f"Ablation: the same cost rule with learning switched off (`untrained`: every tall cell "
+                      "stays unclassified, only bumps and stalls count) reached the goal through grass in "
+                      f"{s['untrained_success_there']:.0%} of those worlds.", ""]
+            for label, m in (("online learner", "learned"), ("height threshold", "height"),
+                             ("untrained (ablation)", "untrained")):
+                rr = [r for r in ex.rows if r["method"] == m]
+                parts.append(f"- {label}: success {np.mean([r['success'] for r in rr]):.0%} (through grass "
+                             f"{np.mean([r['through_grass'] for r in rr]):.0%}), mean path "
                              f"{np.mean([r['path_m'] for r in rr]):.1f} m, mean time {np.mean([r['time_s'] for r in rr]):.1f} s, "
                              f"mean collisions {np.mean([r['collisions'] for r in rr]):.1f}")
         elif name == "mulch":

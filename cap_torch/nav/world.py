@@ -9,12 +9,18 @@ Types differ in appearance (ground texture and geom colour), height and drivabil
 * tall and not drivable: dense tall grass (visual only, drag beyond the motors' force) and
   bushes, trees and piles (rigid geoms that stop the robot at the bumper).
 
+The ``grass`` layout (figure 4) lays a band of tall grass with dense clumps across the field
+between two bush walls, and a first, thin strip of tall grass soon after the start; in about
+half the seeds (``GAP_SHARE``) a gap at one side of the band gives a way round, a long one, as
+the goal then sits just behind the band.
+
 The robot learns none of this directly: the drag map and the rigid geoms only shape what the
 physics does to it (:mod:`cap_torch.nav.robot`).
 """
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,6 +60,7 @@ DRIVABLE = np.array([t.drivable for t in TERRAINS])
 PREFERRED = np.array([t.preferred for t in TERRAINS])
 TALL = np.array([t.height > 0 for t in TERRAINS])
 ROAD_WIDTH = 1.6  # m, mulch road
+GAP_SHARE, GAP_WIDTH = 0.5, 2.0  # grass worlds with a way round the band (a long one), and its width, m
 TRAIL_WIDTH = 1.2  # m, muddy trail
 
 
@@ -159,7 +166,8 @@ def _scatter(rng, grid, c, n, kinds, keep_clear: list[tuple[float, float, float]
 
 def make_world(cfg: WorldConfig, seed: int) -> World:
     """The world of layout ``cfg.layout`` drawn from ``seed``."""
-    rng = np.random.default_rng([seed, 11, hash(cfg.layout) % 1000])
+    # zlib.crc32, not hash(): str hashes change with every interpreter (PYTHONHASHSEED)
+    rng = np.random.default_rng([seed, 11, zlib.crc32(cfg.layout.encode()) % 1000])
     c, sx, sy = cfg.cell, cfg.size_x, cfg.size_y
     nx, ny = int(round(sx / c)), int(round(sy / c))
     grid = np.full((ny, nx), T["short_grass"], dtype=np.int8)
@@ -184,6 +192,16 @@ def make_world(cfg: WorldConfig, seed: int) -> World:
         grid[:, -int(0.6 / c) :] = T["bush"]
         _scatter(rng, grid, c, int(sx * sy / 60), ["pile", "bush", "tree"], clear, (1.0, 3.5, sx - 1.0, y0 - 0.5))
         _scatter(rng, grid, c, int(sx * sy / 60), ["pile", "bush", "tree"], clear, (1.0, y1 + 0.5, sx - 1.0, sy))
+        if rng.random() < GAP_SHARE:  # a gap in the grass at one side and the goal just behind the band
+            x0 = 0.5 if rng.random() < 0.5 else sx - 0.5 - GAP_WIDTH  # on the 0.5 m vegetation blocks
+            # the gap and its approaches are kept clear of obstacles, so the way round is really open
+            grid[int((y0 - 1.5) / c) : int((y1 + 1.5) / c), int(x0 / c) : int((x0 + GAP_WIDTH) / c)] = T["short_grass"]
+            goal = (sx / 2, y1 + 2.5)
+            _disk(grid, goal[0], goal[1], 1.2, T["short_grass"], c)
+        # a first strip of tall grass across the way soon after the start (figure 4's rows 1-2: the
+        # robot meets grass before the band), wide enough that the way round it is long
+        _ellipse(grid, sx / 2 + rng.uniform(-1.0, 1.0), start[1] + rng.uniform(2.6, 3.2), rng.uniform(4.5, 5.5),
+                 rng.uniform(0.5, 0.7), T["tall_grass"], c, where=[T["short_grass"], T["bare"]])
     elif lay == "mulch":
         side = rng.choice([-1.0, 1.0])
         amp = rng.uniform(3.6, 4.4)
