@@ -3,9 +3,7 @@
 import numpy as np
 import torch
 
-from cap_torch.models import CAPModel, ModelConfig
-from cap_torch.models import ood
-from cap_torch.models.training import fit_feature_density, frame_tensors
+from cap_torch.models import CAPModel, ModelConfig, ood
 from cap_torch.models.synthetic import synthetic_frames
 
 
@@ -35,10 +33,9 @@ def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
     pixels = torch.from_numpy(frames.images[:5]).permute(0, 3, 1, 2).float() / 255
     feats = ood.stage_features(model.encoder, pixels)
     assert feats.shape == (5, 12)
-    x = model.encoder.features[:2](((pixels - 0.5) / 0.25))
+    x = model.encoder.features[:2]((pixels - 0.5) / 0.25)
     torch.testing.assert_close(feats[:, :4], x.mean(dim=(2, 3)))
-    data = frame_tensors(frames, cfg)
-    fit_feature_density(model, data, quantile=0.01)
+    ood.fit_feature_density(model, frames.images, quantile=0.01)
     assert model.out_of_distribution(frames.images).float().mean() <= 0.05  # ~1% of training frames
     noisy = np.clip(frames.images.astype(int) + np.random.default_rng(1).normal(0, 60, frames.images.shape), 0, 255).astype(np.uint8)
     assert model.out_of_distribution(noisy).float().mean() > 0.5  # an untrained tiny encoder already sees the noise

@@ -55,3 +55,18 @@ def gaussian_score(features: torch.Tensor, means: torch.Tensor, chol: torch.Tens
     white = torch.linalg.solve_triangular(chol, diff.reshape(b * n, f).T, upper=False)  # (F, B * N)
     d2 = white.square().sum(0).reshape(b, n)  # (B, N)
     return -0.5 * d2.min(dim=1).values
+
+
+@torch.no_grad()
+def fit_feature_density(model, images, *, quantile: float, batch_size: int = 512) -> None:
+    """Fit ``model``'s feature-density flag on its training frames ``images``: a
+    Gaussian per model category (posterior argmax; one for DP), and its threshold at
+    ``quantile`` of the training frames' scores."""
+    enc = model.encoders[0] if model.separate else model.encoder
+    feats = model._batched(images, lambda p: stage_features(enc, p), batch_size)  # (F, C)
+    labels = model.factors(images, batch_size=batch_size)[0].argmax(1)  # (F,)
+    mean, chol = fit_gaussians(feats, labels, model.config.n_categories)
+    model.ood_feature_mean.copy_(mean)
+    model.ood_feature_chol.copy_(chol)
+    scores = gaussian_score(feats, mean, chol)
+    model.ood_feature_threshold.fill_(float(torch.quantile(scores.double(), quantile)))

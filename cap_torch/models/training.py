@@ -25,10 +25,12 @@ from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
+from cap_torch.models import ood
 from cap_torch.models.calibration import fit_temperature, fit_track_correlation
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
 from cap_torch.models.encoder import augment
+from cap_torch.models.tensorboard import log_evaluation
 
 #: TrainConfig keys that may differ between a run and its resumption.
 _RESUME_FREE = ("device", "num_threads", "eval_batch_size")
@@ -308,27 +310,10 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
     if model.has_categories:
         lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
         model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
-    fit_feature_density(model, data, quantile=model_cfg.ood_quantile, batch_size=train_cfg.eval_batch_size)
+    ood.fit_feature_density(model, data.images, quantile=model_cfg.ood_quantile, batch_size=train_cfg.eval_batch_size)
     if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
         fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
         fit_track_correlation(model, vdata, batch_size=train_cfg.eval_batch_size)
-
-
-@torch.no_grad()
-def fit_feature_density(model: CAPModel, data: FrameTensors, *, quantile: float, batch_size: int = 512) -> None:
-    """Fit the feature-density flag (:mod:`cap_torch.models.ood`) on the training frames: a
-    Gaussian per model category (posterior argmax; one for DP), and its threshold at
-    ``quantile`` of the training frames' scores."""
-    from cap_torch.models import ood
-
-    enc = model.encoders[0] if model.separate else model.encoder
-    feats = model._batched(data.images, lambda p: ood.stage_features(enc, p), batch_size)  # (F, C)
-    labels = model.factors(data.images, batch_size=batch_size)[0].argmax(1)  # (F,)
-    mean, chol = ood.fit_gaussians(feats, labels, model.config.n_categories)
-    model.ood_feature_mean.copy_(mean)
-    model.ood_feature_chol.copy_(chol)
-    scores = ood.gaussian_score(feats, mean, chol)
-    model.ood_feature_threshold.fill_(float(torch.quantile(scores.double(), quantile)))
 
 
 def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:
@@ -421,7 +406,7 @@ def fit(
             running = {}
             bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
             if writer is not None:
-                _log_eval(writer, record, ev, run.step, model_cfg)
+                log_evaluation(writer, record, ev, run.step, model_cfg)
         if run.step % train_cfg.checkpoint_every == 0 or at_end:
             check_finite(model, run.step, last)
             run.elapsed = time.perf_counter() - t0
@@ -432,36 +417,3 @@ def fit(
     model.load_state_dict(run.best_state)
     calibrate(model, data, vdata, model_cfg, train_cfg)
     return model.eval(), run.history
-
-
-def _log_eval(writer, record: dict, ev, step: int, cfg: ModelConfig) -> None:
-    for k, v in record.items():
-        if k.startswith(("train/error", "val/")) and isinstance(v, float) and math.isfinite(v):
-            writer.add_scalar(k, v, step)
-    if ev is not None and ev.confusion is not None:
-        writer.add_image("val/confusion", confusion_image(ev.confusion, cfg), step, dataformats="HWC")
-
-
-def confusion_image(conf: np.ndarray, cfg: ModelConfig) -> np.ndarray:
-    """The category confusion matrix (rows true, columns predicted) as an RGB uint8 image."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4, 4), dpi=80)
-    rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
-    ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
-    names = list(cfg.categories)
-    ax.set_xticks(range(conf.shape[1]), names[: conf.shape[1]] if cfg.fixed_labels else range(conf.shape[1]), rotation=90)
-    ax.set_yticks(range(conf.shape[0]), names[: conf.shape[0]])
-    for i in range(conf.shape[0]):
-        for j in range(conf.shape[1]):
-            ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=7)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    fig.tight_layout()
-    fig.canvas.draw()
-    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
-    return img

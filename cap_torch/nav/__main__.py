@@ -21,6 +21,9 @@ USAGE = "usage: python -m cap_torch.nav run|learn|report [--config PRESET] [--ke
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in ("-h", "--help"):
+        print(__doc__.strip() + "\n\n" + USAGE + "\nSettings: the [nav] table of configs/default.toml (nested keys with dots).")
+        return
     if not args or args[0] not in ("run", "learn", "report"):
         raise CapError(f"expected a subcommand run, learn or report; {USAGE}")
     cmd, rest = args[0], args[1:]
