@@ -1,6 +1,7 @@
 """The feature-density out-of-distribution flag against direct linear algebra."""
 
 import numpy as np
+import pytest
 import torch
 
 from cap_torch.models import CAPModel, ModelConfig, ood
@@ -32,9 +33,14 @@ def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
     frames = synthetic_frames(4, 6, image_size=16, seed=0)
     pixels = torch.from_numpy(frames.images[:5]).permute(0, 3, 1, 2).float() / 255
     feats = ood.stage_features(model.encoder, pixels)
-    assert feats.shape == (5, 12)
-    x = model.encoder.features[:2]((pixels - 0.5) / 0.25)
-    torch.testing.assert_close(feats[:, :4], x.mean(dim=(2, 3)))
+    assert feats.shape == (5, 15)
+    x0 = (pixels - 0.5) / 0.25
+    x = model.encoder.features[:2](x0)
+    torch.testing.assert_close(feats[:, 3:7], x.mean(dim=(2, 3)))
+    # high-pass energy: at one interior pixel by hand, then its mean over the frame
+    hp = (x0 - torch.nn.functional.avg_pool2d(x0, 3, 1, 1, count_include_pad=False)).abs()
+    assert float(hp[0, 1, 5, 7]) == pytest.approx(abs(float(x0[0, 1, 5, 7] - x0[0, 1, 4:7, 6:9].mean())), rel=1e-5)
+    torch.testing.assert_close(feats[:, :3], hp.mean(dim=(2, 3)))
     ood.fit_feature_density(model, frames.images, quantile=0.01)
     assert model.out_of_distribution(frames.images).float().mean() <= 0.05  # ~1% of training frames
     noisy = np.clip(frames.images.astype(int) + np.random.default_rng(1).normal(0, 60, frames.images.shape), 0, 255).astype(np.uint8)

@@ -82,7 +82,7 @@ class CAPModel(nn.Module):
         # frame correlation within an object's track (cap_torch.inference.fuse_tracks)
         self.register_buffer("track_correlation", torch.tensor(0.5))
         # the feature-density flag (cap_torch.models.ood), fitted by fit() on the training frames
-        f = sum(c.channels)
+        f = 3 + sum(c.channels)  # cap_torch.models.ood.stage_features
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))

@@ -4,7 +4,8 @@ features, a stronger flag than log p(z) alone.
 log p(z) under the category mixtures (eq. 49's densities) is trained to separate categories
 in the low-dimensional z, so shifts that keep z inside some category (a lower camera, more
 sensor noise) go unnoticed. The features of every encoder stage, mean-pooled over the image,
-keep what z throws away: noise energy, scale and layout statistics. After training, one
+keep what z throws away: scale and layout statistics; the image's own high-pass energy is
+added for what the encoder is trained to be blind to (sensor noise). After training, one
 Gaussian per category with a shared covariance (the model's own categories, assigned by the
 posterior argmax; one Gaussian for DP) is fitted to the training frames' pooled features; a
 frame's score is its log density under the closest Gaussian, -1/2 min_c (f - mu_c)^T S^-1
@@ -14,15 +15,24 @@ frame's score is its log density under the closest Gaussian, -1/2 min_c (f - mu_
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 #: Shrinkage of the shared covariance towards its mean diagonal (keeps it well conditioned).
 SHRINKAGE = 0.05
 
 
+def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference between each pixel and its 3x3 neighbourhood mean, per channel:
+    ``(B, 3)`` from ``(B, 3, H, W)``. Sensor noise and blur move it; the encoder, trained to
+    ignore them, does not see them."""
+    return (x - F.avg_pool2d(x, 3, stride=1, padding=1, count_include_pad=False)).abs().mean(dim=(2, 3))
+
+
 def stage_features(encoder, pixels: torch.Tensor) -> torch.Tensor:
-    """Mean-pooled activations after every stride-2 stage of ``encoder``: ``(B, sum(channels))``."""
+    """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
+    of ``encoder``: ``(B, 3 + sum(channels))``."""
     x = (pixels - 0.5) / 0.25  # as Encoder.forward
-    pooled = []
+    pooled = [high_pass_energy(x)]
     blocks = list(encoder.features)
     per_stage = len(blocks) // len(encoder.stage_channels)
     for i, block in enumerate(blocks):
