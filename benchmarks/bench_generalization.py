@@ -68,8 +68,22 @@ VARIANTS: dict[str, list[str]] = {
     "residual": ["--model.residual=true"],
     "dropout": ["--model.dropout=0.3"],
     "long": ["--fit.steps=2400"],
+    "no_ema": ["--fit.ema_decay=0"],
+}
+#: The learning curve's training settings (those of its first runs: raw weights, no calibration).
+CURVE = ["--fit.ema_decay=0", "--fit.calibrate=false"]
+#: What a variant's rows mean in the report.
+LABELS = {
+    "baseline": "the default preset (1,000-episode recording, EMA, calibrated)",
+    "r287_baseline": "287-episode recording, previous default (raw weights, uncalibrated)",
+    "r287_ema": "287-episode recording, + weight EMA 0.99",
+    "r287_zoom": "287-episode recording, + zoom augmentation 0.25",
+    "r287_shallow": "287-episode recording, no stride-1 blocks",
+    "r287_residual": "287-episode recording, residual stride-1 blocks",
 }
 CACHE = ROOT / "results" / "generalization"
+#: The frame- and object-level targets the main job aims at (CA-full on new objects).
+TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
 
 
 def recording(name: str, preset: str = "default") -> Path:
@@ -120,7 +134,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     path = CACHE / tag / f"{learner}-seed{seed}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    overrides = [*VARIANTS[variant], f"--split_seed={seed}", f"--fit.seed={seed}", "--fit.num_threads=2"]
+    overrides = [*(CURVE if curve else VARIANTS[variant]), f"--split_seed={seed}", f"--fit.seed={seed}", "--fit.num_threads=2"]
     if steps:
         overrides.append(f"--fit.steps={steps}")
     cfg = load_config(JobConfig, "train", preset, overrides)
@@ -219,7 +233,13 @@ def curve_plot(rows, out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    points = sorted(int(v[5:]) for v in rows if v.startswith("curve"))
+    # the curve's own runs, plus the previous default (same training settings): its training
+    # split of the 287-episode recording holds 25 objects per category
+    sources = {int(v[5:]): v for v in rows if v.startswith("curve")}
+    if "r287_baseline" in rows:
+        first = next(iter(rows["r287_baseline"].values()))[0]
+        sources.setdefault(round(first["n_train_objects"] / 7), "r287_baseline")
+    points = sorted(sources)
     if not points:
         return []
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), layout="constrained")
@@ -228,7 +248,7 @@ def curve_plot(rows, out: Path) -> list[str]:
     for learner in ("ca_full", "ca_chain", "dp"):
         xs, ys = [], {m: [] for m in ("frame-average", "frame-group", "object-group")}
         for n in points:
-            runs = rows[f"curve{n}"].get(learner)
+            runs = rows[sources[n]].get(learner)
             if not runs:
                 continue
             xs.append(n)
@@ -242,6 +262,11 @@ def curve_plot(rows, out: Path) -> list[str]:
             ax.set_xscale("log")
             ax.set_title(f"new objects: {m.replace('-', ' ')} error (%)")
             ax.set_xlabel("training objects per category")
+    for ax, target in zip(axes, TARGETS.values()):
+        ax.axhline(100 * target, color="grey", linestyle="--", linewidth=1, label="target")
+        ax.set_xticks(points, [str(p) for p in points])
+        ax.minorticks_off()
+        ax.set_ylim(bottom=0)
     axes[0].legend()
     fig.savefig(out, dpi=110)
     plt.close(fig)
@@ -250,7 +275,7 @@ def curve_plot(rows, out: Path) -> list[str]:
 
 def report(out_dir: Path) -> Path:
     rows = load_cache()
-    variants = [v for v in VARIANTS if v in rows]
+    variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and not v.startswith("curve"))
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
@@ -267,12 +292,16 @@ def report(out_dir: Path) -> Path:
         "the feature-density flag (`CAPModel.out_of_distribution`) and -log p(z), each separating `shifted`",
         "from `new` frames.",
         "",
-        table(rows, variants),
+        table(rows, list(dict.fromkeys(variants))),
+        "",
+        *[f"- `{v}`: {LABELS.get(v, ' '.join(VARIANTS.get(v, [])) or 'the default preset')}" for v in dict.fromkeys(variants)],
         "",
     ]
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",
-                 "selection on the default recording's validation objects; scored on `new`.", "",
+                 "selection on the default recording's validation objects; scored on `new`; raw weights, uncalibrated",
+                 "(the previous default's settings). The 25-objects point is the previous default run (`r287_baseline`):",
+                 "the training split of the 287-episode recording.", "",
                  *curve_lines, "", "![learning curve](figures/learning_curve.png)", ""]
     path = out_dir / "generalization.md"
     write_text_atomic(path, "\n".join(text))
@@ -302,7 +331,7 @@ def main() -> None:
                   f"ECE {r['raw']['new']['ece']:.3f} -> {r['calibrated']['new']['ece']:.3f}, {r['train_frames_per_s']:.0f} frames/s", flush=True)
     print(f"wrote {report(Path(args.out))}")
     rows = load_cache()
-    print(table(rows, [v for v in VARIANTS if v in rows]))
+    print(table(rows, [v for v in [*VARIANTS, *LABELS] if v in rows]))
 
 
 if __name__ == "__main__":
