@@ -48,11 +48,9 @@ def test_fit_learns_and_selects_by_validation(trained, splits):
     assert np.isfinite(float(model.ood_threshold))
 
 
-def test_resume_after_interruption_is_bit_identical(splits, tmp_path, monkeypatch):
-    train, val, _ = splits
-    mcfg, tcfg = ModelConfig(**TINY), TrainConfig(**FAST)
+def _interrupted_then_resumed(train, val, mcfg, tcfg, tmp_path, monkeypatch):
+    """A reference run, and the same run killed after 4 updates and resumed from its checkpoint."""
     ref, ref_hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "a")
-
     real_update, calls = training.update, []
 
     def dying_update(*args, **kwargs):
@@ -67,11 +65,27 @@ def test_resume_after_interruption_is_bit_identical(splits, tmp_path, monkeypatc
     monkeypatch.setattr(training, "update", real_update)
     assert torch.load(tmp_path / "b" / "last" / STATE_FILE, weights_only=True)["step"] == 4
     resumed, hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "b")
+    return ref, ref_hist, resumed, hist
+
+
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_resume_after_interruption_is_bit_identical(splits, tmp_path, monkeypatch, ema_decay):
+    train, val, _ = splits
+    mcfg, tcfg = ModelConfig(**TINY), TrainConfig(**{**FAST, "ema_decay": ema_decay})
+    ref, ref_hist, resumed, hist = _interrupted_then_resumed(train, val, mcfg, tcfg, tmp_path, monkeypatch)
     a, b = ref.state_dict(), resumed.state_dict()
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
     assert [h["val/error/average"] for h in hist] == [h["val/error/average"] for h in ref_hist]
+
+
+def test_ema_keeps_the_weight_average(splits):
+    train, val, _ = splits
+    mcfg = ModelConfig(**TINY)
+    averaged, _ = fit(train, val, mcfg, TrainConfig(**{**FAST, "ema_decay": 0.9}), progress=False)
+    plain, _ = fit(train, val, mcfg, TrainConfig(**FAST), progress=False)
+    assert not torch.equal(averaged.encoder.proj.weight, plain.encoder.proj.weight)
 
 
 def test_resume_refuses_another_config_and_keeps_the_checkpoint(splits, tmp_path):
@@ -270,30 +284,6 @@ def test_weights_that_go_non_finite_are_never_saved(splits, tmp_path):
     with pytest.raises(CapError, match="diverged at step"):
         fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "lr": float("inf"), "warmup_steps": 0}), progress=False, checkpoint_dir=tmp_path)
     assert not (tmp_path / "last").exists()
-
-
-def test_ema_run_resumes_bit_identically(splits, tmp_path, monkeypatch):
-    train, val, _ = splits
-    mcfg, tcfg = ModelConfig(**TINY), TrainConfig(**{**FAST, "ema_decay": 0.9})
-    ref, ref_hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "a")
-    plain, _ = fit(train, val, mcfg, TrainConfig(**FAST), progress=False)
-    assert not torch.equal(ref.encoder.proj.weight, plain.encoder.proj.weight)  # the average is what is kept
-    real_update, calls = training.update, []
-
-    def dying_update(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 5:
-            raise KeyboardInterrupt
-        return real_update(*args, **kwargs)
-
-    monkeypatch.setattr(training, "update", dying_update)
-    with pytest.raises(KeyboardInterrupt):
-        fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "b")
-    monkeypatch.setattr(training, "update", real_update)
-    resumed, hist = fit(train, val, mcfg, tcfg, progress=False, checkpoint_dir=tmp_path / "b")
-    for k, v in ref.state_dict().items():
-        assert torch.equal(v, resumed.state_dict()[k]), k
-    assert [h["val/error/average"] for h in hist] == [h["val/error/average"] for h in ref_hist]
 
 
 def test_temperatures_minimise_the_held_out_nll_against_a_grid():
