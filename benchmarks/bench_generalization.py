@@ -216,7 +216,8 @@ def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
     head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "ECE new (raw → calibrated)", "OOD AUROC features", "OOD AUROC log p(z)", "frames/s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for variant in names:
-        for learner, runs in rows.get(variant, {}).items():
+        order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
+        for learner, runs in sorted(rows.get(variant, {}).items(), key=lambda kv: order.get(kv[0], 3)):
             cells = [_cell([_get(r, *c) for r in runs]) for c in COLUMNS]
             ece = f"{np.mean([r['raw']['new']['ece'] for r in runs]):.3f} → {np.mean([r['calibrated']['new']['ece'] for r in runs]):.3f}"
             auroc = np.mean([r["ood"]["features"] if "ood" in r else np.nan for r in runs])
