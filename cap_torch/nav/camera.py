@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from cap_torch.nav.config import CameraConfig
+from cap_torch.sim.gl import free_contexts, import_mujoco
 
 
 def camera_pose(pose, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -55,8 +56,6 @@ class Camera:
     """Renders colour and depth from the model's ``eye`` camera in one pass."""
 
     def __init__(self, model, cam: CameraConfig, seed: int = 0) -> None:
-        from cap_torch.sim.gl import import_mujoco
-
         mj = self.mj = import_mujoco()
         from mujoco import gl_context
 
@@ -118,9 +117,4 @@ class Camera:
         return self._rgb[::-1].copy(), noisy_depth(z, self.cfg, self.rng)
 
     def close(self) -> None:
-        if self._ctx is not None:
-            self._ctx.free()
-            self._ctx = None
-        if self._gl is not None:
-            self._gl.free()
-            self._gl = None
+        free_contexts(self)

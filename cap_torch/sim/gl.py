@@ -156,9 +156,15 @@ class OffscreenRenderer:
         return float(wanted[np.clip(seg, 0, len(wanted) - 1)].mean())
 
     def close(self) -> None:
-        if self._ctx is not None:
-            self._ctx.free()
-            self._ctx = None
-        if self._gl is not None:
-            self._gl.free()
-            self._gl = None
+        free_contexts(self)
+
+
+def free_contexts(renderer) -> None:
+    """Free a renderer's MuJoCo render context (``_ctx``) and then its GL context (``_gl``),
+    once: both become ``None``."""
+    if renderer._ctx is not None:
+        renderer._ctx.free()
+        renderer._ctx = None
+    if renderer._gl is not None:
+        renderer._gl.free()
+        renderer._gl = None
