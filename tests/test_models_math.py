@@ -45,6 +45,27 @@ def test_mixture_log_density_matches_torch_distributions():
     assert torch.allclose(h.log_posterior(z).exp().sum(1), torch.ones(6))
 
 
+def test_category_dim_models_the_leading_dims_and_leaves_the_rest_to_the_heads():
+    torch.manual_seed(0)
+    model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), embed_dim=6, category_dim=4))
+    h = model.category_head
+    assert h.dims == 4 and h.mean.shape[-1] == 4 and model.heads.weight.shape[-1] == 6
+    z = torch.randn(5, 6)
+    moved = z.clone()
+    moved[:, 4:] += 3.0  # the affordance-only dimensions
+    torch.testing.assert_close(h.log_p_z_given_c(moved), h.log_p_z_given_c(z))  # the mixtures ignore them
+    ref = []
+    for c in range(h.n_categories):  # the mixture density on the first 4 dimensions, by torch.distributions
+        var = h.log_var[c].exp() + h.reg_covar
+        ref.append(MixtureSameFamily(Categorical(logits=h.weight_logit[c]), Independent(Normal(h.mean[c], var.sqrt()), 1)).log_prob(z[:, :4]))
+    torch.testing.assert_close(h.log_p_z_given_c(z), torch.stack(ref, 1), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        model.heads.weight[:, :, 4:] = 1.0
+    assert not torch.allclose(model.factors_from_z(moved)[1], model.factors_from_z(z)[1])  # the heads see them
+    with pytest.raises(Exception, match="category_dim=7"):
+        ModelConfig(image_size=16, embed_dim=6, category_dim=7)
+
+
 def test_posterior_is_finite_far_from_every_component():
     h = _head()
     z = torch.full((2, 4), 1e4)

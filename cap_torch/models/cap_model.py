@@ -64,15 +64,15 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool)
             n = c.n_categories
             self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d)
         if c.learner != "dp":
             self.category_head = MixtureCategoryHead(
-                c.n_categories, c.n_components, d, reg_covar=c.reg_covar, init_scale=c.init_scale
+                c.n_categories, c.n_components, c.category_dim or d, reg_covar=c.reg_covar, init_scale=c.init_scale
             )
         # frames with log p(z) below this are flagged out of distribution (set by fit)
         self.register_buffer("ood_threshold", torch.tensor(float("-inf")))

@@ -85,8 +85,16 @@ class ModelConfig:
     """The stride-1 blocks are residual blocks (two conv-BatchNorm layers and a shortcut)."""
     dropout: float = 0.0
     """Dropout on the pooled encoder features during training (0 disables it)."""
+    pool: Literal["avg", "avgmax"] = "avg"
+    """Global pooling of the encoder's last feature map: its average, or average and maximum
+    concatenated (keeps small parts that fire at one position)."""
     embed_dim: int = 16
     """Dimension D of the embedding z on which the mixtures and heads work."""
+    category_dim: int = 0
+    """How many leading dimensions of z the category mixtures model (0 = all D). With fewer,
+    the other D - category_dim dimensions are seen by the affordance heads alone: room for what
+    varies within a category (a bolted box, a chair without casters) that the mixtures, which
+    pull a category's frames together, would not keep."""
     n_components: int = 2
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
@@ -121,8 +129,12 @@ class ModelConfig:
             )
         _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
         _positive("embed_dim", self.embed_dim)
+        if self.pool not in ("avg", "avgmax"):
+            raise ConfigError(f"model.pool={self.pool!r} must be avg or avgmax")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"model.dropout={self.dropout!r} must be in [0, 1)")
+        if not 0 <= self.category_dim <= self.embed_dim:
+            raise ConfigError(f"model.category_dim={self.category_dim} must be in 0..embed_dim ({self.embed_dim}); 0 = all of z")
         _positive("n_components", self.n_components)
         _positive("reg_covar", self.reg_covar)
         _positive("init_scale", self.init_scale)

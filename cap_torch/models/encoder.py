@@ -16,6 +16,8 @@ PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
 #: Channels-last activations (NHWC) for the convolutions; a module switch for benchmarks.
 CHANNELS_LAST = True
+#: Global pooling of the last feature map (``Encoder(pool=...)``).
+POOLS = ("avg", "avgmax")
 #: Luma weights (ITU-R BT.601) of the grey a saturation change blends towards.
 LUMA = torch.tensor([0.299, 0.587, 0.114])
 
@@ -37,15 +39,18 @@ class ResidualBlock(nn.Module):
 
 
 class Encoder(nn.Module):
-    """Stride-2 conv stages, global average pooling and a linear map to ``embed_dim``.
+    """Stride-2 conv stages, global pooling and a linear map to ``embed_dim``.
 
     Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks,
-    or residual blocks with ``residual``. ``dropout`` drops pooled features in training.
-    Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``.
+    or residual blocks with ``residual``. ``pool="avg"`` averages the last feature map over
+    space; ``"avgmax"`` concatenates its average and its maximum, so a part a few pixels wide
+    (a bracket, a caster) that lights up one position is not averaged away. ``dropout`` drops
+    pooled features in training. Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z``
+    of shape ``(B, D)``.
     """
 
     def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, *, residual: bool = False,
-                 dropout: float = 0.0) -> None:
+                 dropout: float = 0.0, pool: str = "avg") -> None:
         super().__init__()
         self.stage_channels = tuple(channels)
         layers: list[nn.Module] = []
@@ -57,7 +62,10 @@ class Encoder(nn.Module):
             c_in = c_out
         self.features = nn.Sequential(*layers)
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-        self.proj = nn.Linear(c_in, embed_dim)
+        if pool not in POOLS:
+            raise ValueError(f"pool={pool!r} is not one of {POOLS}")
+        self.pool = pool
+        self.proj = nn.Linear(c_in * (2 if pool == "avgmax" else 1), embed_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         # channels-last activations make the CPU convolutions about 15-20% faster
@@ -65,7 +73,10 @@ class Encoder(nn.Module):
         if CHANNELS_LAST:
             x = x.contiguous(memory_format=torch.channels_last)
         x = self.features(x)  # (B, C, H', W')
-        return self.proj(self.dropout(x.mean(dim=(2, 3))))  # (B, D)
+        h = x.mean(dim=(2, 3))  # (B, C)
+        if self.pool == "avgmax":
+            h = torch.cat([h, x.amax(dim=(2, 3))], dim=1)  # (B, 2C)
+        return self.proj(self.dropout(h))  # (B, D)
 
 
 def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
