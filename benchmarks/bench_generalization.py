@@ -3,7 +3,7 @@ object-disjoint test split of the training recording and on recordings of new ob
 
     .venv/bin/python benchmarks/bench_generalization.py                       # main table, 3 seeds
     .venv/bin/python benchmarks/bench_generalization.py --variants baseline ema wd
-    .venv/bin/python benchmarks/bench_generalization.py --curve 5 10 25 50 100 200
+    .venv/bin/python benchmarks/bench_generalization.py --variants --curve 10 50 200 --seeds 0
     .venv/bin/python benchmarks/bench_generalization.py --report          # tables + PNGs from the cache
 
 Each run trains one learner of the ``[train]`` preset (plus a variant's overrides) with
@@ -19,8 +19,13 @@ Frame-level errors are eq. 60 / 62 per frame; object-level errors fuse each epis
 (:func:`cap_torch.inference.fuse_tracks`). ECE is the 10-bin calibration error of p(a | x)
 on the new objects. Every run is scored as trained and after the calibration of
 ``fit.calibrate`` (temperatures and the tracks' frame correlation fitted on the validation
-objects); the tables show the one the run's config delivers, ECE both. The learning curve trains on ``--curve`` objects per category drawn from
-a larger recording (sim seed 2) and selects on the validation objects of the default one.
+objects); the tables show the one the run's config delivers, ECE both. ``exceptions`` scores
+the (frame, affordance) pairs that break their category's majority rule (bolted boxes, chairs
+without casters) on training and new frames; ``oracle`` is the floor of any prediction made
+through the category alone. The learning curve trains the default preset on ``--curve`` objects
+per category drawn from a larger recording (sim seed 2) and selects and calibrates on the
+validation objects of the default one. ``--threads 1`` lets two benchmark processes share the
+2 cores.
 Results are cached per run in ``results/generalization/`` (delete a file to recompute it);
 ``--report`` writes ``docs/results/generalization.md`` and its PNGs from whatever is cached.
 """
@@ -33,6 +38,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -69,12 +75,18 @@ VARIANTS: dict[str, list[str]] = {
     "dropout": ["--model.dropout=0.3"],
     "long": ["--fit.steps=2400"],
     "no_ema": ["--fit.ema_decay=0"],
+    "hue_any": ["--model.augment.hue=0.5"],
+    "hue_none": ["--model.augment.hue=0"],
+    "batch128": ["--fit.batch_size=128", "--fit.steps=600"],
+    "split80": ["--split=0.8,0.1,0.1"],
+    "avgmax": ["--model.pool=avgmax"],
+    "embed32": ["--model.embed_dim=32"],
+    "affordance_dims": ["--model.embed_dim=32", "--model.category_dim=16"],
 }
-#: The learning curve's training settings (those of its first runs: raw weights, no calibration).
-CURVE = ["--fit.ema_decay=0", "--fit.calibrate=false"]
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "the default preset (1,000-episode recording, EMA, calibrated)",
+    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated)",
+    "d1000_hue50": "the previous default: as `baseline` but hue turned anywhere (0.5 of a turn)",
     "r287_baseline": "287-episode recording, previous default (raw weights, uncalibrated)",
     "r287_ema": "287-episode recording, + weight EMA 0.99",
     "r287_zoom": "287-episode recording, + zoom augmentation 0.25",
@@ -98,7 +110,9 @@ def recording(name: str, preset: str = "default") -> Path:
     return root
 
 
+@functools.cache
 def labelled(root: Path):
+    """The labelled frames of a recording (read once per process: runs share them, none edits them)."""
     frames = load_frames(root)
     return frames.subset(frames.labelled)
 
@@ -128,13 +142,49 @@ def score(model, frames, batch_size: int) -> dict:
     return out
 
 
-def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | None, curve: int | None) -> dict:
+def exceptions(model, train, frames, batch_size: int) -> dict:
+    """How the model does where an object breaks its category's rule: the (frame, affordance)
+    pairs whose true value differs from the majority of that category's training frames (a
+    bolted box, a chair without casters). ``error``: the share of them predicted wrong (p(a|x)
+    on the wrong side of 0.5); ``pairs``: how many there are."""
+    from cap_torch import inference
+
+    ref = frame_tensors(train, model.config)
+    cats = ref.gt_category.numpy()
+    y, known = ref.gt_affordance.numpy(), ref.gt_mask.numpy()
+    majority = np.zeros((int(cats.max()) + 1, y.shape[1]))
+    for c in np.unique(cats):
+        rows = cats == c
+        majority[c] = [(y[rows, k][known[rows, k]].mean() if known[rows, k].any() else 0.5) > 0.5 for k in range(y.shape[1])]
+    data = frame_tensors(frames, model.config)
+    truth, mask = data.gt_affordance.numpy(), data.gt_mask.numpy()
+    odd = mask & (truth != majority[data.gt_category.numpy()])  # (F, K)
+    if not odd.any():
+        return {"error": float("nan"), "pairs": 0}
+    prob = inference.marginal(*model.factors(data.images, batch_size=batch_size)).numpy()
+    return {"error": float(((prob > 0.5) != (truth > 0.5))[odd].mean()), "pairs": int(odd.sum())}
+
+
+def oracle(train, frames, n_affordances: int) -> dict:
+    """The floor of any prediction through the category alone: the true category and that
+    category's majority affordances on the training frames. Its frame and object group errors
+    (an object is wrong if any frame is) are the share of frames and objects that break their
+    category's rule."""
+    y = np.asarray(train.gt_affordance)[:, :n_affordances] > 0.5
+    rule = {c: y[train.gt_category == c].mean(0) > 0.5 for c in np.unique(train.gt_category)}
+    truth = np.asarray(frames.gt_affordance)[:, :n_affordances] > 0.5
+    wrong = (np.stack([rule[c] for c in frames.gt_category]) != truth).any(1)
+    objects = np.unique(frames.object_id)
+    return {"frame": float(wrong.mean()), "object": float(np.mean([wrong[frames.object_id == o].any() for o in objects]))}
+
+
+def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | None, curve: int | None, threads: int = 2) -> dict:
     """Train one learner and score it (cached)."""
     tag = f"curve{curve}" if curve else variant
     path = CACHE / tag / f"{learner}-seed{seed}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    overrides = [*(CURVE if curve else VARIANTS[variant]), f"--split_seed={seed}", f"--fit.seed={seed}", "--fit.num_threads=2"]
+    overrides = [*VARIANTS[variant], f"--split_seed={seed}", f"--fit.seed={seed}", f"--fit.num_threads={threads}"]
     if steps:
         overrides.append(f"--fit.steps={steps}")
     cfg = load_config(JobConfig, "train", preset, overrides)
@@ -177,6 +227,8 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     if model.has_categories:
         lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
+    fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[: cfg.fit.train_eval_frames or len(train)])
+    result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(path.with_suffix(""))  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
@@ -213,12 +265,15 @@ def load_cache() -> dict[str, dict[str, list[dict]]]:
 
 
 def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
-    head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "ECE new (raw → calibrated)", "OOD AUROC features", "OOD AUROC log p(z)", "frames/s"]
+    head = ["variant", "learner", "seeds", *[f"{w} {lv} {m}" for w, lv, m in COLUMNS], "exceptions wrong (train / new)",
+            "ECE new (raw → calibrated)", "OOD AUROC features", "OOD AUROC log p(z)", "frames/s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for variant in names:
         order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
         for learner, runs in sorted(rows.get(variant, {}).items(), key=lambda kv: order.get(kv[0], 3)):
             cells = [_cell([_get(r, *c) for r in runs]) for c in COLUMNS]
+            exc = [r["exceptions"] for r in runs if "exceptions" in r]
+            cells.append(f"{_cell([e['train']['error'] for e in exc])} / {_cell([e['new']['error'] for e in exc])}" if exc else "-")
             ece = f"{np.mean([r['raw']['new']['ece'] for r in runs]):.3f} → {np.mean([r['calibrated']['new']['ece'] for r in runs]):.3f}"
             auroc = np.mean([r["ood"]["features"] if "ood" in r else np.nan for r in runs])
             lpz = np.mean([r["ood"].get("log_p_z", np.nan) if "ood" in r else r.get("ood_auroc", np.nan) for r in runs])
@@ -234,12 +289,10 @@ def curve_plot(rows, out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    # the curve's own runs, plus the previous default (same training settings): its training
-    # split of the 287-episode recording holds 25 objects per category
     sources = {int(v[5:]): v for v in rows if v.startswith("curve")}
-    if "r287_baseline" in rows:
-        first = next(iter(rows["r287_baseline"].values()))[0]
-        sources.setdefault(round(first["n_train_objects"] / 7), "r287_baseline")
+    if sources and "baseline" in rows:  # the main table's runs: the default recording's training split
+        first = next(iter(rows["baseline"].values()))[0]
+        sources.setdefault(round(first["n_train_objects"] / 7), "baseline")
     points = sorted(sources)
     if not points:
         return []
@@ -281,6 +334,9 @@ def report(out_dir: Path) -> Path:
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
     curve_lines = curve_plot(rows, figures / "learning_curve.png")
+    cfg = load_config(JobConfig, "train", "default", [])
+    floor = [oracle(split_by_object(labelled(recording("default")), cfg.split, seed=s)[0], labelled(recording("new")), len(cfg.model.affordances))
+             for s in (0, 1, 2)]
     text = [
         "# Generalisation to new objects",
         "",
@@ -293,6 +349,14 @@ def report(out_dir: Path) -> Path:
         "the feature-density flag (`CAPModel.out_of_distribution`) and -log p(z), each separating `shifted`",
         "from `new` frames. frames/s: each run's training throughput (median over seeds), measured while",
         "other jobs shared the 2 cores, so not comparable across rows (`benchmarks/bench_train.py` measures speed).",
+        "Exceptions wrong: the share of (frame, affordance) pairs whose truth differs from the majority of that",
+        "category's training frames (bolted boxes, chairs without casters) that the model gets wrong, on 4,096",
+        "training frames and on `new`; 100% is what a model that predicts each category's rule would score.",
+        "",
+        "The floor of any prediction through the category alone (`oracle()`: the true category and its majority",
+        "affordances on the training split, seeds 0-2) is a frame group error of "
+        f"{_cell([f['frame'] for f in floor])}% and an object group error of {_cell([f['object'] for f in floor])}% on `new`:",
+        "the frames and objects that break their category's rule.",
         "",
         table(rows, list(dict.fromkeys(variants))),
         "",
@@ -301,9 +365,9 @@ def report(out_dir: Path) -> Path:
     ]
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",
-                 "selection on the default recording's validation objects; scored on `new`; raw weights, uncalibrated",
-                 "(the previous default's settings). The 25-objects point is the previous default run (`r287_baseline`):",
-                 "the training split of the 287-episode recording.", "",
+                 "the default preset's settings, selection and calibration on the default recording's validation objects;",
+                 "scored on `new`; `--variants --curve 10 50 200 --seeds 0` makes it. The 85-objects point is the main",
+                 "table's `baseline` (the default recording's training split, 3 seeds).", "",
                  *curve_lines, "", "![learning curve](figures/learning_curve.png)", ""]
     path = out_dir / "generalization.md"
     write_text_atomic(path, "\n".join(text))
@@ -318,15 +382,16 @@ def main() -> None:
     ap.add_argument("--curve", nargs="*", type=int, default=[], help="objects per category for the learning curve")
     ap.add_argument("--steps", type=int, default=None, help="override fit.steps")
     ap.add_argument("--config", default="default")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per training (1 when two benchmarks share the cores)")
     ap.add_argument("--report", action="store_true", help="only write the report from the cache")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     if not args.report:
         jobs = [(v, lr, s, None) for v in args.variants for s in args.seeds for lr in args.learners]
         jobs += [("baseline", lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
         for i, (v, lr, s, n) in enumerate(jobs):
-            r = run_one(v, lr, s, args.config, args.steps, n)
+            r = run_one(v, lr, s, args.config, args.steps, n, args.threads)
             print(f"[{i + 1}/{len(jobs)}] {r['variant']} {lr} seed {s}: new frame avg/group/category "
                   f"{100 * _get(r, 'new', 'frame', 'average'):.1f}/{100 * _get(r, 'new', 'frame', 'group'):.1f}/"
                   f"{100 * _get(r, 'new', 'frame', 'category'):.1f}%, object group {100 * _get(r, 'new', 'object', 'group'):.1f}%, "
