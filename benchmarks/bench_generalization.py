@@ -283,7 +283,7 @@ def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def curve_plot(rows, out: Path) -> list[str]:
+def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -321,7 +321,11 @@ def curve_plot(rows, out: Path) -> list[str]:
         ax.set_xticks(points, [str(p) for p in points])
         ax.minorticks_off()
         ax.set_ylim(bottom=0)
+    for ax, level in ((axes[1], "frame"), (axes[2], "object")):
+        if floor:
+            ax.axhline(100 * floor[level], color="black", linestyle=":", linewidth=1, label="category-only floor")
     axes[0].legend()
+    axes[2].legend()
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return lines
@@ -333,10 +337,10 @@ def report(out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
-    curve_lines = curve_plot(rows, figures / "learning_curve.png")
     cfg = load_config(JobConfig, "train", "default", [])
     floor = [oracle(split_by_object(labelled(recording("default")), cfg.split, seed=s)[0], labelled(recording("new")), len(cfg.model.affordances))
              for s in (0, 1, 2)]
+    curve_lines = curve_plot(rows, figures / "learning_curve.png", {k: float(np.mean([f[k] for f in floor])) for k in ("frame", "object")})
     text = [
         "# Generalisation to new objects",
         "",
