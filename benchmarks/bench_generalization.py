@@ -142,6 +142,18 @@ def score(model, frames, batch_size: int) -> dict:
     return out
 
 
+def category_rule(data) -> np.ndarray:
+    """Each category's majority affordances on frames ``data`` (:class:`FrameTensors`, their true
+    values where known): ``(N, K)`` bool, a category without frames all False."""
+    cats = data.gt_category.numpy()
+    y, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
+    rule = np.zeros((int(cats.max()) + 1, y.shape[1]), dtype=bool)
+    for c in np.unique(cats):
+        rows = cats == c
+        rule[c] = [(y[rows, k][known[rows, k]].mean() if known[rows, k].any() else 0.5) > 0.5 for k in range(y.shape[1])]
+    return rule
+
+
 def exceptions(model, train, frames, batch_size: int) -> dict:
     """How the model does where an object breaks its category's rule: the (frame, affordance)
     pairs whose true value differs from the majority of that category's training frames (a
@@ -149,31 +161,25 @@ def exceptions(model, train, frames, batch_size: int) -> dict:
     on the wrong side of 0.5); ``pairs``: how many there are."""
     from cap_torch import inference
 
-    ref = frame_tensors(train, model.config)
-    cats = ref.gt_category.numpy()
-    y, known = ref.gt_affordance.numpy(), ref.gt_mask.numpy()
-    majority = np.zeros((int(cats.max()) + 1, y.shape[1]))
-    for c in np.unique(cats):
-        rows = cats == c
-        majority[c] = [(y[rows, k][known[rows, k]].mean() if known[rows, k].any() else 0.5) > 0.5 for k in range(y.shape[1])]
+    rule = category_rule(frame_tensors(train, model.config))
     data = frame_tensors(frames, model.config)
     truth, mask = data.gt_affordance.numpy(), data.gt_mask.numpy()
-    odd = mask & (truth != majority[data.gt_category.numpy()])  # (F, K)
+    odd = mask & (truth != rule[data.gt_category.numpy()])  # (F, K)
     if not odd.any():
         return {"error": float("nan"), "pairs": 0}
     prob = inference.marginal(*model.factors(data.images, batch_size=batch_size)).numpy()
     return {"error": float(((prob > 0.5) != (truth > 0.5))[odd].mean()), "pairs": int(odd.sum())}
 
 
-def oracle(train, frames, n_affordances: int) -> dict:
+def oracle(train, frames, model_cfg) -> dict:
     """The floor of any prediction through the category alone: the true category and that
-    category's majority affordances on the training frames. Its frame and object group errors
-    (an object is wrong if any frame is) are the share of frames and objects that break their
-    category's rule."""
-    y = np.asarray(train.gt_affordance)[:, :n_affordances] > 0.5
-    rule = {c: y[train.gt_category == c].mean(0) > 0.5 for c in np.unique(train.gt_category)}
-    truth = np.asarray(frames.gt_affordance)[:, :n_affordances] > 0.5
-    wrong = (np.stack([rule[c] for c in frames.gt_category]) != truth).any(1)
+    category's majority affordances on the training frames (:func:`category_rule`). Its frame
+    and object group errors (an object is wrong if any frame is) are the share of frames and
+    objects that break their category's rule."""
+    rule = category_rule(frame_tensors(train, model_cfg))
+    data = frame_tensors(frames, model_cfg)
+    odd = data.gt_mask.numpy() & (data.gt_affordance.numpy() != rule[data.gt_category.numpy()])
+    wrong = odd.any(1)
     objects = np.unique(frames.object_id)
     return {"frame": float(wrong.mean()), "object": float(np.mean([wrong[frames.object_id == o].any() for o in objects]))}
 
@@ -338,8 +344,9 @@ def report(out_dir: Path) -> Path:
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
     cfg = load_config(JobConfig, "train", "default", [])
-    floor = [oracle(split_by_object(labelled(recording("default")), cfg.split, seed=s)[0], labelled(recording("new")), len(cfg.model.affordances))
-             for s in (0, 1, 2)]
+    default, new = labelled(recording("default")), labelled(recording("new"))
+    model_cfg = dataclasses.replace(cfg.model, image_size=default.images.shape[1])  # as fit() resolves image_size = 0
+    floor = [oracle(split_by_object(default, cfg.split, seed=s)[0], new, model_cfg) for s in (0, 1, 2)]
     curve_lines = curve_plot(rows, figures / "learning_curve.png", {k: float(np.mean([f[k] for f in floor])) for k in ("frame", "object")})
     text = [
         "# Generalisation to new objects",
