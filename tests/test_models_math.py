@@ -1,5 +1,6 @@
 """The models' math against independent references: torch.distributions, brute-force sums."""
 
+import dataclasses
 import itertools
 import math
 
@@ -9,7 +10,7 @@ import torch
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 from cap_torch import inference
-from cap_torch.errors import CapError
+from cap_torch.errors import CapError, ConfigError
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models import likelihood as L
 from cap_torch.models.category_head import MixtureCategoryHead, fit_diag_gmm
@@ -158,6 +159,120 @@ def test_masked_affordances_contribute_nothing(tiny_case, fixed):
     other = torch.where(mask, targets, torch.full_like(targets, 1e9))
     loss2, _ = L.ca_objective(log_post=log_post, logits=logits.detach(), targets=other, mask=mask, category=category, fixed_labels=fixed)
     assert float(loss2) == float(loss.detach())
+
+
+def test_balance_weights_by_counting():
+    # category 0: a^0 observed 1, 1, 0 (the mask hides a fourth frame); a^1 always 1. Category 1:
+    # one frame. The unlabelled frame (-1) counts for neither.
+    targets = torch.tensor([[1.0, 1.0], [1.0, 1.0], [0.0, 1.0], [0.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
+    mask = torch.tensor([[1, 1], [1, 1], [1, 1], [0, 1], [1, 1], [1, 1]], dtype=torch.bool)
+    category = torch.tensor([0, 0, 0, 0, 1, -1])
+    w = L.balance_weights(targets, mask, category, 3, power=1.0)
+    # rates of (0, 1) for (c=0, k=0) are (1/3, 2/3): weights 3 and 3/2 scaled to average 1 over the frames
+    torch.testing.assert_close(w[0, 0], torch.tensor([1.5, 0.75]))
+    torch.testing.assert_close(w[0, 0, 0] * 1 / 3 + w[0, 0, 1] * 2 / 3, torch.tensor(1.0))
+    # a value never seen (a^1 = 0 in category 0; everything in category 2) takes the other's weight: no shift
+    assert (w[0, 1] == 1).all() and (w[2] == 1).all()
+    torch.testing.assert_close(L.balance_weights(targets, mask, category, 3, power=0.0), torch.ones(3, 2, 2))
+    half = L.balance_weights(targets, mask, category, 3, power=0.5)[0, 0]
+    ratio = float(half[0] / half[1])
+    assert ratio == pytest.approx(math.sqrt(2.0))  # (rate1 / rate0) ** 0.5
+    # DP (one category) pools every observed frame, the unlabelled one too
+    dp = L.balance_weights(targets, mask, category, 1, power=1.0)[0, 0]
+    assert float(dp[0] / dp[1]) == pytest.approx(3 / 2)  # a^0: three 1s and two 0s observed
+    # a rare value's weight is capped by min_rate
+    rare = L.balance_weights(torch.tensor([[1.0]] * 99 + [[0.0]]), torch.ones(100, 1, dtype=torch.bool), torch.zeros(100, dtype=torch.long), 1,
+                             power=1.0, min_rate=0.05)[0, 0]
+    assert float(rare[0] / rare[1]) == pytest.approx(0.99 / 0.05)
+
+
+def test_weighted_affordance_terms_by_hand(tiny_case):
+    log_post, logits, targets, mask, _ = tiny_case
+    n, k = logits.shape[1:]
+    w = torch.rand(n, k, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) + 0.2
+    got = L.affordance_log_lik(logits=logits, targets=targets, mask=mask, value_weight=w)
+    want = torch.zeros(got.shape, dtype=torch.float64)
+    for b, c, j in itertools.product(range(logits.shape[0]), range(n), range(k)):
+        if mask[b, j]:
+            a = int(targets[b, j])
+            p = 1 / (1 + math.exp(-(float(logits[b, c, j]) + math.log(float(w[c, j, 1] / w[c, j, 0])))))
+            want[b, c] += float(w[c, j, a]) * math.log(p if a else 1 - p)
+    torch.testing.assert_close(got, want)
+    ones = L.affordance_log_lik(logits=logits, targets=targets, mask=mask, value_weight=torch.ones(n, k, 2, dtype=torch.float64))
+    torch.testing.assert_close(ones, L.affordance_log_lik(logits=logits, targets=targets, mask=mask))
+
+
+@pytest.mark.parametrize("p_true", [0.1, 0.3, 0.85])
+def test_weighted_terms_are_maximised_at_the_true_logit(p_true):
+    # frames whose a = 1 with probability p_true, one logit l for all: the weighted expected term
+    # is largest at l = logit(p_true), whatever the weights (the shift undoes their pull)
+    grid = torch.linspace(-6, 6, 24001, dtype=torch.float64)  # one candidate logit per "category"
+    w = torch.tensor([3.0, 0.4], dtype=torch.float64).expand(len(grid), 1, 2)  # (G, 1, 2)
+    targets = torch.tensor([[1.0], [0.0]], dtype=torch.float64)
+    ll = L.affordance_log_lik(logits=grid.view(1, -1, 1).expand(2, -1, 1), targets=targets, mask=torch.ones(2, 1, dtype=torch.bool),
+                              value_weight=w)  # (2, G)
+    expected = p_true * ll[0] + (1 - p_true) * ll[1]  # (G,)
+    best = float(grid[int(expected.argmax())])
+    assert best == pytest.approx(math.log(p_true / (1 - p_true)), abs=1e-3)
+
+
+def test_shared_heads_are_eq41_with_the_summed_weight():
+    from cap_torch.models.affordance_heads import FullHeads
+
+    torch.manual_seed(0)
+    shared = FullHeads(3, 2, 5, shared=True)
+    with torch.no_grad():
+        shared.shared.normal_(0, 1)
+        shared.bias.normal_(0, 1)
+    plain = FullHeads(3, 2, 5)
+    with torch.no_grad():
+        plain.weight.copy_(shared.weight + shared.shared)
+        plain.bias.copy_(shared.bias)
+    z = torch.randn(7, 5)
+    torch.testing.assert_close(shared(z), plain(z))
+    by_hand = torch.stack([torch.stack([z @ (shared.weight[c, k] + shared.shared[k]) + shared.bias[c, k] for k in range(2)], -1)
+                           for c in range(3)], 1)  # (B, N, K)
+    torch.testing.assert_close(shared(z), by_hand)
+    # a category added afterwards gets exactly the classifier it is given
+    w, b = torch.randn(2, 5), torch.randn(2)
+    shared.add_category(w, b)
+    torch.testing.assert_close(shared(z)[:, 3], z @ w.T + b)
+    torch.testing.assert_close(shared(z)[:, :3], plain(z))
+    # the shared direction is trained by every category's frames
+    loss = shared(z)[:, 0].sum()
+    loss.backward()
+    assert shared.shared.grad.abs().sum() > 0 and shared.weight.grad[1:].abs().sum() == 0
+
+
+def test_direct_term_adds_eq9_on_the_same_embedding():
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=16, channels=(8, 16), blocks_per_stage=0, embed_dim=4, direct_weight=0.5)
+    model = CAPModel(cfg).eval()
+    with torch.no_grad():
+        model.direct_heads.weight.normal_(0, 1)
+        model.direct_heads.bias.normal_(0, 1)
+    batch = {"pixels": torch.rand(5, 3, 16, 16), "affordance": torch.tensor([[1.0, 0, 1], [0, 0, 1], [1, 1, 0], [0, 1, 0], [1, 1, 1]]),
+             "affordance_mask": torch.tensor([[1, 1, 1], [1, 0, 1], [0, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.bool),
+             "category": torch.tensor([0, -1, 2, 1, -1])}
+    loss, info = model(batch)
+    z = model.embed_pixels(batch["pixels"])
+    log_post, logits = model.factors_from_z(z)
+    ca, _ = L.ca_objective(log_post=log_post, logits=logits, targets=batch["affordance"], mask=batch["affordance_mask"],
+                           category=batch["category"], fixed_labels=True)
+    dl = (z @ model.direct_heads.weight[0].T + model.direct_heads.bias[0]).detach()  # (B, K)
+    nll = []
+    for b in range(5):
+        if batch["affordance_mask"][b].any():
+            nll.append(-sum(math.log(torch.sigmoid(dl[b, k] if batch["affordance"][b, k] else -dl[b, k]))
+                            for k in range(3) if batch["affordance_mask"][b, k]))
+    assert float(info["direct_nll"]) == pytest.approx(sum(nll) / len(nll), rel=1e-5)  # frame 2 has no affordance
+    assert float(loss.detach()) == pytest.approx(float(ca.detach()) + 0.5 * sum(nll) / len(nll), rel=1e-5)
+    # predictions do not use it: the same weights without the term predict the same
+    plain = CAPModel(dataclasses.replace(cfg, direct_weight=0.0)).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("direct_heads")})
+    torch.testing.assert_close(plain.factors(batch["pixels"])[1], model.factors(batch["pixels"])[1])
+    with pytest.raises(ConfigError, match="direct_weight=-1"):
+        ModelConfig(direct_weight=-1)
 
 
 def test_objective_is_finite_for_extreme_and_empty_batches():

@@ -1,5 +1,6 @@
 """Training, resuming, checkpoints, ONNX export and the section 6.6 / eq. 87 extensions."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 import torch
 
 from cap_torch.data import split_by_object
-from cap_torch.errors import CapError
+from cap_torch.errors import CapError, ConfigError
 from cap_torch.models import CAPModel, ModelConfig, TrainConfig, fit, training
 from cap_torch.models.checkpoint import STATE_FILE, WEIGHTS_FILE
 from cap_torch.models.export import check_onnx, export_onnx
@@ -46,6 +47,47 @@ def test_fit_learns_and_selects_by_validation(trained, splits):
     constant_error = (val.gt_affordance[:, :k] != majority).mean()
     assert best[-1]["val/error/average"] < 0.6 * constant_error
     assert np.isfinite(float(model.ood_threshold))
+
+
+@pytest.mark.parametrize("balance", [0.0, 1.0])
+def test_balanced_training_keeps_the_category_rates(splits, balance):
+    # CA-chain's heads are one Bernoulli per (category, affordance): trained with or without the
+    # value weights they must end at the training frames' rate, since the weighted terms are
+    # scored on shifted logits (weights alone would pull a 2/3 rate to 1/2)
+    train, val, _ = splits
+    torch.set_num_threads(2)
+    cfg = ModelConfig(**TINY, learner="ca_chain")
+    model, _ = fit(train, val, cfg, TrainConfig(**{**FAST, "steps": 300, "eval_every": 300, "lr": 3e-2, "balance": balance}), progress=False)
+    data = training.frame_tensors(train, dataclasses.replace(cfg, image_size=16))
+    got = torch.sigmoid(model.heads.logit.detach())  # (N, K)
+    checked = 0
+    for c in range(cfg.n_categories):
+        for k in range(cfg.n_affordances):
+            rows = (data.category == c) & data.mask[:, k]
+            rate = float(data.affordance[rows, k].mean())
+            if 0.1 < rate < 0.9:  # the categories whose frames disagree
+                assert float(got[c, k]) == pytest.approx(rate, abs=0.04), (c, k)
+                checked += 1
+    assert checked >= 2
+
+
+@pytest.mark.parametrize("learner", ["ca_full", "ca_chain", "dp"])
+def test_param_groups_put_every_classifier_and_nothing_else_at_the_head_rate(learner):
+    model = CAPModel(ModelConfig(**TINY, learner=learner, direct_weight=1.0))
+    groups = training.param_groups(model, TrainConfig(head_lr_scale=10.0))
+    assert [g["lr_scale"] for g in groups] == [1.0, 10.0]
+    named = {id(p): n for n, p in model.named_parameters()}
+    fast = {named[id(p)] for p in groups[1]["params"]}
+    slow = {named[id(p)] for p in groups[0]["params"]}
+    assert not fast & slow and fast | slow == set(named.values())
+    want = {n for n in named.values() if n.startswith(("heads.", "direct_heads."))}
+    assert fast == want and want
+    assert any(n.startswith("direct_heads.") for n in fast) == (learner != "dp")
+
+
+def test_balance_out_of_range_is_refused():
+    with pytest.raises(ConfigError, match=r"fit.balance=1.5 must be in \[0, 1\]"):
+        TrainConfig(balance=1.5)
 
 
 def _interrupted_then_resumed(train, val, mcfg, tcfg, tmp_path, monkeypatch):

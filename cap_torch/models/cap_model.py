@@ -69,7 +69,9 @@ class CAPModel(nn.Module):
         else:
             self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool)
             n = c.n_categories
-            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d)
+            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d, shared=c.shared_heads and n > 1)
+        # the auxiliary direct-perception classifiers of config.direct_weight (training only)
+        self.direct_heads = FullHeads(1, k, d) if c.direct_weight > 0 and c.learner != "dp" and not self.separate else None
         if c.learner != "dp":
             self.category_head = MixtureCategoryHead(
                 c.n_categories, c.n_components, c.category_dim or d, reg_covar=c.reg_covar, init_scale=c.init_scale
@@ -110,11 +112,13 @@ class CAPModel(nn.Module):
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
         return self.factors_from_z(self.embed_pixels(pixels))
 
-    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None, density_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None, density_weight: float = 0.0,
+                value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
         ``affordance_mask (B, K)`` and optionally ``category (B,)``.
 
         ``fixed_labels`` overrides ``config.fixed_labels`` (eq. 57 vs eq. 28); DP ignores it.
+        ``value_weight (N, K, 2)`` weighs the affordance terms (``fit.balance``).
         """
         pixels = batch["pixels"]
         targets, mask = batch["affordance"], batch["affordance_mask"].bool()
@@ -133,7 +137,15 @@ class CAPModel(nn.Module):
             fixed_labels=fixed and self.has_categories,
             log_p_x=log_p_x,
             density_weight=density_weight if self.has_categories else 0.0,
+            value_weight=value_weight,
         )
+        if self.direct_heads is not None:
+            # eq. 9 on the same z, averaged over the frames with an observed affordance
+            dp_ll = likelihood.affordance_log_lik(logits=self.direct_heads(z), targets=targets, mask=mask)[:, 0]  # (B,)
+            has = mask.any(1)
+            direct = -torch.where(has, dp_ll, torch.zeros((), dtype=dp_ll.dtype, device=dp_ll.device)).sum() / has.sum().clamp_min(1)
+            loss = loss + self.config.direct_weight * direct
+            terms["direct_nll"] = direct.detach()
         info = {"loss": loss.detach(), **terms}
         return loss, info
 

@@ -95,6 +95,18 @@ class ModelConfig:
     the other D - category_dim dimensions are seen by the affordance heads alone: room for what
     varies within a category (a bolted box, a chair without casters) that the mixtures, which
     pull a category's frames together, would not keep."""
+    shared_heads: bool = False
+    """CA-full: each category's classifier of affordance k is a direction shared by all
+    categories plus the category's own (:class:`~cap_torch.models.affordance_heads.FullHeads`),
+    so a cue of one category's rare exceptions is also learned from the categories where it is
+    the rule (a bolted box looks fixed as a cabinet does). The same model class as without."""
+    direct_weight: float = 0.0
+    """CA-full and CA-chain: weight of an auxiliary direct-perception term added to the training
+    objective, the log-likelihood of the affordances under one category-independent logistic
+    classifier per affordance on z (eq. 9's DP on the same embedding; not used to predict).
+    The per-category biases explain each category's rule, so the CLL alone sends the encoder
+    little of the affordance signal; this term makes z carry what looks fixed, heavy or
+    supportive across categories, where a category's exceptions can be told apart. 0 = off."""
     n_components: int = 2
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
@@ -135,6 +147,8 @@ class ModelConfig:
             raise ConfigError(f"model.dropout={self.dropout!r} must be in [0, 1)")
         if not 0 <= self.category_dim <= self.embed_dim:
             raise ConfigError(f"model.category_dim={self.category_dim} must be in 0..embed_dim ({self.embed_dim}); 0 = all of z")
+        if not 0.0 <= self.direct_weight <= 10.0:
+            raise ConfigError(f"model.direct_weight={self.direct_weight!r} must be in [0, 10] (0 = no auxiliary direct term)")
         _positive("n_components", self.n_components)
         _positive("reg_covar", self.reg_covar)
         _positive("init_scale", self.init_scale)
@@ -161,6 +175,10 @@ class TrainConfig:
     """Frames per update."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to ``lr * min_lr_ratio``)."""
+    head_lr_scale: float = 1.0
+    """The affordance classifiers learn at this multiple of ``lr``: Adam moves a weight by about
+    the learning rate per step whatever its gradient, so a classifier that needs large weights
+    to turn a faint cue into a confident prediction is held back at 1."""
     min_lr_ratio: float = 0.05
     """Final learning rate as a fraction of ``lr``."""
     warmup_steps: int = 50
@@ -174,6 +192,12 @@ class TrainConfig:
     categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
     density_weight: float = 0.0
     """Weight of (1/B) sum log p(z) added to the CLL (1 = LL of eq. 27 via eq. 29 in z space)."""
+    balance: float = 0.0
+    """Weigh each affordance's rare value within a category by its rate to the power -balance
+    (:func:`cap_torch.models.likelihood.balance_weights`; 0 = the plain CLL, 1 = both values
+    equal in total), on logits shifted so the fitted probabilities keep their meaning: a bolted
+    box's frames pull on the encoder as much as all free boxes' together. DP, without
+    categories, is trained unweighted."""
     ema_decay: float = 0.0
     """Evaluate, select and save an exponential moving average of the weights with this decay
     per step (e.g. 0.99; 0 = the raw weights)."""
@@ -205,6 +229,9 @@ class TrainConfig:
         for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads", "train_eval_frames"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("lr", self.lr)
+        _positive("head_lr_scale", self.head_lr_scale)
+        if not 0.0 <= self.balance <= 1.0:
+            raise ConfigError(f"fit.balance={self.balance!r} must be in [0, 1] (0 = unweighted, 1 = rare values weighed up fully)")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"fit.ema_decay={self.ema_decay!r} must be in [0, 1)")
         if not 0.0 <= self.min_lr_ratio <= 1.0:

@@ -13,16 +13,59 @@ import torch
 from cap_torch import inference
 
 
-def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
+                       value_weight: torch.Tensor | None = None) -> torch.Tensor:
     """log p(a_n | c, x_n) over the observed affordances only: ``(B, N)``.
 
     The per-affordance terms are the Bernoulli log-likelihoods of eq. 42, summed over the
     observed set of each frame (the S_k of eq. 40, seen from the frame's side).
+
+    ``value_weight (N, K, 2)`` (see :func:`balance_weights`) weighs the term of value a of
+    affordance k under category c by ``w[c, k, a]`` and scores it on the logit shifted by
+    ``log(w[c, k, 1] / w[c, k, 0])``. For one frame with p = p(a^k = 1 | c, x) the expected
+    term, w1 p log s(l + d) + w0 (1 - p) log s(-l - d) with d that shift, is largest where
+    s(l + d) = w1 p / (w1 p + w0 (1 - p)), i.e. at l = logit p: the weights change how much
+    each frame's gradient counts, not what the logits estimate (no correction after training).
     """
     mask = mask.bool()
-    ll = inference.log_affordance_terms(logits, _observed(targets, mask, logits))  # (B, N, K) eq. 42
+    y = _observed(targets, mask, logits)  # (B, K)
+    if value_weight is None:
+        ll = inference.log_affordance_terms(logits, y)  # (B, N, K) eq. 42
+    else:
+        w = value_weight.to(logits)  # (N, K, 2)
+        shift = (w[..., 1] / w[..., 0]).log()  # (N, K)
+        ll = inference.log_affordance_terms(logits + shift, y)  # (B, N, K) eq. 42 on the shifted logits
+        ll = ll * (w[..., 0] + y.unsqueeze(1) * (w[..., 1] - w[..., 0]))  # (B, N, K) times w[c, k, a_k]
     ll = torch.where(mask.unsqueeze(1), ll, torch.zeros((), dtype=ll.dtype, device=ll.device))  # (B, N, K)
     return ll.sum(-1)  # (B, N)
+
+
+def balance_weights(targets: torch.Tensor, mask: torch.Tensor, category: torch.Tensor, n_categories: int,
+                    power: float, *, min_rate: float = 0.05) -> torch.Tensor:
+    """Weights ``(N, K, 2)`` for :func:`affordance_log_lik` that make the rare value of each
+    affordance within a category count more: ``w[c, k, a] = r^-power`` with r the rate of
+    value a among the category-c frames where a^k is observed (clipped to ``[min_rate, 1]``),
+    scaled so the weights of those frames average 1. ``power`` 0 gives all ones, 1 weighs both
+    values equally in total (a bolted box counts as much as all free boxes together).
+
+    Rates come from the frames with a category label (``category (B,)``, -1 = none); with
+    ``n_categories`` 1 (DP) every frame is category 0. A value never seen gets the other's
+    weight (no shift).
+    """
+    mask = mask.bool()
+    cat = torch.zeros_like(category) if n_categories == 1 else category
+    known = (cat >= 0).unsqueeze(1) & mask  # (B, K)
+    onehot = torch.nn.functional.one_hot(cat.clamp_min(0).long(), n_categories).to(torch.float64)  # (B, N)
+    y = (targets > 0.5).to(torch.float64) * known
+    n1 = onehot.T @ y  # (N, K)
+    n = onehot.T @ known.to(torch.float64)  # (N, K)
+    rate1 = torch.where(n > 0, n1 / n.clamp_min(1), torch.full_like(n, 0.5))
+    rates = torch.stack([1 - rate1, rate1], -1)  # (N, K, 2)
+    w = rates.clamp(min_rate, 1.0) ** -power
+    seen = rates > 0
+    w = torch.where(seen, w, w.flip(-1))  # an unseen value takes the seen one's weight
+    mean = (w * rates).sum(-1, keepdim=True)  # (N, K, 1)
+    return (w / mean).float()
 
 
 def _observed(targets: torch.Tensor, mask: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
@@ -72,13 +115,15 @@ def ca_objective(
     fixed_labels: bool = False,
     log_p_x: torch.Tensor | None = None,
     density_weight: float = 0.0,
+    value_weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative mean objective over contributing frames, and its terms.
 
     With ``fixed_labels`` (and ``category`` given) the objective is eq. 57, else eq. 28 for every
     frame. A frame contributes when it has an observed affordance, or (eq. 57 only) a category
     label. ``log_p_x (B,)`` times ``density_weight`` adds the log p(x) of eq. 29 (weight 1 turns
-    the CLL into the LL of eq. 27 / eq. 56). A batch with nothing to learn gives loss 0.
+    the CLL into the LL of eq. 27 / eq. 56). ``value_weight (N, K, 2)`` weighs the affordance
+    terms (:func:`affordance_log_lik`). A batch with nothing to learn gives loss 0.
 
     Returns ``(loss, terms)`` with ``terms`` holding (detached) ``cll_weak`` and ``cll_strong``
     (sums over their frames), ``n_weak``, ``n_strong``, ``log_p_x`` (mean) and ``nll`` ``(K,)``.
@@ -87,7 +132,7 @@ def ca_objective(
     b = log_post.shape[0]
     if category is None:
         category = torch.full((b,), -1, dtype=torch.long, device=log_post.device)
-    aff_ll = affordance_log_lik(logits=logits, targets=targets, mask=mask)  # (B, N)
+    aff_ll = affordance_log_lik(logits=logits, targets=targets, mask=mask, value_weight=value_weight)  # (B, N)
     has_aff = mask.any(1)  # (B,)
     if fixed_labels:
         strong = category >= 0

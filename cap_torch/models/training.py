@@ -25,7 +25,7 @@ from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
-from cap_torch.models import ood
+from cap_torch.models import likelihood, ood
 from cap_torch.models.calibration import fit_temperature, fit_track_correlation
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
@@ -135,10 +135,11 @@ def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     }
 
 
-def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, fixed_labels: bool | None = None) -> dict[str, float]:
+def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, fixed_labels: bool | None = None,
+           value_weight: torch.Tensor | None = None) -> dict[str, float]:
     """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
-    loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight)
+    loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight, value_weight=value_weight)
     if not torch.isfinite(loss):
         raise NonFiniteLoss(f"the loss is {float(loss.detach())}")
     optimizer.zero_grad(set_to_none=True)
@@ -322,6 +323,18 @@ def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState
         ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
 
 
+def param_groups(model: CAPModel, cfg: TrainConfig) -> list[dict]:
+    """The optimizer's parameter groups: the affordance classifiers (and the direct term's) at
+    ``cfg.head_lr_scale`` times the learning rate, everything else at 1 (``lr_scale``)."""
+    heads = [p for name, p in model.named_parameters() if name.startswith(("heads.", "direct_heads."))]
+    ids = {id(p) for p in heads}
+    rest = [p for p in model.parameters() if id(p) not in ids]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if heads:
+        groups.append({"params": heads, "lr_scale": cfg.head_lr_scale})
+    return groups
+
+
 def fit(
     train,
     val,
@@ -360,9 +373,14 @@ def fit(
         pick = torch.randperm(len(used), generator=torch.Generator().manual_seed(train_cfg.seed))[: train_cfg.train_eval_frames]
         tdata = data.subset(used[pick.sort().values])
 
+    value_weight = None
+    if train_cfg.balance > 0 and model_cfg.learner != "dp":  # a rate within a category: DP has none
+        value_weight = likelihood.balance_weights(data.affordance, data.mask, data.category, model_cfg.n_categories,
+                                                  train_cfg.balance).to(device)  # (N, K, 2)
+
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW(param_groups(model, train_cfg), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     ema = make_ema(model, train_cfg.ema_decay)
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
     run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
@@ -379,11 +397,12 @@ def fit(
     bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
     while run.step < train_cfg.steps:
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(run.step, train_cfg)
+            group["lr"] = learning_rate(run.step, train_cfg) * group.get("lr_scale", 1.0)
         idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
         batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
         try:
-            terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if run.step < warm_label_steps else None)
+            terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if run.step < warm_label_steps else None,
+                           value_weight=value_weight)
         except NonFiniteLoss as exc:
             check_finite(model, run.step, last)  # names the weights when they went first
             kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
