@@ -26,8 +26,13 @@ through the category alone. The learning curve trains the default preset on ``--
 per category drawn from a larger recording (sim seed 2) and selects and calibrates on the
 validation objects of the default one. ``--threads 1`` lets two benchmark processes share the
 2 cores.
-Results are cached per run in ``results/generalization/`` (delete a file to recompute it);
-``--report`` writes ``docs/results/generalization.md`` and its PNGs from whatever is cached.
+The default preset trains CA-full and CA-chain with the auxiliary direct term
+(``model.direct_weight``) and the value weights (``fit.balance``); ``plain`` is the CLL alone,
+the previous default, and the rows measured before the change carry its overrides (``PLAIN``).
+Each run's figures are kept in ``docs/results/generalization_runs/`` (JSON, under version control
+with the page they make; delete a file to recompute it), its calibrated model in
+``results/generalization/``; ``--report`` writes ``docs/results/generalization.md`` and its PNGs
+from the kept runs.
 """
 
 from __future__ import annotations
@@ -64,36 +69,57 @@ RECORDINGS = {
     "shifted": ("datasets/shifted", 3, 140, ["--camera_height=0.7", "--camera_pitch_deg=50,62", "--camera_noise_std=14"]),
     "many": ("datasets/many_objects", 2, 1400, []),
 }
+#: The previous default, the plain CA-full CLL: no auxiliary direct term, no value weights.
+PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
 #: Named changes to the [train] preset, the ablation's rows (overrides as on train.py's command line).
+#: Rows measured before the direct term and the value weights became the default carry PLAIN.
 VARIANTS: dict[str, list[str]] = {
     "baseline": [],
-    "ema": ["--fit.ema_decay=0.99"],
-    "wd": ["--fit.weight_decay=0.05"],
-    "zoom": ["--model.augment.scale=0.25"],
-    "shallow": ["--model.blocks_per_stage=0"],
-    "residual": ["--model.residual=true"],
-    "dropout": ["--model.dropout=0.3"],
-    "long": ["--fit.steps=2400"],
-    "no_ema": ["--fit.ema_decay=0"],
-    "hue_any": ["--model.augment.hue=0.5"],
-    "hue_none": ["--model.augment.hue=0"],
-    "batch128": ["--fit.batch_size=128", "--fit.steps=600"],
-    "split80": ["--split=0.8,0.1,0.1"],
-    "avgmax": ["--model.pool=avgmax"],
-    "embed32": ["--model.embed_dim=32"],
-    "affordance_dims": ["--model.embed_dim=32", "--model.category_dim=16"],
+    "plain": PLAIN,
+    "no_balance": ["--fit.balance=0"],
+    "no_direct": ["--model.direct_weight=0"],
+    "direct3": ["--model.direct_weight=3"],
+    "head_lr10": ["--fit.head_lr_scale=10"],
+    "saturation15": ["--model.augment.saturation=0.15"],
+    "shared_heads": [*PLAIN, "--model.shared_heads=true"],
+    "shared_balance": ["--model.direct_weight=0", "--model.shared_heads=true"],
+    "ema": [*PLAIN, "--fit.ema_decay=0.99"],
+    "wd": [*PLAIN, "--fit.weight_decay=0.05"],
+    "zoom": [*PLAIN, "--model.augment.scale=0.25"],
+    "shallow": [*PLAIN, "--model.blocks_per_stage=0"],
+    "residual": [*PLAIN, "--model.residual=true"],
+    "dropout": [*PLAIN, "--model.dropout=0.3"],
+    "long": [*PLAIN, "--fit.steps=2400"],
+    "no_ema": [*PLAIN, "--fit.ema_decay=0"],
+    "hue_any": [*PLAIN, "--model.augment.hue=0.5"],
+    "hue_none": [*PLAIN, "--model.augment.hue=0"],
+    "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
+    "split80": [*PLAIN, "--split=0.8,0.1,0.1"],
+    "avgmax": [*PLAIN, "--model.pool=avgmax"],
+    "embed32": [*PLAIN, "--model.embed_dim=32"],
+    "affordance_dims": [*PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated)",
-    "d1000_hue50": "the previous default: as `baseline` but hue turned anywhere (0.5 of a turn)",
+    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights)",
+    "plain": "the previous default: as `baseline` without the direct term and the value weights (the plain CA-full CLL)",
+    "no_balance": "as `baseline` without the value weights (`fit.balance=0`)",
+    "no_direct": "as `baseline` without the direct term (`model.direct_weight=0`)",
+    "direct3": "as `baseline` with the direct term weighted 3",
+    "head_lr10": "as `baseline` with the affordance classifiers at 10 times the learning rate",
+    "saturation15": "as `baseline` with saturation changed by up to 15% instead of 50%",
+    "shared_heads": "`plain` with affordance classifiers shared across categories plus per-category ones",
+    "shared_balance": "`shared_heads` with the value weights",
+    "d1000_hue50": "an older default: as `plain` but hue turned anywhere (0.5 of a turn)",
     "r287_baseline": "287-episode recording, previous default (raw weights, uncalibrated)",
     "r287_ema": "287-episode recording, + weight EMA 0.99",
     "r287_zoom": "287-episode recording, + zoom augmentation 0.25",
     "r287_shallow": "287-episode recording, no stride-1 blocks",
     "r287_residual": "287-episode recording, residual stride-1 blocks",
 }
-CACHE = ROOT / "results" / "generalization"
+#: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
+CACHE = ROOT / "docs" / "results" / "generalization_runs"
+MODELS = ROOT / "results" / "generalization"
 #: The frame- and object-level targets the main job aims at (CA-full on new objects).
 TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
 
@@ -236,7 +262,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[: cfg.fit.train_eval_frames or len(train)])
     result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(path.with_suffix(""))  # the calibrated model, for a closer look
+    model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
     return result
 
@@ -337,6 +363,16 @@ def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[s
     return lines
 
 
+#: Where the rows of the earlier ablation stand (their runs were not kept under version control).
+EARLIER = (
+    "The rows measured on the earlier defaults, whose runs this page no longer holds (weight EMA, weight decay, zoom, "
+    "depth, residual blocks, dropout, the hue range, 2,400 steps, batch 128, an 80% split, avg+max pooling, "
+    "affordance-only dimensions, the 287-episode recording), are on this page as of commit 25e2635 "
+    "(`git show 25e2635:docs/results/generalization.md`); their overrides are the `PLAIN` rows of `VARIANTS`, "
+    "so `--variants long batch128 split80 ...` measures them again on today's code."
+)
+
+
 def report(out_dir: Path) -> Path:
     rows = load_cache()
     variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and not v.startswith("curve"))
@@ -351,7 +387,7 @@ def report(out_dir: Path) -> Path:
     text = [
         "# Generalisation to new objects",
         "",
-        "Made by `.venv/bin/python benchmarks/bench_generalization.py` (runs cached in `results/generalization/`;",
+        "Made by `.venv/bin/python benchmarks/bench_generalization.py` (each run's figures in `generalization_runs/`;",
         "`--report` rewrites this page). Errors in %, mean ± std over seeds (each seed its own object split and",
         "initialisation). `new`: a recording of objects never seen (sim seed 1); `test`: the test split of the",
         "training recording; `shifted`: new objects under a lower, steeper, noisier camera (sim seed 3).",
@@ -372,6 +408,8 @@ def report(out_dir: Path) -> Path:
         table(rows, list(dict.fromkeys(variants))),
         "",
         *[f"- `{v}`: {LABELS.get(v, ' '.join(VARIANTS.get(v, [])) or 'the default preset')}" for v in dict.fromkeys(variants)],
+        "",
+        EARLIER,
         "",
     ]
     if curve_lines:
