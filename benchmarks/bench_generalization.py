@@ -110,12 +110,6 @@ LABELS = {
     "saturation15": "as `baseline` with saturation changed by up to 15% instead of 50%",
     "shared_heads": "`plain` with affordance classifiers shared across categories plus per-category ones",
     "shared_balance": "`shared_heads` with the value weights",
-    "d1000_hue50": "an older default: as `plain` but hue turned anywhere (0.5 of a turn)",
-    "r287_baseline": "287-episode recording, previous default (raw weights, uncalibrated)",
-    "r287_ema": "287-episode recording, + weight EMA 0.99",
-    "r287_zoom": "287-episode recording, + zoom augmentation 0.25",
-    "r287_shallow": "287-episode recording, no stride-1 blocks",
-    "r287_residual": "287-episode recording, residual stride-1 blocks",
 }
 #: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
