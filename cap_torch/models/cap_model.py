@@ -140,10 +140,10 @@ class CAPModel(nn.Module):
             value_weight=value_weight,
         )
         if self.direct_heads is not None:
-            # eq. 9 on the same z, averaged over the frames with an observed affordance
-            dp_ll = likelihood.affordance_log_lik(logits=self.direct_heads(z), targets=targets, mask=mask)[:, 0]  # (B,)
-            has = mask.any(1)
-            direct = -torch.where(has, dp_ll, torch.zeros((), dtype=dp_ll.dtype, device=dp_ll.device)).sum() / has.sum().clamp_min(1)
+            # the objective the dp learner trains on (eq. 9: one category, log p(c | x) = 0), on the same z
+            direct_logits = self.direct_heads(z)  # (B, 1, K)
+            direct, _ = likelihood.ca_objective(log_post=direct_logits.new_zeros(z.shape[0], 1), logits=direct_logits,
+                                                targets=targets, mask=mask)
             loss = loss + self.config.direct_weight * direct
             terms["direct_nll"] = direct.detach()
         info = {"loss": loss.detach(), **terms}
