@@ -174,6 +174,12 @@ def category_rule(data) -> np.ndarray:
     return rule
 
 
+def rule_breaks(rule: np.ndarray, data) -> np.ndarray:
+    """``(F, K)`` bool: the observed (frame, affordance) pairs of ``data`` (:class:`FrameTensors`)
+    whose true value differs from their category's ``rule`` (:func:`category_rule`)."""
+    return data.gt_mask.numpy() & (data.gt_affordance.numpy() != rule[data.gt_category.numpy()])
+
+
 def exceptions(model, train, frames, batch_size: int) -> dict:
     """How the model does where an object breaks its category's rule: the (frame, affordance)
     pairs whose true value differs from the majority of that category's training frames (a
@@ -183,8 +189,8 @@ def exceptions(model, train, frames, batch_size: int) -> dict:
 
     rule = category_rule(frame_tensors(train, model.config))
     data = frame_tensors(frames, model.config)
-    truth, mask = data.gt_affordance.numpy(), data.gt_mask.numpy()
-    odd = mask & (truth != rule[data.gt_category.numpy()])  # (F, K)
+    truth = data.gt_affordance.numpy()
+    odd = rule_breaks(rule, data)  # (F, K)
     if not odd.any():
         return {"error": float("nan"), "pairs": 0}
     prob = inference.marginal(*model.factors(data.images, batch_size=batch_size)).numpy()
@@ -197,9 +203,7 @@ def oracle(train, frames, model_cfg) -> dict:
     and object group errors (an object is wrong if any frame is) are the share of frames and
     objects that break their category's rule."""
     rule = category_rule(frame_tensors(train, model_cfg))
-    data = frame_tensors(frames, model_cfg)
-    odd = data.gt_mask.numpy() & (data.gt_affordance.numpy() != rule[data.gt_category.numpy()])
-    wrong = odd.any(1)
+    wrong = rule_breaks(rule, frame_tensors(frames, model_cfg)).any(1)
     objects = np.unique(frames.object_id)
     return {"frame": float(wrong.mean()), "object": float(np.mean([wrong[frames.object_id == o].any() for o in objects]))}
 
