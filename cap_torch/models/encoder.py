@@ -42,19 +42,24 @@ class Encoder(nn.Module):
     """Stride-2 conv stages, global pooling and a linear map to ``embed_dim``.
 
     Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks,
-    or residual blocks with ``residual``. ``pool="avg"`` averages the last feature map over
-    space; ``"avgmax"`` concatenates its average and its maximum, so a part a few pixels wide
+    or residual blocks with ``residual``. ``unshuffle=f`` first rearranges each f x f block of
+    pixels into channels (``nn.PixelUnshuffle``: a ``(3, S, S)`` frame becomes
+    ``(3 f^2, S/f, S/f)``), so a frame recorded at f times the side is seen at full resolution
+    by a network that costs about what it costs on the smaller frame: only the first conv gets
+    wider. ``pool="avg"`` averages the last feature map over space; ``"avgmax"`` concatenates its average and its maximum, so a part a few pixels wide
     (a bracket, a caster) that lights up one position is not averaged away. ``dropout`` drops
     pooled features in training. Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z``
     of shape ``(B, D)``.
     """
 
     def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, *, residual: bool = False,
-                 dropout: float = 0.0, pool: str = "avg") -> None:
+                 dropout: float = 0.0, pool: str = "avg", unshuffle: int = 1) -> None:
         super().__init__()
         self.stage_channels = tuple(channels)
+        # no parameters, so a model without it keeps its checkpoint keys
+        self.unshuffle = nn.PixelUnshuffle(unshuffle) if unshuffle > 1 else nn.Identity()
         layers: list[nn.Module] = []
-        c_in = 3
+        c_in = 3 * unshuffle**2
         for c_out in channels:
             layers.append(Conv2dNormActivation(c_in, c_out, kernel_size=3, stride=2))
             for _ in range(blocks_per_stage):
@@ -72,7 +77,7 @@ class Encoder(nn.Module):
         x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
         if CHANNELS_LAST:
             x = x.contiguous(memory_format=torch.channels_last)
-        x = self.features(x)  # (B, C, H', W')
+        x = self.features(self.unshuffle(x))  # (B, C, H', W')
         h = x.mean(dim=(2, 3))  # (B, C)
         if self.pool == "avgmax":
             h = torch.cat([h, x.amax(dim=(2, 3))], dim=1)  # (B, 2C)

@@ -33,6 +33,7 @@ def stage_features(encoder, pixels: torch.Tensor) -> torch.Tensor:
     of ``encoder``: ``(B, 3 + sum(channels))``."""
     x = (pixels - 0.5) / 0.25  # as Encoder.forward
     pooled = [high_pass_energy(x)]
+    x = encoder.unshuffle(x)
     blocks = list(encoder.features)
     per_stage = len(blocks) // len(encoder.stage_channels)
     for i, block in enumerate(blocks):
