@@ -5,8 +5,9 @@
     python train.py --dataset=datasets/big --fit.steps=3000 --model.embed_dim=32
 
 Steps: 1. read the config; 2. load the dataset and split it by object; 3. for every learner,
-train (resuming from runs/NAME/.../checkpoints/last when present), keep the selected model and
-score it on the test split; 4. write eval.json / eval.md and print the comparison.
+train (resuming from runs/NAME/.../checkpoints/last when present; ``jobs`` learners at once in
+worker processes), keep the selected model and score it on the test split; 4. write eval.json /
+eval.md and print the comparison.
 Outputs: runs/NAME/{model (safetensors + model.onnx), checkpoints/last, tb/, eval.json, eval.md}; baselines under
 runs/NAME/<learner>/. One process at a time writes a run folder (a second fails at once, naming
 the first's PID), and a checkpoint resumes only the same run: same settings, same dataset
@@ -23,11 +24,9 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -37,9 +36,8 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
-from cap_torch.models import JobConfig, ModelConfig, fit
-from cap_torch.models.checkpoint import recover_folder
-from cap_torch.models.export import export_onnx
+from cap_torch.models import JobConfig
+from cap_torch.models.learners import train_learners
 from cap_torch.models.training import frame_tensors
 from cap_torch.models.training import score as score_frames
 
@@ -106,34 +104,6 @@ def balanced_subset(category: np.ndarray, n: int, seed: int) -> np.ndarray:
     return np.sort(np.concatenate(take))
 
 
-def learner_dir(run_dir: Path, cfg: JobConfig, learner: str) -> Path:
-    return run_dir if learner == cfg.learners[0] else run_dir / learner
-
-
-def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, identity: dict):
-    """Fit one learner (resuming when possible) and save its selected model."""
-    model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
-    out = learner_dir(run_dir, cfg, learner)
-    for folder in (out / "checkpoints" / "last", out / "model"):
-        recover_folder(folder)  # what a writer killed mid-swap left
-    t0 = time.perf_counter()
-    model, history = fit(
-        train, val, model_cfg, cfg.fit,
-        log_dir=run_dir / "tb" / learner,
-        checkpoint_dir=out / "checkpoints",
-        resume=cfg.resume,
-        identity=identity,
-    )
-    seconds = time.perf_counter() - t0
-    if history and "time" in history[-1]:
-        seconds = history[-1]["time"]  # the fit's own clock: it runs on across a resume
-    best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
-    model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "identity": identity,
-                                                "selected_step": best.get("step")})
-    export_onnx(model, out / "model" / "model.onnx")  # checked against PyTorch with onnxruntime
-    return model, history, seconds, out / "model"
-
-
 def score(model, test, cfg: JobConfig) -> dict[str, float]:
     """Frame- and object-level test errors and ECE (:func:`cap_torch.models.training.score`)."""
     return score_frames(model, frame_tensors(test, model.config), batch_size=cfg.fit.eval_batch_size)
@@ -175,8 +145,7 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
     print(f"dataset {cfg.dataset}: {len(train)} train / {len(val)} val / {len(test)} test frames")
     # 3. every learner on the same split
     results: dict[str, dict] = {}
-    for learner in cfg.learners:
-        model, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity)
+    for learner, model, history, seconds, model_dir in train_learners(cfg, train, val, run_dir, identity):
         frames_seen = cfg.fit.steps * min(cfg.fit.batch_size, len(train))
         results[learner] = {
             "test": score(model, test, cfg),
@@ -188,6 +157,7 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
         fps = results[learner]["train_frames_per_s"]
         print(f"{learner}: trained in {seconds:.1f}s ({fps or 0:.0f} frames/s), "
               f"test average error {100 * results[learner]['test']['error/average']:.1f}%")
+    results = {learner: results[learner] for learner in cfg.learners}  # workers finish in any order
     # 4. report
     table = markdown_table(results, cfg.model.affordances)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -119,3 +119,33 @@ def test_bad_overrides_and_changed_config_keep_the_run(tiny_dataset, tmp_path, r
     out = run_inproc("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--learners=ca_full", "--resume=false")
     assert out.returncode == 2 and "already holds a run" in out.stderr
     assert (tmp_path / "smoke" / "model" / "model.safetensors").read_bytes() == weights
+
+
+def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_dataset, tmp_path):
+    # each learner's fit is seeded by fit.seed alone; one thread in either case, so the same sums
+    args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--fit.num_threads=1"]
+    serial = run_train(*args, f"--out_dir={tmp_path / 'serial'}", "--jobs=1")
+    parallel = run_train(*args, f"--out_dir={tmp_path / 'parallel'}", "--jobs=2")
+    assert serial.returncode == 0 and parallel.returncode == 0, serial.stderr + parallel.stderr
+    a = json.loads((tmp_path / "serial" / "smoke" / "eval.json").read_text())["results"]
+    b = json.loads((tmp_path / "parallel" / "smoke" / "eval.json").read_text())["results"]
+    assert list(b) == ["ca_full", "ca_chain", "dp"]  # the config's order, whichever worker finished first
+    for learner in a:
+        assert b[learner]["test"] == a[learner]["test"]
+        assert [h.get("val/error/average") for h in b[learner]["history"]] == [h.get("val/error/average") for h in a[learner]["history"]]
+    for sub in ("model", "ca_chain/model", "dp/model"):
+        assert (tmp_path / "parallel" / "smoke" / sub / "model.safetensors").read_bytes() == \
+            (tmp_path / "serial" / "smoke" / sub / "model.safetensors").read_bytes()
+    assert list((tmp_path / "parallel" / "smoke" / "tb" / "dp").glob("events.out.tfevents.*"))
+
+
+def test_jobs_out_of_range_is_refused(run_inproc):
+    out = run_inproc("--config", "smoke", "--jobs=0")
+    assert out.returncode == 2 and "jobs=0 must lie in 1..64" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_path):
+    out = run_train("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--jobs=3",
+                    "--fit.lr=1e30", "--fit.warmup_steps=0")
+    assert out.returncode == 2, out.stderr
+    assert "error: training diverged at step" in out.stderr and "Traceback" not in out.stderr

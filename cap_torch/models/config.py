@@ -281,6 +281,9 @@ class JobConfig:
     """Keep at most this many training frames, balanced over categories (0 keeps all)."""
     resume: bool = True
     """Continue from ``checkpoints/last`` when it exists and was written by the same config."""
+    jobs: int = 1
+    """Learners trained at once, each in a worker process with ``fit.num_threads`` threads
+    (:mod:`cap_torch.models.learners`); 1 trains them one after another in this process."""
     model: ModelConfig = field(default_factory=ModelConfig)
     """The main model; other learners change only ``learner``."""
     fit: TrainConfig = field(default_factory=TrainConfig)
@@ -297,3 +300,5 @@ class JobConfig:
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ConfigError(f"name={self.name!r} must be a plain folder name")
         _positive("max_train_frames", self.max_train_frames, allow_zero=True)
+        if not 1 <= self.jobs <= 64:
+            raise ConfigError(f"jobs={self.jobs!r} must lie in 1..64 (learners trained at once, one worker process each)")
