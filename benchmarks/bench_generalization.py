@@ -5,6 +5,7 @@ object-disjoint test split of the training recording and on recordings of new ob
     .venv/bin/python benchmarks/bench_generalization.py --variants baseline ema wd
     .venv/bin/python benchmarks/bench_generalization.py --variants --curve 10 50 200 --seeds 0
     .venv/bin/python benchmarks/bench_generalization.py --report          # tables + PNGs from the cache
+    .venv/bin/python benchmarks/bench_generalization.py --ensemble        # the kept models pooled
 
 Each run trains one learner of the ``[train]`` preset (plus a variant's overrides) with
 ``split_seed = fit.seed = seed`` and scores it on:
@@ -28,7 +29,9 @@ validation objects of the default one. ``--threads 1`` lets two benchmark proces
 2 cores.
 The default preset trains CA-full and CA-chain with the auxiliary direct term
 (``model.direct_weight``) and the value weights (``fit.balance``); ``plain`` is the CLL alone,
-the previous default, and the rows measured before the change carry its overrides (``PLAIN``).
+the previous default, and the rows measured before the change carry its overrides (``PLAIN``);
+the default trains 2,400 steps, ``steps1200`` is the previous 1,200, and the rows measured
+then carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor.
 Each run's figures are kept in ``docs/results/generalization_runs/`` (JSON, under version control
 with the page they make; delete a file to recompute it), its calibrated model in
 ``results/generalization/``; ``--report`` writes ``docs/results/generalization.md`` and its PNGs
@@ -48,6 +51,7 @@ import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -69,58 +73,81 @@ RECORDINGS = {
     "shifted": ("datasets/shifted", 3, 140, ["--camera_height=0.7", "--camera_pitch_deg=50,62", "--camera_noise_std=14"]),
     "many": ("datasets/many_objects", 2, 1400, []),
 }
-#: The previous default, the plain CA-full CLL: no auxiliary direct term, no value weights.
+#: Variants trained and scored on recordings at another frame side (the same seeds, so the same
+#: objects and episodes: folders ``<folder>_<side>``).
+IMAGE_SIZE = {"res128": 128}
+#: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
+#: The default's length before it became 2,400 steps; the rows measured then carry it.
+SHORT = ["--fit.steps=1200"]
 #: Named changes to the [train] preset, the ablation's rows (overrides as on train.py's command line).
-#: Rows measured before the direct term and the value weights became the default carry PLAIN.
+#: Rows measured before the direct term and the value weights became the default carry PLAIN;
+#: rows measured before the default became 2,400 steps carry SHORT.
 VARIANTS: dict[str, list[str]] = {
     "baseline": [],
-    "plain": PLAIN,
-    "no_balance": ["--fit.balance=0"],
-    "no_direct": ["--model.direct_weight=0"],
-    "direct3": ["--model.direct_weight=3"],
-    "head_lr10": ["--fit.head_lr_scale=10"],
-    "saturation15": ["--model.augment.saturation=0.15"],
-    "shared_heads": [*PLAIN, "--model.shared_heads=true"],
-    "shared_balance": ["--model.direct_weight=0", "--model.shared_heads=true"],
-    "ema": [*PLAIN, "--fit.ema_decay=0.99"],
-    "wd": [*PLAIN, "--fit.weight_decay=0.05"],
-    "zoom": [*PLAIN, "--model.augment.scale=0.25"],
-    "shallow": [*PLAIN, "--model.blocks_per_stage=0"],
-    "residual": [*PLAIN, "--model.residual=true"],
-    "dropout": [*PLAIN, "--model.dropout=0.3"],
+    "steps1200": SHORT,
+    "plain": [*SHORT, *PLAIN],
+    "no_balance": [*SHORT, "--fit.balance=0"],
+    "no_direct": [*SHORT, "--model.direct_weight=0"],
+    "direct3": [*SHORT, "--model.direct_weight=3"],
+    "head_lr10": [*SHORT, "--fit.head_lr_scale=10"],
+    "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
+    # 128-pixel frames folded 2x2 into channels: the encoder's maps keep their 64-pixel sizes;
+    # the shift augmentation keeps its share of the frame
+    "res128": [*SHORT, "--model.unshuffle=2", "--model.augment.shift=8"],
+    "mirror": [*SHORT, "--model.test_mirror=true"],
+    "dims": [*SHORT, "--model.embed_dim=32", "--model.category_dim=16"],
+    "shared_heads": [*SHORT, *PLAIN, "--model.shared_heads=true"],
+    "shared_balance": [*SHORT, "--model.direct_weight=0", "--model.shared_heads=true"],
+    "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
+    "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
+    "zoom": [*SHORT, *PLAIN, "--model.augment.scale=0.25"],
+    "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
+    "residual": [*SHORT, *PLAIN, "--model.residual=true"],
+    "dropout": [*SHORT, *PLAIN, "--model.dropout=0.3"],
     "long": [*PLAIN, "--fit.steps=2400"],
-    "no_ema": [*PLAIN, "--fit.ema_decay=0"],
-    "hue_any": [*PLAIN, "--model.augment.hue=0.5"],
-    "hue_none": [*PLAIN, "--model.augment.hue=0"],
+    "no_ema": [*SHORT, *PLAIN, "--fit.ema_decay=0"],
+    "hue_any": [*SHORT, *PLAIN, "--model.augment.hue=0.5"],
+    "hue_none": [*SHORT, *PLAIN, "--model.augment.hue=0"],
     "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
-    "split80": [*PLAIN, "--split=0.8,0.1,0.1"],
-    "avgmax": [*PLAIN, "--model.pool=avgmax"],
-    "embed32": [*PLAIN, "--model.embed_dim=32"],
-    "affordance_dims": [*PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
+    "split80": [*SHORT, *PLAIN, "--split=0.8,0.1,0.1"],
+    "avgmax": [*SHORT, *PLAIN, "--model.pool=avgmax"],
+    "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
+    "affordance_dims": [*SHORT, *PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
+#: The learning curve's runs: the preset at the length they were measured with (``--curve``
+#: trains this variant on fewer or more objects; its 85-objects point is this variant's row).
+CURVE_VARIANT = "steps1200"
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights)",
-    "plain": "the previous default: as `baseline` without the direct term and the value weights (the plain CA-full CLL)",
-    "no_balance": "as `baseline` without the value weights (`fit.balance=0`)",
-    "no_direct": "as `baseline` without the direct term (`model.direct_weight=0`)",
-    "direct3": "as `baseline` with the direct term weighted 3",
-    "head_lr10": "as `baseline` with the affordance classifiers at 10 times the learning rate",
-    "saturation15": "as `baseline` with saturation changed by up to 15% instead of 50%",
+    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights, 2,400 steps)",
+    "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
+    "plain": "as `steps1200` without the direct term and the value weights (the plain CA-full CLL, the default before those)",
+    "no_balance": "as `steps1200` without the value weights (`fit.balance=0`)",
+    "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",
+    "direct3": "as `steps1200` with the direct term weighted 3",
+    "head_lr10": "as `steps1200` with the affordance classifiers at 10 times the learning rate",
+    "saturation15": "as `steps1200` with saturation changed by up to 15% instead of 50%",
     "shared_heads": "`plain` with affordance classifiers shared across categories plus per-category ones",
     "shared_balance": "`shared_heads` with the value weights",
+    "mirror": "as `steps1200`, each frame embedded as the mean of its own and its mirror image's embeddings outside training (`model.test_mirror`)",
+    "dims": "as `steps1200` with a 32-dimensional z whose first 16 dimensions the category mixtures model (the other 16 are seen by the affordance classifiers alone)",
+    "res128": "as `steps1200` on the recordings made at 128 pixels (same seeds: same objects and episodes), each 2x2 block of pixels folded into channels (`model.unshuffle=2`, shift up to 8 pixels)",
 }
 #: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
 MODELS = ROOT / "results" / "generalization"
+ENSEMBLE = CACHE / "ensemble.json"
 #: The frame- and object-level targets the main job aims at (CA-full on new objects).
 TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
 
 
-def recording(name: str, preset: str = "default") -> Path:
-    """The folder of recording ``name``, recorded first when missing."""
+def recording(name: str, preset: str = "default", image_size: int = 0) -> Path:
+    """The folder of recording ``name``, recorded first when missing (``image_size``: at that
+    frame side instead of the preset's)."""
     folder, seed, episodes, extra = RECORDINGS[name]
+    if image_size:
+        folder, extra = f"{folder}_{image_size}", [*extra, f"--image_size={image_size}"]
     root = ROOT / folder
     if not (root / "meta" / "info.json").is_file():
         cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root), "--seed", str(seed),
@@ -219,15 +246,16 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         overrides.append(f"--fit.steps={steps}")
     cfg = load_config(JobConfig, "train", preset, overrides)
     model_cfg = dataclasses.replace(cfg.model, learner=learner)
-    default = labelled(recording("default", preset))
+    size = IMAGE_SIZE.get(variant, 0)
+    default = labelled(recording("default", preset, size))
     train, val, test = split_by_object(default, cfg.split, seed=seed)
     if curve:
-        train = objects_per_category(labelled(recording("many", preset)), curve, seed)
+        train = objects_per_category(labelled(recording("many", preset, size)), curve, seed)
     t0 = time.perf_counter()
     model, history = fit(train, val, model_cfg, dataclasses.replace(cfg.fit, calibrate=False), progress=sys.stderr.isatty())
     seconds = time.perf_counter() - t0
     bs = cfg.fit.eval_batch_size
-    sets = {"test": test, "new": labelled(recording("new", preset)), "shifted": labelled(recording("shifted", preset))}
+    sets = {"test": test, "new": labelled(recording("new", preset, size)), "shifted": labelled(recording("shifted", preset, size))}
     # the model as trained (frame correlation 0.5 for the object level), then calibrated on
     # validation as fit.calibrate does: both are scored, the table shows what the config delivers
     raw = {name: score(model, frames, bs) for name, frames in sets.items()}
@@ -263,6 +291,70 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
     return result
+
+
+class LogLinearPool:
+    """Trained models of one learner as one predictor, for :func:`ensemble`: the category
+    posterior is the normalised geometric mean of theirs, p(c|x) ∝ prod_m p_m(c|x)^(1/M), and
+    each affordance logit the mean of theirs (the geometric mean of the odds); the frame
+    correlation of the tracks and the category prior are their means."""
+
+    def __init__(self, models) -> None:
+        self.models = models
+        self.config = models[0].config
+        self.has_categories = models[0].has_categories
+        self.track_correlation = float(np.mean([float(m.track_correlation) for m in models]))
+        if self.has_categories:
+            prior = torch.stack([m.category_head.log_prior().detach() for m in models]).mean(0)
+            self.category_head = types.SimpleNamespace(log_prior=lambda: torch.log_softmax(prior, 0))
+
+    def factors(self, images, *, batch_size: int = 512):
+        parts = [m.factors(images, batch_size=batch_size) for m in self.models]
+        log_post = torch.log_softmax(torch.stack([p[0] for p in parts]).mean(0), dim=1)  # (B, N)
+        return log_post, torch.stack([p[1] for p in parts]).mean(0)  # (B, N, K)
+
+
+def ensemble(variant: str, learners, seeds, preset: str) -> dict:
+    """The kept calibrated models of ``variant``'s ``seeds`` pooled (:class:`LogLinearPool`) and
+    scored on ``new``, beside the mean of their own figures: how far an ensemble of the main job
+    would take the errors. Kept in ``generalization_runs/ensemble.json``."""
+    from cap_torch.models import CAPModel
+
+    out = json.loads(ENSEMBLE.read_text()) if ENSEMBLE.is_file() else {}
+    new = labelled(recording("new", preset, IMAGE_SIZE.get(variant, 0)))
+    for learner in learners:
+        paths = [MODELS / variant / f"{learner}-seed{s}" for s in seeds]
+        if missing := [str(p) for p in paths if not p.is_dir()]:
+            raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {variant} --learners {learner} "
+                             f"--seeds {' '.join(map(str, seeds))} first (a run whose figures are cached keeps its model in {MODELS})")
+        models = [CAPModel.from_pretrained(p).eval() for p in paths]
+        data = frame_tensors(new, models[0].config)
+        pooled = score_model(LogLinearPool(models), data, batch_size=512)
+        single = [score_model(m, data, batch_size=512) for m in models]
+        keys = ["error/average", "error/group", "error/category", "object/error/group", "ece"]
+        out[f"{variant}/{learner}"] = {"seeds": list(seeds), "pooled": {k: pooled[k] for k in keys if k in pooled},
+                                       "single": {k: float(np.mean([r[k] for r in single])) for k in keys if k in pooled}}
+    write_text_atomic(ENSEMBLE, json.dumps(out, indent=1, default=float))
+    return out
+
+
+def ensemble_lines() -> list[str]:
+    if not ENSEMBLE.is_file():
+        return []
+    names = {"error/average": "frame average", "error/group": "frame group", "error/category": "frame category",
+             "object/error/group": "object group"}
+    lines = ["## Ensembles", "", "The kept models of the seeds pooled into one predictor (`LogLinearPool`: the normalised "
+             "geometric mean of the category posteriors, the mean of the affordance logits), on `new`, beside the mean of "
+             "the same models alone; `--ensemble` makes it from the kept models. Each seed's model saw its own split of "
+             "the training objects.", "",
+             "| variant | learner | models | " + " | ".join(f"{v} (alone → pooled)" for v in names.values()) + " |",
+             "|" + "---|" * (3 + len(names))]
+    for key, r in json.loads(ENSEMBLE.read_text()).items():
+        variant, learner = key.split("/")
+        cells = [f"{100 * r['single'][k]:.2f} → {100 * r['pooled'][k]:.2f}" if np.isfinite(r["pooled"].get(k, np.nan)) else "-"
+                 for k in names]
+        lines.append(f"| {variant} | {learner} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -320,9 +412,9 @@ def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[s
     import matplotlib.pyplot as plt
 
     sources = {int(v[5:]): v for v in rows if v.startswith("curve")}
-    if sources and "baseline" in rows:  # the main table's runs: the default recording's training split
-        first = next(iter(rows["baseline"].values()))[0]
-        sources.setdefault(round(first["n_train_objects"] / 7), "baseline")
+    if sources and CURVE_VARIANT in rows:  # the main table's runs: the default recording's training split
+        first = next(iter(rows[CURVE_VARIANT].values()))[0]
+        sources.setdefault(round(first["n_train_objects"] / 7), CURVE_VARIANT)
     points = sorted(sources)
     if not points:
         return []
@@ -410,11 +502,13 @@ def report(out_dir: Path) -> Path:
         EARLIER,
         "",
     ]
+    text += ensemble_lines()
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",
                  "the default preset's settings, selection and calibration on the default recording's validation objects;",
-                 "scored on `new`; `--variants --curve 10 50 200 --seeds 0` makes it. The 85-objects point is the main",
-                 "table's `baseline` (the default recording's training split, 3 seeds).", "",
+                 f"scored on `new`; `--variants --curve 10 50 200 --seeds 0` makes it, with the `{CURVE_VARIANT}` settings",
+                 f"({LABELS[CURVE_VARIANT].split(':')[0]}). The 85-objects point is the main table's `{CURVE_VARIANT}` row",
+                 "(the default recording's training split, 3 seeds).", "",
                  *curve_lines, "", "![learning curve](figures/learning_curve.png)", ""]
     path = out_dir / "generalization.md"
     write_text_atomic(path, "\n".join(text))
@@ -431,12 +525,17 @@ def main() -> None:
     ap.add_argument("--config", default="default")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per training (1 when two benchmarks share the cores)")
     ap.add_argument("--report", action="store_true", help="only write the report from the cache")
+    ap.add_argument("--ensemble", action="store_true",
+                    help="pool the kept models of --seeds of each --variants and --learners (no training)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if not args.report:
+    if args.ensemble:
+        for v in args.variants:
+            ensemble(v, args.learners, args.seeds, args.config)
+    elif not args.report:
         jobs = [(v, lr, s, None) for v in args.variants for s in args.seeds for lr in args.learners]
-        jobs += [("baseline", lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
+        jobs += [(CURVE_VARIANT, lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
         for i, (v, lr, s, n) in enumerate(jobs):
             r = run_one(v, lr, s, args.config, args.steps, n, args.threads)
             print(f"[{i + 1}/{len(jobs)}] {r['variant']} {lr} seed {s}: new frame avg/group/category "
