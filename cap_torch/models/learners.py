@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
-import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -59,10 +58,6 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, ident
     return model, history, seconds, out / "model"
 
 
-def _worker_init() -> None:
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle threads must not spin on shared cores
-
-
 def _train_in_worker(job: tuple) -> tuple[str, list, float, Path]:
     cfg, learner, train, val, run_dir, identity = job
     _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, progress=False)
@@ -82,7 +77,9 @@ def train_learners(cfg: JobConfig, train, val, run_dir: Path, identity: dict) ->
     n = min(cfg.jobs, len(cfg.learners))
     jobs = [(cfg, learner, train, val, run_dir, identity) for learner in cfg.learners]
     bar = tqdm(total=len(jobs), desc=f"learners ({n} processes)", unit="learner")
-    pool = mp.get_context("spawn").Pool(n, initializer=_worker_init)  # no fork of a process holding OpenMP state
+    # spawned, not forked (no copy of a process holding OpenMP state); a worker inherits the
+    # environment, so train.py's OMP_WAIT_POLICY, read when torch loads, holds there too
+    pool = mp.get_context("spawn").Pool(n)
     try:
         for learner, history, seconds, model_dir in pool.imap_unordered(_train_in_worker, jobs):
             bar.update(1)
