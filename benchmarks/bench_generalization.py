@@ -314,6 +314,14 @@ class LogLinearPool:
         return log_post, torch.stack([p[1] for p in parts]).mean(0)  # (B, N, K)
 
 
+def _own(scored: dict, key: str) -> float:
+    """Figure ``key`` of :func:`score_model`'s flat dict from a run's cached ``score`` of one set."""
+    if key == "ece":
+        return float(scored["ece"])
+    level, what = ("object", key[len("object/"):]) if key.startswith("object/") else ("frame", key)
+    return float(scored[level].get(what, np.nan))
+
+
 def ensemble(variant: str, learners, seeds, preset: str) -> dict:
     """The kept calibrated models of ``variant``'s ``seeds`` pooled (:class:`LogLinearPool`) and
     scored on ``new``, beside the mean of their own figures: how far an ensemble of the main job
@@ -328,12 +336,12 @@ def ensemble(variant: str, learners, seeds, preset: str) -> dict:
             raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {variant} --learners {learner} "
                              f"--seeds {' '.join(map(str, seeds))} first (a run whose figures are cached keeps its model in {MODELS})")
         models = [CAPModel.from_pretrained(p).eval() for p in paths]
-        data = frame_tensors(new, models[0].config)
-        pooled = score_model(LogLinearPool(models), data, batch_size=512)
-        single = [score_model(m, data, batch_size=512) for m in models]
+        pooled = score_model(LogLinearPool(models), frame_tensors(new, models[0].config), batch_size=512)
+        # each kept model alone: its run's calibrated figures on new, as cached
+        runs = [json.loads((CACHE / variant / f"{learner}-seed{s}.json").read_text())["calibrated"]["new"] for s in seeds]
         keys = ["error/average", "error/group", "error/category", "object/error/group", "ece"]
         out[f"{variant}/{learner}"] = {"seeds": list(seeds), "pooled": {k: pooled[k] for k in keys if k in pooled},
-                                       "single": {k: float(np.mean([r[k] for r in single])) for k in keys if k in pooled}}
+                                       "single": {k: float(np.mean([_own(r, k) for r in runs])) for k in keys if k in pooled}}
     write_text_atomic(ENSEMBLE, json.dumps(out, indent=1, default=float))
     return out
 
