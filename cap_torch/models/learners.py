@@ -6,7 +6,7 @@ model, TensorBoard logs), so the models do not depend on ``jobs`` beyond the ord
 floating-point sums that the thread count changes. A worker is a spawned process (no fork of a
 process holding OpenMP state) that runs with ``fit.num_threads`` threads: three single-threaded
 learners on two cores finish sooner than three two-threaded ones in a row, because the small
-convolutions gain little from a second thread (``benchmarks/bench_train.py``).
+convolutions gain little from a second thread (``benchmarks/bench_learners.py``: 1.5 times).
 """
 
 from __future__ import annotations
