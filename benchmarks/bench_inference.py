@@ -18,7 +18,7 @@ import torch
 from _timing import median_seconds
 
 from cap_torch.config import load_config
-from cap_torch.models import CAPModel, JobConfig
+from cap_torch.models import CAPModel, JobConfig, load_pretrained
 from cap_torch.models.export import export_onnx, onnx_session
 
 
@@ -32,7 +32,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.checkpoint:
-        model = CAPModel.from_pretrained(args.checkpoint)
+        model = load_pretrained(args.checkpoint)  # one model or an ensemble's folder
     else:
         cfg = load_config(JobConfig, "train", args.config).model
         if cfg.image_size == 0:
@@ -51,7 +51,8 @@ def main() -> None:
         t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3), warmup=3)
         t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3, warmup=3)
     c = model.config
-    print(f"model: {c.learner}, {size}x{size}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
+    fits = f" x {len(model.members)} pooled fits" if hasattr(model, "members") else ""
+    print(f"model: {c.learner}{fits}, {size}x{size}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
           f"D={c.embed_dim}, N={c.n_categories}, K={c.n_affordances}; threads: {args.threads}")
     print(f"onnxruntime batched ({args.batch} frames): {args.batch / t_batch:.0f} frames/s (median of {args.repeats})")
     print(f"onnxruntime single frame: {1000 * t_one:.2f} ms (median of {args.repeats * 10})")

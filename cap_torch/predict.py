@@ -188,10 +188,10 @@ def _parse_measured(items: Sequence[str]) -> dict[str, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from cap_torch.models import CAPModel
+    from cap_torch.models import load_pretrained
 
     ap = argparse.ArgumentParser(prog="python -m cap_torch.predict", description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors), e.g. runs/default/model")
+    ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors, or an ensemble's ensemble.json + members), e.g. runs/default/model")
     ap.add_argument("inputs", nargs="+", help="image files or LeRobot dataset folders")
     ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
     ap.add_argument("--resize", action="store_true", help="rescale images of another size to the model's")
@@ -202,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.limit < 0:
         raise CapError(f"--limit={args.limit} must be 0 (every frame) or a positive count")
-    model = CAPModel.from_pretrained(args.checkpoint)
+    model = load_pretrained(args.checkpoint)  # one model or an ensemble folder
     if args.per_episode:
         if args.measured:
             raise CapError("--measured is not supported with --per-episode; predict the frames one by one to condition on it")

@@ -12,6 +12,10 @@ Public API (used by ``train.py``, ``cap_torch.predict`` and ``cap_torch.experime
   (``log_post`` is zeros ``(B, 1)`` for DP); ``embed(images) -> z (B, D)``; ``log_p_z(images)``;
   ``add_category(images, name=...)`` (section 8.2.3); ``save_pretrained(path)`` /
   ``CAPModel.from_pretrained(path)``.
+- :class:`CAPEnsemble`: several fits of one learner pooled log-linearly, with the same
+  ``factors`` / ``log_p_z`` / ``out_of_distribution`` / ``save_pretrained`` interface;
+  ``load_pretrained(path)`` reads a model folder or an ensemble folder (``train.py``'s
+  ``members``).
 - ``fit(train: Frames, val: Frames | None, model_cfg, train_cfg, *, log_dir=None, progress=True,
   checkpoint_dir=None, resume=True) -> (CAPModel, history: list[dict])``, plus the pieces
   ``update(model, batch, optimizer, cfg)`` and ``evaluate(model, data)``.
@@ -26,6 +30,7 @@ category slot i is ``ModelConfig.categories[i]``.
 
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import AugmentConfig, JobConfig, ModelConfig, TrainConfig
+from cap_torch.models.ensemble import CAPEnsemble, load_pretrained
 from cap_torch.models.export import check_onnx, export_onnx
 from cap_torch.models.new_affordance import NewAffordanceHead, learn_new_affordance
 from cap_torch.models.regression import RegressionHead, learn_continuous_affordance
@@ -33,6 +38,7 @@ from cap_torch.models.training import evaluate, fit, update
 
 __all__ = [
     "AugmentConfig",
+    "CAPEnsemble",
     "CAPModel",
     "JobConfig",
     "ModelConfig",
@@ -45,5 +51,6 @@ __all__ = [
     "fit",
     "learn_continuous_affordance",
     "learn_new_affordance",
+    "load_pretrained",
     "update",
 ]

@@ -82,9 +82,10 @@ def write_folder_atomic(path: str | Path, write: Callable[[Path], None], then: s
                 shutil.rmtree(p)
         tmp.mkdir()
         write(tmp)
-        for f in tmp.iterdir():
-            with open(f, "rb") as fh:
-                os.fsync(fh.fileno())
+        for f in sorted(tmp.rglob("*")):  # an ensemble's folder holds member folders
+            if f.is_file():
+                with open(f, "rb") as fh:
+                    os.fsync(fh.fileno())
         if path.exists():
             os.replace(path, old)
         os.replace(tmp, path)
@@ -130,6 +131,8 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     cfg_path = path / CONFIG_FILE
     if not path.is_dir():
         raise CapError(f"no checkpoint folder at {path}; pass a folder written by save_pretrained or train.py (runs/NAME/model)")
+    if (path / "ensemble.json").is_file():
+        raise CapError(f"{path} holds an ensemble of models; load it with cap_torch.models.load_pretrained")
     if not cfg_path.is_file() or not (path / WEIGHTS_FILE).is_file():
         raise CapError(f"{path} is not a cap_torch checkpoint: it needs {CONFIG_FILE} and {WEIGHTS_FILE}")
     try:
