@@ -28,9 +28,10 @@ def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
     return (x - F.avg_pool2d(x, 3, stride=1, padding=1, count_include_pad=False)).abs().mean(dim=(2, 3))
 
 
-def stage_features(encoder, pixels: torch.Tensor) -> torch.Tensor:
+def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
-    of ``encoder``: ``(B, 3 + sum(channels))``."""
+    of ``encoder``: ``(B, 3 + sum(channels))``. With ``with_z``, also the embedding z ``(B, D)``
+    the encoder's forward gives (eval mode: no dropout), from the same activations."""
     x = (pixels - 0.5) / 0.25  # as Encoder.forward
     pooled = [high_pass_energy(x)]
     x = encoder.unshuffle(x)
@@ -40,7 +41,32 @@ def stage_features(encoder, pixels: torch.Tensor) -> torch.Tensor:
         x = block(x)
         if (i + 1) % per_stage == 0:
             pooled.append(x.mean(dim=(2, 3)))  # (B, C_s)
-    return torch.cat(pooled, dim=1)  # (B, F)
+    feats = torch.cat(pooled, dim=1)  # (B, F)
+    if not with_z:
+        return feats
+    h = pooled[-1] if encoder.pool == "avg" else torch.cat([pooled[-1], x.amax(dim=(2, 3))], dim=1)
+    return feats, encoder.proj(encoder.dropout(h))  # as Encoder.forward
+
+
+@torch.no_grad()
+def training_pass(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """What the two flags are fitted on, for frames ``images``: the stage features ``(F, C)``,
+    the posterior's argmax category ``(F,)`` (0 for DP) and log p(z) ``(F,)`` (None for DP). One
+    encoder pass per frame where z is the encoder's output (no mirror averaging, one encoder)."""
+    enc = model.encoders[0] if model.separate else model.encoder
+    if model.separate or model.config.test_mirror:
+        feats = model._batched(images, lambda p: stage_features(enc, p), batch_size)
+        labels = model.factors(images, batch_size=batch_size)[0].argmax(1)
+        return feats, labels, model.log_p_z(images, batch_size=batch_size) if model.has_categories else None
+
+    def one_pass(p):
+        feats, z = stage_features(enc, p, with_z=True)
+        labels = model.factors_from_z(z)[0].argmax(1)
+        lpz = model.category_head.log_p_z(z) if model.has_categories else torch.zeros(len(z))
+        return feats, labels, lpz
+
+    feats, labels, lpz = model._batched(images, one_pass, batch_size)
+    return feats, labels, lpz if model.has_categories else None
 
 
 def fit_gaussians(features: torch.Tensor, labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,12 +96,13 @@ def gaussian_score(features: torch.Tensor, means: torch.Tensor, chol: torch.Tens
 
 @torch.no_grad()
 def fit_feature_density(model, images, *, quantile: float, batch_size: int = 512) -> None:
-    """Fit ``model``'s feature-density flag on its training frames ``images``: a
-    Gaussian per model category (posterior argmax; one for DP), and its threshold at
-    ``quantile`` of the training frames' scores."""
-    enc = model.encoders[0] if model.separate else model.encoder
-    feats = model._batched(images, lambda p: stage_features(enc, p), batch_size)  # (F, C)
-    labels = model.factors(images, batch_size=batch_size)[0].argmax(1)  # (F,)
+    """Fit ``model``'s out-of-distribution flags on its training frames ``images``: a Gaussian of
+    the stage features per model category (posterior argmax; one for DP) with its threshold at
+    ``quantile`` of the training frames' scores, and the log p(z) threshold at the same quantile
+    (CA models), from one :func:`training_pass`."""
+    feats, labels, lpz = training_pass(model, images, batch_size=batch_size)
+    if lpz is not None:
+        model.ood_threshold.fill_(float(torch.quantile(lpz.double(), quantile)))
     mean, chol = fit_gaussians(feats, labels, model.config.n_categories)
     model.ood_feature_mean.copy_(mean)
     model.ood_feature_chol.copy_(chol)

@@ -308,9 +308,6 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
     log p(z) of the training frames and, with ``fit.calibrate``, temperatures fitted on the
     observed validation outcomes (:func:`fit_temperature`) and the frame correlation of
     object tracks (:func:`fit_track_correlation`)."""
-    if model.has_categories:
-        lpz = model.log_p_z(data.images, batch_size=train_cfg.eval_batch_size)
-        model.ood_threshold.fill_(float(torch.quantile(lpz.double(), model_cfg.ood_quantile)))
     ood.fit_feature_density(model, data.images, quantile=model_cfg.ood_quantile, batch_size=train_cfg.eval_batch_size)
     if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
         fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
