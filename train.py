@@ -5,11 +5,13 @@
     python train.py --dataset=datasets/big --fit.steps=3000 --model.embed_dim=32
 
 Steps: 1. read the config; 2. load the dataset and split it by object; 3. for every learner,
-train (resuming from runs/NAME/.../checkpoints/last when present; ``jobs`` learners at once in
-worker processes), keep the selected model and score it on the test split; 4. write eval.json /
-eval.md and print the comparison.
+train (resuming from runs/NAME/.../checkpoints/last when present; ``jobs`` fits at once in
+worker processes; a learner named in ``members`` is a pool of that many fits), keep the
+selected model and score it on the test split; 4. write eval.json / eval.md and print the
+comparison.
 Outputs: runs/NAME/{model (safetensors + model.onnx), checkpoints/last, tb/, eval.json, eval.md}; baselines under
-runs/NAME/<learner>/. One process at a time writes a run folder (a second fails at once, naming
+runs/NAME/<learner>/. A pooled learner's fits are under <its folder>/members/member<m>/, and its
+model/ holds the pool (read it with ``cap_torch.models.load_pretrained``). One process at a time writes a run folder (a second fails at once, naming
 the first's PID), and a checkpoint resumes only the same run: same settings, same dataset
 content, same split (:func:`run_identity`). A missing dataset is recorded first with
 ``--record-missing`` (the preset's ``[sim]`` table); without it the error gives the command.
@@ -119,7 +121,8 @@ def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
         for c in cols:
             v = r["test"].get(c, math.nan)
             cells.append("-" if not math.isfinite(v) else (f"{v:.3f}" if c == "ece" else f"{100 * v:.1f}%"))
-        lines.append(f"| {learner} | " + " | ".join(cells) + " |")
+        name = learner if r.get("members", 1) == 1 else f"{learner} ({r['members']} fits pooled)"
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -145,18 +148,22 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
     print(f"dataset {cfg.dataset}: {len(train)} train / {len(val)} val / {len(test)} test frames")
     # 3. every learner on the same split
     results: dict[str, dict] = {}
-    for learner, model, history, seconds, model_dir in train_learners(cfg, train, val, run_dir, identity):
-        frames_seen = cfg.fit.steps * min(cfg.fit.batch_size, len(train))
-        results[learner] = {
-            "test": score(model, test, cfg),
-            "model": str(model_dir),
-            "seconds": seconds,
-            "train_frames_per_s": frames_seen / seconds if seconds > 0 and history else None,
-            "history": history,
+    for r in train_learners(cfg, train, val, run_dir, identity):
+        frames_seen = len(r.seconds) * cfg.fit.steps * min(cfg.fit.batch_size, len(train))
+        seconds = sum(r.seconds)
+        results[r.learner] = {
+            "test": score(r.model, test, cfg),
+            "model": str(r.model_dir),
+            "members": len(r.histories),
+            "seconds": seconds,  # every fit's clock, summed: the training cost
+            "train_frames_per_s": frames_seen / seconds if seconds > 0 and r.histories[0] else None,
+            "history": r.histories[0],
+            **({"member_histories": r.histories[1:], "member_seconds": r.seconds} if len(r.histories) > 1 else {}),
         }
-        fps = results[learner]["train_frames_per_s"]
-        print(f"{learner}: trained in {seconds:.1f}s ({fps or 0:.0f} frames/s), "
-              f"test average error {100 * results[learner]['test']['error/average']:.1f}%")
+        fps = results[r.learner]["train_frames_per_s"]
+        fits = f"{len(r.seconds)} fits pooled, " if len(r.seconds) > 1 else ""
+        print(f"{r.learner}: trained in {seconds:.1f}s ({fits}{fps or 0:.0f} frames/s), "
+              f"test average error {100 * results[r.learner]['test']['error/average']:.1f}%")
     results = {learner: results[learner] for learner in cfg.learners}  # workers finish in any order
     # 4. report
     table = markdown_table(results, cfg.model.affordances)

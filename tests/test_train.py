@@ -149,3 +149,49 @@ def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_
                     "--fit.lr=1e30", "--fit.warmup_steps=0")
     assert out.returncode == 2, out.stderr
     assert "error: training diverged at step" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp_path):
+    from cap_torch.models import CAPEnsemble, load_pretrained
+    from cap_torch.models.ensemble import calibrate
+    from cap_torch.models.training import frame_tensors, score
+
+    args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--learners=ca_full,dp", "--fit.num_threads=1"]
+    single = run_train(*args, f"--out_dir={tmp_path / 'single'}", "--jobs=1")
+    pooled = run_train(*args, f"--out_dir={tmp_path / 'pooled'}", "--jobs=2", "--members.ca_full=2")
+    assert single.returncode == 0 and pooled.returncode == 0, single.stderr + pooled.stderr
+    run = tmp_path / "pooled" / "smoke"
+    assert (run / "model" / "ensemble.json").is_file() and (run / "model" / "model.onnx").is_file()
+    # member 0 is the single fit (seed fit.seed); member 1 is seeded fit.seed + 1000
+    assert (run / "members" / "member0" / "model" / "model.safetensors").read_bytes() == \
+        (tmp_path / "single" / "smoke" / "model" / "model.safetensors").read_bytes()
+    assert json.loads((run / "members" / "member1" / "model" / "config.json").read_text())["fit"]["seed"] == 1000
+    assert list((run / "tb" / "ca_full-member1").glob("events.out.tfevents.*"))
+    results = json.loads((run / "eval.json").read_text())["results"]
+    assert results["ca_full"]["members"] == 2 and len(results["ca_full"]["member_seconds"]) == 2
+    assert results["dp"]["members"] == 1 and (run / "dp" / "model" / "model.safetensors").is_file()
+    assert "| ca_full (2 fits pooled) |" in (run / "eval.md").read_text() and "| dp |" in pooled.stdout
+    # the run's model is the two members pooled and calibrated on the validation split
+    sys.path.insert(0, str(ROOT))
+    import train as train_script
+
+    cfg, _ = train_script.parse(args[:2] + args[2:] + ["--members.ca_full=2"])
+    _, val, test = train_script.load_splits(cfg)
+    ens = CAPEnsemble([load_pretrained(run / "members" / f"member{m}" / "model") for m in range(2)]).eval()
+    calibrate(ens, frame_tensors(val, ens.config))
+    again = score(ens, frame_tensors(test, ens.config))
+    assert again == pytest.approx(results["ca_full"]["test"], nan_ok=True)
+    assert isinstance(load_pretrained(run / "model"), CAPEnsemble)
+    pred = subprocess.run([sys.executable, "-m", "cap_torch.predict", str(run / "model"), str(tiny_dataset), "--per-episode", "--limit", "2"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert pred.returncode == 0 and pred.stdout.count("episode") == 2, pred.stderr
+
+
+@pytest.mark.parametrize("value, message", [
+    ("--members.ca_full=0", "members.ca_full='0' must be a whole number of fits in 1..16"),
+    ("--members.ca_full=two", "members.ca_full='two' must be a whole number"),
+    ("--members.cnn=2", "members.cnn: 'cnn' is not a learner"),
+])
+def test_bad_members_are_refused_in_one_line(run_inproc, value, message):
+    out = run_inproc("--config", "smoke", value)
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr

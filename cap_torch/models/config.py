@@ -282,12 +282,21 @@ class JobConfig:
     resume: bool = True
     """Continue from ``checkpoints/last`` when it exists and was written by the same config."""
     jobs: int = 1
-    """Learners trained at once, each in a worker process with ``fit.num_threads`` threads
-    (:mod:`cap_torch.models.learners`); 1 trains them one after another in this process."""
+    """Fits (learners, and the members of an ensemble) trained at once, each in a worker process
+    with ``fit.num_threads`` threads (:mod:`cap_torch.models.learners`); 1 trains them one after
+    another in this process."""
+    members: dict[str, int] = field(default_factory=dict)
+    """Fits pooled into one model per learner (``{ca_full = 2}``; a learner not named gets 1):
+    member m is seeded ``fit.seed + 1000 m`` and the pool is a
+    :class:`~cap_torch.models.ensemble.CAPEnsemble` (:mod:`cap_torch.models.learners`)."""
     model: ModelConfig = field(default_factory=ModelConfig)
     """The main model; other learners change only ``learner``."""
     fit: TrainConfig = field(default_factory=TrainConfig)
     """The training loop, shared by all learners."""
+
+    def n_members(self, learner: str) -> int:
+        """How many fits ``learner`` pools (``members``; 1 when not named)."""
+        return self.members.get(learner, 1)
 
     def __post_init__(self) -> None:
         if not self.learners:
@@ -300,5 +309,14 @@ class JobConfig:
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ConfigError(f"name={self.name!r} must be a plain folder name")
         _positive("max_train_frames", self.max_train_frames, allow_zero=True)
+        members = {}
+        for learner, n in dict(self.members).items():
+            if learner not in LEARNERS:
+                raise ConfigError(f"members.{learner}: {learner!r} is not a learner; name one of {list(LEARNERS)}")
+            whole = (isinstance(n, int) and not isinstance(n, bool)) or (isinstance(n, str) and n.strip().isdigit())
+            if not whole or not 1 <= int(n) <= 16:  # a command-line value arrives as a string
+                raise ConfigError(f"members.{learner}={n!r} must be a whole number of fits in 1..16 (1 = no ensemble)")
+            members[learner] = int(n)
+        self.members = members
         if not 1 <= self.jobs <= 64:
-            raise ConfigError(f"jobs={self.jobs!r} must lie in 1..64 (learners trained at once, one worker process each)")
+            raise ConfigError(f"jobs={self.jobs!r} must lie in 1..64 (fits trained at once, one worker process each)")

@@ -1,12 +1,19 @@
 """The learners of one ``train.py`` job, trained one after another or at once in worker processes
-(``JobConfig.jobs``).
+(``JobConfig.jobs``), each one model or an ensemble of several fits (``JobConfig.members``).
 
-Each learner's fit is seeded by ``fit.seed`` alone and writes only its own folder (checkpoints,
-model, TensorBoard logs), so the models do not depend on ``jobs`` beyond the order of
-floating-point sums that the thread count changes. A worker is a spawned process (no fork of a
-process holding OpenMP state) that runs with ``fit.num_threads`` threads: three single-threaded
-learners on two cores finish sooner than three two-threaded ones in a row, because the small
-convolutions gain little from a second thread (``benchmarks/bench_learners.py``: 1.5 times).
+Each fit is seeded by ``fit.seed`` alone (member m of an ensemble by ``fit.seed + 1000 m``: other
+initial weights, batches and augmentations on the same training frames) and writes only its own
+folder (checkpoints, model, TensorBoard logs), so the models do not depend on ``jobs`` beyond
+the order of floating-point sums that the thread count changes. A worker is a spawned process
+(no fork of a process holding OpenMP state) that runs with ``fit.num_threads`` threads: three
+single-threaded fits on two cores finish sooner than three two-threaded ones in a row, because
+the small convolutions gain little from a second thread (``benchmarks/bench_learners.py``: 1.5
+times).
+
+Folders of a learner with one fit: ``<learner dir>/{checkpoints, model}``. With M > 1 members,
+member m fits in ``<learner dir>/members/member<m>/{checkpoints, model}`` and
+``<learner dir>/model`` holds their pool (:class:`~cap_torch.models.ensemble.CAPEnsemble`,
+its temperatures and frame correlation fitted on the validation frames) and its ONNX export.
 """
 
 from __future__ import annotations
@@ -20,11 +27,26 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from cap_torch.config import to_dict
-from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.checkpoint import recover_folder
 from cap_torch.models.config import JobConfig, ModelConfig
+from cap_torch.models.ensemble import CAPEnsemble, load_pretrained
+from cap_torch.models.ensemble import calibrate as calibrate_pool
 from cap_torch.models.export import export_onnx
-from cap_torch.models.training import fit
+from cap_torch.models.training import fit, frame_tensors
+
+#: Member m of an ensemble is fitted with ``fit.seed + MEMBER_SEED_STRIDE * m``.
+MEMBER_SEED_STRIDE = 1000
+
+
+@dataclasses.dataclass
+class LearnerResult:
+    """One learner of a job: its model (one fit or their pool), every fit's history and clock."""
+
+    learner: str
+    model: object
+    histories: list[list[dict]]
+    seconds: list[float]
+    model_dir: Path
 
 
 def learner_dir(run_dir: Path, cfg: JobConfig, learner: str) -> Path:
@@ -32,17 +54,24 @@ def learner_dir(run_dir: Path, cfg: JobConfig, learner: str) -> Path:
     return run_dir if learner == cfg.learners[0] else run_dir / learner
 
 
-def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, identity: dict, *, progress: bool = True):
-    """Fit one learner (resuming when possible), save its selected model with its ONNX export;
-    returns ``(model, history, seconds, model_dir)``."""
-    model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
+def member_dir(run_dir: Path, cfg: JobConfig, learner: str, member: int) -> Path:
+    """Where fit ``member`` of ``learner`` writes its checkpoints and model."""
     out = learner_dir(run_dir, cfg, learner)
+    return out if cfg.n_members(learner) == 1 else out / "members" / f"member{member}"
+
+
+def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, identity: dict, *, member: int = 0, progress: bool = True):
+    """Fit one learner's fit ``member`` (resuming when possible), save its selected model with its
+    ONNX export; returns ``(model, history, seconds, model_dir)``."""
+    model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
+    fit_cfg = dataclasses.replace(cfg.fit, seed=cfg.fit.seed + MEMBER_SEED_STRIDE * member)
+    out = member_dir(run_dir, cfg, learner, member)
     for folder in (out / "checkpoints" / "last", out / "model"):
         recover_folder(folder)  # what a writer killed mid-swap left
     t0 = time.perf_counter()
     model, history = fit(
-        train, val, model_cfg, cfg.fit,
-        log_dir=run_dir / "tb" / learner,
+        train, val, model_cfg, fit_cfg,
+        log_dir=run_dir / "tb" / (learner if cfg.n_members(learner) == 1 else f"{learner}-member{member}"),
         checkpoint_dir=out / "checkpoints",
         resume=cfg.resume,
         identity=identity,
@@ -52,40 +81,71 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, ident
     if history and "time" in history[-1]:
         seconds = history[-1]["time"]  # the fit's own clock: it runs on across a resume
     best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
-    model.save_pretrained(out / "model", extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "identity": identity,
+    model.save_pretrained(out / "model", extra={"fit": to_dict(fit_cfg), "dataset": str(cfg.dataset), "identity": identity,
                                                 "selected_step": best.get("step")})
     export_onnx(model, out / "model" / "model.onnx")  # checked against PyTorch with onnxruntime
     return model, history, seconds, out / "model"
 
 
-def _train_in_worker(job: tuple) -> tuple[str, list, float, Path]:
-    cfg, learner, train, val, run_dir, identity = job
-    _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, progress=False)
-    return learner, history, seconds, model_dir  # the model is read back from model_dir: no tensors through the pipe
+def _train_in_worker(job: tuple) -> tuple[str, int, list, float, Path]:
+    cfg, learner, member, train, val, run_dir, identity = job
+    _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, member=member, progress=False)
+    return learner, member, history, seconds, model_dir  # the model is read back from model_dir: no tensors through the pipe
 
 
-def train_learners(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator[tuple[str, CAPModel, list, float, Path]]:
-    """``(learner, model, history, seconds, model_dir)`` for every learner of ``cfg``, in the
-    order they finish: in this process, in order, when ``cfg.jobs`` is 1; otherwise in
-    ``min(jobs, learners)`` worker processes. An error in one worker is raised here, as it
-    would be in-process, and stops the others at once (what they wrote is kept: a rerun
-    resumes from their last checkpoints)."""
-    if cfg.jobs == 1 or len(cfg.learners) == 1:
-        for learner in cfg.learners:
-            yield (learner, *train_learner(cfg, learner, train, val, run_dir, identity))
+def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator[tuple[str, int, list, float, Path]]:
+    """``(learner, member, history, seconds, model_dir)`` of every fit, in the order they finish."""
+    units = [(learner, m) for learner in cfg.learners for m in range(cfg.n_members(learner))]
+    if cfg.jobs == 1 or len(units) == 1:
+        for learner, m in units:
+            _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, member=m)
+            yield learner, m, history, seconds, model_dir
         return
-    n = min(cfg.jobs, len(cfg.learners))
-    jobs = [(cfg, learner, train, val, run_dir, identity) for learner in cfg.learners]
-    bar = tqdm(total=len(jobs), desc=f"learners ({n} processes)", unit="learner")
+    n = min(cfg.jobs, len(units))
+    jobs = [(cfg, learner, m, train, val, run_dir, identity) for learner, m in units]
+    bar = tqdm(total=len(jobs), desc=f"fits ({n} processes)", unit="fit")
     # spawned, not forked (no copy of a process holding OpenMP state); a worker inherits the
     # environment, so train.py's OMP_WAIT_POLICY, read when torch loads, holds there too
     pool = mp.get_context("spawn").Pool(n)
     try:
-        for learner, history, seconds, model_dir in pool.imap_unordered(_train_in_worker, jobs):
+        for result in pool.imap_unordered(_train_in_worker, jobs):
             bar.update(1)
-            yield learner, CAPModel.from_pretrained(model_dir), history, seconds, model_dir
+            yield result
         pool.close()
     finally:
         pool.terminate()
         pool.join()
         bar.close()
+
+
+def pool_members(cfg: JobConfig, learner: str, member_dirs: list[Path], val, run_dir: Path, identity: dict) -> tuple[CAPEnsemble, Path]:
+    """The pool of a learner's fitted members, calibrated on ``val``, saved with its ONNX export
+    in ``<learner dir>/model``."""
+    ens = CAPEnsemble([load_pretrained(d) for d in member_dirs]).eval()
+    calibrate_pool(ens, frame_tensors(val, ens.config) if val is not None and len(val) else None,
+                   batch_size=cfg.fit.eval_batch_size)
+    out = learner_dir(run_dir, cfg, learner) / "model"
+    recover_folder(out)
+    ens.save_pretrained(out, extra={"fit": to_dict(cfg.fit), "dataset": str(cfg.dataset), "identity": identity,
+                                    "member_seeds": [cfg.fit.seed + MEMBER_SEED_STRIDE * m for m in range(len(member_dirs))]})
+    export_onnx(ens, out / "model.onnx")
+    return ens, out
+
+
+def train_learners(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator[LearnerResult]:
+    """A :class:`LearnerResult` for every learner of ``cfg`` once all its fits are done, in the
+    order they finish: in this process, in order, when ``cfg.jobs`` is 1; otherwise the fits
+    (every learner's members) in ``min(jobs, fits)`` worker processes. An error in one worker
+    is raised here, as it would be in-process, and stops the others at once (what they wrote is
+    kept: a rerun resumes from their last checkpoints)."""
+    done: dict[str, dict[int, tuple[list, float, Path]]] = {}
+    for learner, m, history, seconds, model_dir in _fits(cfg, train, val, run_dir, identity):
+        done.setdefault(learner, {})[m] = (history, seconds, model_dir)
+        if len(done[learner]) < cfg.n_members(learner):
+            continue
+        parts = [done[learner][i] for i in range(cfg.n_members(learner))]
+        if len(parts) == 1:
+            model, out = load_pretrained(model_dir), model_dir
+        else:
+            model, out = pool_members(cfg, learner, [p[2] for p in parts], val, run_dir, identity)
+        yield LearnerResult(learner, model, [p[0] for p in parts], [p[1] for p in parts], out)
