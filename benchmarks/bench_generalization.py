@@ -115,12 +115,19 @@ VARIANTS: dict[str, list[str]] = {
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
     "affordance_dims": [*SHORT, *PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
+#: Variants that are further members of an ensemble of ``baseline``: the same split, the fit seeded
+#: ``seed + offset`` (other initial weights, batches and augmentations), as train.py's ``members``.
+MEMBER_SEED = {"member1": 1000, "member2": 2000}
+for _name in MEMBER_SEED:
+    VARIANTS[_name] = []
 #: The learning curve's runs: the preset at the length they were measured with (``--curve``
 #: trains this variant on fewer or more objects; its 85-objects point is this variant's row).
 CURVE_VARIANT = "steps1200"
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights, 2,400 steps)",
+    "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`, see the ensembles below)",
+    "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
+    "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
     "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
     "plain": "as `steps1200` without the direct term and the value weights (the plain CA-full CLL, the default before those)",
     "no_balance": "as `steps1200` without the value weights (`fit.balance=0`)",
@@ -138,6 +145,8 @@ LABELS = {
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
 MODELS = ROOT / "results" / "generalization"
 ENSEMBLE = CACHE / "ensemble.json"
+#: Training frames the exceptions are counted on (a fixed random subset per seed).
+EXCEPTION_FRAMES = 4096
 #: The frame- and object-level targets the main job aims at (CA-full on new objects).
 TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
 
@@ -241,7 +250,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     path = CACHE / tag / f"{learner}-seed{seed}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    overrides = [*VARIANTS[variant], f"--split_seed={seed}", f"--fit.seed={seed}", f"--fit.num_threads={threads}"]
+    overrides = [*VARIANTS[variant], f"--split_seed={seed}", f"--fit.seed={seed + MEMBER_SEED.get(variant, 0)}", f"--fit.num_threads={threads}"]
     if steps:
         overrides.append(f"--fit.steps={steps}")
     cfg = load_config(JobConfig, "train", preset, overrides)
@@ -285,7 +294,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     if model.has_categories:
         lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
-    fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[: cfg.fit.train_eval_frames or len(train)])
+    fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[:EXCEPTION_FRAMES])
     result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
@@ -346,23 +355,103 @@ def ensemble(variant: str, learners, seeds, preset: str) -> dict:
     return out
 
 
+def split_ensemble(variants, learners, seeds, preset: str) -> dict:
+    """The shipped kind of ensemble: on each seed's split, the kept calibrated models of
+    ``variants`` (``baseline`` and its ``MEMBER_SEED`` members: the same training objects, other
+    fit seeds) pooled by :class:`cap_torch.models.ensemble.CAPEnsemble`, the pool's temperatures
+    and frame correlation fitted on that split's validation objects (as train.py does), scored
+    on ``new``, ``test`` and ``shifted`` (the OOD AUROC of its mean margin). Every prefix of
+    ``variants`` of two or more is a row (2 members, 3 members, ...). Kept in
+    ``generalization_runs/ensemble.json`` under ``split:<variants>``."""
+    from cap_torch.models import CAPModel
+    from cap_torch.models.ensemble import CAPEnsemble
+    from cap_torch.models.ensemble import calibrate as calibrate_pool
+
+    out = json.loads(ENSEMBLE.read_text()) if ENSEMBLE.is_file() else {}
+    cfg = load_config(JobConfig, "train", preset)
+    default = labelled(recording("default", preset))
+    sets = {name: labelled(recording(name, preset)) for name in ("new", "shifted")}
+    keys = ["error/average", "error/group", "error/category", "object/error/group", "ece"]
+    for learner in learners:
+        per_seed: dict[int, dict] = {}
+        for s in seeds:
+            paths = [MODELS / v / f"{learner}-seed{s}" for v in variants]
+            if missing := [str(p) for p in paths if not p.is_dir()]:
+                raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {' '.join(variants)} --learners {learner} "
+                                 f"--seeds {s} first")
+            models = [CAPModel.from_pretrained(p).eval() for p in paths]
+            _, val, test = split_by_object(default, cfg.split, seed=s)
+            per_seed[s] = {}
+            for m in range(2, len(models) + 1):
+                pool = CAPEnsemble(models[:m]).eval()
+                calibrate_pool(pool, frame_tensors(val, pool.config), batch_size=512)
+                new = score_model(pool, frame_tensors(sets["new"], pool.config), batch_size=512)
+                row = {k: new[k] for k in keys if k in new}
+                row["test/error/group"] = score_model(pool, frame_tensors(test, pool.config), batch_size=512)["error/group"]
+                row["shifted/error/group"] = score_model(pool, frame_tensors(sets["shifted"], pool.config), batch_size=512)["error/group"]
+                margin = {n: pool.feature_score(f.images, batch_size=512).numpy() for n, f in sets.items()}
+                row["ood"] = metrics.auroc(-margin["shifted"], -margin["new"])
+                row["track_correlation"] = float(pool.track_correlation)
+                per_seed[s][m] = row
+                print(f"{learner} seed {s}, {m} members: new frame avg/group/category {100 * row['error/average']:.2f}/"
+                      f"{100 * row['error/group']:.2f}/{100 * row['error/category']:.2f}%, object group "
+                      f"{100 * row['object/error/group']:.2f}%, ECE {row['ece']:.3f}, OOD {row['ood']:.3f}", flush=True)
+        for m in range(2, len(variants) + 1):
+            runs = [json.loads((CACHE / variants[0] / f"{learner}-seed{s}.json").read_text())["calibrated"]["new"] for s in seeds]
+            out[f"split:{'+'.join(variants[:m])}/{learner}"] = {
+                "seeds": list(seeds), "members": m,
+                "per_seed": {str(s): per_seed[s][m] for s in seeds},
+                "pooled": {k: float(np.mean([per_seed[s][m][k] for s in seeds])) for k in per_seed[seeds[0]][m]},
+                "pooled_std": {k: float(np.std([per_seed[s][m][k] for s in seeds])) for k in per_seed[seeds[0]][m]},
+                "single": {k: float(np.mean([_own(r, k) for r in runs])) for k in keys}}
+    write_text_atomic(ENSEMBLE, json.dumps(out, indent=1, default=float))
+    return out
+
+
 def ensemble_lines() -> list[str]:
     if not ENSEMBLE.is_file():
         return []
     names = {"error/average": "frame average", "error/group": "frame group", "error/category": "frame category",
              "object/error/group": "object group"}
-    lines = ["## Ensembles", "", "The kept models of the seeds pooled into one predictor (`LogLinearPool`: the normalised "
-             "geometric mean of the category posteriors, the mean of the affordance logits), on `new`, beside the mean of "
-             "the same models alone; `--ensemble` makes it from the kept models. Each seed's model saw its own split of "
-             "the training objects.", "",
-             "| variant | learner | models | " + " | ".join(f"{v} (alone → pooled)" for v in names.values()) + " |",
-             "|" + "---|" * (3 + len(names))]
-    for key, r in json.loads(ENSEMBLE.read_text()).items():
-        variant, learner = key.split("/")
-        cells = [f"{100 * r['single'][k]:.2f} → {100 * r['pooled'][k]:.2f}" if np.isfinite(r["pooled"].get(k, np.nan)) else "-"
-                 for k in names]
-        lines.append(f"| {variant} | {learner} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
-    return [*lines, ""]
+    kept = json.loads(ENSEMBLE.read_text())
+    lines = []
+    split = {k: r for k, r in kept.items() if k.startswith("split:")}
+    if split:
+        lines += ["## Ensembles on one split (the main job's CA-full)", "",
+                  "On each seed's split, one fit (`baseline`) and the fits of its members (`member1`, `member2`: the same "
+                  "training objects, other seeds) pooled by `cap_torch.models.CAPEnsemble` (the normalised geometric mean "
+                  "of the category posteriors, the mean of the affordance logits), the pool's temperatures and frame "
+                  "correlation fitted on the split's validation objects, as `train.py --members.ca_full=2` does. "
+                  "Mean ± std over the seeds, new objects unless named; \"one fit\" is `baseline`'s mean. "
+                  "`--split-ensemble --variants baseline member1 member2` makes it from the kept models.", "",
+                  "| learner | fits | " + " | ".join(f"{v} (one fit → pooled)" for v in names.values())
+                  + " | test frame group | shifted frame group | ECE | OOD AUROC (per seed) |",
+                  "|" + "---|" * (6 + len(names))]
+        for key, r in split.items():
+            learner = key.split("/")[1]
+            cells = [f"{100 * r['single'][k]:.2f} → **{100 * r['pooled'][k]:.2f} ± {100 * r['pooled_std'][k]:.2f}**"
+                     if np.isfinite(r["pooled"].get(k, np.nan)) else "-" for k in names]
+            per = " / ".join(f"{r['per_seed'][str(s)]['ood']:.3f}" for s in r["seeds"])
+            lines.append(f"| {learner} | {r['members']} | " + " | ".join(cells)
+                         + f" | {100 * r['pooled']['test/error/group']:.2f} ± {100 * r['pooled_std']['test/error/group']:.2f}"
+                         + f" | {100 * r['pooled']['shifted/error/group']:.2f} ± {100 * r['pooled_std']['shifted/error/group']:.2f}"
+                         + f" | {r['pooled']['ece']:.3f} | {per} |")
+        lines.append("")
+    seeds = {k: r for k, r in kept.items() if not k.startswith("split:")}
+    if seeds:
+        lines += ["## Ensembles across seeds", "",
+                  "The kept models of the seeds pooled into one predictor (`LogLinearPool`, the same pool), on `new`, "
+                  "beside the mean of the same models alone; `--ensemble` makes it from the kept models. Each seed's model "
+                  "saw its own split of the training objects, so the pool has seen more objects than any one model.", "",
+                  "| variant | learner | models | " + " | ".join(f"{v} (alone → pooled)" for v in names.values()) + " |",
+                  "|" + "---|" * (3 + len(names))]
+        for key, r in seeds.items():
+            variant, learner = key.split("/")
+            cells = [f"{100 * r['single'][k]:.2f} → {100 * r['pooled'][k]:.2f}" if np.isfinite(r["pooled"].get(k, np.nan)) else "-"
+                     for k in names]
+            lines.append(f"| {variant} | {learner} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -535,10 +624,14 @@ def main() -> None:
     ap.add_argument("--report", action="store_true", help="only write the report from the cache")
     ap.add_argument("--ensemble", action="store_true",
                     help="pool the kept models of --seeds of each --variants and --learners (no training)")
+    ap.add_argument("--split-ensemble", action="store_true",
+                    help="pool the kept models of --variants (baseline and its members) on each seed's split (no training)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.ensemble:
+    if args.split_ensemble:
+        split_ensemble(args.variants, args.learners, args.seeds, args.config)
+    elif args.ensemble:
         for v in args.variants:
             ensemble(v, args.learners, args.seeds, args.config)
     elif not args.report:
