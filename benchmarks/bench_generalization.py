@@ -80,11 +80,15 @@ IMAGE_SIZE = {"res128": 128}
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
 #: The default's length before it became 2,400 steps; the rows measured then carry it.
 SHORT = ["--fit.steps=1200"]
+#: Variants that are further members of an ensemble of ``baseline``: the same split, the fit seeded
+#: ``seed + offset`` (other initial weights, batches and augmentations), as train.py's ``members``.
+MEMBER_SEED = {"member1": 1000, "member2": 2000}
 #: Named changes to the [train] preset, the ablation's rows (overrides as on train.py's command line).
 #: Rows measured before the direct term and the value weights became the default carry PLAIN;
 #: rows measured before the default became 2,400 steps carry SHORT.
 VARIANTS: dict[str, list[str]] = {
     "baseline": [],
+    **{name: [] for name in MEMBER_SEED},
     "steps1200": SHORT,
     "plain": [*SHORT, *PLAIN],
     "no_balance": [*SHORT, "--fit.balance=0"],
@@ -115,11 +119,6 @@ VARIANTS: dict[str, list[str]] = {
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
     "affordance_dims": [*SHORT, *PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
-#: Variants that are further members of an ensemble of ``baseline``: the same split, the fit seeded
-#: ``seed + offset`` (other initial weights, batches and augmentations), as train.py's ``members``.
-MEMBER_SEED = {"member1": 1000, "member2": 2000}
-for _name in MEMBER_SEED:
-    VARIANTS[_name] = []
 #: The learning curve's runs: the preset at the length they were measured with (``--curve``
 #: trains this variant on fewer or more objects; its 85-objects point is this variant's row).
 CURVE_VARIANT = "steps1200"
@@ -586,6 +585,8 @@ def report(out_dir: Path) -> Path:
         "Exceptions wrong: the share of (frame, affordance) pairs whose truth differs from the majority of that",
         "category's training frames (bolted boxes, chairs without casters) that the model gets wrong, on 4,096",
         "training frames and on `new`; 100% is what a model that predicts each category's rule would score.",
+        "Every row below is one fit per seed. The main job's CA-full is the pool of two fits on one split",
+        "(`[train] members`); its figures are under \"Ensembles on one split\" further down.",
         "",
         "The floor of any prediction through the category alone (`oracle()`: the true category and its majority",
         "affordances on the training split, seeds 0-2) is a frame group error of "

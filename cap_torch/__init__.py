@@ -2,13 +2,13 @@
 
 The public top level::
 
-    from cap_torch import CAPModel, load_frames, predict
+    from cap_torch import load_frames, load_pretrained, predict
 
     frames = load_frames("datasets/default")            # a recorded LeRobot dataset
-    model = CAPModel.from_pretrained("runs/default/ca_full/best")
+    model = load_pretrained("runs/default/model")       # train.py's model: one fit or a pool of fits
     pred = predict(model, frames.images[:8])            # marginals, joint MAP, categories
 
-also ``ClassicCA`` (the classic estimator), ``Frames``, and the fitted-model interface
+also ``CAPModel`` / ``CAPEnsemble`` (one fit, a pool of fits), ``ClassicCA`` (the classic estimator), ``Frames``, and the fitted-model interface
 ``Factors`` / ``FittedModel`` (:mod:`cap_torch.interface`). They are imported on first use,
 so ``import cap_torch`` (and the simulator) does not load PyTorch.
 
@@ -31,15 +31,17 @@ __version__ = "0.1.0"
 
 #: public name -> the module that defines it
 _EXPORTS = {
+    "CAPEnsemble": "cap_torch.models.ensemble",
     "CAPModel": "cap_torch.models.cap_model",
     "ClassicCA": "cap_torch.classic.estimator",
     "Factors": "cap_torch.interface",
     "FittedModel": "cap_torch.interface",
     "Frames": "cap_torch.data",
     "load_frames": "cap_torch.data",
+    "load_pretrained": "cap_torch.models.ensemble",
 }
 
-__all__ = ["CAPModel", "ClassicCA", "Factors", "FittedModel", "Frames", "load_frames", "predict"]
+__all__ = ["CAPEnsemble", "CAPModel", "ClassicCA", "Factors", "FittedModel", "Frames", "load_frames", "load_pretrained", "predict"]
 
 
 def __getattr__(name: str):

@@ -5,10 +5,10 @@ Each fit is seeded by ``fit.seed`` alone (member m of an ensemble by ``fit.seed 
 initial weights, batches and augmentations on the same training frames) and writes only its own
 folder (checkpoints, model, TensorBoard logs), so the models do not depend on ``jobs`` beyond
 the order of floating-point sums that the thread count changes. A worker is a spawned process
-(no fork of a process holding OpenMP state) that runs with ``fit.num_threads`` threads: three
-single-threaded fits on two cores finish sooner than three two-threaded ones in a row, because
-the small convolutions gain little from a second thread (``benchmarks/bench_learners.py``: 1.5
-times).
+(no fork of a process holding OpenMP state) that runs with ``fit.num_threads`` threads:
+single-threaded fits side by side finish sooner than two-threaded ones in a row, because the
+small convolutions gain little from a second thread, and on two cores two at a time beat four
+at once (``benchmarks/bench_learners.py``).
 
 Folders of a learner with one fit: ``<learner dir>/{checkpoints, model}``. With M > 1 members,
 member m fits in ``<learner dir>/members/member<m>/{checkpoints, model}`` and
@@ -111,9 +111,11 @@ def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator
         for result in pool.imap_unordered(_train_in_worker, jobs):
             bar.update(1)
             yield result
-        pool.close()
+        pool.close()  # the workers exit on their own and release what they hold
+    except BaseException:
+        pool.terminate()  # an error, a kill or a consumer that stopped early: the others stop at once
+        raise
     finally:
-        pool.terminate()
         pool.join()
         bar.close()
 
