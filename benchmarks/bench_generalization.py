@@ -51,7 +51,6 @@ import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-import types  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -301,25 +300,18 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     return result
 
 
-class LogLinearPool:
-    """Trained models of one learner as one predictor, for :func:`ensemble`: the category
-    posterior is the normalised geometric mean of theirs, p(c|x) ∝ prod_m p_m(c|x)^(1/M), and
-    each affordance logit the mean of theirs (the geometric mean of the odds); the frame
-    correlation of the tracks and the category prior are their means."""
+def kept_models(pairs, learner: str) -> list:
+    """The kept calibrated models of ``learner`` for ``(variant, seed)`` pairs; a missing one ends
+    the run with the command that makes it."""
+    from cap_torch.models import CAPModel
 
-    def __init__(self, models) -> None:
-        self.models = models
-        self.config = models[0].config
-        self.has_categories = models[0].has_categories
-        self.track_correlation = float(np.mean([float(m.track_correlation) for m in models]))
-        if self.has_categories:
-            prior = torch.stack([m.category_head.log_prior().detach() for m in models]).mean(0)
-            self.category_head = types.SimpleNamespace(log_prior=lambda: torch.log_softmax(prior, 0))
-
-    def factors(self, images, *, batch_size: int = 512):
-        parts = [m.factors(images, batch_size=batch_size) for m in self.models]
-        log_post = torch.log_softmax(torch.stack([p[0] for p in parts]).mean(0), dim=1)  # (B, N)
-        return log_post, torch.stack([p[1] for p in parts]).mean(0)  # (B, N, K)
+    paths = [MODELS / v / f"{learner}-seed{s}" for v, s in pairs]
+    if missing := [str(p) for p in paths if not p.is_dir()]:
+        variants = " ".join(dict.fromkeys(v for v, _ in pairs))
+        seeds = " ".join(map(str, dict.fromkeys(s for _, s in pairs)))
+        raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {variants} --learners {learner} --seeds {seeds} "
+                         f"first (a run whose figures are cached keeps its model in {MODELS})")
+    return [CAPModel.from_pretrained(p).eval() for p in paths]
 
 
 def _own(scored: dict, key: str) -> float:
@@ -331,20 +323,16 @@ def _own(scored: dict, key: str) -> float:
 
 
 def ensemble(variant: str, learners, seeds, preset: str) -> dict:
-    """The kept calibrated models of ``variant``'s ``seeds`` pooled (:class:`LogLinearPool`) and
-    scored on ``new``, beside the mean of their own figures: how far an ensemble of the main job
-    would take the errors. Kept in ``generalization_runs/ensemble.json``."""
-    from cap_torch.models import CAPModel
+    """The kept calibrated models of ``variant``'s ``seeds`` pooled (:class:`CAPEnsemble`, its own
+    temperatures left at 1: each model saw other validation objects) and scored on ``new``, beside
+    the mean of their own figures. Kept in ``generalization_runs/ensemble.json``."""
+    from cap_torch.models.ensemble import CAPEnsemble
 
     out = json.loads(ENSEMBLE.read_text()) if ENSEMBLE.is_file() else {}
     new = labelled(recording("new", preset, IMAGE_SIZE.get(variant, 0)))
     for learner in learners:
-        paths = [MODELS / variant / f"{learner}-seed{s}" for s in seeds]
-        if missing := [str(p) for p in paths if not p.is_dir()]:
-            raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {variant} --learners {learner} "
-                             f"--seeds {' '.join(map(str, seeds))} first (a run whose figures are cached keeps its model in {MODELS})")
-        models = [CAPModel.from_pretrained(p).eval() for p in paths]
-        pooled = score_model(LogLinearPool(models), frame_tensors(new, models[0].config), batch_size=512)
+        models = kept_models([(variant, s) for s in seeds], learner)
+        pooled = score_model(CAPEnsemble(models).eval(), frame_tensors(new, models[0].config), batch_size=512)
         # each kept model alone: its run's calibrated figures on new, as cached
         runs = [json.loads((CACHE / variant / f"{learner}-seed{s}.json").read_text())["calibrated"]["new"] for s in seeds]
         keys = ["error/average", "error/group", "error/category", "object/error/group", "ece"]
@@ -362,7 +350,6 @@ def split_ensemble(variants, learners, seeds, preset: str) -> dict:
     on ``new``, ``test`` and ``shifted`` (the OOD AUROC of its mean margin). Every prefix of
     ``variants`` of two or more is a row (2 members, 3 members, ...). Kept in
     ``generalization_runs/ensemble.json`` under ``split:<variants>``."""
-    from cap_torch.models import CAPModel
     from cap_torch.models.ensemble import CAPEnsemble
     from cap_torch.models.ensemble import calibrate as calibrate_pool
 
@@ -374,11 +361,7 @@ def split_ensemble(variants, learners, seeds, preset: str) -> dict:
     for learner in learners:
         per_seed: dict[int, dict] = {}
         for s in seeds:
-            paths = [MODELS / v / f"{learner}-seed{s}" for v in variants]
-            if missing := [str(p) for p in paths if not p.is_dir()]:
-                raise SystemExit(f"no kept model at {', '.join(missing)}: run --variants {' '.join(variants)} --learners {learner} "
-                                 f"--seeds {s} first")
-            models = [CAPModel.from_pretrained(p).eval() for p in paths]
+            models = kept_models([(v, s) for v in variants], learner)
             _, val, test = split_by_object(default, cfg.split, seed=s)
             per_seed[s] = {}
             for m in range(2, len(models) + 1):
@@ -439,7 +422,7 @@ def ensemble_lines() -> list[str]:
     seeds = {k: r for k, r in kept.items() if not k.startswith("split:")}
     if seeds:
         lines += ["## Ensembles across seeds", "",
-                  "The kept models of the seeds pooled into one predictor (`LogLinearPool`, the same pool), on `new`, "
+                  "The kept models of the seeds pooled into one predictor (the same `CAPEnsemble`, its temperatures at 1), on `new`, "
                   "beside the mean of the same models alone; `--ensemble` makes it from the kept models. Each seed's model "
                   "saw its own split of the training objects, so the pool has seen more objects than any one model.", "",
                   "| variant | learner | models | " + " | ".join(f"{v} (alone → pooled)" for v in names.values()) + " |",
