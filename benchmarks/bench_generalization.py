@@ -5,7 +5,9 @@ object-disjoint test split of the training recording and on recordings of new ob
     .venv/bin/python benchmarks/bench_generalization.py --variants baseline ema wd
     .venv/bin/python benchmarks/bench_generalization.py --variants --curve 10 50 200 --seeds 0
     .venv/bin/python benchmarks/bench_generalization.py --report          # tables + PNGs from the cache
-    .venv/bin/python benchmarks/bench_generalization.py --ensemble        # the kept models pooled
+    .venv/bin/python benchmarks/bench_generalization.py --ensemble        # the kept models of the seeds pooled
+    .venv/bin/python benchmarks/bench_generalization.py --variants member1 --learners ca_full
+    .venv/bin/python benchmarks/bench_generalization.py --split-ensemble --variants baseline member1 --learners ca_full
 
 Each run trains one learner of the ``[train]`` preset (plus a variant's overrides) with
 ``split_seed = fit.seed = seed`` and scores it on:
@@ -31,7 +33,9 @@ The default preset trains CA-full and CA-chain with the auxiliary direct term
 (``model.direct_weight``) and the value weights (``fit.balance``); ``plain`` is the CLL alone,
 the previous default, and the rows measured before the change carry its overrides (``PLAIN``);
 the default trains 2,400 steps, ``steps1200`` is the previous 1,200, and the rows measured
-then carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor.
+then carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor;
+``--split-ensemble`` pools, on each seed's split, ``baseline`` with its members (``member1``,
+``member2``: other fit seeds), as the main job's ``members`` does for CA-full.
 Each run's figures are kept in ``docs/results/generalization_runs/`` (JSON, under version control
 with the page they make; delete a file to recompute it), its calibrated model in
 ``results/generalization/``; ``--report`` writes ``docs/results/generalization.md`` and its PNGs
