@@ -205,12 +205,16 @@ class CAPModel(nn.Module):
         enc = self.encoders[0] if self.separate else self.encoder
         return self._batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
 
-    def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
-        """``(B,)`` bool: frames unlike the training frames. The feature density (below its
-        threshold calibrated on the training frames) once fitted, else log p(z) below its one."""
+    def ood_margin(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """``(B,)``: the out-of-distribution score minus its threshold calibrated on the training
+        frames; the feature density once fitted, else log p(z). Below 0 = unfamiliar."""
         if torch.isfinite(self.ood_feature_threshold):
-            return self.feature_score(images, batch_size=batch_size) < self.ood_feature_threshold.cpu()
-        return self.log_p_z(images, batch_size=batch_size) < self.ood_threshold.cpu()
+            return self.feature_score(images, batch_size=batch_size) - self.ood_feature_threshold.cpu()
+        return self.log_p_z(images, batch_size=batch_size) - self.ood_threshold.cpu()
+
+    def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """``(B,)`` bool: frames unlike the training frames (:meth:`ood_margin` below 0)."""
+        return self.ood_margin(images, batch_size=batch_size) < 0
 
     # -- growing the model -------------------------------------------------------------------------
 

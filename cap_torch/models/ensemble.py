@@ -24,6 +24,7 @@ buffers and the member folders' names) and one ordinary model folder per member;
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -38,8 +39,6 @@ from cap_torch.errors import CapError
 FORMAT = "cap_torch.CAPEnsemble"
 FORMAT_VERSION = 1
 ENSEMBLE_FILE = "ensemble.json"
-#: Settings members may differ in (their seeds aside); everything else must match.
-_FREE = ("test_mirror",)
 
 
 class _PooledPrior(nn.Module):
@@ -65,10 +64,8 @@ class CAPEnsemble(nn.Module):
             raise CapError("an ensemble needs at least one member model")
         first = members[0].config
         for i, m in enumerate(members[1:], 1):
-            a = {k: v for k, v in vars(first).items() if k not in _FREE}
-            b = {k: v for k, v in vars(m.config).items() if k not in _FREE}
-            if a != b:
-                diff = sorted(k for k in a if a[k] != b.get(k))
+            if m.config != first:
+                diff = [f.name for f in dataclasses.fields(first) if getattr(first, f.name) != getattr(m.config, f.name)]
                 raise CapError(f"ensemble member {i} differs from member 0 in {diff}; pool fits of one learner on one config")
         self.members = nn.ModuleList(members)
         self.config = first
@@ -126,15 +123,10 @@ class CAPEnsemble(nn.Module):
             raise CapError("a DP ensemble has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
         return torch.stack([m.log_p_z(images, batch_size=batch_size) for m in self.members]).mean(0)
 
-    def _margin(self, member, images, batch_size: int) -> torch.Tensor:
-        if torch.isfinite(member.ood_feature_threshold):
-            return member.feature_score(images, batch_size=batch_size) - member.ood_feature_threshold.cpu()
-        return member.log_p_z(images, batch_size=batch_size) - member.ood_threshold.cpu()
-
     def feature_score(self, images, *, batch_size: int = 512) -> torch.Tensor:
-        """The mean over members of their out-of-distribution score minus its threshold (the
-        feature density once fitted, else log p(z)), ``(B,)``; below 0 = unfamiliar."""
-        return torch.stack([self._margin(m, images, batch_size) for m in self.members]).mean(0)
+        """The mean over members of their :meth:`CAPModel.ood_margin` (score minus threshold),
+        ``(B,)``; below 0 = unfamiliar."""
+        return torch.stack([m.ood_margin(images, batch_size=batch_size) for m in self.members]).mean(0)
 
     def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """``(B,)`` bool: frames whose mean margin (:meth:`feature_score`) is below 0."""
