@@ -94,3 +94,28 @@ def test_an_unregistered_pipeline_is_a_config_error():
     with pytest.raises(ConfigError, match="pipelines"):
         ExperimentsConfig(pipelines=("toy",))
     assert Spec("classic", "C3").label == "C3" and L.starts_from(Spec("classic", "C3")) == Spec("classic", "C1")
+
+
+def test_the_feature_cache_never_serves_another_arrays_extractor():
+    """A session's feature cache is keyed by the training array's id. An id is unique only among
+    live objects: a later seed's training set could take a freed one's id and be served its PCA
+    (the cause of a serial run differing from the worker processes). A stale entry under the same
+    id is ignored, and the fit equals one made without any cache."""
+    from cap_torch import features as ft
+    from cap_torch.models.synthetic import synthetic_frames
+
+    cfg = ExperimentsConfig(pipelines=("classic",))
+    aff = ("traversable", "movable")
+    train = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=ft.AFFORDANCES, seed=2)
+    other = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=ft.AFFORDANCES, seed=5)
+    spec = Spec("classic", "DP")
+    stale = L.fit(spec, other, aff, cfg, seed=0, feature_cache={}).inputs
+    fresh = L.fit(spec, train, aff, cfg, seed=0)
+    cache = {(id(train.images), "features"): (other.images, stale)}  # what a reused id looked like
+    fit = L.fit(spec, train, aff, cfg, seed=0, feature_cache=cache)
+    assert fit.inputs is not stale
+    np.testing.assert_array_equal(fit.inputs(train), fresh.inputs(train))
+    assert not np.allclose(stale(train), fresh.inputs(train))  # the stale extractor would have mattered
+    # the entry made keeps the array alive, and the next fit on it reuses the extractor
+    assert cache[(id(train.images), "features")] == (train.images, fit.inputs)
+    assert L.fit(spec, train, aff, cfg, seed=0, feature_cache=cache).inputs is fit.inputs

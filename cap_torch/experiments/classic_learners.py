@@ -36,6 +36,12 @@ class ClassicFeatures:
         return x
 
 
+def _cached_features(feature_cache: dict | None, images: np.ndarray) -> ClassicFeatures | None:
+    """The extractor fitted on this very ``images`` array earlier in the session, if any."""
+    hit = None if feature_cache is None else feature_cache.get((id(images), "features"))
+    return hit[1] if hit is not None and hit[0] is images else None
+
+
 def classic_config(cfg: ExperimentsConfig, affordances, seed: int):
     """The classic settings of one learner seed, learning ``affordances``."""
     return dataclasses.replace(cfg.classic, affordances=tuple(affordances), seed=int(cfg.classic.seed + seed))
@@ -74,12 +80,13 @@ class ClassicPipeline:
         """``features`` reuses a fitted extractor (a tiny training set is too small for the PCA);
         ``steps`` does not apply to the classic algorithms."""
         ccfg = classic_config(cfg, affordances, seed)
-        cache_key = (id(train.images), "features")
-        feats = features or (feature_cache.get(cache_key) if feature_cache is not None else None)
+        feats = features or _cached_features(feature_cache, train.images)
         if feats is None:
             feats = ClassicFeatures(train.images, ccfg)
             if feature_cache is not None:
-                feature_cache[cache_key] = feats
+                # the entry keeps the array alive: an id is unique only among live objects, and
+                # a later seed's training set could otherwise reuse a freed one's id
+                feature_cache[(id(train.images), "features")] = (train.images, feats)
         y, mask = targets(train, affordances)
         model = ClassicCA(spec.name, ccfg).fit(feats(train), y, mask, train.category,
                                                init=None if init is None else init.model)
