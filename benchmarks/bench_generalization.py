@@ -4,6 +4,7 @@ object-disjoint test split of the training recording and on recordings of new ob
     .venv/bin/python benchmarks/bench_generalization.py                       # main table, 3 seeds
     .venv/bin/python benchmarks/bench_generalization.py --variants baseline ema wd
     .venv/bin/python benchmarks/bench_generalization.py --variants --curve 10 50 200 --seeds 0
+    .venv/bin/python benchmarks/bench_generalization.py --variants --curve 10 50 200 --seeds 0 --curve-variant steps1200
     .venv/bin/python benchmarks/bench_generalization.py --report          # tables + PNGs from the cache
     .venv/bin/python benchmarks/bench_generalization.py --ensemble        # the kept models of the seeds pooled
     .venv/bin/python benchmarks/bench_generalization.py --variants member1 --learners ca_full
@@ -25,9 +26,9 @@ on the new objects. Every run is scored as trained and after the calibration of
 objects); the tables show the one the run's config delivers, ECE both. ``exceptions`` scores
 the (frame, affordance) pairs that break their category's majority rule (bolted boxes, chairs
 without casters) on training and new frames; ``oracle`` is the floor of any prediction made
-through the category alone. The learning curve trains the default preset on ``--curve`` objects
-per category drawn from a larger recording (sim seed 2) and selects and calibrates on the
-validation objects of the default one. ``--threads 1`` lets two benchmark processes share the
+through the category alone. The learning curve trains the default preset (or ``--curve-variant``)
+on ``--curve`` objects per category drawn from a larger recording (sim seed 2) and selects and
+calibrates on the validation objects of the default one. ``--threads 1`` lets two benchmark processes share the
 2 cores.
 The default preset trains CA-full and CA-chain with the auxiliary direct term
 (``model.direct_weight``) and the value weights (``fit.balance``); ``plain`` is the CLL alone,
@@ -122,9 +123,22 @@ VARIANTS: dict[str, list[str]] = {
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
     "affordance_dims": [*SHORT, *PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
-#: The learning curve's runs: the preset at the length they were measured with (``--curve``
-#: trains this variant on fewer or more objects; its 85-objects point is this variant's row).
-CURVE_VARIANT = "steps1200"
+#: The learning curve's runs: ``--curve`` trains this variant (``--curve-variant``) on fewer or
+#: more objects; its 85-objects point is this variant's row. The curve measured at the previous
+#: 1,200 steps (``steps1200``) is drawn beside it.
+CURVE_VARIANT = "baseline"
+CURVE_VARIANTS = ("baseline", "steps1200")
+
+
+def curve_tag(variant: str, n: int) -> str:
+    """The cache folder of ``variant`` trained on ``n`` objects per category."""
+    return f"{variant}-curve{n}"
+
+
+def curve_of(tag: str) -> tuple[str, int] | None:
+    """``(variant, objects per category)`` of a curve run's tag, else None."""
+    variant, sep, n = tag.rpartition("-curve")
+    return (variant, int(n)) if sep and n.isdigit() else None
 #: What a variant's rows mean in the report.
 LABELS = {
     "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`, see the ensembles below)",
@@ -248,7 +262,7 @@ def oracle(train, frames, model_cfg) -> dict:
 
 def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | None, curve: int | None, threads: int = 2) -> dict:
     """Train one learner and score it (cached)."""
-    tag = f"curve{curve}" if curve else variant
+    tag = curve_tag(variant, curve) if curve else variant
     path = CACHE / tag / f"{learner}-seed{seed}.json"
     if path.is_file():
         return json.loads(path.read_text())
@@ -488,39 +502,51 @@ def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
     return "\n".join(lines)
 
 
+def curve_sources(rows, variant: str) -> dict[int, str]:
+    """Objects per category -> the rows' tag of ``variant``'s learning curve; the point of the
+    default recording's training split is ``variant``'s own row of the main table."""
+    sources = {c[1]: tag for tag in rows if (c := curve_of(tag)) is not None and c[0] == variant}
+    if sources and variant in rows:
+        first = next(iter(rows[variant].values()))[0]
+        sources.setdefault(round(first["n_train_objects"] / 7), variant)
+    return dict(sorted(sources.items()))
+
+
 def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[str]:
+    """The learning curves of :data:`CURVE_VARIANTS` (the first solid, the others dashed) and their table."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sources = {int(v[5:]): v for v in rows if v.startswith("curve")}
-    if sources and CURVE_VARIANT in rows:  # the main table's runs: the default recording's training split
-        first = next(iter(rows[CURVE_VARIANT].values()))[0]
-        sources.setdefault(round(first["n_train_objects"] / 7), CURVE_VARIANT)
-    points = sorted(sources)
-    if not points:
+    curves = {v: src for v in CURVE_VARIANTS if (src := curve_sources(rows, v))}
+    if not curves:
         return []
+    points = sorted({n for src in curves.values() for n in src})
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), layout="constrained")
-    lines = ["| objects per category | learner | seeds | new frame average | new frame group | new object group | new frame category |",
-             "|---|---|---|---|---|---|---|"]
-    for learner in ("ca_full", "ca_chain", "dp"):
-        xs, ys = [], {m: [] for m in ("frame-average", "frame-group", "object-group")}
-        for n in points:
-            runs = rows[sources[n]].get(learner)
-            if not runs:
-                continue
-            xs.append(n)
-            for m in ys:
-                level, what = m.split("-")
-                ys[m].append(100 * np.mean([_get(r, "new", level, what) for r in runs]))
-            lines.append(f"| {n} | {learner} | {len(runs)} | " + " | ".join(
-                _cell([_get(r, "new", lv, w) for r in runs]) for lv, w in (("frame", "average"), ("frame", "group"), ("object", "group"), ("frame", "category"))) + " |")
-        for ax, (m, y) in zip(axes, ys.items()):
-            ax.plot(xs, y, marker="o", label=learner)
-            ax.set_xscale("log")
-            ax.set_title(f"new objects: {m.replace('-', ' ')} error (%)")
-            ax.set_xlabel("training objects per category")
+    lines = ["| objects per category | learner | steps | seeds | new frame average | new frame group | new object group | new frame category |",
+             "|---|---|---|---|---|---|---|---|"]
+    colours = {"ca_full": "C0", "ca_chain": "C1", "dp": "C2"}
+    for k, (variant, sources) in enumerate(curves.items()):
+        for learner in ("ca_full", "ca_chain", "dp"):
+            xs, ys = [], {m: [] for m in ("frame-average", "frame-group", "object-group")}
+            for n, tag in sources.items():
+                runs = rows[tag].get(learner)
+                if not runs:
+                    continue
+                xs.append(n)
+                for m in ys:
+                    level, what = m.split("-")
+                    ys[m].append(100 * np.mean([_get(r, "new", level, what) for r in runs]))
+                steps = runs[0]["fit"]["steps"]
+                lines.append(f"| {n} | {learner} | {steps:,} | {len(runs)} | " + " | ".join(
+                    _cell([_get(r, "new", lv, w) for r in runs]) for lv, w in (("frame", "average"), ("frame", "group"), ("object", "group"), ("frame", "category"))) + " |")
+            for ax, (m, y) in zip(axes, ys.items()):
+                ax.plot(xs, y, marker="o", color=colours[learner], linestyle="-" if k == 0 else "--", alpha=1.0 if k == 0 else 0.45,
+                        label=learner if k == 0 else f"{learner} ({variant})")
+                ax.set_xscale("log")
+                ax.set_title(f"new objects: {m.replace('-', ' ')} error (%)")
+                ax.set_xlabel("training objects per category")
     for ax, target in zip(axes, TARGETS.values()):
         ax.axhline(100 * target, color="grey", linestyle="--", linewidth=1, label="target")
         ax.set_xticks(points, [str(p) for p in points])
@@ -529,8 +555,8 @@ def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[s
     for ax, level in ((axes[1], "frame"), (axes[2], "object")):
         if floor:
             ax.axhline(100 * floor[level], color="black", linestyle=":", linewidth=1, label="category-only floor")
-    axes[0].legend()
-    axes[2].legend()
+    axes[0].legend(fontsize=7)
+    axes[2].legend(fontsize=7)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return lines
@@ -548,7 +574,7 @@ EARLIER = (
 
 def report(out_dir: Path) -> Path:
     rows = load_cache()
-    variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and not v.startswith("curve"))
+    variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and curve_of(v) is None)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
@@ -591,9 +617,9 @@ def report(out_dir: Path) -> Path:
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",
                  "the default preset's settings, selection and calibration on the default recording's validation objects;",
-                 f"scored on `new`; `--variants --curve 10 50 200 --seeds 0` makes it, with the `{CURVE_VARIANT}` settings",
-                 f"({LABELS[CURVE_VARIANT].split(':')[0]}). The 85-objects point is the main table's `{CURVE_VARIANT}` row",
-                 "(the default recording's training split, 3 seeds).", "",
+                 f"scored on `new`; `--variants --curve 10 50 200 --seeds 0` makes it with the `{CURVE_VARIANT}` settings",
+                 "(solid lines), `--curve-variant steps1200` with the previous 1,200 steps (dashed). The 85-objects",
+                 "points are the main table's rows of those variants (the default recording's training split, 3 seeds).", "",
                  *curve_lines, "", "![learning curve](figures/learning_curve.png)", ""]
     path = out_dir / "generalization.md"
     write_text_atomic(path, "\n".join(text))
@@ -606,6 +632,8 @@ def main() -> None:
     ap.add_argument("--learners", nargs="*", default=["ca_full", "ca_chain", "dp"])
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
     ap.add_argument("--curve", nargs="*", type=int, default=[], help="objects per category for the learning curve")
+    ap.add_argument("--curve-variant", default=CURVE_VARIANT, choices=list(CURVE_VARIANTS),
+                    help="the variant --curve trains")
     ap.add_argument("--steps", type=int, default=None, help="override fit.steps")
     ap.add_argument("--config", default="default")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per training (1 when two benchmarks share the cores)")
@@ -624,7 +652,7 @@ def main() -> None:
             ensemble(v, args.learners, args.seeds, args.config)
     elif not args.report:
         jobs = [(v, lr, s, None) for v in args.variants for s in args.seeds for lr in args.learners]
-        jobs += [(CURVE_VARIANT, lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
+        jobs += [(args.curve_variant, lr, s, n) for n in args.curve for s in args.seeds for lr in args.learners]
         for i, (v, lr, s, n) in enumerate(jobs):
             r = run_one(v, lr, s, args.config, args.steps, n, args.threads)
             print(f"[{i + 1}/{len(jobs)}] {r['variant']} {lr} seed {s}: new frame avg/group/category "
