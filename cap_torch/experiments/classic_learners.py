@@ -15,7 +15,7 @@ from cap_torch.classic.algorithms import SPECS
 from cap_torch.config import to_dict
 from cap_torch.data import Frames
 from cap_torch.experiments.config import ExperimentsConfig
-from cap_torch.experiments.fitted import Fitted, Spec, history_records, targets
+from cap_torch.experiments.fitted import Fitted, Spec, history_records, memo_get, memo_put, targets
 
 
 class ClassicFeatures:
@@ -23,23 +23,16 @@ class ClassicFeatures:
 
     def __init__(self, images: np.ndarray, cfg) -> None:
         self.fx = FeatureExtractor(cfg).fit(images)
-        # keyed by the image array's id; the entry keeps the array alive so the id stays unique
-        self._memo: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._memo: dict = {}  # memo_get / memo_put, by image array
 
     def __call__(self, frames: Frames) -> np.ndarray:
-        hit = self._memo.get(id(frames.images))
-        if hit is not None and hit[0] is frames.images:
-            return hit[1]
+        hit = memo_get(self._memo, frames.images, "features")
+        if hit is not None:
+            return hit
         x = np.asarray(self.fx.transform(frames.images), dtype=np.float64)
         if len(frames) >= 100:  # small subsets are cheap to redo and numerous
-            self._memo[id(frames.images)] = (frames.images, x)
+            memo_put(self._memo, frames.images, "features", x)
         return x
-
-
-def _cached_features(feature_cache: dict | None, images: np.ndarray) -> ClassicFeatures | None:
-    """The extractor fitted on this very ``images`` array earlier in the session, if any."""
-    hit = None if feature_cache is None else feature_cache.get((id(images), "features"))
-    return hit[1] if hit is not None and hit[0] is images else None
 
 
 def classic_config(cfg: ExperimentsConfig, affordances, seed: int):
@@ -80,13 +73,12 @@ class ClassicPipeline:
         """``features`` reuses a fitted extractor (a tiny training set is too small for the PCA);
         ``steps`` does not apply to the classic algorithms."""
         ccfg = classic_config(cfg, affordances, seed)
-        feats = features or _cached_features(feature_cache, train.images)
+        # the session's cache holds the array: a later seed's training set cannot take its id
+        feats = features or (memo_get(feature_cache, train.images, "features") if feature_cache is not None else None)
         if feats is None:
             feats = ClassicFeatures(train.images, ccfg)
             if feature_cache is not None:
-                # the entry keeps the array alive: an id is unique only among live objects, and
-                # a later seed's training set could otherwise reuse a freed one's id
-                feature_cache[(id(train.images), "features")] = (train.images, feats)
+                memo_put(feature_cache, train.images, "features", feats)
         y, mask = targets(train, affordances)
         model = ClassicCA(spec.name, ccfg).fit(feats(train), y, mask, train.category,
                                                init=None if init is None else init.model)

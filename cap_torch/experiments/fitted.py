@@ -75,6 +75,19 @@ def pipeline(name: str) -> Pipeline:
     return PIPELINES[name]
 
 
+
+def memo_get(memo: dict, obj: Any, what: str) -> Any:
+    """What :func:`memo_put` stored for this very ``obj`` under ``what``, else None. Entries are
+    keyed by ``(id(obj), what)`` and hold ``obj``: an id is unique only among live objects, so a
+    hit must be the object itself."""
+    hit = memo.get((id(obj), what))
+    return hit[1] if hit is not None and hit[0] is obj else None
+
+
+def memo_put(memo: dict, obj: Any, what: str, value: Any) -> None:
+    """Store ``value`` for ``obj`` under ``what`` (the entry keeps ``obj`` alive)."""
+    memo[(id(obj), what)] = (obj, value)
+
 @dataclass(frozen=True)
 class Spec:
     """What to train: learner ``name`` of pipeline ``pipeline``."""
@@ -119,15 +132,13 @@ class Fitted:
         return self.model.chain_probability
 
     def _cached(self, what: str, frames: Frames, fn):
-        # a frozen model sees the same test set for every draw of a learning curve; the entry
-        # holds the frames so that their id cannot be reused while it is cached
-        key = (what, id(frames))
-        hit = self._memo.get(key)
-        if hit is not None and hit[0] is frames:
-            return hit[1]
+        # a frozen model sees the same test set for every draw of a learning curve
+        hit = memo_get(self._memo, frames, what)
+        if hit is not None:
+            return hit
         out = fn(frames)
         if len(frames) >= 100:
-            self._memo[key] = (frames, out)
+            memo_put(self._memo, frames, what, out)
         return out
 
     def factors(self, frames: Frames) -> tuple[np.ndarray, np.ndarray]:
