@@ -111,6 +111,45 @@ def score(model, test, cfg: JobConfig) -> dict[str, float]:
     return score_frames(model, frame_tensors(test, model.config), batch_size=cfg.fit.eval_batch_size)
 
 
+def score_rules(model, train, test, cfg: JobConfig) -> dict:
+    """The test errors per rule-breaking variant and by distance to the object
+    (:func:`cap_torch.models.scoring.rule_breakdown`; the category rules of the training frames)."""
+    from cap_torch.models.scoring import rule_breakdown, training_rule
+    from cap_torch.rules import camera_distance
+
+    rule = training_rule(model, frame_tensors(train, model.config))
+    return rule_breakdown(model, frame_tensors(test, model.config), rule, distance=camera_distance(test.state),
+                          batch_size=cfg.fit.eval_batch_size)
+
+
+def rules_tables(results: dict[str, dict]) -> str:
+    """Markdown: each learner's test errors per rule-breaking variant, then by distance band."""
+    learners = list(results)
+    rules = {name: r["rules"] for name, r in results.items()}
+    first = rules[learners[0]]
+
+    def pct(v: float) -> str:
+        return "-" if not math.isfinite(v) else f"{100 * v:.1f}%"
+
+    head = "| variant | frames | objects | " + " | ".join(f"{n} frame | {n} object" for n in learners) + " |"
+    lines = ["## Objects that break their category's rule", "",
+             "Error of each frame's affordance set and of each object's fused set, on the variants the",
+             "test objects break their category's rule with (the rule: each category's majority",
+             "affordances on the training frames).", "", head, "|---" * (3 + 2 * len(learners)) + "|"]
+    for v, row in first["variants"].items():
+        cells = [f"{pct(rules[n]['variants'][v]['frame_error'])} | {pct(rules[n]['variants'][v]['object_error'])}" for n in learners]
+        lines.append(f"| {v} | {row['frames']} | {row['objects']} | " + " | ".join(cells) + " |")
+    lines += ["", "By distance of the camera to the object: frame set error and the share of rule-breaking",
+              "(frame, affordance) pairs predicted wrong.", "",
+              "| distance | frames | " + " | ".join(f"{n} frame | {n} rule-breaking" for n in learners) + " |",
+              "|---" * (2 + 2 * len(learners)) + "|"]
+    for band, row in first["distance"].items():
+        cells = [f"{pct(rules[n]['distance'][band]['frame_error'])} | {pct(rules[n]['distance'][band]['exception_error'])}"
+                 for n in learners]
+        lines.append(f"| {band} | {row['frames']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
     cols = [*[f"error/{a}" for a in affordances], "error/average", "error/group", "error/category",
             "object/error/group", "object/error/category", "ece"]
@@ -153,6 +192,7 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
         seconds = sum(r.seconds)
         results[r.learner] = {
             "test": score(r.model, test, cfg),
+            "rules": score_rules(r.model, train, test, cfg),
             "model": str(r.model_dir),
             "members": len(r.histories),
             "seconds": seconds,  # every fit's clock, summed: the training cost
@@ -170,7 +210,7 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     payload = {"config": to_dict(cfg), "identity": identity, "n_frames": {"train": len(train), "val": len(val), "test": len(test)}, "results": results}
     write_text_atomic(run_dir / "eval.json", json.dumps(payload, indent=2, default=float))
-    write_text_atomic(run_dir / "eval.md", f"# Test error, run {cfg.name}\n\n{table}\n")
+    write_text_atomic(run_dir / "eval.md", f"# Test error, run {cfg.name}\n\n{table}\n\n{rules_tables(results)}\n")
     print("\n" + table + "\n")
     print(f"model:       {results[cfg.learners[0]]['model']}")
     print(f"logs:        {run_dir / 'tb'}  (tensorboard --logdir {run_dir / 'tb'})")

@@ -77,9 +77,14 @@ RECORDINGS = {
     "shifted": ("datasets/shifted", 3, 140, ["--camera_height=0.7", "--camera_pitch_deg=50,62", "--camera_noise_std=14"]),
     "many": ("datasets/many_objects", 2, 1400, []),
 }
-#: Variants trained and scored on recordings at another frame side (the same seeds, so the same
-#: objects and episodes: folders ``<folder>_<side>``).
-IMAGE_SIZE = {"res128": 128}
+#: Variants trained and scored on recordings of another recipe (the same seeds, so the same objects
+#: and episodes): folder suffix, sim overrides, and the recordings they apply to (``shifted`` sets
+#: its own camera, so a camera variant shares it).
+RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
+    "res128": ("128", ["--image_size=128"], ("default", "new", "shifted", "many")),
+    # the camera before it was pitched down to keep the objects' bases in view
+    "pitch39": ("pitch39", ["--camera_pitch_deg=32,46"], ("default", "new", "many")),
+}
 #: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
 #: The default's length before it became 2,400 steps; the rows measured then carry it.
@@ -103,6 +108,7 @@ VARIANTS: dict[str, list[str]] = {
     # 128-pixel frames folded 2x2 into channels: the encoder's maps keep their 64-pixel sizes;
     # the shift augmentation keeps its share of the frame
     "res128": [*SHORT, "--model.unshuffle=2", "--model.augment.shift=8"],
+    "pitch39": [],
     "mirror": [*SHORT, "--model.test_mirror=true"],
     "dims": [*SHORT, "--model.embed_dim=32", "--model.category_dim=16"],
     "shared_heads": [*SHORT, *PLAIN, "--model.shared_heads=true"],
@@ -167,12 +173,13 @@ EXCEPTION_FRAMES = 4096
 TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
 
 
-def recording(name: str, preset: str = "default", image_size: int = 0) -> Path:
-    """The folder of recording ``name``, recorded first when missing (``image_size``: at that
-    frame side instead of the preset's)."""
+def recording(name: str, preset: str = "default", variant: str = "") -> Path:
+    """The folder of recording ``name``, recorded first when missing (``variant``: in that
+    variant's recipe, :data:`RECIPES`, instead of the preset's)."""
     folder, seed, episodes, extra = RECORDINGS[name]
-    if image_size:
-        folder, extra = f"{folder}_{image_size}", [*extra, f"--image_size={image_size}"]
+    if variant in RECIPES and name in RECIPES[variant][2]:
+        suffix, sim, _ = RECIPES[variant]
+        folder, extra = f"{folder}_{suffix}", [*extra, *sim]
     root = ROOT / folder
     if not (root / "meta" / "info.json").is_file():
         cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root), "--seed", str(seed),
@@ -249,6 +256,23 @@ def exceptions(model, train, frames, batch_size: int) -> dict:
     return {"error": float(((prob > 0.5) != (truth > 0.5))[odd].mean()), "pairs": int(odd.sum())}
 
 
+def rule_scores(model, train, sets: dict, batch_size: int) -> dict:
+    """Per set: the errors per rule-breaking variant and by distance
+    (:func:`cap_torch.models.scoring.rule_breakdown`) with the model's fitted affordance evidence
+    fusion (``evidence``) and with the frames' logits averaged (``average``, affordance
+    correlation 1), the fusion's ablation."""
+    from cap_torch.models.scoring import rule_breakdown, training_rule
+    from cap_torch.rules import camera_distance
+
+    rule = training_rule(model, frame_tensors(train, model.config))
+    out = {}
+    for name, frames in sets.items():
+        data, dist = frame_tensors(frames, model.config), camera_distance(frames.state)
+        out[name] = {"evidence": rule_breakdown(model, data, rule, distance=dist, batch_size=batch_size),
+                     "average": rule_breakdown(model, data, rule, distance=dist, batch_size=batch_size, affordance_correlation=1.0)}
+    return out
+
+
 def oracle(train, frames, model_cfg) -> dict:
     """The floor of any prediction through the category alone: the true category and that
     category's majority affordances on the training frames (:func:`category_rule`). Its frame
@@ -271,16 +295,15 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         overrides.append(f"--fit.steps={steps}")
     cfg = load_config(JobConfig, "train", preset, overrides)
     model_cfg = dataclasses.replace(cfg.model, learner=learner)
-    size = IMAGE_SIZE.get(variant, 0)
-    default = labelled(recording("default", preset, size))
+    default = labelled(recording("default", preset, variant))
     train, val, test = split_by_object(default, cfg.split, seed=seed)
     if curve:
-        train = objects_per_category(labelled(recording("many", preset, size)), curve, seed)
+        train = objects_per_category(labelled(recording("many", preset, variant)), curve, seed)
     t0 = time.perf_counter()
     model, history = fit(train, val, model_cfg, dataclasses.replace(cfg.fit, calibrate=False), progress=sys.stderr.isatty())
     seconds = time.perf_counter() - t0
     bs = cfg.fit.eval_batch_size
-    sets = {"test": test, "new": labelled(recording("new", preset, size)), "shifted": labelled(recording("shifted", preset, size))}
+    sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
     # the model as trained (frame correlation 0.5 for the object level), then calibrated on
     # validation as fit.calibrate does: both are scored, the table shows what the config delivers
     raw = {name: score(model, frames, bs) for name, frames in sets.items()}
@@ -312,6 +335,8 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
     fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[:EXCEPTION_FRAMES])
     result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
+    result["affordance_correlation"] = float(model.affordance_correlation)
+    result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
@@ -347,7 +372,7 @@ def ensemble(variant: str, learners, seeds, preset: str) -> dict:
     from cap_torch.models.ensemble import CAPEnsemble
 
     out = json.loads(ENSEMBLE.read_text()) if ENSEMBLE.is_file() else {}
-    new = labelled(recording("new", preset, IMAGE_SIZE.get(variant, 0)))
+    new = labelled(recording("new", preset, variant))
     for learner in learners:
         models = kept_models([(variant, s) for s in seeds], learner)
         pooled = score_model(CAPEnsemble(models).eval(), frame_tensors(new, models[0].config), batch_size=512)
@@ -455,6 +480,63 @@ def ensemble_lines() -> list[str]:
 
 
 # -- the report ---------------------------------------------------------------------------------
+
+def rules_lines(rows: dict[str, dict[str, list[dict]]], names: list[str], figure: Path) -> list[str]:
+    """The per-variant and per-distance tables (runs that carry ``rules``) and the distance plot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kept = [(v, lr, runs) for v in names for lr, runs in rows.get(v, {}).items() if all("rules" in r for r in runs)]
+    if not kept:
+        return []
+    order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
+    kept.sort(key=lambda t: (names.index(t[0]), order.get(t[1], 3)))
+    variants = list(kept[0][2][0]["rules"]["new"]["evidence"]["variants"])
+    head = ["variant", "learner", "seeds", "fusion", *[f"{v} frame / object" for v in variants], "object group",
+            "rule-breaking pairs wrong (frame)"]
+    lines = ["## Objects that break their category's rule", "",
+             "On `new`, per variant (`cap_torch.rules`: what an object breaks of its category's rule, the majority",
+             "affordances of the training frames): the share of the variant's frames whose affordance set is wrong",
+             "(eq. 62) and of its objects whose fused set is wrong. `fusion`: `evidence` adds each frame's log-odds",
+             "beside its category's prior (`cap_torch.inference.fuse_tracks` with the affordance correlation fitted",
+             "on validation tracks, the default); `average` averages the frames' logits (the previous fusion,",
+             "affordance correlation 1), on the same models.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for variant, learner, runs in kept:
+        for fusion in ("evidence", "average"):
+            parts = [r["rules"]["new"][fusion] for r in runs]
+            cells = [f"{_cell([p['variants'][v]['frame_error'] for p in parts if v in p['variants']])} / "
+                     f"{_cell([p['variants'][v]['object_error'] for p in parts if v in p['variants']])}" for v in variants]
+            lines.append(f"| {variant} | {learner} | {len(runs)} | {fusion} | " + " | ".join(cells)
+                         + f" | {_cell([p['object_group'] for p in parts])} | {_cell([p['exception_error'] for p in parts])} |")
+    bands = list(kept[0][2][0]["rules"]["new"]["evidence"]["distance"])
+    lines += ["", "By distance of the camera to the object's near face, on `new` (frames in the band: share of",
+              "frames whose set is wrong, and of the rule-breaking (frame, affordance) pairs predicted wrong):", "",
+              "| variant | learner | " + " | ".join(f"{b} frame / rule-breaking" for b in bands) + " |",
+              "|" + "---|" * (2 + len(bands))]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), layout="constrained")
+    for variant, learner, runs in kept:
+        parts = [r["rules"]["new"]["evidence"]["distance"] for r in runs]
+        lines.append(f"| {variant} | {learner} | " + " | ".join(
+            f"{_cell([p[b]['frame_error'] for p in parts])} / {_cell([p[b]['exception_error'] for p in parts])}" for b in bands) + " |")
+        style = "-" if variant == names[0] else "--"
+        for ax, key in zip(axes, ("frame_error", "exception_error")):
+            ax.plot(range(len(bands)), [100 * np.nanmean([p[b][key] for p in parts]) for b in bands], marker="o", linestyle=style,
+                    label=f"{learner} ({variant})")
+    n = [kept[0][2][0]["rules"]["new"]["evidence"]["distance"][b]["frames"] for b in bands]
+    for ax, title in zip(axes, ("frame set error (%)", "rule-breaking pairs wrong (%)")):
+        ax.set_xticks(range(len(bands)), [f"{b}\n{k} frames" for b, k in zip(bands, n)], fontsize=7)
+        ax.set_title(f"new objects: {title}")
+        ax.set_xlabel("camera distance to the object")
+        ax.set_ylim(bottom=0)
+    axes[1].legend(fontsize=7)
+    fig.savefig(figure, dpi=110)
+    plt.close(fig)
+    lines += ["", f"![error by distance](figures/{figure.name})", ""]
+    return lines
+
 
 COLUMNS = [("new", "frame", "average"), ("new", "frame", "group"), ("new", "frame", "category"), ("new", "object", "group"),
            ("new", "object", "category"), ("test", "frame", "group"), ("shifted", "frame", "group")]
@@ -613,6 +695,7 @@ def report(out_dir: Path) -> Path:
         EARLIER,
         "",
     ]
+    text += rules_lines(rows, list(dict.fromkeys(variants)), figures / "distance.png")
     text += ensemble_lines()
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",

@@ -119,7 +119,8 @@ def joint_map(log_post, logits, batch_size: int = 512) -> tuple[torch.Tensor, to
     return torch.cat(best), torch.cat(best_lp)
 
 
-def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float = 0.0):
+def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float = 0.0, affordance_prior=None,
+                affordance_correlation: float = 1.0):
     """One prediction per object track from the frames that show it (beyond the frame-by-frame
     prediction of section 5.6).
 
@@ -141,6 +142,20 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     CA-chain the logits are constants and stay so; for DP, N = 1, it is the plain mean). The
     fused factors then go through eqs. 60-62 like a frame's.
 
+    That average lets the many frames that cannot show an object's exception (a bolted box's
+    brackets are cut off near it and a pixel wide far from it) outvote the few that do. With
+    ``affordance_prior (N, K)``, the logit of p(a^k = 1 | c) over all frames of ``c``, the
+    affordance is fused like the category instead: by Bayes' rule, frames independent given
+    ``(c, a)`` add their log-odds relative to the prior,
+
+        logit p(a^k | c, x_1..x_T) = l_ck + w_c sum_t q_tc [logit p(a^k | c, x_t) - l_ck],
+
+    each frame counted by ``q_tc = p(c | x_t)`` and the sum tempered by
+    ``w_c = 1 / (1 + rho_a (n_c - 1))`` with ``n_c = sum_t q_tc`` frames of ``c``. A frame
+    whose classifier sees nothing beyond the category says ``l_ck`` and adds nothing; one that
+    sees the cue moves the object's prediction by its own confidence. ``affordance_correlation``
+    ``rho_a = 1`` is the weighted average above, exactly (the default).
+
     ``log_post (B, N)``, ``logits (B, N, K)``, ``track (B,)`` integer ids, ``log_prior (N,)``
     (default uniform). Returns ``(tracks (G,), log_post (G, N), logits (G, N, K))`` with the
     tracks in ascending id order.
@@ -159,6 +174,16 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     evidence = torch.zeros(g, n, dtype=log_post.dtype).index_add_(0, inverse, log_post - lp)  # (G, N)
     fused_post = torch.log_softmax(lp + w[:, None] * evidence, dim=1)  # (G, N)
     q = log_post.exp() + 1e-12  # (B, N)
-    num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
-    den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
-    return ids, fused_post, num / den.unsqueeze(-1)
+    if affordance_prior is None or affordance_correlation == 1.0:
+        num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
+        den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
+        return ids, fused_post, num / den.unsqueeze(-1)
+    if not 0.0 <= affordance_correlation <= 1.0:
+        raise CapError(f"affordance_correlation={affordance_correlation!r} must be in [0, 1]")
+    prior = torch.as_tensor(affordance_prior, dtype=logits.dtype)
+    if prior.shape != logits.shape[1:]:
+        raise CapError(f"affordance_prior must be (N, K) = {tuple(logits.shape[1:])}, got {tuple(prior.shape)}")
+    evidence = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * (logits - prior))  # (G, N, K)
+    n_c = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
+    w_c = 1.0 / (1.0 + affordance_correlation * (n_c - 1.0))  # (G, N)
+    return ids, fused_post, prior + w_c.unsqueeze(-1) * evidence

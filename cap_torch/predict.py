@@ -125,7 +125,7 @@ def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: 
 def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
     """One prediction per object track: the frames of each episode of the dataset folders (or
     :class:`cap_torch.data.Frames`) in ``inputs`` fused by :func:`cap_torch.inference.fuse_tracks`
-    with the model's calibrated frame correlation, then eqs. 60 and 62. ``limit`` keeps at most
+    with the model's calibrated frame correlation and affordance evidence, then eqs. 60 and 62. ``limit`` keeps at most
     that many episodes per folder. Only frames that carry a label are used, as in training's
     splits, when the folder has any: those are the frames that show the episode's object."""
     from cap_torch.data import Frames, load_frames
@@ -147,10 +147,10 @@ def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
         log_posts.append(lp)
         logits_all.append(lg)
         tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
+    from cap_torch.models.calibration import fusion
+
     has_cats = getattr(model, "has_categories", False)
-    prior = model.category_head.log_prior().detach().cpu() if has_cats else None
-    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks), log_prior=prior,
-                                                  correlation=float(getattr(model, "track_correlation", 0.5)))
+    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks), **fusion(model))
     counts = torch.unique(torch.cat(tracks), return_counts=True)[1]
     for tid, n in zip(ids.tolist(), counts.tolist()):
         names.append(f"{parts[tid >> 32][0]} episode {tid & 0xFFFFFFFF} ({n} frames)")

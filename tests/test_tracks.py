@@ -145,3 +145,48 @@ def test_predict_per_episode_fuses_each_episode(tmp_path):
     np.testing.assert_allclose(pred.probability, inference.marginal(fp, fl).numpy(), atol=1e-6)
     np.testing.assert_allclose(pred.category_posterior.sum(1), 1.0, atol=1e-6)
     assert len(predict_tracks(model, frames, limit=2).names) == 2
+
+
+def test_affordance_evidence_of_independent_frames_is_naive_bayes_by_enumeration():
+    # one category (q = 1): p(a | x_1..T) = p(a) prod_t p(a | x_t) / p(a), normalised over a in {0, 1}
+    g = torch.Generator().manual_seed(4)
+    logits = 2 * torch.randn(5, 1, 2, generator=g, dtype=torch.float64)
+    prior = torch.tensor([[0.8, -1.5]], dtype=torch.float64)  # logit p(a | c)
+    _, _, fl = inference.fuse_tracks(torch.zeros(5, 1, dtype=torch.float64), logits, torch.zeros(5), affordance_prior=prior,
+                                     affordance_correlation=0.0)
+    p, p0 = torch.sigmoid(logits[:, 0]), torch.sigmoid(prior[0])  # (5, K), (K,)
+    for k in range(2):
+        one = p0[k] * torch.prod(p[:, k] / p0[k])
+        zero = (1 - p0[k]) * torch.prod((1 - p[:, k]) / (1 - p0[k]))
+        np.testing.assert_allclose(torch.sigmoid(fl[0, 0, k]).item(), (one / (one + zero)).item(), rtol=1e-10)
+
+
+def test_affordance_evidence_reduces_to_the_average_at_correlation_one_and_tempers_between():
+    log_post, logits = _random_factors(6, 3, 2, seed=5)
+    track = torch.tensor([0, 0, 1, 1, 1, 1])
+    prior = torch.randn(3, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    _, _, mean = inference.fuse_tracks(log_post, logits, track)
+    _, _, same = inference.fuse_tracks(log_post, logits, track, affordance_prior=prior, affordance_correlation=1.0)
+    torch.testing.assert_close(same, mean)
+    # rho = 0.5 on the second track: l + w sum_t q_tc (logit_t - l), w = 1 / (1 + 0.5 (n_c - 1)), n_c = sum_t q_tc
+    _, _, half = inference.fuse_tracks(log_post, logits, track, affordance_prior=prior, affordance_correlation=0.5)
+    q = log_post[2:].exp() + 1e-12  # (4, N)
+    n_c = q.sum(0)  # (N,)
+    w = 1 / (1 + 0.5 * (n_c - 1))
+    expected = prior + w[:, None] * (q[:, :, None] * (logits[2:] - prior)).sum(0)
+    torch.testing.assert_close(half[1], expected)
+    # a frame that says the prior adds nothing: the strong frame alone decides
+    flat = prior.expand(4, 3, 2).clone()
+    flat[0, :, 0] = prior[:, 0] - 6.0
+    _, _, fused = inference.fuse_tracks(torch.zeros(4, 3, dtype=torch.float64).log_softmax(1), flat, torch.zeros(4),
+                                        affordance_prior=prior, affordance_correlation=0.0)
+    torch.testing.assert_close(fused[0, :, 0], prior[:, 0] - 6.0 / 3)  # q = 1/3 for each of the 3 categories
+    torch.testing.assert_close(fused[0, :, 1], prior[:, 1])
+
+
+def test_affordance_evidence_rejects_a_prior_of_the_wrong_shape_or_correlation():
+    log_post, logits = _random_factors(3, 2, 2)
+    with pytest.raises(CapError, match="affordance_prior"):
+        inference.fuse_tracks(log_post, logits, torch.zeros(3), affordance_prior=torch.zeros(3, 2), affordance_correlation=0.5)
+    with pytest.raises(CapError, match="affordance_correlation"):
+        inference.fuse_tracks(log_post, logits, torch.zeros(3), affordance_prior=torch.zeros(2, 2), affordance_correlation=1.5)

@@ -79,16 +79,33 @@ def fit_temperature(model, data, *, batch_size: int = 512) -> tuple[float, torch
 CORRELATIONS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
 
-def track_nll(log_post, logits, track, targets, mask, *, log_prior, correlation: float) -> float:
+def fusion(model, *, correlation: float | None = None, affordance_correlation: float | None = None) -> dict:
+    """The keyword arguments of :func:`cap_torch.inference.fuse_tracks` that ``model`` (a
+    :class:`~cap_torch.models.CAPModel` or a pool) was calibrated with: its category prior, frame
+    correlation and, where fitted, its affordance prior and affordance correlation. ``correlation``
+    / ``affordance_correlation`` replace the model's own values (for fitting them)."""
+    log_prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
+    prior = getattr(model, "affordance_prior", None)
+    rho_a = float(getattr(model, "affordance_correlation", 1.0)) if affordance_correlation is None else affordance_correlation
+    return {"log_prior": log_prior, "correlation": float(model.track_correlation) if correlation is None else correlation,
+            "affordance_prior": None if prior is None else prior.detach().cpu(), "affordance_correlation": rho_a}
+
+
+def track_nll(log_post, logits, track, targets, mask, **fusion) -> float:
     """Mean negative log-likelihood of every frame's observed outcomes under its track's fused
-    marginals (:func:`cap_torch.inference.fuse_tracks`, then eq. 60)."""
+    marginals (:func:`cap_torch.inference.fuse_tracks` with keywords ``fusion``, then eq. 60)."""
     from cap_torch import inference
 
-    ids, fp, fl = inference.fuse_tracks(log_post, logits, track, log_prior=log_prior, correlation=correlation)
+    ids, fp, fl = inference.fuse_tracks(log_post, logits, track, **fusion)
     p = inference.marginal(fp, fl).clamp(1e-12, 1 - 1e-12)[torch.searchsorted(ids, torch.as_tensor(track).long())]  # (B, K)
     y, m = torch.as_tensor(targets, dtype=p.dtype), torch.as_tensor(mask).to(p.dtype)
     ll = torch.where(y > 0.5, p.log(), (1 - p).log())
     return float(-(ll * m).sum() / m.sum().clamp_min(1))
+
+
+def _choose(scores: list[float]) -> float:
+    """The correlation of the least score; ties keep the smaller correlation."""
+    return CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], i))]
 
 
 @torch.no_grad()
@@ -96,8 +113,36 @@ def fit_track_correlation(model, data, *, batch_size: int = 512) -> float:
     """Choose ``model.track_correlation`` among :data:`CORRELATIONS` by the held-out track NLL
     (:func:`track_nll`) of ``data`` (a ``FrameTensors``); ties keep the smaller correlation."""
     log_post, logits = model.factors(data.images, batch_size=batch_size)
-    log_prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
-    scores = [track_nll(log_post, logits, data.track, data.affordance, data.mask, log_prior=log_prior, correlation=r) for r in CORRELATIONS]
-    best = CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], i))]
+    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, correlation=r))
+                    for r in CORRELATIONS])
     model.track_correlation.fill_(best)
+    return best
+
+
+#: Affordance rates are clipped to [RATE_EPS, 1 - RATE_EPS] before their logit is taken.
+RATE_EPS = 1e-3
+
+
+def affordance_rates(log_post: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """p(a^k = 1 | c) ``(N, K)``: each category's mean predicted probability over frames, every frame
+    counted by its posterior ``p(c | x)``: the rate a frame that shows nothing beyond its category
+    is predicted at."""
+    q = log_post.exp()  # (B, N)
+    p = torch.sigmoid(logits)  # (B, N, K)
+    return (q.unsqueeze(-1) * p).sum(0) / q.sum(0).clamp_min(1e-12).unsqueeze(-1)  # (N, K)
+
+
+@torch.no_grad()
+def fit_affordance_fusion(model, data, *, batch_size: int = 512) -> float:
+    """Fit ``model.affordance_prior`` (the logits of :func:`affordance_rates` on held-out frames
+    ``data``) and choose ``model.affordance_correlation`` among :data:`CORRELATIONS` by the track
+    NLL with the model's frame correlation; 1 keeps the averaged logits of
+    :func:`cap_torch.inference.fuse_tracks`. Ties keep the larger correlation (the average)."""
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    rate = affordance_rates(log_post, logits).clamp(RATE_EPS, 1 - RATE_EPS)
+    model.affordance_prior.copy_(torch.logit(rate).to(model.affordance_prior))
+    scores = [track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, affordance_correlation=r))
+              for r in CORRELATIONS]
+    best = CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], -i))]
+    model.affordance_correlation.fill_(best)
     return best

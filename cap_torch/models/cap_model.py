@@ -52,6 +52,12 @@ def to_pixels(images, image_size: int) -> torch.Tensor:
     return x
 
 
+def _fusion_defaults(module, state_dict, prefix, *args) -> None:
+    """Checkpoints written before the affordance evidence fusion load with averaged logits."""
+    for name in ("affordance_prior", "affordance_correlation"):
+        state_dict.setdefault(prefix + name, getattr(module, name).clone().fill_(1.0 if name == "affordance_correlation" else 0.0))
+
+
 class CAPModel(nn.Module):
     """A CA-full, CA-chain or DP model (``config.learner``) on a shared CNN encoder."""
 
@@ -85,6 +91,11 @@ class CAPModel(nn.Module):
         self.register_buffer("affordance_temperature", torch.ones(k))
         # frame correlation within an object's track (cap_torch.inference.fuse_tracks)
         self.register_buffer("track_correlation", torch.tensor(0.5))
+        # how a track's frames add up their affordance evidence (fuse_tracks; fitted by fit): the
+        # logit of p(a | c) and the correlation of that evidence, 1 = the frames' logits averaged
+        self.register_buffer("affordance_prior", torch.zeros(c.n_categories if c.learner != "dp" else 1, k))
+        self.register_buffer("affordance_correlation", torch.tensor(1.0))
+        self._register_load_state_dict_pre_hook(_fusion_defaults, with_module=True)
         # the feature-density flag (cap_torch.models.ood), fitted by fit() on the training frames
         f = 3 + sum(c.channels)  # cap_torch.models.ood.stage_features
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories, f))

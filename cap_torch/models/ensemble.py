@@ -73,6 +73,9 @@ class CAPEnsemble(nn.Module):
         self.register_buffer("category_temperature", torch.tensor(1.0))
         self.register_buffer("affordance_temperature", torch.ones(k))
         self.register_buffer("track_correlation", torch.tensor(float(np.mean([float(m.track_correlation) for m in members]))))
+        # the pool's own affordance evidence fusion (cap_torch.inference.fuse_tracks), fitted by calibrate
+        self.register_buffer("affordance_prior", torch.zeros(members[0].affordance_prior.shape))
+        self.register_buffer("affordance_correlation", torch.tensor(1.0))
         if self.has_categories:
             self.category_head = _PooledPrior(members)
 
@@ -142,6 +145,8 @@ class CAPEnsemble(nn.Module):
                 "category_temperature": float(self.category_temperature),
                 "affordance_temperature": self.affordance_temperature.tolist(),
                 "track_correlation": float(self.track_correlation),
+                "affordance_prior": self.affordance_prior.tolist(),
+                "affordance_correlation": float(self.affordance_correlation),
                 "model": config_json(self)["model"], **dict(extra or {})}
 
         def write(tmp: Path) -> None:
@@ -177,6 +182,9 @@ class CAPEnsemble(nn.Module):
             ens.category_temperature.fill_(float(meta["category_temperature"]))
             ens.affordance_temperature.copy_(torch.as_tensor(meta["affordance_temperature"], dtype=torch.float32))
             ens.track_correlation.fill_(float(meta["track_correlation"]))
+            if "affordance_prior" in meta:  # pools saved before the evidence fusion average the logits
+                ens.affordance_prior.copy_(torch.as_tensor(meta["affordance_prior"], dtype=torch.float32))
+                ens.affordance_correlation.fill_(float(meta["affordance_correlation"]))
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise CapError(f"{file}: the pool's temperatures or track correlation are missing or malformed ({brief(exc)})") from None
         return ens.to(map_location).eval()
@@ -194,11 +202,13 @@ def load_pretrained(path: str | Path, *, map_location: str = "cpu"):
 
 @torch.no_grad()
 def calibrate(ensemble: CAPEnsemble, vdata, *, batch_size: int = 512) -> None:
-    """Fit the pool's temperatures and frame correlation on validation frames ``vdata`` (a
+    """Fit the pool's temperatures, frame correlation and affordance evidence fusion on validation frames ``vdata`` (a
     ``FrameTensors``), as ``fit.calibrate`` does for one model; nothing to fit without labels."""
-    from cap_torch.models.calibration import fit_temperature, fit_track_correlation
+    from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation
 
     if vdata is None or not bool(vdata.mask.any()):
         return
+    ensemble.affordance_correlation.fill_(1.0)
     fit_temperature(ensemble, vdata, batch_size=batch_size)
     fit_track_correlation(ensemble, vdata, batch_size=batch_size)
+    fit_affordance_fusion(ensemble, vdata, batch_size=batch_size)

@@ -26,7 +26,7 @@ from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
 from cap_torch.models import likelihood, ood
-from cap_torch.models.calibration import fit_temperature, fit_track_correlation
+from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation, fusion
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
 from cap_torch.models.encoder import augment
@@ -183,9 +183,7 @@ def score(model: CAPModel, data: FrameTensors, *, batch_size: int = 512) -> dict
     kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories,
               match_categories=not model.config.fixed_labels)
     out = metrics.evaluate(log_post, logits, truth, known, **kw).as_dict(names)
-    prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
-    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, log_prior=prior,
-                                  correlation=float(model.track_correlation), **kw)
+    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, **fusion(model), **kw)
     out.update({f"object/{k}": v for k, v in obj.as_dict(names).items()})
     from cap_torch import inference
 
@@ -306,12 +304,15 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
               train_cfg: TrainConfig) -> None:
     """Post-training calibration of the selected model: the out-of-distribution threshold on
     log p(z) of the training frames and, with ``fit.calibrate``, temperatures fitted on the
-    observed validation outcomes (:func:`fit_temperature`) and the frame correlation of
-    object tracks (:func:`fit_track_correlation`)."""
+    observed validation outcomes (:func:`fit_temperature`), the frame correlation of object
+    tracks (:func:`fit_track_correlation`) and how their frames' affordance evidence adds up
+    (:func:`fit_affordance_fusion`)."""
     ood.fit_feature_density(model, data.images, quantile=model_cfg.ood_quantile, batch_size=train_cfg.eval_batch_size)
     if train_cfg.calibrate and vdata is not None and bool(vdata.mask.any()):
+        model.affordance_correlation.fill_(1.0)  # the frame correlation is chosen on averaged logits
         fit_temperature(model, vdata, batch_size=train_cfg.eval_batch_size)
         fit_track_correlation(model, vdata, batch_size=train_cfg.eval_batch_size)
+        fit_affordance_fusion(model, vdata, batch_size=train_cfg.eval_batch_size)
 
 
 def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:
