@@ -12,6 +12,8 @@ These functions are pure, batched and in log space, and accept NumPy arrays or t
 from __future__ import annotations
 
 import itertools
+import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -162,3 +164,112 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
     den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
     return ids, fused_post, num / den.unsqueeze(-1)
+
+
+#: What :func:`expected_gain` can reduce: the expected 0-1 error of eq. 60/61's decision, or
+#: the binary entropy of p(a^j | x, a^S), summed over the affordances still unmeasured.
+OBJECTIVES = ("error", "entropy")
+
+#: Gains below this are the rounding of an identity (DP: p(a^j | a^k) = p(a^j)) and count as 0.
+GAIN_TOL = 1e-12
+
+
+def _pair_log_joint(log_post, logits, observed, mask):
+    """log p(a^k = v, a^j = u | x, a^S) ``(B, K, 2, K, 2)`` and log p(a^j = u | x, a^S) ``(B, K, 2)``
+    under the category posterior given the measured set S (eq. 61's weights)."""
+    log_post, logits = _as_tensors(log_post, logits)
+    m = torch.as_tensor(mask).to(logits.dtype)  # (B, K)
+    score = log_post + (log_affordance_terms(logits, torch.where(m > 0, torch.as_tensor(observed, dtype=logits.dtype), 0.0)) * m.unsqueeze(1)).sum(-1)
+    log_q = torch.log_softmax(score, dim=-1)  # (B, N) log p(c | x, a^S)
+    lv = torch.stack([F.logsigmoid(-logits), F.logsigmoid(logits)], dim=-1)  # (B, N, K, 2) log p(a^k = v | c, x)
+    pair = log_q[:, :, None, None, None, None] + lv[:, :, :, :, None, None] + lv[:, :, None, None, :, :]  # (B, N, K, 2, K, 2)
+    single = torch.logsumexp(log_q[:, :, None, None] + lv, dim=1)  # (B, K, 2)
+    return torch.logsumexp(pair, dim=1), single
+
+
+def expected_gain(log_post, logits, observed=None, mask=None, *, objective: str = "error") -> torch.Tensor:
+    """For each unmeasured affordance k, how much measuring it is expected to reduce the loss on
+    the *other* unmeasured affordances: ``(B, K)``, NaN where k is already measured.
+
+    With S the measured set and U the unmeasured one, the outcome v of experiment k is unknown;
+    its probability is eq. 61's p(a^k = v | x, a^S). Each other j in U is then predicted by
+    eq. 61 given S and a^k = v. The gain is
+
+        sum_{j in U, j != k} [ L(p(a^j | x, a^S)) - sum_v p(a^k = v | x, a^S) L(p(a^j | x, a^S, a^k = v)) ]
+
+    with ``objective="error"``: L = min(p, 1 - p), the error of predicting the likelier value
+    (so p(v) L(p(. | v)) = min_u p(a^k = v, a^j = u | x, a^S), no division), or ``"entropy"``:
+    L = the binary entropy in nats. The error gain is 0 when no outcome of k would change the
+    decision on any j (min is piecewise linear); the entropy gain still tells such experiments
+    apart. Both losses are concave in p, so every term is >= 0 (Jensen); a DP
+    model (N = 1) has p(a^j | a^k) = p(a^j) and gains nothing. The pairwise joints are one
+    logsumexp over categories; cost O(B N K^2).
+    """
+    if objective not in OBJECTIVES:
+        raise CapError(f"objective={objective!r}; use one of {', '.join(OBJECTIVES)}")
+    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = log_post.double(), logits.double()  # gains are differences of near-equal sums
+    b, _, k = logits.shape
+    if observed is None or mask is None:
+        observed = torch.zeros(b, k, dtype=logits.dtype)
+        mask = torch.zeros(b, k, dtype=torch.bool)
+    observed = torch.as_tensor(observed, dtype=logits.dtype).reshape(b, k)
+    mask = torch.as_tensor(mask).bool().reshape(b, k)
+    pair, single = _pair_log_joint(log_post, logits, observed, mask)  # (B, K, 2, K, 2), (B, K, 2)
+    if objective == "error":
+        before = single.exp().min(-1).values  # (B, K) min_u p(a^j = u)
+        after = pair.exp().min(-1).values.sum(2)  # (B, K, K) sum_v min_u p(a^k = v, a^j = u)
+    else:
+        before = -(single.exp() * single).sum(-1)  # (B, K) H(a^j)
+        cond = pair - single[:, :, :, None, None]  # log p(a^j = u | a^k = v)
+        after = -(pair.exp() * cond).sum((2, 4))  # (B, K, K) H(a^j | a^k)
+    per_pair = before[:, None, :] - after  # (B, K, K): candidate k, target j
+    others = (~mask)[:, None, :] & ~torch.eye(k, dtype=torch.bool)[None]  # j unmeasured and j != k
+    gain = (per_pair * others).sum(-1)  # (B, K)
+    gain = torch.where(gain.abs() < GAIN_TOL, torch.zeros_like(gain), gain)
+    return torch.where(mask, torch.full_like(gain, float("nan")), gain)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One candidate experiment of :func:`rank_experiments`."""
+
+    affordance: int  # index k into the model's affordances
+    gain: float  # expected reduction of the loss on the other unmeasured affordances
+    cost: float
+
+    @property
+    def gain_per_cost(self) -> float:
+        return self.gain / self.cost
+
+
+def rank_experiments(log_post, logits, observed=None, mask=None, *, cost=None, budget: float = math.inf,
+                     objective: str = "error") -> list[Experiment]:
+    """The unmeasured affordances of one frame or one fused track, best next experiment first.
+
+    ``log_post (N,)`` and ``logits (N, K)`` (or with a leading batch axis of 1) are the frame's
+    factors or :func:`fuse_tracks`'s; ``observed``/``mask`` ``(K,)`` the outcomes so far; ``cost``
+    ``(K,)`` positive (default 1 each) and ``budget`` what may still be spent. Candidates are
+    scored by :func:`expected_gain` (a greedy one-step look-ahead: the best single experiment
+    now, not the best sequence; after measuring it, call again with its outcome and the budget
+    less its cost) and ranked by gain per unit cost, then gain, then lower cost, then index.
+    Experiments that cost more than ``budget`` are left out, as are measured ones.
+    """
+    log_post, logits = torch.as_tensor(log_post), torch.as_tensor(logits)
+    if log_post.ndim == 1:
+        log_post, logits = log_post[None], logits[None]
+    log_post, logits = _as_tensors(log_post, logits)
+    if log_post.shape[0] != 1:
+        raise CapError(f"rank_experiments ranks one frame or track at a time, got {log_post.shape[0]}; use expected_gain for a batch")
+    k = logits.shape[-1]
+    cost_t = torch.ones(k, dtype=torch.float64) if cost is None else torch.as_tensor(cost, dtype=torch.float64).flatten()
+    if cost_t.shape != (k,) or not bool(torch.isfinite(cost_t).all()) or bool((cost_t <= 0).any()):
+        raise CapError(f"cost must hold {k} positive finite numbers (one per affordance), got {cost_t.tolist()}")
+    budget = float(budget)
+    if math.isnan(budget) or budget < 0:
+        raise CapError(f"budget={budget!r} must be >= 0 (inf: no limit)")
+    m = torch.zeros(k, dtype=torch.bool) if mask is None else torch.as_tensor(mask).bool().flatten()
+    obs = torch.zeros(k) if observed is None else torch.as_tensor(observed, dtype=torch.float64).flatten()
+    gain = expected_gain(log_post, logits, obs[None], m[None], objective=objective)[0]
+    out = [Experiment(j, float(gain[j]), float(cost_t[j])) for j in range(k) if not m[j] and cost_t[j] <= budget]
+    return sorted(out, key=lambda e: (-e.gain_per_cost, -e.gain, e.cost, e.affordance))

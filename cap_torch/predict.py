@@ -3,10 +3,11 @@
     python -m cap_torch.predict runs/default/model frame.png other.png
     python -m cap_torch.predict runs/default/model datasets/default --limit 5 --measured movable=1
     python -m cap_torch.predict runs/default/model datasets/new_objects --per-episode --limit 10
+    python -m cap_torch.predict runs/default/model frame.png --suggest --cost supportive=5 --budget 4
 
 Prints, per frame, p(a^k = 1 | x) for each affordance (eq. 60; with ``--measured`` the
 prediction given those outcomes, eq. 61), the jointly most likely affordance set (eq. 62) and
-the category posterior. Inputs may be image files, LeRobot dataset folders, or (from Python)
+the category posterior; with ``--suggest``, which unmeasured affordance to measure next. Inputs may be image files, LeRobot dataset folders, or (from Python)
 uint8 arrays and :class:`cap_torch.data.Frames`.
 """
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,7 @@ class Prediction:
     joint_probability: np.ndarray  # (B,)
     category_posterior: np.ndarray  # (B, N); (B, 1) ones for DP
     out_of_distribution: np.ndarray | None  # (B,) bool, None for DP
+    factors: tuple | None = None  # (log_post (B, N), logits (B, N, K)) the prediction came from (--suggest)
 
     def records(self) -> list[dict]:
         out = []
@@ -119,7 +122,8 @@ def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: 
     joint, lp = inference.joint_map(log_post, logits)  # eq. 62, raises past MAX_JOINT_K
     ood = model.out_of_distribution(images).numpy() if getattr(model, "has_categories", False) else None
     cats = tuple(cfg.categories) if getattr(model, "has_categories", False) else ("-",)
-    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood)
+    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood,
+                      factors=(log_post, logits))
 
 
 def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
@@ -157,7 +161,8 @@ def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
     prob = inference.marginal(log_post, logits)  # eq. 60 on the fused factors
     joint, lpj = inference.joint_map(log_post, logits)  # eq. 62
     cats = tuple(cfg.categories) if has_cats else ("-",)
-    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(), log_post.exp().numpy(), None)
+    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(), log_post.exp().numpy(), None,
+                      factors=(log_post, logits))
 
 
 def format_table(pred: Prediction, top: int = 3) -> str:
@@ -175,6 +180,53 @@ def format_table(pred: Prediction, top: int = 3) -> str:
         if rec.get("out_of_distribution"):
             lines.append("  warning:       unlike the training frames (low log p(z)); treat with care")
     return "\n".join(lines)
+
+
+def suggest(pred: Prediction, *, measured: dict[str, float] | None = None, cost: dict[str, float] | None = None,
+            budget: float = math.inf, objective: str = "error") -> list[list[dict]]:
+    """The next experiments for each frame (or track) of ``pred``, best first
+    (:func:`cap_torch.inference.rank_experiments` on the factors the prediction came from, given
+    ``measured``): affordance, expected reduction of the error (or entropy) on the other
+    unmeasured affordances, cost (default 1; ``cost`` maps names to others) and gain per cost."""
+    if pred.factors is None:
+        raise CapError("this prediction carries no factors to rank experiments with; run predict() or predict_tracks()")
+    names = list(pred.affordances)
+    unknown = [a for a in {**(measured or {}), **(cost or {})} if a not in names]
+    if unknown:
+        raise CapError(f"{unknown} are not affordances of this model ({names})")
+    c = torch.tensor([float((cost or {}).get(a, 1.0)) for a in names], dtype=torch.float64)
+    obs = torch.tensor([float((measured or {}).get(a, 0.0)) for a in names], dtype=torch.float64)
+    mask = torch.tensor([a in (measured or {}) for a in names])
+    log_post, logits = pred.factors
+    out = []
+    for i in range(len(pred.names)):
+        ranked = inference.rank_experiments(log_post[i], logits[i], obs, mask, cost=c, budget=budget, objective=objective)
+        out.append([{"affordance": names[e.affordance], "expected_gain": round(e.gain, 6), "cost": e.cost,
+                     "gain_per_cost": round(e.gain_per_cost, 6)} for e in ranked])
+    return out
+
+
+def format_suggestions(pred: Prediction, ranked: list[list[dict]], objective: str) -> str:
+    """One line per frame: the ranked next experiments."""
+    lines = [f"next experiment (expected reduction of {objective} on the other unmeasured affordances, one step ahead; gain/cost):"]
+    for name, exps in zip(pred.names, ranked):
+        body = "  >  ".join(f"{e['affordance']} ({e['expected_gain']:.3f}/{e['cost']:g})" for e in exps) or "none within the budget"
+        lines.append(f"  {name}: {body}")
+    return "\n".join(lines)
+
+
+def _parse_cost(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            v = float(value) if sep else math.nan
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v > 0):
+            raise CapError(f"--cost {item!r}: write NAME=COST with a positive number")
+        out[name] = v
+    return out
 
 
 def _parse_measured(items: Sequence[str]) -> dict[str, float]:
@@ -199,7 +251,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--json", action="store_true", help="print JSON records instead of a table")
     ap.add_argument("--per-episode", action="store_true",
                     help="dataset folders: one prediction per episode, its frames fused (--limit counts episodes)")
+    ap.add_argument("--suggest", action="store_true",
+                    help="rank the unmeasured affordances by the expected reduction of error on the others (eq. 61)")
+    ap.add_argument("--cost", action="append", default=[], metavar="NAME=COST", help="with --suggest: an experiment's cost (default 1; repeatable)")
+    ap.add_argument("--budget", type=float, default=math.inf, help="with --suggest: leave out experiments that cost more")
+    ap.add_argument("--objective", choices=inference.OBJECTIVES, default="error", help="with --suggest: what the experiment should reduce")
     args = ap.parse_args(argv)
+    if (args.cost or args.budget != math.inf or args.objective != "error") and not args.suggest:
+        raise CapError("--cost, --budget and --objective only apply with --suggest")
     if args.limit < 0:
         raise CapError(f"--limit={args.limit} must be 0 (every frame) or a positive count")
     model = load_pretrained(args.checkpoint)  # one model or an ensemble folder
@@ -209,7 +268,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         pred = predict_tracks(model, args.inputs, limit=args.limit)
     else:
         pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
-    print(json.dumps(pred.records(), indent=2) if args.json else format_table(pred))
+    ranked = suggest(pred, measured=_parse_measured(args.measured), cost=_parse_cost(args.cost), budget=args.budget,
+                     objective=args.objective) if args.suggest else None
+    recs = pred.records()
+    if ranked is not None:
+        for rec, exps in zip(recs, ranked):
+            rec["suggest"] = exps
+    if args.json:
+        print(json.dumps(recs, indent=2))
+    else:
+        print(format_table(pred) + ("\n" + format_suggestions(pred, ranked, args.objective) if ranked is not None else ""))
 
 
 if __name__ == "__main__":
