@@ -44,6 +44,14 @@ class FullHeads(nn.Module):
         self.weight = nn.Parameter(torch.cat([self.weight, own[None]]))
         self.bias = nn.Parameter(torch.cat([self.bias, bias[None].to(self.bias)]))
 
+    @torch.no_grad()
+    def add_affordance(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        """Append one affordance's classifiers: ``weight (N, D)`` (its ``w_ck``), ``bias (N,)``."""
+        self.weight = nn.Parameter(torch.cat([self.weight, weight[:, None].to(self.weight)], 1))
+        self.bias = nn.Parameter(torch.cat([self.bias, bias[:, None].to(self.bias)], 1))
+        if self.shared is not None:
+            self.shared = nn.Parameter(torch.cat([self.shared, torch.zeros_like(self.shared[:1])]))
+
 
 class ChainHeads(nn.Module):
     """logit P(A^k = 1 | C = c) as free parameters ``(N, K)``, the same for every frame."""
@@ -59,6 +67,25 @@ class ChainHeads(nn.Module):
     def add_category(self, weight: torch.Tensor | None, bias: torch.Tensor) -> None:
         """Append one category's Bernoulli logits ``bias (K,)`` (``weight`` is ignored)."""
         self.logit = nn.Parameter(torch.cat([self.logit, bias[None].to(self.logit)]))
+
+    @torch.no_grad()
+    def add_affordance(self, weight: torch.Tensor | None, bias: torch.Tensor) -> None:
+        """Append one affordance's Bernoulli logits ``bias (N,)`` (``weight`` is ignored)."""
+        self.logit = nn.Parameter(torch.cat([self.logit, bias[:, None].to(self.logit)], 1))
+
+
+def grown_head(learner: str, weight: torch.Tensor | None, bias: torch.Tensor) -> nn.Module:
+    """The head of one affordance added to a trained model: :class:`FullHeads` ``(N, 1, D)`` from
+    ``weight (N, D)`` and ``bias (N,)``, or for CA-chain :class:`ChainHeads` ``(N, 1)`` from ``bias``."""
+    n = bias.shape[0]
+    if learner == "ca_chain":
+        head: nn.Module = ChainHeads(n, 1)
+        head.logit.data.copy_(bias[:, None])
+        return head
+    head = FullHeads(n, 1, weight.shape[1])
+    head.weight.data.copy_(weight[:, None])
+    head.bias.data.copy_(bias[:, None])
+    return head
 
 
 class SeparateDPHeads(nn.Module):

@@ -70,8 +70,12 @@ class CAPModel(nn.Module):
         else:
             self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool,
                                    unshuffle=c.unshuffle)
-            n = c.n_categories
-            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d, shared=c.shared_heads and n > 1)
+            n, g = c.n_categories, c.grown_affordances
+            self.heads = ChainHeads(n, k - g) if c.learner == "ca_chain" else FullHeads(n, k - g, d, shared=c.shared_heads and n > 1)
+        # affordances added after training (add_affordance): a head each, so that the trained
+        # ones' logits come from the same operations on the same shapes as before
+        self.grown_heads = nn.ModuleList(ChainHeads(c.n_categories, 1) if c.learner == "ca_chain" else FullHeads(c.n_categories, 1, d)
+                                         for _ in range(c.grown_affordances))
         # the auxiliary direct-perception classifiers of config.direct_weight (training only)
         self.direct_heads = FullHeads(1, k, d) if c.direct_weight > 0 and c.learner != "dp" and not self.separate else None
         if c.learner != "dp":
@@ -112,7 +116,10 @@ class CAPModel(nn.Module):
         return self.encoder(pixels)  # (B, D)
 
     def factors_from_z(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.heads(z) / self.affordance_temperature  # (B, N, K)
+        logits = self.heads(z)
+        if len(self.grown_heads):
+            logits = torch.cat([logits, *(h(z) for h in self.grown_heads)], dim=-1)  # (B, N, K)
+        logits = logits / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
             log_post = torch.log_softmax(self.category_head.log_joint(z) / self.category_temperature, dim=1)  # (B, N) eq. 49
             return log_post, logits
@@ -219,12 +226,18 @@ class CAPModel(nn.Module):
     # -- growing the model -------------------------------------------------------------------------
 
     @torch.no_grad()
-    def add_category(self, images, *, name: str, affordance=None, affordance_mask=None, prior: float | None = None, eps: float = 0.05) -> int:
+    def add_category(self, images, *, name: str, affordance=None, affordance_mask=None, prior: float | None = None, eps: float = 0.05,
+                     classifiers: bool = False, l2: float = 1e-2, min_weight: float = 3.0) -> int:
         """Append category ``name`` learned from frames of it, leaving the others unchanged
         (section 8.2.3). Its mixture is fitted to the frames' embeddings; its affordance heads
         start from the label frequencies clipped as in eqs. 67-68 (0.5 where no label is given),
-        with zero appearance weights. Returns the new category index."""
-        from cap_torch.models.new_affordance import clipped_rate
+        with zero appearance weights. With ``classifiers`` (CA-full), an affordance whose
+        frequency is strictly between eps and 1 - eps on at least ``min_weight`` frames gets a
+        logistic classifier on z instead (step 2 of section 6.6.4, eq. 43). The out-of-distribution
+        flag gets the frames' mean stage features as the category's Gaussian. Returns the new
+        category index."""
+        from cap_torch.models import ood
+        from cap_torch.models.new_affordance import clipped_rate, fit_logistic
 
         if not self.has_categories:
             raise CapError("a DP model has no categories to add to; use a ca_full or ca_chain model")
@@ -238,11 +251,53 @@ class CAPModel(nn.Module):
             y = torch.as_tensor(np.asarray(affordance), dtype=torch.float32)  # (S, K)
             m = torch.as_tensor(np.asarray(affordance_mask), dtype=torch.bool) if affordance_mask is not None else torch.ones_like(y, dtype=torch.bool)
             q = torch.ones(len(y), 1)  # every frame is of the new category
-            p = torch.stack([clipped_rate(y[:, j], m[:, j], q, eps=eps)[0][0] if m[:, j].any() else torch.tensor(0.5) for j in range(k)])
+            rates = [clipped_rate(y[:, j], m[:, j], q, eps=eps) if m[:, j].any() else None for j in range(k)]
+            p = torch.stack([r[0][0] if r is not None else torch.tensor(0.5) for r in rates])
+        weight, bias = torch.zeros(k, self.config.embed_dim), torch.logit(p)
+        if classifiers and affordance is not None and self.config.learner == "ca_full":
+            for j in range(k):
+                mj = m[:, j]
+                if rates[j] is not None and eps < float(rates[j][1][0]) < 1 - eps and float(mj.sum()) >= min_weight:  # step 2 of 6.6.4
+                    weight[j], bias[j] = fit_logistic(z[mj], y[mj, j], torch.ones(int(mj.sum())), l2=l2)
+        enc = self.encoders[0] if self.separate else self.encoder
+        feats = self._batched(images, lambda px: ood.stage_features(enc, px), 512)  # (S, F)
         idx = self.category_head.add_category(z.to(self.category_head.mean.device), prior=prior)
-        self.heads.add_category(torch.zeros(k, self.config.embed_dim), torch.logit(p))
+        g = len(self.grown_heads)
+        self.heads.add_category(weight[: k - g], bias[: k - g])
+        for j, head in enumerate(self.grown_heads, k - g):
+            head.add_category(weight[j : j + 1], bias[j : j + 1])
+        self.ood_feature_mean = torch.cat([self.ood_feature_mean, feats.mean(0, keepdim=True).to(self.ood_feature_mean)])
         self.config = dataclasses.replace(self.config, categories=(*self.config.categories, name))
         return idx
+
+    @torch.no_grad()
+    def add_affordance(self, name: str, *, bias: torch.Tensor, weight: torch.Tensor | None = None) -> int:
+        """Append affordance ``name`` learned on the frozen categorisation (section 6.6): ``bias
+        (N,)`` holds logit p(a = 1 | c) (eq. 68) and, for CA-full, ``weight (N, D)`` the appearance
+        weights of the categories that got a classifier (zero rows elsewhere). The new affordance
+        has a head of its own (``config.grown_affordances``), so every other output is computed
+        exactly as before. Returns the new affordance index."""
+        from cap_torch.models.affordance_heads import grown_head
+
+        if not self.has_categories:
+            raise CapError("a DP model has no categorisation to learn a new affordance on; use a ca_full or ca_chain model")
+        if name in self.config.affordances:
+            raise CapError(f"affordance {name!r} already exists ({list(self.config.affordances)})")
+        n, d = self.config.n_categories, self.config.embed_dim
+        bias = torch.as_tensor(bias, dtype=torch.float32).flatten()
+        weight = torch.zeros(n, d) if weight is None else torch.as_tensor(weight, dtype=torch.float32)
+        if bias.shape != (n,) or weight.shape != (n, d) or not bool(torch.isfinite(bias).all() & torch.isfinite(weight).all()):
+            raise CapError(f"add_affordance needs finite bias ({n},) and weight ({n}, {d}), got {tuple(bias.shape)} and {tuple(weight.shape)}")
+        if self.config.learner == "ca_chain" and bool(weight.any()):
+            raise CapError("a ca_chain model's affordance heads do not look at the frame; pass bias (eq. 68) alone")
+        dev = self.affordance_temperature.device
+        self.grown_heads.append(grown_head(self.config.learner, weight, bias).to(dev))
+        if self.direct_heads is not None:  # the training-only direct term gets a zero classifier
+            self.direct_heads.add_affordance(torch.zeros(1, d), torch.zeros(1))
+        self.affordance_temperature = torch.cat([self.affordance_temperature, torch.ones(1, device=dev)])
+        self.config = dataclasses.replace(self.config, affordances=(*self.config.affordances, name),
+                                          grown_affordances=self.config.grown_affordances + 1)
+        return self.config.n_affordances - 1
 
     # -- checkpoints -------------------------------------------------------------------------------
 

@@ -129,6 +129,10 @@ class ModelConfig:
     out of distribution."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Training-time image augmentation."""
+    grown_affordances: int = 0
+    """How many of the last ``affordances`` were added to the trained model on its frozen
+    categorisation (``python -m cap_torch.extend``). Each has a head of its own, so the others'
+    logits come from the same operations on the same shapes as before and stay bit-identical."""
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -173,6 +177,9 @@ class ModelConfig:
         _positive("init_scale", self.init_scale)
         if not 0.0 <= self.ood_quantile < 1.0:
             raise ConfigError(f"ood_quantile={self.ood_quantile!r} must be in [0, 1)")
+        if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and self.learner == "dp"):
+            raise ConfigError(f"model.grown_affordances={self.grown_affordances!r} must be 0, or for ca_full and ca_chain fewer "
+                              f"than the {len(self.affordances)} affordances")
 
     @property
     def n_affordances(self) -> int:
