@@ -82,3 +82,164 @@ def test_add_category_leaves_the_other_categories_untouched_and_saves(tmp_path):
     np.testing.assert_allclose(torch.sigmoid(model.grown_heads[0].bias[7]).detach().numpy(), [0.95], rtol=1e-6)  # eq. 68's clip
     model.save_pretrained(tmp_path / "m")
     assert torch.equal(load_pretrained(tmp_path / "m").factors(images)[1], lg1)
+
+
+# -- python -m cap_torch.extend on folders that train.py wrote ---------------------------------
+
+SIX = ("box", "cabinet", "chair", "door", "shelf", "table")
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A six-category dataset that measures all six affordances, models trained on three of
+    them (train.py's smoke preset: one CA-full fit, one CA-chain fit, a pool of two CA-full
+    fits), a seven-category dataset and one of another image size."""
+    import importlib.util
+
+    from test_train import ROOT, write_dataset
+
+    from cap_torch import features as ft
+    from cap_torch.errors import run_cli
+    from cap_torch.models.synthetic import synthetic_frames
+
+    root = tmp_path_factory.mktemp("extend")
+    ds6 = write_dataset(root / "ds6", synthetic_frames(4, 4, image_size=16, seed=1, label_fraction=1.0, measured=ft.AFFORDANCES,
+                                                       categories=SIX))
+    ds7 = write_dataset(root / "ds7", synthetic_frames(4, 4, image_size=16, seed=2, label_fraction=1.0, measured=ft.AFFORDANCES))
+    ds32 = write_dataset(root / "ds32", synthetic_frames(1, 2, image_size=32, seed=3, measured=ft.AFFORDANCES, categories=SIX))
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    common = ["--config", "smoke", f"--dataset={ds6}", f"--model.categories={','.join(SIX)}", "--fit.num_threads=1", "--jobs=1"]
+    assert run_cli(train.main, [*common, f"--out_dir={root / 'single'}", "--learners=ca_full,ca_chain"]) == 0
+    assert run_cli(train.main, [*common, f"--out_dir={root / 'pool'}", "--learners=ca_full", "--members.ca_full=2"]) == 0
+    return {"full": root / "single" / "smoke" / "model", "chain": root / "single" / "smoke" / "ca_chain" / "model",
+            "pool": root / "pool" / "smoke" / "model", "ds6": ds6, "ds7": ds7, "ds32": ds32}
+
+
+def _extend(capsys, *args):
+    from cap_torch.errors import run_cli
+    from cap_torch.extend import main
+
+    rc = run_cli(main, [str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _python_learner(src, dataset, name, learner):
+    """What the Python API learns from the same training split: one head per member."""
+    from cap_torch.data import load_frames, split_by_object
+    from cap_torch.extend import SPLIT
+    from cap_torch.models import learn_new_affordance
+
+    frames = load_frames(dataset)
+    col = list(frames.affordance_names).index(name)
+    frames = frames.subset(np.flatnonzero(frames.affordance_mask[:, col]))
+    train = split_by_object(frames, SPLIT, seed=0)[0]
+    members = getattr(src, "members", [src])
+    return [learn_new_affordance(m, train, name, eps=0.05, classifiers=learner == "ca_full") for m in members], frames
+
+
+@pytest.mark.parametrize("which", ["full", "chain", "pool"])
+def test_extended_checkpoint_predicts_old_affordances_bit_identically(runs, which, tmp_path, capsys):
+    import json
+
+    from cap_torch.models import CAPEnsemble
+
+    src_dir, out = runs[which], tmp_path / "grown"
+    rc, stdout, err = _extend(capsys, src_dir, "--new-affordance", "magnetic", "--dataset", runs["ds6"], "--out", out)
+    assert rc == 0, err
+    assert "new affordance 'magnetic'" in stdout
+    src, grown = load_pretrained(src_dir), load_pretrained(out)
+    assert isinstance(grown, CAPEnsemble) == (which == "pool")
+    assert grown.config.affordances == ("traversable", "movable", "supportive", "magnetic")
+    heads, frames = _python_learner(src, runs["ds6"], "magnetic", json.loads(
+        (out / ("ensemble.json" if which == "pool" else "config.json")).read_text())["extensions"][-1]["learner"])
+    images = frames.images
+    lp0, lg0 = src.factors(images)
+    lp1, lg1 = grown.factors(images)
+    assert torch.equal(lp1, lp0) and torch.equal(lg1[..., :3], lg0)  # bit for bit
+    # the new affordance is the Python learner's head (pooled: the members' mean logit)
+    members = getattr(src, "members", [src])
+    expected = torch.stack([h.logits_from_z(m.embed(images))[..., 0] for h, m in zip(heads, members)]).mean(0)
+    torch.testing.assert_close(lg1[..., 3], expected, atol=1e-5, rtol=1e-5)
+    if which == "chain":
+        assert bool((lg1[..., 3] == lg1[:1, :, 3]).all())  # P(A | c): the same for every frame
+    assert (out / "model.onnx").is_file()  # re-exported, checked by onnxruntime
+    export_onnx(grown, tmp_path / "again.onnx")
+    card = (out / "README.md").read_text()
+    assert "## Extension 1: new affordance `magnetic`" in card and f"--dataset {runs['ds6']}" in card
+    assert "Test figures on held-out objects" in card and "| training rate |" in card
+    # a second extension keeps the first one's outputs too
+    rc, _, err = _extend(capsys, out, "--new-affordance", "lockable", "--dataset", runs["ds6"], "--out", tmp_path / "twice")
+    assert rc == 0, err
+    twice = load_pretrained(tmp_path / "twice")
+    assert torch.equal(twice.factors(images)[1][..., :4], lg1)
+    card2 = (tmp_path / "twice" / "README.md").read_text()
+    assert card2.startswith(card.rstrip("\n")) and "## Extension 2: new affordance `lockable`" in card2
+
+
+@pytest.mark.parametrize("which", ["full", "pool"])
+def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, tmp_path, capsys):
+    out = tmp_path / "grown"
+    rc, _, err = _extend(capsys, runs[which], "--new-category", "ground", "--dataset", runs["ds7"], "--out", out)
+    assert rc == 0, err
+    src, grown = load_pretrained(runs[which]), load_pretrained(out)
+    assert grown.config.categories == (*SIX, "ground")
+    from cap_torch.data import load_frames
+
+    frames = load_frames(runs["ds7"])
+    lp0, _ = src.factors(frames.images)
+    lp1, _ = grown.factors(frames.images)
+    torch.testing.assert_close(lp1[:, :6] - lp1[:, :1], lp0 - lp0[:, :1], atol=1e-4, rtol=0)
+    for old, new in zip(getattr(src, "members", [src]), getattr(grown, "members", [grown])):
+        now = new.state_dict()
+        for key, value in old.state_dict().items():
+            rows = now[key][: value.shape[0]] if key.startswith(("category_head.", "heads.", "ood_feature_mean")) else now[key]
+            assert torch.equal(rows, value), key
+    ground = frames.category == list(frames.category_names).index("ground")
+    assert (lp1[torch.from_numpy(ground)].argmax(1) == 6).float().mean() > 0.5
+    card = (out / "README.md").read_text()
+    assert "## Extension 1: new category `ground`" in card and "recognised" in card
+
+
+def _no_partial_output(out):
+    assert not out.exists() and not list(out.parent.glob(f".{out.name}.*"))
+
+
+@pytest.mark.parametrize("case, message", [
+    ("no such affordance", "the dataset has no affordance 'sittable'"),
+    ("not measured", "no frame of the dataset measures"),
+    ("image size", "are 32x32 but the model takes 16x16"),
+    ("not a model", "is not a cap_torch checkpoint"),
+    ("exists", "already exists"),
+    ("known affordance", "already predicts 'movable'"),
+    ("no such category", "the dataset has no category 'robot'"),
+])
+def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
+    from test_train import write_dataset
+
+    from cap_torch import features as ft
+    from cap_torch.models.synthetic import synthetic_frames
+
+    out = tmp_path / "out"
+    model, dataset, what = runs["full"], runs["ds6"], ["--new-affordance", "sittable" if case == "no such affordance" else "magnetic"]
+    if case == "not measured":
+        dataset = write_dataset(tmp_path / "base", synthetic_frames(1, 2, image_size=16, seed=4, measured=ft.BASE_AFFORDANCES))
+    elif case == "image size":
+        dataset = runs["ds32"]
+    elif case == "not a model":
+        model = runs["ds6"]
+    elif case == "exists":
+        out.mkdir()
+    elif case == "known affordance":
+        what = ["--new-affordance", "movable"]
+    elif case == "no such category":
+        what = ["--new-category", "robot"]
+    rc, _, err = _extend(capsys, model, *what, "--dataset", dataset, "--out", out)
+    assert rc == 2 and message in err, err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
+    if case == "exists":
+        assert not any(out.iterdir())
+    else:
+        _no_partial_output(out)

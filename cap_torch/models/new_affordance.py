@@ -84,6 +84,22 @@ class NewAffordanceHead(nn.Module):
         const = torch.logit(self.p).expand_as(lin)  # (B, N) eq. 68's constant
         return torch.where(self.classifier, lin, const).unsqueeze(-1)
 
+    def head_parameters(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(bias (N,), weight (N, D))`` of this affordance as one classifier per category: the
+        fitted one where step 2 ran, zero weights and eq. 68's logit elsewhere (what
+        :meth:`CAPModel.add_affordance` takes; its logits are :meth:`logits_from_z`'s)."""
+        bias = torch.where(self.classifier, self.bias, torch.logit(self.p))  # (N,)
+        weight = torch.where(self.classifier[:, None], self.weight, torch.zeros_like(self.weight))  # (N, D)
+        return bias, weight
+
+    def merge_into(self, model) -> int:
+        """Append this affordance to ``model`` (its base, or a copy of it) with
+        :meth:`CAPModel.add_affordance`; CA-chain models take the constants alone."""
+        if model.config.learner == "ca_chain" and bool(self.classifier.any()):
+            raise CapError("a ca_chain model holds P(A | c) alone; learn the affordance with classifiers=False")
+        bias, weight = self.head_parameters()
+        return model.add_affordance(self.name, bias=bias, weight=None if model.config.learner == "ca_chain" else weight)
+
     def factors(self, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_post (B, N), logits (B, N, 1))`` for the new affordance."""
 

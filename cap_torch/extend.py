@@ -1,0 +1,435 @@
+"""Grow a trained model from the command line: a new affordance on its frozen categorisation
+(section 6.6) or a new category (section 8.2.3), written as a new model folder.
+
+    python -m cap_torch.extend runs/default/model --new-affordance magnetic --dataset datasets/magnetic --out runs/magnetic/model
+    python -m cap_torch.extend runs/default/model --new-category robot --dataset datasets/robots --out runs/robot/model
+
+The frames of ``--dataset`` are split by object into training, validation and test parts
+(60/20/20, ``--seed``). A new affordance is learned from the frames that measure it by the two
+steps of section 6.6.4, on each member of a pool: P(A | c) from posterior-weighted outcomes
+(eqs. 67-68; the CA-chain answer), then a per-category logistic classifier on z where that
+estimate is not near 0 or 1 (eqs. 39, 43; CA-full). Which of the two is kept is decided on the
+validation frames (lower error, then lower log loss; CA-chain without validation frames, as
+6.6.4 advises for scarce data); a ca_chain model takes the first step alone. The new
+affordance gets a head of its own, so every old output is computed exactly as before.
+A new category is learned from the frames labelled with it (its mixture, its prior 1/(N+1),
+P(a^k | c) for every affordance and, on a CA-full model, classifiers where its labels vary,
+chosen on validation the same way), leaving every other category's parameters as they were.
+
+The new folder holds the model (a pool stays a pool), its ONNX export when the source had one,
+and the source's model card ``README.md`` with a section appended: what was learned, from which
+dataset and how many frames, and the test figures on held-out objects. It is written next to
+``--out`` and renamed into place, so a failure leaves nothing; ``--out`` must not exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cap_torch import inference
+from cap_torch.errors import CapError, run_cli
+
+#: Train / validation / test fractions of the dataset's objects.
+SPLIT = (0.6, 0.2, 0.2)
+#: Eq. 68's clip; a category whose estimate is within it of 0 or 1 gets no classifier (6.6.4).
+EPS = 0.05
+KINDS = ("ca_chain", "ca_full")
+#: Keys of a folder's metadata that the model itself writes (the rest is carried over).
+_OWN_KEYS = ("format", "format_version", "cap_torch_version", "model", "members", "category_temperature",
+             "affordance_temperature", "track_correlation")
+
+
+@dataclass
+class Source:
+    """A model folder as read: the model, its members (itself for one fit) and metadata."""
+
+    path: Path
+    model: torch.nn.Module
+    members: list
+    meta: dict
+
+    @property
+    def pooled(self) -> bool:
+        return self.model is not self.members[0]
+
+
+def read_source(path: str | Path) -> Source:
+    """The model in folder ``path`` (one fit or a pool), refusing what is not a model folder."""
+    from cap_torch.models import load_pretrained
+    from cap_torch.models.checkpoint import read_config
+    from cap_torch.models.ensemble import ENSEMBLE_FILE
+
+    path = Path(path)
+    model = load_pretrained(path)  # a CapError naming the folder when it is not one
+    if (path / ENSEMBLE_FILE).is_file():
+        meta = json.loads((path / ENSEMBLE_FILE).read_text())
+        members = list(model.members)
+    else:
+        meta = read_config(path)[1]
+        members = [model]
+    if not model.has_categories:
+        raise CapError(f"{path} holds a DP model: it has no categorisation to grow; extend a ca_full or ca_chain model")
+    return Source(path, model.eval(), members, meta)
+
+
+def read_frames(dataset: str | Path, model):
+    """The dataset's frames, refusing another image size than the model's."""
+    from cap_torch.data import load_frames
+
+    frames = load_frames(dataset)
+    size = model.config.image_size
+    if frames.image_size != (size, size):
+        h, w = frames.image_size
+        raise CapError(f"the frames of {dataset} are {w}x{h} but the model takes {size}x{size}; record the dataset at "
+                       f"image_size={size}")
+    return frames
+
+
+def split(frames, seed: int):
+    from cap_torch.data import split_by_object
+
+    train, val, test = split_by_object(frames, SPLIT, seed=seed)
+    if len(train) == 0:
+        raise CapError(f"the {len(np.unique(frames.object_id))} object(s) left no training frames; record more objects")
+    return train, val, test
+
+
+def pooled_like(source: Source, members: list):
+    """``members`` as the source was: the one model, or a pool with the source pool's
+    temperatures and frame correlation (a new affordance's temperature is 1)."""
+    if not source.pooled:
+        return members[0]
+    from cap_torch.models import CAPEnsemble
+
+    old = source.model
+    ens = CAPEnsemble(members)
+    with torch.no_grad():
+        ens.category_temperature.copy_(old.category_temperature)
+        ens.affordance_temperature[: len(old.affordance_temperature)] = old.affordance_temperature
+        ens.track_correlation.copy_(old.track_correlation)
+    return ens.eval()
+
+
+def _figures(prob: np.ndarray, y: np.ndarray) -> dict:
+    """Error of the likelier value and log loss of p(a = 1) ``(F,)`` against outcomes ``y``."""
+    if len(y) == 0:
+        return {"frames": 0, "error": math.nan, "nll": math.nan}
+    p = np.clip(prob, 1e-6, 1 - 1e-6)
+    return {"frames": int(len(y)), "error": float(((p > 0.5) != (y > 0.5)).mean()),
+            "nll": float(-(y * np.log(p) + (1 - y) * np.log(1 - p)).mean())}
+
+
+def _choose(val: dict[str, dict]) -> str:
+    """The kind with the lower validation error, then log loss; CA-chain on a tie or no frames."""
+    kinds = [k for k in KINDS if k in val]
+    if len(kinds) == 1 or val["ca_chain"]["frames"] == 0:
+        return kinds[0]
+    return min(kinds, key=lambda k: (val[k]["error"], val[k]["nll"]))
+
+
+# -- a new affordance ---------------------------------------------------------------------------
+
+def _measuring(frames, name: str):
+    names = list(frames.affordance_names)
+    if name not in names:
+        raise CapError(f"the dataset has no affordance {name!r} (it has {names}); record one that measures it")
+    col = names.index(name)
+    sel = frames.affordance_mask[:, col].astype(bool)
+    if not sel.any():
+        raise CapError(f"no frame of the dataset measures {name!r}; nothing to learn it from")
+    return frames.subset(np.flatnonzero(sel)), col
+
+
+def grow_affordance(source: Source, frames, name: str, *, seed: int = 0) -> tuple[torch.nn.Module, dict]:
+    """The source model with affordance ``name`` learned from ``frames`` (every frame that
+    measures it), and a record of what was done for the model card."""
+    from cap_torch.models.new_affordance import learn_new_affordance
+
+    if name in source.model.config.affordances:
+        raise CapError(f"the model already predicts {name!r} ({list(source.model.config.affordances)})")
+    frames, col = _measuring(frames, name)
+    train, val, test = split(frames, seed)
+    kinds = KINDS if source.model.config.learner == "ca_full" else ("ca_chain",)
+    k = source.model.config.n_affordances
+    candidates, heads = {}, {}
+    for kind in kinds:
+        heads[kind] = [learn_new_affordance(m, train, name, eps=EPS, classifiers=kind == "ca_full") for m in source.members]
+        grown = []
+        for member, head in zip(source.members, heads[kind]):
+            member = copy.deepcopy(member)
+            head.merge_into(member)
+            grown.append(member.eval())
+        candidates[kind] = pooled_like(source, grown)
+
+    def prob(model, part):
+        return inference.marginal(*model.factors(part.images))[:, k].numpy() if len(part) else np.zeros(0)  # eq. 60
+
+    def y(part):
+        return part.affordance[:, col].astype(np.float64)
+
+    val_fig = {kind: _figures(prob(m, val), y(val)) for kind, m in candidates.items()}
+    chosen = _choose(val_fig)
+    test_fig = {kind: _figures(prob(m, test), y(test)) for kind, m in candidates.items()}
+    rate = float(y(train).mean())
+    test_fig["training rate"] = _figures(np.full(len(test), rate), y(test))  # no appearance, no category
+    head0 = heads[chosen][0]
+    record = {
+        "kind": "new affordance", "name": name, "learner": chosen, "candidates": list(kinds),
+        "frames": {"measuring": len(frames), "train": len(train), "val": len(val), "test": len(test),
+                   "objects": int(len(np.unique(frames.object_id)))},
+        "p_given_category": dict(zip(source.model.config.categories,
+                                     np.mean([h.p.numpy() for h in heads[chosen]], 0).round(4).tolist())),
+        "classifier_categories": [c for c, u in zip(source.model.config.categories, head0.classifier.tolist()) if u],
+        "validation": val_fig, "test": test_fig,
+    }
+    return candidates[chosen], record
+
+
+# -- a new category -----------------------------------------------------------------------------
+
+def _category_frames(frames, name: str):
+    names = list(frames.category_names)
+    if name not in names:
+        raise CapError(f"the dataset has no category {name!r} (it has {names}); record frames of it")
+    sel = frames.category == names.index(name)
+    if not sel.any():
+        raise CapError(f"no frame of the dataset is labelled {name!r}; nothing to learn the category from")
+    return frames.subset(np.flatnonzero(sel))
+
+
+def _model_affordances(frames, model) -> tuple[np.ndarray, np.ndarray]:
+    """The frames' outcomes ``(F, K)`` and mask of the model's affordances, matched by name."""
+    names = list(frames.affordance_names)
+    k = model.config.n_affordances
+    y = np.zeros((len(frames), k), np.float32)
+    m = np.zeros((len(frames), k), bool)
+    for j, a in enumerate(model.config.affordances):
+        if a in names:
+            m[:, j] = frames.affordance_mask[:, names.index(a)]
+            y[:, j] = np.where(m[:, j], frames.affordance[:, names.index(a)], 0.0)
+    return y, m
+
+
+def grow_category(source: Source, frames, name: str, *, seed: int = 0) -> tuple[torch.nn.Module, dict]:
+    """The source model with category ``name`` learned from its labelled frames in ``frames``,
+    and a record for the model card."""
+    model = source.model
+    if name in model.config.categories:
+        raise CapError(f"the model already has a category {name!r} ({list(model.config.categories)})")
+    own = _category_frames(frames, name)
+    train, val, test = split(own, seed)
+    need = model.config.n_components
+    if len(train) < need:
+        raise CapError(f"{len(train)} training frame(s) of {name!r} are too few for its {need} mixture components; record more")
+    y, m = _model_affordances(train, model)
+    kinds = KINDS if model.config.learner == "ca_full" and m.any() else ("ca_chain",)
+    candidates = {}
+    for kind in kinds:
+        grown = []
+        for member in source.members:
+            member = copy.deepcopy(member)
+            member.add_category(train.images, name=name, affordance=y, affordance_mask=m, eps=EPS, classifiers=kind == "ca_full")
+            grown.append(member.eval())
+        candidates[kind] = pooled_like(source, grown)
+
+    def figures(mdl, part):
+        if not len(part):
+            return {"frames": 0, "error": math.nan, "nll": math.nan, "recognised": math.nan}
+        lp, lg = mdl.factors(part.images)
+        py, pm = _model_affordances(part, mdl)
+        p = np.clip(inference.marginal(lp, lg).numpy(), 1e-6, 1 - 1e-6)  # eq. 60
+        err = ((p > 0.5) != (py > 0.5))[pm]
+        nll = -(py * np.log(p) + (1 - py) * np.log(1 - p))[pm]
+        return {"frames": int(len(part)), "error": float(err.mean()) if err.size else math.nan,
+                "nll": float(nll.mean()) if nll.size else math.nan,
+                "recognised": float((lp.argmax(1).numpy() == mdl.config.n_categories - 1).mean())}
+
+    val_fig = {kind: figures(c, val) for kind, c in candidates.items()}
+    for f in val_fig.values():
+        if not math.isfinite(f["error"]):
+            f["frames"] = 0  # no outcome to choose on
+    chosen = _choose(val_fig)
+    test_fig = {kind: figures(c, test) for kind, c in candidates.items()}
+    others = frames.subset(np.flatnonzero((frames.category >= 0) & (frames.category != list(frames.category_names).index(name))))
+    kept = {}
+    if len(others):  # frames of the old categories: still recognised as before?
+        known = [list(model.config.categories).index(frames.category_names[c]) if frames.category_names[c] in model.config.categories
+                 else -1 for c in others.category]
+        known = np.asarray(known)
+        if (known >= 0).any():
+            before = model.factors(others.images)[0].argmax(1).numpy()
+            after = candidates[chosen].factors(others.images)[0].argmax(1).numpy()
+            kept = {"frames": int((known >= 0).sum()), "before": float((before == known)[known >= 0].mean()),
+                    "after": float((after == known)[known >= 0].mean())}
+    ood = {}
+    if len(test):
+        ood = {"before": float(model.out_of_distribution(test.images).float().mean()),
+               "after": float(candidates[chosen].out_of_distribution(test.images).float().mean())}
+    record = {
+        "kind": "new category", "name": name, "learner": chosen, "candidates": list(kinds),
+        "frames": {"labelled": len(own), "train": len(train), "val": len(val), "test": len(test),
+                   "objects": int(len(np.unique(own.object_id)))},
+        "p_given_category": p_of_new(candidates[chosen]),
+        "validation": val_fig, "test": test_fig, "old_categories_recognised": kept, "out_of_distribution_rate": ood,
+    }
+    return candidates[chosen], record
+
+
+def p_of_new(model) -> dict[str, float]:
+    """P(a^k = 1 | c) of the last category for the affordances whose head there is a constant
+    (the same logit at two different z; the members' mean for a pool)."""
+    members = getattr(model, "members", [model])
+    d = model.config.embed_dim
+    with torch.no_grad():
+        at = [[m.factors_from_z(z)[1][0, -1] for z in (torch.zeros(1, d), torch.ones(1, d))] for m in members]  # (K,) each
+    const = torch.stack([a == b for a, b in at]).all(0)
+    p = torch.stack([torch.sigmoid(a) for a, _ in at]).mean(0)
+    return {a: round(float(p[j]), 4) for j, a in enumerate(model.config.affordances) if const[j]}
+
+
+# -- the folder ---------------------------------------------------------------------------------
+
+def _pct(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{100 * v:.1f}%"
+
+
+def card_section(record: dict, index: int, source: Path, dataset: Path, identity: dict, seed: int) -> str:
+    """The model card's section on one extension (Markdown)."""
+    r, f = record, record["frames"]
+    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    flag = "--new-affordance" if r["kind"] == "new affordance" else "--new-category"
+    lines = [f"## Extension {index}: {r['kind']} `{r['name']}`", "",
+             f"- Command: `python -m cap_torch.extend {source} {flag} {r['name']} --dataset {dataset} --seed {seed}` ({when})",
+             f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)"]
+    if r["kind"] == "new affordance":
+        lines += [f"- Frames that measure `{r['name']}`: {f['measuring']} frames of {f['objects']} objects, split by object into "
+                  f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
+                  "- Learned on the frozen categorisation (section 6.6): the encoder, the category mixtures and the "
+                  "other affordances are unchanged and predict exactly as before"]
+        cls = ", ".join(r["classifier_categories"]) or "none"
+        lines += [f"- Kept: {r['learner']} (chosen on validation among {', '.join(r['candidates'])}); "
+                  f"categories with a classifier: {cls}"]
+        lines += ["- P(" + r["name"] + " = 1 | c): " + ", ".join(f"{c} {p:.2f}" for c, p in r["p_given_category"].items())]
+    else:
+        lines += [f"- Frames labelled `{r['name']}`: {f['labelled']} frames of {f['objects']} objects, split by object into "
+                  f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
+                  "- The other categories' mixtures, priors (up to the renormalisation) and affordance heads are unchanged",
+                  f"- Kept: {r['learner']} heads (chosen on validation among {', '.join(r['candidates'])})",
+                  f"- P(a = 1 | {r['name']}) where constant: " + ", ".join(f"{a} {p:.2f}" for a, p in r["p_given_category"].items())]
+    lines += ["", "Test figures on held-out objects:", "", "| learner | frames | error | log loss |"
+              + (" recognised |" if r["kind"] == "new category" else ""), "|---|---|---|---|" + ("---|" if r["kind"] == "new category" else "")]
+    for kind, t in r["test"].items():
+        mark = " (kept)" if kind == r["learner"] else ""
+        nll = "-" if not math.isfinite(t["nll"]) else f"{t['nll']:.3f}"
+        row = f"| {kind}{mark} | {t['frames']} | {_pct(t['error'])} | {nll} |"
+        if r["kind"] == "new category":
+            row += f" {_pct(t['recognised'])} |"
+        lines.append(row)
+    if r["kind"] == "new category":
+        k = r["old_categories_recognised"]
+        if k:
+            lines += ["", f"Frames of the old categories in the dataset ({k['frames']}) recognised as their category: "
+                      f"{_pct(k['before'])} before, {_pct(k['after'])} after."]
+        o = r["out_of_distribution_rate"]
+        if o:
+            lines += [f"Test frames of `{r['name']}` flagged out of distribution: {_pct(o['before'])} before, {_pct(o['after'])} after."]
+    if not f["test"]:
+        lines += ["", "No object was left for a test split: record more objects for test figures."]
+    return "\n".join(lines) + "\n"
+
+
+def first_card(model) -> str:
+    c = model.config
+    return (f"# cap_torch {c.learner} model\n\nAffordances: {', '.join(c.affordances)}. Categories: {', '.join(c.categories)}. "
+            f"Frames: {c.image_size}x{c.image_size} RGB. Load with `cap_torch.load_pretrained(folder)`.\n\n")
+
+
+def check_export(model, path: Path, images: np.ndarray, *, atol: float = 1e-5) -> float:
+    """Largest difference between onnxruntime's and PyTorch's factors on ``images`` (frames of
+    the dataset and as many random ones); raises :class:`CapError` above ``atol``.
+
+    Logits are compared relative to 1 + |logit|. log p(c | x) is a difference of log-densities
+    divided by the category temperature T; float32 keeps about 1e-7 of their size, so its
+    difference is taken relative to (1 + max(|log p(z)|, |log p(c | x)|)) / min(T, 1). A category
+    fitted to a few frames is narrow (log-densities in the hundreds away from it) and a pool's
+    fitted T can be small, both of which the export's own check, relative to 1 + |log p(z)| on
+    random frames, would take for a wrong graph.
+    """
+    from cap_torch.models.export import onnx_session
+
+    rng = np.random.default_rng(0)
+    images = np.concatenate([images, rng.integers(0, 256, images.shape, dtype=np.uint8)])
+    lp_o, lg_o = onnx_session(path).run(None, {"images": images})
+    lp_t, lg_t = (t.numpy().astype(np.float64) for t in model.factors(images))
+    t_c = min(float(model.category_temperature), 1.0)
+    scale = (1.0 + np.maximum(np.abs(model.log_p_z(images).numpy().astype(np.float64))[:, None], np.abs(lp_t))) / t_c
+    diff = max(float((np.abs(lp_o - lp_t) / scale).max()), float((np.abs(lg_o - lg_t) / (1.0 + np.abs(lg_t))).max()))
+    if not diff <= atol:
+        raise CapError(f"the ONNX export of the extended model differs from PyTorch by {diff:.3g} (> {atol}); nothing was written")
+    return diff
+
+
+def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: int, images: np.ndarray) -> Path:
+    """Write ``model`` with its card to ``out``, atomically, and its ONNX export when the source
+    had one, checked by :func:`check_export` on ``images``."""
+    from cap_torch.data import dataset_identity
+    from cap_torch.models.checkpoint import write_folder_atomic
+    from cap_torch.models.export import export_onnx
+
+    extensions = list(source.meta.get("extensions", [])) + [{**record, "dataset": str(dataset), "seed": seed,
+                                                             "source": str(source.path)}]
+    extra = {k: v for k, v in source.meta.items() if k not in _OWN_KEYS}
+    extra["extensions"] = extensions
+    old_card = source.path / "README.md"
+    card = old_card.read_text() if old_card.is_file() else first_card(source.model)
+    card = card.rstrip("\n") + "\n\n" + card_section(record, len(extensions), source.path, dataset, dataset_identity(dataset), seed)
+
+    def fill(tmp: Path) -> None:
+        model.save_pretrained(tmp, extra=json.loads(json.dumps(extra, default=float)))
+        (tmp / "README.md").write_text(card)
+        if (source.path / "model.onnx").is_file():
+            export_onnx(model, tmp / "model.onnx", check=False)
+            check_export(model, tmp / "model.onnx", images)  # a failure writes nothing
+
+    return write_folder_atomic(out, fill, then="nothing was written; free some space and run the command again")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m cap_torch.extend", description=__doc__.split("\n\n")[0])
+    ap.add_argument("model", help="model folder (one fit, or a pool's ensemble.json + members), e.g. runs/default/model")
+    what = ap.add_mutually_exclusive_group(required=True)
+    what.add_argument("--new-affordance", metavar="NAME", help="learn this affordance of the dataset on the frozen categorisation")
+    what.add_argument("--new-category", metavar="NAME", help="add this category of the dataset, leaving the others untouched")
+    ap.add_argument("--dataset", required=True, help="LeRobot dataset folder with frames that measure NAME (or are labelled NAME)")
+    ap.add_argument("--out", required=True, help="the new model folder (must not exist)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the split of the dataset's objects (default 0)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    if out.exists() or out.is_symlink():
+        raise CapError(f"--out {out} already exists; choose a new folder (the source model is never overwritten)")
+    source = read_source(args.model)
+    frames = read_frames(args.dataset, source.model)
+    if args.new_affordance:
+        model, record = grow_affordance(source, frames, args.new_affordance, seed=args.seed)
+    else:
+        model, record = grow_category(source, frames, args.new_category, seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    write(source, model, record, out, Path(args.dataset), args.seed, frames.images[np.sort(rng.permutation(len(frames))[:32])])
+    kept = record["test"][record["learner"]]
+    print(f"{record['kind']} {record['name']!r}: {record['learner']} kept; test error {_pct(kept['error'])} on "
+          f"{kept['frames']} held-out frames")
+    print(f"model:      {out} (card: {out / 'README.md'})")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(main))
