@@ -140,6 +140,7 @@ def _python_learner(src, dataset, name, learner):
     return [learn_new_affordance(m, train, name, eps=0.05, classifiers=learner == "ca_full") for m in members], frames
 
 
+@pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
 @pytest.mark.parametrize("which", ["full", "chain", "pool"])
 def test_extended_checkpoint_predicts_old_affordances_bit_identically(runs, which, tmp_path, capsys):
     import json
@@ -179,6 +180,7 @@ def test_extended_checkpoint_predicts_old_affordances_bit_identically(runs, whic
     assert card2.startswith(card.rstrip("\n")) and "## Extension 2: new affordance `lockable`" in card2
 
 
+@pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
 @pytest.mark.parametrize("which", ["full", "pool"])
 def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, tmp_path, capsys):
     out = tmp_path / "grown"
@@ -207,6 +209,7 @@ def _no_partial_output(out):
     assert not out.exists() and not list(out.parent.glob(f".{out.name}.*"))
 
 
+@pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
 @pytest.mark.parametrize("case, message", [
     ("no such affordance", "the dataset has no affordance 'sittable'"),
     ("not measured", "no frame of the dataset measures"),
@@ -215,6 +218,7 @@ def _no_partial_output(out):
     ("exists", "already exists"),
     ("known affordance", "already predicts 'movable'"),
     ("no such category", "the dataset has no category 'robot'"),
+    ("dp model", "holds a DP model"),
 ])
 def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
     from test_train import write_dataset
@@ -236,6 +240,8 @@ def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path,
         what = ["--new-affordance", "movable"]
     elif case == "no such category":
         what = ["--new-category", "robot"]
+    elif case == "dp model":
+        model = CAPModel(ModelConfig(learner="dp", **TINY)).save_pretrained(tmp_path / "dp")
     rc, _, err = _extend(capsys, model, *what, "--dataset", dataset, "--out", out)
     assert rc == 2 and message in err, err
     assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
