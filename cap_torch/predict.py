@@ -210,7 +210,7 @@ def format_suggestions(pred: Prediction, ranked: list[list[dict]], objective: st
     """One line per frame: the ranked next experiments."""
     lines = [f"next experiment (expected reduction of {objective} on the other unmeasured affordances, one step ahead; gain/cost):"]
     for name, exps in zip(pred.names, ranked):
-        body = "  >  ".join(f"{e['affordance']} ({e['expected_gain']:.3f}/{e['cost']:g})" for e in exps) or "none within the budget"
+        body = "  >  ".join(f"{e['affordance']} ({e['expected_gain']:.3g}/{e['cost']:g})" for e in exps) or "none within the budget"
         lines.append(f"  {name}: {body}")
     return "\n".join(lines)
 
