@@ -187,24 +187,9 @@ def _pair_log_joint(log_post, logits, observed, mask):
     return torch.logsumexp(pair, dim=1), single
 
 
-def expected_gain(log_post, logits, observed=None, mask=None, *, objective: str = "error") -> torch.Tensor:
-    """For each unmeasured affordance k, how much measuring it is expected to reduce the loss on
-    the *other* unmeasured affordances: ``(B, K)``, NaN where k is already measured.
-
-    With S the measured set and U the unmeasured one, the outcome v of experiment k is unknown;
-    its probability is eq. 61's p(a^k = v | x, a^S). Each other j in U is then predicted by
-    eq. 61 given S and a^k = v. The gain is
-
-        sum_{j in U, j != k} [ L(p(a^j | x, a^S)) - sum_v p(a^k = v | x, a^S) L(p(a^j | x, a^S, a^k = v)) ]
-
-    with ``objective="error"``: L = min(p, 1 - p), the error of predicting the likelier value
-    (so p(v) L(p(. | v)) = min_u p(a^k = v, a^j = u | x, a^S), no division), or ``"entropy"``:
-    L = the binary entropy in nats. The error gain is 0 when no outcome of k would change the
-    decision on any j (min is piecewise linear); the entropy gain still tells such experiments
-    apart. Both losses are concave in p, so every term is >= 0 (Jensen); a DP
-    model (N = 1) has p(a^j | a^k) = p(a^j) and gains nothing. The pairwise joints are one
-    logsumexp over categories; cost O(B N K^2).
-    """
+def _gains(log_post, logits, observed, mask, objective: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(own, others, mask)``: each affordance's current loss ``(B, K)`` and the expected
+    reduction of the loss on the other unmeasured ones if it were measured ``(B, K)``."""
     if objective not in OBJECTIVES:
         raise CapError(f"objective={objective!r}; use one of {', '.join(OBJECTIVES)}")
     log_post, logits = _as_tensors(log_post, logits)
@@ -224,9 +209,33 @@ def expected_gain(log_post, logits, observed=None, mask=None, *, objective: str 
         cond = pair - single[:, :, :, None, None]  # log p(a^j = u | a^k = v)
         after = -(pair.exp() * cond).sum((2, 4))  # (B, K, K) H(a^j | a^k)
     per_pair = before[:, None, :] - after  # (B, K, K): candidate k, target j
-    others = (~mask)[:, None, :] & ~torch.eye(k, dtype=torch.bool)[None]  # j unmeasured and j != k
-    gain = (per_pair * others).sum(-1)  # (B, K)
-    gain = torch.where(gain.abs() < GAIN_TOL, torch.zeros_like(gain), gain)
+    rest = (~mask)[:, None, :] & ~torch.eye(k, dtype=torch.bool)[None]  # j unmeasured and j != k
+    others = (per_pair * rest).sum(-1)  # (B, K)
+    others = torch.where(others.abs() < GAIN_TOL, torch.zeros_like(others), others)
+    return before, others, mask
+
+
+def expected_gain(log_post, logits, observed=None, mask=None, *, objective: str = "error", include_self: bool = True) -> torch.Tensor:
+    """For each unmeasured affordance k, the expected reduction of the summed loss over the
+    unmeasured affordances if k is measured next: ``(B, K)``, NaN where k is already measured.
+
+    With S the measured set and U the unmeasured one, the outcome v of experiment k is unknown;
+    its probability is eq. 61's p(a^k = v | x, a^S). Afterwards k is known (its loss goes to 0)
+    and each other j in U is predicted by eq. 61 given S and a^k = v. The gain is
+
+        L(p(a^k | x, a^S)) + sum_{j in U, j != k} [ L(p(a^j | x, a^S)) - sum_v p(a^k = v | x, a^S) L(p(a^j | x, a^S, a^k = v)) ]
+
+    with ``objective="error"``: L = min(p, 1 - p), the error of predicting the likelier value
+    (so p(v) L(p(. | v)) = min_u p(a^k = v, a^j = u | x, a^S), no division), or ``"entropy"``:
+    L = the binary entropy in nats. ``include_self=False`` keeps the sum alone: what k tells
+    about the others through the category (eq. 61). That part is 0 for the error when no
+    outcome of k would change the decision on any j (min is piecewise linear), which the
+    entropy still tells apart; both losses are concave in p, so every term is >= 0 (Jensen). A
+    DP model (N = 1) has p(a^j | a^k) = p(a^j): measuring k tells nothing about the others, and
+    its gain is k's own loss. The pairwise joints are one logsumexp over categories; O(B N K^2).
+    """
+    own, others, mask = _gains(log_post, logits, observed, mask, objective)
+    gain = others + own if include_self else others
     return torch.where(mask, torch.full_like(gain, float("nan")), gain)
 
 
@@ -235,7 +244,8 @@ class Experiment:
     """One candidate experiment of :func:`rank_experiments`."""
 
     affordance: int  # index k into the model's affordances
-    gain: float  # expected reduction of the loss on the other unmeasured affordances
+    gain: float  # expected reduction of the summed loss over the unmeasured affordances (k's own included)
+    informs: float  # the part of it on the other affordances (eq. 61; 0 for DP)
     cost: float
 
     @property
@@ -270,6 +280,7 @@ def rank_experiments(log_post, logits, observed=None, mask=None, *, cost=None, b
         raise CapError(f"budget={budget!r} must be >= 0 (inf: no limit)")
     m = torch.zeros(k, dtype=torch.bool) if mask is None else torch.as_tensor(mask).bool().flatten()
     obs = torch.zeros(k) if observed is None else torch.as_tensor(observed, dtype=torch.float64).flatten()
-    gain = expected_gain(log_post, logits, obs[None], m[None], objective=objective)[0]
-    out = [Experiment(j, float(gain[j]), float(cost_t[j])) for j in range(k) if not m[j] and cost_t[j] <= budget]
+    own, others, _ = _gains(log_post, logits, obs[None], m[None], objective)
+    out = [Experiment(j, float(own[0, j] + others[0, j]), float(others[0, j]), float(cost_t[j]))
+           for j in range(k) if not m[j] and cost_t[j] <= budget]
     return sorted(out, key=lambda e: (-e.gain_per_cost, -e.gain, e.cost, e.affordance))

@@ -186,8 +186,9 @@ def suggest(pred: Prediction, *, measured: dict[str, float] | None = None, cost:
             budget: float = math.inf, objective: str = "error") -> list[list[dict]]:
     """The next experiments for each frame (or track) of ``pred``, best first
     (:func:`cap_torch.inference.rank_experiments` on the factors the prediction came from, given
-    ``measured``): affordance, expected reduction of the error (or entropy) on the other
-    unmeasured affordances, cost (default 1; ``cost`` maps names to others) and gain per cost."""
+    ``measured``): affordance, expected reduction of the summed error (or entropy) over the
+    unmeasured affordances and the part of it on the others (eq. 61), cost (default 1; ``cost``
+    maps names to others) and gain per cost."""
     if pred.factors is None:
         raise CapError("this prediction carries no factors to rank experiments with; run predict() or predict_tracks()")
     names = list(pred.affordances)
@@ -201,14 +202,14 @@ def suggest(pred: Prediction, *, measured: dict[str, float] | None = None, cost:
     out = []
     for i in range(len(pred.names)):
         ranked = inference.rank_experiments(log_post[i], logits[i], obs, mask, cost=c, budget=budget, objective=objective)
-        out.append([{"affordance": names[e.affordance], "expected_gain": round(e.gain, 6), "cost": e.cost,
+        out.append([{"affordance": names[e.affordance], "expected_gain": round(e.gain, 6), "informs": round(e.informs, 6), "cost": e.cost,
                      "gain_per_cost": round(e.gain_per_cost, 6)} for e in ranked])
     return out
 
 
 def format_suggestions(pred: Prediction, ranked: list[list[dict]], objective: str) -> str:
     """One line per frame: the ranked next experiments."""
-    lines = [f"next experiment (expected reduction of {objective} on the other unmeasured affordances, one step ahead; gain/cost):"]
+    lines = [f"next experiment (expected reduction of {objective} over the unmeasured affordances, one step ahead; gain/cost):"]
     for name, exps in zip(pred.names, ranked):
         body = "  >  ".join(f"{e['affordance']} ({e['expected_gain']:.3g}/{e['cost']:g})" for e in exps) or "none within the budget"
         lines.append(f"  {name}: {body}")
@@ -252,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--per-episode", action="store_true",
                     help="dataset folders: one prediction per episode, its frames fused (--limit counts episodes)")
     ap.add_argument("--suggest", action="store_true",
-                    help="rank the unmeasured affordances by the expected reduction of error on the others (eq. 61)")
+                    help="rank the unmeasured affordances by the expected reduction of error over them (eq. 61)")
     ap.add_argument("--cost", action="append", default=[], metavar="NAME=COST", help="with --suggest: an experiment's cost (default 1; repeatable)")
     ap.add_argument("--budget", type=float, default=math.inf, help="with --suggest: leave out experiments that cost more")
     ap.add_argument("--objective", choices=inference.OBJECTIVES, default="error", help="with --suggest: what the experiment should reduce")

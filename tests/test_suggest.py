@@ -18,9 +18,10 @@ from cap_torch.models.synthetic import synthetic_frames
 from cap_torch.predict import main
 
 
-def brute_gain(post, p1, observed, mask, k, objective):
-    """Expected loss reduction on the other unmeasured affordances by explicit enumeration of
-    (category, every affordance configuration) and of experiment k's outcome."""
+def brute_gain(post, p1, observed, mask, k, objective, include_self=True):
+    """Expected reduction of the summed loss over the unmeasured affordances (k known after the
+    experiment; without ``include_self`` the others alone) by explicit enumeration of (category,
+    every affordance configuration) and of experiment k's outcome."""
     n, kk = p1.shape
     joint = {}
     for a in itertools.product((0, 1), repeat=kk):
@@ -36,7 +37,7 @@ def brute_gain(post, p1, observed, mask, k, objective):
             return min(p, 1 - p)
         return -sum(q * math.log(q) for q in (p, 1 - p) if q > 0)
 
-    gain = 0.0
+    gain = loss(joint, k) if include_self else 0.0
     for j in range(kk):
         if mask[j] or j == k:
             continue
@@ -59,17 +60,19 @@ def random_case(seed, n, k):
     return log_post, logits, observed, mask
 
 
+@pytest.mark.parametrize("include_self", [True, False])
 @pytest.mark.parametrize("objective", ["error", "entropy"])
 @pytest.mark.parametrize("seed,n,k", [(0, 2, 2), (1, 3, 3), (2, 4, 4), (3, 5, 5), (4, 3, 5)])
-def test_expected_gain_equals_brute_force(seed, n, k, objective):
+def test_expected_gain_equals_brute_force(seed, n, k, objective, include_self):
     log_post, logits, observed, mask = random_case(seed, n, k)
-    got = I.expected_gain(log_post[None], logits[None], torch.tensor(observed)[None], torch.tensor(mask)[None], objective=objective)[0]
+    got = I.expected_gain(log_post[None], logits[None], torch.tensor(observed)[None], torch.tensor(mask)[None], objective=objective,
+                          include_self=include_self)[0]
     post, p1 = log_post.exp().numpy(), torch.sigmoid(logits).numpy()
     for j in range(k):
         if mask[j]:
             assert math.isnan(float(got[j]))
         else:
-            assert float(got[j]) == pytest.approx(brute_gain(post, p1, observed, mask, j, objective), abs=1e-12)
+            assert float(got[j]) == pytest.approx(brute_gain(post, p1, observed, mask, j, objective, include_self), abs=1e-12)
             assert float(got[j]) >= 0.0
 
 
@@ -87,6 +90,7 @@ def test_ranking_equals_brute_force_with_costs_and_budget(seed):
     assert all(e.cost <= budget for e in ranked) and not any(mask[e.affordance] for e in ranked)
     for e in ranked:
         assert e.gain_per_cost == pytest.approx(brute[e.affordance] / cost[e.affordance], abs=1e-12)
+        assert e.informs == pytest.approx(brute_gain(post, p1, observed, mask, e.affordance, "error", False), abs=1e-12)
 
 
 def test_a_cheap_experiment_that_reveals_the_category_comes_first():
@@ -94,18 +98,21 @@ def test_a_cheap_experiment_that_reveals_the_category_comes_first():
     log_post = torch.log(torch.tensor([0.5, 0.5], dtype=torch.float64))
     logits = torch.logit(torch.tensor([[0.99, 0.5, 0.9], [0.01, 0.5, 0.1]], dtype=torch.float64))
     ranked = I.rank_experiments(log_post, logits)
-    # by hand: after a0 = 1, p(c0) = 0.99 and p(a2 = 1) = 0.99 * 0.9 + 0.01 * 0.1 = 0.892, so the
-    # error on a2 falls from 0.5 to 0.108 (symmetric for a0 = 0); a1 tells nothing
-    gains = {e.affordance: e.gain for e in ranked}
-    assert gains[0] == pytest.approx(0.392, abs=1e-12) and gains[2] == pytest.approx(0.392, abs=1e-12) and gains[1] == 0.0
+    # by hand: every affordance is a coin flip now (error 0.5 each). After a0 = 1, p(c0) = 0.99
+    # and p(a2 = 1) = 0.99 * 0.9 + 0.01 * 0.1 = 0.892, so a2's error falls to 0.108 (the same
+    # for a0 = 0): measuring a0 gains its own 0.5 and 0.392 on a2; a1 gains its own 0.5 alone
+    gains = {e.affordance: (e.gain, e.informs) for e in ranked}
+    assert gains[0] == pytest.approx((0.892, 0.392), abs=1e-12) and gains[2] == pytest.approx((0.892, 0.392), abs=1e-12)
+    assert gains[1] == (pytest.approx(0.5, abs=1e-12), 0.0)
     assert {e.affordance for e in ranked[:2]} == {0, 2} and ranked[2].affordance == 1  # a0 and a2 tie
     ranked = I.rank_experiments(log_post, logits, cost=[10.0, 1.0, 1.0])
-    assert [e.affordance for e in ranked] == [2, 0, 1]  # a2 does what a0 does for a tenth of the cost
+    assert [e.affordance for e in ranked] == [2, 1, 0]  # 0.892, 0.5 and 0.0892 per unit cost
     ranked = I.rank_experiments(log_post, logits, cost=[10.0, 1.0, 20.0], budget=5.0)
-    assert [e.affordance for e in ranked] == [1]  # only the useless one is affordable
+    assert [e.affordance for e in ranked] == [1]  # only the coin flip is affordable
     ranked = I.rank_experiments(log_post, logits, [1.0, 0.0, 0.0], [True, False, False])
-    # once a0 = 1 is known, no outcome of a2 moves the decision on a1 (or back): ties by index
-    assert [e.affordance for e in ranked] == [1, 2] and ranked[0].gain == ranked[1].gain == 0.0
+    # once a0 = 1 is known, a2's error is 0.108 and neither tells anything about the other
+    assert [e.affordance for e in ranked] == [1, 2] and ranked[0].informs == ranked[1].informs == 0.0
+    assert [e.gain for e in ranked] == pytest.approx([0.5, 0.108], abs=1e-12)
 
 
 def test_dp_gains_nothing_from_another_affordance():
@@ -117,11 +124,15 @@ def test_dp_gains_nothing_from_another_affordance():
     images = np.random.default_rng(0).integers(0, 256, (6, 16, 16, 3), dtype=np.uint8)
     log_post, logits = model.factors(images)
     assert log_post.shape[1] == 1
+    p = torch.sigmoid(logits[:, 0].double())  # (6, 3)
+    own = {"error": torch.minimum(p, 1 - p), "entropy": -(p * p.log() + (1 - p) * (1 - p).log())}
+    measured = torch.tensor([[True, False, False]] * 6)
     for objective in I.OBJECTIVES:
-        gain = I.expected_gain(log_post, logits, objective=objective)
-        assert (gain == 0).all()
-        gain = I.expected_gain(log_post, logits, torch.ones(6, 3), torch.tensor([[True, False, False]] * 6), objective=objective)
+        assert (I.expected_gain(log_post, logits, objective=objective, include_self=False) == 0).all()
+        gain = I.expected_gain(log_post, logits, torch.ones(6, 3), measured, objective=objective, include_self=False)
         assert torch.isnan(gain[:, 0]).all() and (gain[:, 1:] == 0).all()
+        # what is left is each affordance's own uncertainty: DP measures the least certain first
+        torch.testing.assert_close(I.expected_gain(log_post, logits, objective=objective), own[objective], atol=1e-12, rtol=0)
 
 
 def test_bad_arguments_are_refused():
@@ -176,6 +187,7 @@ def test_predict_suggest_prints_the_ranking(saved, capsys):
         ranked = I.rank_experiments(log_post[i], logits[i], [0.0, 1.0, 0.0], [False, True, False], cost=[1.0, 1.0, 4.0], budget=5.0)
         assert [s["affordance"] for s in rec["suggest"]] == [model.config.affordances[e.affordance] for e in ranked]
         assert [s["expected_gain"] for s in rec["suggest"]] == pytest.approx([e.gain for e in ranked], abs=1e-6)
+        assert [s["informs"] for s in rec["suggest"]] == pytest.approx([e.informs for e in ranked], abs=1e-6)
         assert {s["affordance"] for s in rec["suggest"]} == {"traversable", "supportive"}
     rc, out, err = _cli(capsys, str(model_dir), paths[0], "--suggest", "--budget", "0.5")
     assert rc == 0 and "next experiment" in out and "none within the budget" in out
