@@ -379,6 +379,19 @@ def check_export(model, path: Path, images: np.ndarray, *, atol: float = 1e-5) -
     return diff
 
 
+def _finite(obj):
+    """``obj`` with every non-finite float as None, so the folder's JSON is strict JSON."""
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: int, images: np.ndarray) -> Path:
     """Write ``model`` with its card to ``out``, atomically, and its ONNX export when the source
     had one, checked by :func:`check_export` on ``images``."""
@@ -391,11 +404,11 @@ def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: i
     extra = {k: v for k, v in source.meta.items() if k not in _OWN_KEYS}
     extra["extensions"] = extensions
     old_card = source.path / "README.md"
-    card = old_card.read_text() if old_card.is_file() else first_card(source.model)
+    card = old_card.read_text() if old_card.is_file() and not old_card.is_symlink() else first_card(source.model)
     card = card.rstrip("\n") + "\n\n" + card_section(record, len(extensions), source.path, dataset, dataset_identity(dataset), seed)
 
     def fill(tmp: Path) -> None:
-        model.save_pretrained(tmp, extra=json.loads(json.dumps(extra, default=float)))
+        model.save_pretrained(tmp, extra=_finite(extra))
         (tmp / "README.md").write_text(card)
         if (source.path / "model.onnx").is_file():
             export_onnx(model, tmp / "model.onnx", check=False)

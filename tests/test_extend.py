@@ -181,7 +181,7 @@ def test_extended_checkpoint_predicts_old_affordances_bit_identically(runs, whic
 
 
 @pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
-@pytest.mark.parametrize("which", ["full", "pool"])
+@pytest.mark.parametrize("which", ["full", "chain", "pool"])
 def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, tmp_path, capsys):
     out = tmp_path / "grown"
     rc, _, err = _extend(capsys, runs[which], "--new-category", "ground", "--dataset", runs["ds7"], "--out", out)
@@ -203,6 +203,26 @@ def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, 
     assert (lp1[torch.from_numpy(ground)].argmax(1) == 6).float().mean() > 0.5
     card = (out / "README.md").read_text()
     assert "## Extension 1: new category `ground`" in card and "recognised" in card
+
+
+@pytest.mark.slow
+def test_a_failure_while_writing_leaves_nothing(runs, tmp_path, capsys, monkeypatch):
+    import json
+
+    import cap_torch.extend as ext
+
+    def refuse(*args, **kwargs):
+        raise CapError("the ONNX export of the extended model differs from PyTorch by 1 (> 1e-05); nothing was written")
+
+    monkeypatch.setattr(ext, "check_export", refuse)
+    out = tmp_path / "out"
+    rc, _, err = _extend(capsys, runs["full"], "--new-affordance", "magnetic", "--dataset", runs["ds6"], "--out", out)
+    assert rc == 2 and "nothing was written" in err
+    _no_partial_output(out)
+    monkeypatch.undo()
+    rc, _, err = _extend(capsys, runs["full"], "--new-affordance", "magnetic", "--dataset", runs["ds6"], "--out", out)
+    assert rc == 0, err
+    json.loads((out / "config.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in config.json"))
 
 
 def _no_partial_output(out):
