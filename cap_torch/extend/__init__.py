@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
 import json
 import math
 from collections.abc import Sequence
@@ -37,7 +36,8 @@ import numpy as np
 import torch
 
 from cap_torch import inference
-from cap_torch.errors import CapError, run_cli
+from cap_torch.errors import CapError
+from cap_torch.extend.card import card_section, first_card, percent
 
 #: Train / validation / test fractions of the dataset's objects.
 SPLIT = (0.6, 0.2, 0.2)
@@ -299,61 +299,6 @@ def p_of_new(model) -> dict[str, float]:
 
 # -- the folder ---------------------------------------------------------------------------------
 
-def _pct(v: float) -> str:
-    return "-" if not math.isfinite(v) else f"{100 * v:.1f}%"
-
-
-def card_section(record: dict, index: int, source: Path, dataset: Path, identity: dict, seed: int) -> str:
-    """The model card's section on one extension (Markdown)."""
-    r, f = record, record["frames"]
-    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    flag = "--new-affordance" if r["kind"] == "new affordance" else "--new-category"
-    lines = [f"## Extension {index}: {r['kind']} `{r['name']}`", "",
-             f"- Command: `python -m cap_torch.extend {source} {flag} {r['name']} --dataset {dataset} --seed {seed}` ({when})",
-             f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)"]
-    if r["kind"] == "new affordance":
-        lines += [f"- Frames that measure `{r['name']}`: {f['measuring']} frames of {f['objects']} objects, split by object into "
-                  f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
-                  "- Learned on the frozen categorisation (section 6.6): the encoder, the category mixtures and the "
-                  "other affordances are unchanged and predict exactly as before"]
-        cls = ", ".join(r["classifier_categories"]) or "none"
-        lines += [f"- Kept: {r['learner']} (chosen on validation among {', '.join(r['candidates'])}); "
-                  f"categories with a classifier: {cls}"]
-        lines += ["- P(" + r["name"] + " = 1 | c): " + ", ".join(f"{c} {p:.2f}" for c, p in r["p_given_category"].items())]
-    else:
-        lines += [f"- Frames labelled `{r['name']}`: {f['labelled']} frames of {f['objects']} objects, split by object into "
-                  f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
-                  "- The other categories' mixtures, priors (up to the renormalisation) and affordance heads are unchanged",
-                  f"- Kept: {r['learner']} heads (chosen on validation among {', '.join(r['candidates'])})",
-                  f"- P(a = 1 | {r['name']}) where constant: " + ", ".join(f"{a} {p:.2f}" for a, p in r["p_given_category"].items())]
-    lines += ["", "Test figures on held-out objects:", "", "| learner | frames | error | log loss |"
-              + (" recognised |" if r["kind"] == "new category" else ""), "|---|---|---|---|" + ("---|" if r["kind"] == "new category" else "")]
-    for kind, t in r["test"].items():
-        mark = " (kept)" if kind == r["learner"] else ""
-        nll = "-" if not math.isfinite(t["nll"]) else f"{t['nll']:.3f}"
-        row = f"| {kind}{mark} | {t['frames']} | {_pct(t['error'])} | {nll} |"
-        if r["kind"] == "new category":
-            row += f" {_pct(t['recognised'])} |"
-        lines.append(row)
-    if r["kind"] == "new category":
-        k = r["old_categories_recognised"]
-        if k:
-            lines += ["", f"Frames of the old categories in the dataset ({k['frames']}) recognised as their category: "
-                      f"{_pct(k['before'])} before, {_pct(k['after'])} after."]
-        o = r["out_of_distribution_rate"]
-        if o:
-            lines += [f"Test frames of `{r['name']}` flagged out of distribution: {_pct(o['before'])} before, {_pct(o['after'])} after."]
-    if not f["test"]:
-        lines += ["", "No object was left for a test split: record more objects for test figures."]
-    return "\n".join(lines) + "\n"
-
-
-def first_card(model) -> str:
-    c = model.config
-    return (f"# cap_torch {c.learner} model\n\nAffordances: {', '.join(c.affordances)}. Categories: {', '.join(c.categories)}. "
-            f"Frames: {c.image_size}x{c.image_size} RGB. Load with `cap_torch.load_pretrained(folder)`.\n\n")
-
-
 def check_export(model, path: Path, images: np.ndarray, *, atol: float = 1e-5) -> float:
     """Largest difference between onnxruntime's and PyTorch's factors on ``images`` (frames of
     the dataset and as many random ones); raises :class:`CapError` above ``atol``.
@@ -439,10 +384,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     write(source, model, record, out, Path(args.dataset), args.seed, frames.images[np.sort(rng.permutation(len(frames))[:32])])
     kept = record["test"][record["learner"]]
-    print(f"{record['kind']} {record['name']!r}: {record['learner']} kept; test error {_pct(kept['error'])} on "
+    print(f"{record['kind']} {record['name']!r}: {record['learner']} kept; test error {percent(kept['error'])} on "
           f"{kept['frames']} held-out frames")
     print(f"model:      {out} (card: {out / 'README.md'})")
-
-
-if __name__ == "__main__":
-    raise SystemExit(run_cli(main))
