@@ -37,6 +37,7 @@ from cap_torch.errors import CapError
 from cap_torch.locks import exclusive
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Timing, run_episode
+from cap_torch.sim.merge import Shard, aggregate, renumber_episode_stats
 from cap_torch.sim.objects import PROPERTY_FEATURES
 from cap_torch.sim.workers import EpisodeStream
 
@@ -123,21 +124,25 @@ def _chunk_done(work: Path, chunk: int) -> bool:
     return (_chunk_root(work, chunk) / "meta" / "info.json").is_file()
 
 
-def _chunk_episodes(cfg: SimConfig, chunk: int) -> range:
-    first = chunk * cfg.chunk_episodes
-    return range(first, min(cfg.episodes, first + cfg.chunk_episodes))
+def _chunk_episodes(cfg: SimConfig, chunk: int, episodes: range | None = None) -> range:
+    """The episodes of chunk ``chunk`` of ``episodes`` (default: the whole recipe)."""
+    episodes = range(cfg.episodes) if episodes is None else episodes
+    return episodes[chunk * cfg.chunk_episodes : (chunk + 1) * cfg.chunk_episodes]
 
 
-def record_chunk(chunk: int, cfg: SimConfig, seed: int, work: Path, episodes: Iterator | None = None, bar=None) -> Counts:
+def record_chunk(
+    chunk: int, cfg: SimConfig, seed: int, work: Path, episodes: Iterator | None = None, bar=None, indices: range | None = None
+) -> Counts:
     """Record chunk ``chunk`` into ``work/chunk_NNNNN`` (skipped if already complete).
 
-    ``episodes`` yields the chunk's episodes in order (from :class:`~cap_torch.sim.workers.
+    ``indices`` are the chunk's episodes (default: chunk ``chunk`` of the whole recipe; a shard
+    passes its own). ``episodes`` yields them in order (from :class:`~cap_torch.sim.workers.
     EpisodeStream`); without it they are simulated here. ``bar`` is told each written episode.
     """
     from cap_torch.data import DatasetWriter  # lerobot: seconds to import, so only when writing
 
     root = _chunk_root(work, chunk)
-    indices = _chunk_episodes(cfg, chunk)
+    indices = _chunk_episodes(cfg, chunk) if indices is None else indices
     if _chunk_done(work, chunk):
         if bar is not None:
             bar.update(len(indices))
@@ -167,8 +172,11 @@ def record_chunk(chunk: int, cfg: SimConfig, seed: int, work: Path, episodes: It
     return counts
 
 
-def _manifest(cfg: SimConfig, seed: int) -> dict:
-    return {"seed": int(seed), "config": to_dict(cfg), "version": 1}
+def _manifest(cfg: SimConfig, seed: int, shard: Shard | None) -> dict:
+    manifest = {"seed": int(seed), "config": to_dict(cfg), "version": 1}
+    if shard is not None:  # absent for whole recordings, so their older work folders still resume
+        manifest["shard"] = [shard.index, shard.count]
+    return manifest
 
 
 def record(
@@ -180,11 +188,14 @@ def record(
     overwrite: bool = False,
     resume: bool = False,
     progress: bool = True,
+    shard: Shard | None = None,
 ) -> Counts:
     """Record ``cfg.episodes`` episodes into a LeRobot dataset at ``out``; returns the counts.
 
-    ``workers >= 2`` simulates in that many processes while this one writes (and simulates
-    whatever they have not taken when it needs it); ``workers=1`` does everything here.
+    ``shard`` records only that part of the episodes (:class:`~cap_torch.sim.merge.Shard`);
+    :func:`~cap_torch.sim.merge.merge_shards` joins the parts. ``workers >= 2`` simulates in
+    that many processes while this one writes (and simulates whatever they have not taken when
+    it needs it); ``workers=1`` does everything here.
     ``counts.timing`` holds seconds per stage, the seconds spent waiting for workers and the
     number of episodes simulated in this process (``episodes_here``).
     """
@@ -193,6 +204,8 @@ def record(
         raise CapError(f"--seed={seed!r} must be an integer in 0..{MAX_SEED}")
     if workers < 1:
         raise CapError(f"--workers={workers} must be at least 1")
+    if shard is not None:
+        shard.episodes(cfg.episodes)  # more parts than episodes: fail before any folder is made
     if out.exists() and not overwrite:
         raise CapError(f"output folder {out} already exists; choose another --out, or pass --overwrite to replace it")
     from cap_torch.sim.gl import select_backend
@@ -206,7 +219,9 @@ def record(
             raise CapError(f"output folder {out} already exists; choose another --out, or pass --overwrite to replace it")
         work = out.with_name(f".{out.name}.chunks")
         try:
-            return _record_locked(cfg, out, work, seed=seed, workers=workers, overwrite=overwrite, resume=resume, progress=progress)
+            return _record_locked(
+                cfg, out, work, seed=seed, workers=workers, overwrite=overwrite, resume=resume, progress=progress, shard=shard
+            )
         except WriteFailed as exc:
             raise write_error(out, exc, _resume_hint(work)) from None
         except Exception as exc:
@@ -230,10 +245,10 @@ def _resume_hint(work: Path) -> str:
 
 
 def _record_locked(cfg: SimConfig, out: Path, work: Path, *, seed: int, workers: int, overwrite: bool, resume: bool,
-                   progress: bool) -> Counts:
+                   progress: bool, shard: Shard | None) -> Counts:
     from tqdm import tqdm
 
-    manifest = _manifest(cfg, seed)
+    manifest = _manifest(cfg, seed, shard)
     if work.exists():
         try:
             old = json.loads((work / "manifest.json").read_text())
@@ -243,16 +258,18 @@ def _record_locked(cfg: SimConfig, out: Path, work: Path, *, seed: int, workers:
             shutil.rmtree(work)
         elif old != manifest:
             raise CapError(
-                f"cannot resume into {work}: it was started with another seed or config; "
-                f"run with the same --seed/--config, or without --resume to start over"
+                f"cannot resume into {work}: it was started with another seed, config or shard; "
+                f"run with the same --seed/--config/--shard, or without --resume to start over"
             )
     work.mkdir(parents=True, exist_ok=True)
     _write_json_atomic(work / "manifest.json", manifest)
-    n_chunks = -(-cfg.episodes // cfg.chunk_episodes)
-    todo = [i for c in range(n_chunks) if not _chunk_done(work, c) for i in _chunk_episodes(cfg, c)]
+    episodes = range(cfg.episodes) if shard is None else shard.episodes(cfg.episodes)
+    n_chunks = -(-len(episodes) // cfg.chunk_episodes)
+    chunks = [_chunk_episodes(cfg, c, episodes) for c in range(n_chunks)]
+    todo = [i for c in range(n_chunks) if not _chunk_done(work, c) for i in chunks[c]]
     results: dict[int, Counts] = {}
     tqdm.set_lock(threading.RLock())  # tqdm's default multiprocessing lock starts a resource tracker
-    bar = tqdm(total=cfg.episodes, desc="episodes", unit="ep", disable=not progress)
+    bar = tqdm(total=len(episodes), desc="episodes", unit="ep", disable=not progress)
     t0 = time.perf_counter()
     parallel = workers > 1 and len(todo) > 1
     with EpisodeStream(cfg, seed, min(workers, len(todo))) if parallel else contextlib.nullcontext() as stream:
@@ -260,13 +277,13 @@ def _record_locked(cfg: SimConfig, out: Path, work: Path, *, seed: int, workers:
         here = lambda i: run_episode(i, seed, cfg, _renderer(cfg.image_size))  # noqa: E731
         source = stream.run(todo, here) if parallel else None
         for c in range(n_chunks):
-            results[c] = record_chunk(c, cfg, seed, work, source, bar)
+            results[c] = record_chunk(c, cfg, seed, work, source, bar, chunks[c])
     bar.close()
     t1 = time.perf_counter()
     counts = Counts()
     for c in sorted(results):
         counts.merge(results[c])
-    _merge(work, n_chunks, out, cfg, seed, counts, overwrite=overwrite)
+    _merge(work, n_chunks, out, cfg, seed, counts, overwrite=overwrite, shard=shard)
     counts.timing["merging"] = time.perf_counter() - t1
     counts.timing["waiting"] = stream.waited if parallel else 0.0
     counts.timing["episodes_here"] = stream.here if parallel else len(todo)
@@ -275,18 +292,9 @@ def _record_locked(cfg: SimConfig, out: Path, work: Path, *, seed: int, workers:
     return counts
 
 
-def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool) -> None:
+def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool,
+           shard: Shard | None = None) -> None:
     """Aggregate the chunks into ``out`` through a hidden folder and one rename."""
-    import io
-    import logging
-
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.utils import write_stats
-
-    import datasets
-    from cap_torch.data import datasets_cache, exact_stats, move_into_place
-
-    datasets.disable_progress_bars()
     merging = out.with_name(f".{out.name}.merging")
     if merging.exists():
         shutil.rmtree(merging)
@@ -294,21 +302,28 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
     if n_chunks == 1:  # already a complete dataset with exact statistics
         os.replace(roots[0], merging)
     else:
-        level = logging.getLogger().level
-        logging.getLogger().setLevel(logging.WARNING)
-        try:
-            # lerobot's own progress bars; the datasets cache it fills goes with the work folder
-            with contextlib.redirect_stderr(io.StringIO()), datasets_cache(work / "datasets_cache"):
-                aggregate_datasets(
-                    repo_ids=[f"cap_torch/chunk_{c:05d}" for c in range(n_chunks)],
-                    aggr_repo_id=f"cap_torch/{out.name}",
-                    roots=roots,
-                    aggr_root=merging,
-                )
-        finally:
-            logging.getLogger().setLevel(level)
-        write_stats(exact_stats(merging), merging)
-    info_path = merging / "meta" / "info.json"
+        aggregate(roots, [f"cap_torch/chunk_{c:05d}" for c in range(n_chunks)], f"cap_torch/{out.name}", merging,
+                  work / "datasets_cache")
+    finish_recording(merging, out, cfg, seed, counts, overwrite=overwrite, aggregated=n_chunks > 1, shard=shard)
+
+
+def finish_recording(folder: Path, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool,
+                     aggregated: bool, shard: Shard | None = None) -> None:
+    """Give the finished dataset in the hidden ``folder`` cap_torch's metadata and card, then
+    rename it to ``out``.
+
+    ``aggregated``: ``folder`` was made by lerobot's ``aggregate_datasets`` (of chunks or of
+    shards), whose statistics are recomputed as one uninterrupted recording writes them
+    (:func:`cap_torch.data.exact_stats`, :func:`~cap_torch.sim.merge.renumber_episode_stats`).
+    """
+    from lerobot.datasets.utils import write_stats
+
+    from cap_torch.data import exact_stats, move_into_place
+
+    if aggregated:
+        write_stats(exact_stats(folder), folder)
+        renumber_episode_stats(folder)
+    info_path = folder / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     info["cap_torch"] = {
         "affordances": list(ft.AFFORDANCES),
@@ -317,9 +332,11 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
         "config": to_dict(cfg),
         "counts": counts.to_json(),
     }
+    if shard is not None:
+        info["cap_torch"]["shard"] = shard.to_json(cfg.episodes)
     _write_json_atomic(info_path, info)
-    write_text_atomic(merging / "README.md", dataset_card(out.name, cfg, seed, counts))
-    move_into_place(merging, out, overwrite=overwrite)
+    write_text_atomic(folder / "README.md", dataset_card(out.name, cfg, seed, counts, shard))
+    move_into_place(folder, out, overwrite=overwrite)
 
 
 def summary_lines(counts: Counts) -> list[str]:
@@ -351,15 +368,25 @@ def summary_lines(counts: Counts) -> list[str]:
     return lines
 
 
-def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts) -> str:
+def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Shard | None = None) -> str:
     feats = ", ".join(f"`gt.{k}`" for k in PROPERTY_FEATURES)
+    part = []
+    if shard is not None:
+        r = shard.episodes(cfg.episodes)
+        part = [
+            f"This is part {shard} of the recipe: episodes {r.start}..{r.stop - 1} of {cfg.episodes}. "
+            "`python -m cap_torch.sim merge OUT SHARD...` joins the parts into the recipe's dataset.",
+            "",
+        ]
+    command = f"--seed {seed}" + ("" if shard is None else f" --shard {shard}")
     return "\n".join(
         [
             f"# cap_torch/{name}",
             "",
             "Office-robot affordance experiments recorded by `cap_torch.sim` (MuJoCo physics).",
-            f"Recorded with `python -m cap_torch.sim record --seed {seed}`; image size {cfg.image_size}, {cfg.fps} Hz.",
+            f"Recorded with `python -m cap_torch.sim record {command}`; image size {cfg.image_size}, {cfg.fps} Hz.",
             "",
+            *part,
             f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(ft.AFFORDANCES)}.",
             f"Categories (index order of `category`, `gt.category`): {', '.join(ft.CATEGORIES)}.",
             f"`affordance` holds experiment outcomes, {ft.UNKNOWN_AFFORDANCE} where not measured; "

@@ -1,0 +1,308 @@
+"""Sharded recording: the parts of one recipe recorded apart, joined by lerobot's aggregation.
+
+Episode ``i`` depends only on ``(seed, i)`` (:func:`cap_torch.sim.episodes.episode_rng`), so
+``record --shard I/N`` records part ``I`` of ``N``, the contiguous episodes
+``[(I-1)·E//N, I·E//N)`` of the recipe's ``E``, and N machines can record one dataset.
+:func:`merge_shards` checks that the shards are one recipe and seed with every part exactly
+once, and joins them in part order (which is episode order) with lerobot's own
+``aggregate_datasets``. The result equals a one-process recording of the recipe: the same
+frames, labels and episode numbering, and after the post-processing below the same statistics,
+``meta/info.json`` and dataset card. Where ``aggregate_datasets`` leaves something else:
+
+- ``meta/stats.json``: lerobot averages the shards' statistics, so quantiles come out
+  approximate and ``index`` / ``episode_index`` keep each shard's numbering;
+  :func:`cap_torch.data.exact_stats` recomputes them as one uninterrupted recording does.
+- ``meta/episodes``: lerobot offsets each episode's ``episode_index`` and frame range but not
+  the episode's statistics of those two columns, which keep the shard's numbering;
+  :func:`renumber_episode_stats` recomputes them from the final numbers.
+- ``meta/info.json``'s ``cap_torch`` entry (written by cap_torch, unknown to lerobot): the
+  shards' counts summed and the shard's part dropped; ``README.md``: the whole recipe's card.
+
+A merge writes nothing outside ``OUT`` but its hidden work folder beside it (``.OUT.merging``,
+which also holds the ``datasets`` cache lerobot fills) and ``.OUT.lock``, both removed at the
+end, failed or not; ``OUT`` appears in one rename. The shards are only read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error
+from cap_torch.errors import CapError
+
+#: The command every message about a missing or unfinished shard points to.
+RECORD = "python -m cap_torch.sim record"
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Part ``index`` of ``count`` near-equal, contiguous parts of a recipe's episodes."""
+
+    index: int
+    """Which part, counted from 1."""
+
+    count: int
+    """How many parts the recipe is split into (at most its number of episodes)."""
+
+    def __post_init__(self) -> None:
+        for v in (self.index, self.count):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise CapError(f"--shard={self.index}/{self.count} must be two whole numbers, e.g. 1/2")
+        if self.count < 1:
+            raise CapError(f"--shard={self}: the number of parts must be at least 1")
+        if not 1 <= self.index <= self.count:
+            raise CapError(f"--shard={self}: the part must lie in 1..{self.count} (parts are counted from 1)")
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        """``"I/N"`` as a :class:`Shard`."""
+        m = re.fullmatch(r"\s*(\d{1,9})\s*/\s*(\d{1,9})\s*", str(text))
+        if m is None:
+            raise CapError(f"--shard={text!r} must be PART/PARTS, e.g. --shard 1/2 for the first of two parts")
+        return cls(int(m[1]), int(m[2]))
+
+    def episodes(self, total: int) -> range:
+        """The episode indices of this part of a recipe of ``total`` episodes."""
+        if self.count > total:
+            raise CapError(
+                f"--shard={self} splits {total} episode(s) into {self.count} parts; "
+                f"use at most {total} parts, or record more --episodes"
+            )
+        return range((self.index - 1) * total // self.count, self.index * total // self.count)
+
+    def to_json(self, total: int) -> dict:
+        r = self.episodes(total)
+        return {"index": self.index, "count": self.count, "episodes": [r.start, r.stop]}
+
+
+def _span(r: range) -> str:
+    return f"episodes {r.start}..{r.stop - 1}"
+
+
+def aggregate(roots: Sequence[Path], repo_ids: Sequence[str], out_repo_id: str, out_root: Path, cache: Path) -> None:
+    """lerobot's ``aggregate_datasets`` of ``roots`` (in that order) into ``out_root``, quietly;
+    the ``datasets`` cache it fills goes to ``cache`` (removed afterwards), not the home folder."""
+    import io
+    import logging
+
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    import datasets
+    from cap_torch.data import datasets_cache
+
+    datasets.disable_progress_bars()
+    level = logging.getLogger().level
+    logging.getLogger().setLevel(logging.WARNING)
+    try:
+        # lerobot's own progress bars go to stderr
+        with contextlib.redirect_stderr(io.StringIO()), datasets_cache(cache):
+            aggregate_datasets(repo_ids=list(repo_ids), aggr_repo_id=out_repo_id, roots=list(roots), aggr_root=out_root)
+    finally:
+        logging.getLogger().setLevel(level)
+
+
+def renumber_episode_stats(root: Path) -> None:
+    """Recompute each episode's statistics of ``episode_index`` and ``index`` in
+    ``meta/episodes`` from its final numbers, as ``save_episode`` computes them in one recording.
+
+    ``aggregate_datasets`` offsets the columns ``episode_index`` and ``dataset_from_index`` /
+    ``dataset_to_index`` of each source's episodes but copies their ``stats/...`` columns, so an
+    episode of a later source would keep that source's own numbering there.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    feats = {k: info["features"][k] for k in ("episode_index", "index")}
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        rows = table.select(["episode_index", "dataset_from_index", "dataset_to_index"]).to_pylist()
+        stats = [
+            compute_episode_stats(
+                {
+                    "episode_index": np.full(r["dataset_to_index"] - r["dataset_from_index"], r["episode_index"]),  # (F,)
+                    "index": np.arange(r["dataset_from_index"], r["dataset_to_index"]),  # (F,)
+                },
+                feats,
+            )
+            for r in rows
+        ]
+        for key in feats:
+            for stat in stats[0][key] if stats else ():
+                name = f"stats/{key}/{stat}"
+                i = table.schema.get_field_index(name)
+                if i < 0:
+                    continue
+                field = table.schema.field(i)
+                column = pa.array([np.asarray(s[key][stat]).reshape(-1).tolist() for s in stats], type=field.type)
+                table = table.set_column(i, field, column)
+        pq.write_table(table, path)
+
+
+@dataclass
+class _Part:
+    """A shard folder as read from its ``meta/info.json``."""
+
+    path: Path
+    shard: Shard
+    seed: int
+    config: dict
+    counts: dict
+    episodes: int
+
+
+def _unfinished(path: Path) -> str | None:
+    """The one line for a shard folder that a killed ``record`` left unfinished, if it is one."""
+    work = path.with_name(f".{path.name}.chunks")
+    if not work.is_dir():
+        return None
+    try:
+        manifest = json.loads((work / "manifest.json").read_text())
+        part, seed = Shard(*manifest["shard"]), int(manifest["seed"])
+        episodes = part.episodes(int(manifest["config"]["episodes"]))
+        chunk = int(manifest["config"]["chunk_episodes"])
+    except (OSError, ValueError, KeyError, TypeError, CapError):
+        return f"shard {path} is unfinished ({work} holds an interrupted recording); finish it with its record command plus --resume, then merge again"
+    done = len(list(work.glob("chunk_*/meta/info.json")))
+    return (
+        f"shard {path} (part {part}, {_span(episodes)}) is unfinished: its recording stopped after {done} of "
+        f"{-(-len(episodes) // chunk)} chunk(s); finish it with `{RECORD} --shard {part} --seed {seed} --out {path} "
+        "--resume` plus its other options, then merge again"
+    )
+
+
+def _read_part(path: Path) -> _Part:
+    from cap_torch.data import check_dataset_root, read_json
+
+    if not path.exists():
+        raise CapError(_unfinished(path) or f"shard {path} does not exist; record it with `{RECORD} --shard I/N ... --out {path}`")
+    check_dataset_root(path)
+    info = read_json(path / "meta" / "info.json", f"record shard {path} again with `{RECORD} --shard I/N ... --overwrite`")
+    own = info.get("cap_torch")
+    if not isinstance(own, dict) or not isinstance(own.get("config"), dict) or "seed" not in own or "counts" not in own:
+        raise CapError(f"{path} was not recorded by `{RECORD}`; merge only shards recorded with `{RECORD} --shard I/N`")
+    if "shard" not in own:
+        raise CapError(
+            f"{path} is a whole recording, not a shard (it was recorded without --shard); "
+            f"merge only shards recorded with `{RECORD} --shard I/N`"
+        )
+    try:
+        shard = Shard(int(own["shard"]["index"]), int(own["shard"]["count"]))
+        expected = shard.episodes(int(own["config"]["episodes"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CapError(f"{path}/meta/info.json has a damaged shard entry ({exc!r}); record the shard again") from None
+    if info.get("total_episodes") != len(expected) or own["shard"].get("episodes") != [expected.start, expected.stop]:
+        raise CapError(
+            f"shard {path} holds {info.get('total_episodes')} episodes but part {shard} of "
+            f"{own['config']['episodes']} is {_span(expected)} ({len(expected)}); record the shard again with --overwrite"
+        )
+    return _Part(path, shard, int(own["seed"]), own["config"], own["counts"], len(expected))
+
+
+def _in_order(parts: list[_Part]) -> list[_Part]:
+    """``parts`` sorted by part after checking they are one recipe, each part exactly once."""
+    first = parts[0]
+    same = "record every shard of one dataset with the same --config, overrides, --episodes and --seed"
+    for p in parts[1:]:
+        if p.seed != first.seed:
+            raise CapError(f"shard {p.path} was recorded with --seed {p.seed} but shard {first.path} with --seed {first.seed}; {same}")
+        for key in sorted(set(first.config) | set(p.config)):
+            a, b = first.config.get(key), p.config.get(key)
+            if a != b:
+                what = "image size" if key == "image_size" else f"sim.{key}"
+                raise CapError(f"shard {p.path} has {what} {b!r} but shard {first.path} has {a!r}; {same}")
+        if p.shard.count != first.shard.count:
+            raise CapError(
+                f"shard {p.path} is part {p.shard} but shard {first.path} is part {first.shard}; "
+                f"pass the parts of one split (all --shard I/{first.shard.count})"
+            )
+    seen: dict[int, _Part] = {}
+    for p in parts:
+        if p.shard.index in seen:
+            q = seen[p.shard.index]
+            how = "the same folder twice" if p.path.resolve() == q.path.resolve() else "two recordings of one part"
+            raise CapError(
+                f"shards {q.path} and {p.path} are both part {p.shard} ({_span(p.shard.episodes(p.config['episodes']))}), "
+                f"{how}; pass each part once"
+            )
+        seen[p.shard.index] = p
+    total = int(first.config["episodes"])
+    for i in range(1, first.shard.count + 1):
+        if i not in seen:
+            part = Shard(i, first.shard.count)
+            raise CapError(
+                f"part {part} ({_span(part.episodes(total))}) is missing; record it with `{RECORD} --shard {part} "
+                f"--seed {first.seed} --out DIR` and the same options as {first.path}, and pass DIR too"
+            )
+    return [seen[i] for i in range(1, first.shard.count + 1)]
+
+
+def _check_out(out: Path, paths: Sequence[Path], overwrite: bool) -> None:
+    for p in paths:
+        a, b = out.resolve(), p.resolve()
+        if a == b or a in b.parents or b in a.parents:
+            raise CapError(f"OUT {out} overlaps shard {p}; merge into a new folder beside the shards")
+    if out.exists() and not overwrite:
+        raise CapError(f"output folder {out} already exists; choose another OUT, or pass --overwrite to replace it")
+
+
+def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bool = False):
+    """Join the shard datasets ``shards`` (any order) into one dataset at ``out``, equal to a
+    one-process recording of their recipe and seed; returns its :class:`~cap_torch.sim.record.
+    Counts` (``timing`` sums the shards' stages, plus ``merging``)."""
+    import time
+
+    from cap_torch.config import from_dict
+    from cap_torch.data import recover_swap
+    from cap_torch.locks import exclusive
+    from cap_torch.sim.config import SimConfig
+    from cap_torch.sim.record import Counts, finish_recording
+
+    out, paths = Path(out), [Path(s) for s in shards]
+    if not paths:
+        raise CapError("merge needs the shard folders to join: python -m cap_torch.sim merge OUT SHARD...")
+    _check_out(out, paths, overwrite)
+    parts = _in_order([_read_part(p) for p in paths])
+    cfg = from_dict(SimConfig, parts[0].config, prefix="sim.")
+    seed = parts[0].seed
+    counts = Counts()
+    for p in parts:
+        counts.merge(Counts.from_json(p.counts))
+    t0 = time.perf_counter()
+    with exclusive(out, "merge", "wait for it to finish or choose another OUT"):
+        recover_swap(out)
+        _check_out(out, paths, overwrite)  # again, now that nobody else can write there
+        work = out.with_name(f".{out.name}.merging")
+        remove_tree(work)
+        then = f"nothing at {out} was changed; free some space and merge again"
+        try:
+            aggregate(
+                [p.path for p in parts],
+                [f"cap_torch/{p.path.name}" for p in parts],
+                f"cap_torch/{out.name}",
+                work / "dataset",
+                work / "cache",
+            )
+            finish_recording(work / "dataset", out, cfg, seed, counts, overwrite=overwrite, aggregated=True)
+        except WriteFailed as exc:
+            raise write_error(out, exc, then) from None
+        except Exception as exc:
+            cause = os_error_in(exc)
+            if cause is None or isinstance(exc, CapError):
+                raise
+            raise write_error(out, cause, then) from None
+        finally:
+            remove_tree(work)
+    counts.timing["merging"] = time.perf_counter() - t0
+    return counts
