@@ -248,7 +248,8 @@ def test_a_failed_merge_leaves_nothing(recorded, tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_a_killed_shard_is_reported_and_resume_completes_it(recorded, tmp_path, capsys):
-    """kill -9 in the middle of part 2; merge names it and the fix; the rerun finishes it."""
+    """Merging while part 2 records says so; after kill -9 merge names it and the fix; the
+    rerun with --resume finishes it and the merge equals the one-process recording."""
     _, one, _ = recorded
     chunked = [*SMOKE, "--chunk_episodes=1"]  # part 2 is four one-episode chunks
     cfg = load_config(SimConfig, "sim", "smoke", chunked)
@@ -261,7 +262,11 @@ def test_a_killed_shard_is_reported_and_resume_completes_it(recorded, tmp_path, 
     deadline = time.monotonic() + 120
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
+    try:
+        line = _one_line(["merge", str(tmp_path / "ds"), str(p1), str(p2)], capsys)  # 3 of its 4 chunks to go
+        assert f"shard {p2} is still being recorded (process {proc.pid}); wait for it to finish" in line
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not p2.exists(), "the shard finished before it could be killed"
     line = _one_line(["merge", str(tmp_path / "ds"), str(p1), str(p2)], capsys)

@@ -162,11 +162,28 @@ class _Part:
     episodes: int
 
 
+def _recording_now(path: Path) -> int | None:
+    """The PID of a live ``record`` that holds ``path``'s lock, if any (read, never locked: a
+    merge writes nothing beside the shards). A killed one leaves its lock file with a dead PID."""
+    from cap_torch.atomic import pid_alive
+    from cap_torch.locks import lock_path
+
+    lock = lock_path(path)
+    try:
+        pid = lock.read_text().strip() if lock.is_file() and not lock.is_symlink() else ""
+    except OSError:
+        return None
+    return int(pid) if pid.isdigit() and pid_alive(int(pid)) else None
+
+
 def _unfinished(path: Path) -> str | None:
-    """The one line for a shard folder that a killed ``record`` left unfinished, if it is one."""
+    """The one line for a shard folder that a ``record`` has not finished, if it is one."""
     work = path.with_name(f".{path.name}.chunks")
     if not work.is_dir():
         return None
+    pid = _recording_now(path)
+    if pid is not None:
+        return f"shard {path} is still being recorded (process {pid}); wait for it to finish, then merge again"
     try:
         manifest = json.loads((work / "manifest.json").read_text())
         part, seed = Shard(*manifest["shard"]), int(manifest["seed"])
