@@ -46,8 +46,8 @@ def recorded(tmp_path_factory):
     base = tmp_path_factory.mktemp("shards")
     rec.record(CFG, base / "one" / "ds", seed=SEED, workers=1, progress=False)
     shards = [base / f"part{i}" for i in (1, 2)]
-    for i, path in enumerate(shards, 1):
-        rec.record(CFG, path, seed=SEED, workers=1, progress=False, shard=Shard(i, 2))
+    for i, path in enumerate(shards, 1):  # part 2 through the simulation worker processes
+        rec.record(CFG, path, seed=SEED, workers=i, progress=False, shard=Shard(i, 2))
     return base, base / "one" / "ds", shards
 
 

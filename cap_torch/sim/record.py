@@ -8,6 +8,8 @@ run physics and rendering while this process writes the episodes in order throug
 written into ``.<out>.chunks/chunk_NNNNN`` (a chunk folder exists only once complete); lerobot's
 ``aggregate_datasets`` merges several chunks into ``.<out>.merging`` and a final rename puts the
 result at ``out``. A killed run leaves only hidden work folders; ``resume`` skips finished chunks.
+With ``shard`` (``--shard I/N``) the same happens for one contiguous part of the episodes, and
+:func:`cap_torch.sim.merge.merge_shards` later joins the parts into the whole recording.
 
 One recording at a time writes into an ``out``: the folder is locked
 (:func:`cap_torch.locks.exclusive`) from the first check to the final rename, which checks once
