@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_sim.py                 # a 28-episode recording, 3 repeats
     .venv/bin/python benchmarks/bench_sim.py --full          # plus the default recipe, once
+    .venv/bin/python benchmarks/bench_sim.py --shards 2      # only: 1 process vs 2 shards at once
 
 Stages are timed inside one process on the same episodes, side by side: physics (mj_step
 in the experiments), rendering (64x64 frames plus camera noise), scene building (MJCF compile
@@ -15,6 +16,14 @@ the CPU seconds of the writing process and of the workers, and the rate two idle
 allow from those: ``labelled / max(writer CPU, all CPU / 2)`` (startup latency not included).
 Targets: >= 200 labelled frames/s with 2 workers at 64x64; the default recipe (about 8,000
 labelled frames) in under 120 s.
+
+``--shards N`` times sharded recording instead, as N machines would run it: one
+``python -m cap_torch.sim record --workers 1`` of the recipe, against N ``record --shard I/N
+--workers 1`` processes started at once followed by ``merge``, each a fresh process (imports
+included), medians over ``--repeats``. On one machine the N shards share its cores (and
+whatever else runs there), so wall time shows what N processes gain on this machine; the
+"a core each" column, the CPU seconds of each step's slowest process, is what N idle machines
+would need (waits on the disk not included).
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import os
 import resource
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -106,6 +116,82 @@ def end_to_end(cfg: SimConfig, workers: int, seed: int) -> dict:
     }
 
 
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _sim(*args: str) -> tuple[subprocess.Popen, Path]:
+    """``python -m cap_torch.sim ARGS`` as a fresh process of this interpreter, in the repository;
+    its stderr goes to a file (returned) so that nothing blocks on a full pipe."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)}
+    fd, err = tempfile.mkstemp(prefix="bench_sim_", suffix=".err")
+    with os.fdopen(fd, "w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "cap_torch.sim", *args], cwd=REPO, env=env,
+                                stdout=subprocess.DEVNULL, stderr=f)
+    return proc, Path(err)
+
+
+def _run_at_once(*commands: list[str]) -> tuple[float, list[float]]:
+    """Start ``commands`` together; wall seconds until all have ended, and each one's CPU seconds."""
+    t0 = time.perf_counter()
+    started = [_sim(*c) for c in commands]
+    cpu = []
+    for proc, err in started:
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        text = err.read_text()
+        err.unlink()
+        if proc.returncode:
+            raise SystemExit(f"{' '.join(proc.args)} failed:\n{text[-2000:]}")
+        cpu.append(usage.ru_utime + usage.ru_stime)
+    return time.perf_counter() - t0, cpu
+
+
+def sharded(recipe: list[str], shards: int, seed: int) -> dict[str, float]:
+    """One ``record`` of ``recipe`` (config arguments) against ``shards`` shard processes at once
+    plus their ``merge``, every process fresh with one simulation worker: wall seconds, CPU
+    seconds, and ``*_own``: the CPU seconds of the slowest process of each step, what the step
+    would take with a core (a machine) per process."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
+    common = ["record", *recipe, "--seed", str(seed), "--workers", "1", "--quiet"]
+    parts = [tmp / f"part{i}" for i in range(1, shards + 1)]
+    try:
+        steps = {
+            "one": _run_at_once([*common, "--out", str(tmp / "one" / "ds")]),
+            "shards": _run_at_once(*[[*common, "--shard", f"{i}/{shards}", "--out", str(parts[i - 1])] for i in range(1, shards + 1)]),
+            "merge": _run_at_once(["merge", str(tmp / "ds"), *map(str, parts)]),
+        }
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = {}
+    for name, (wall, cpu) in steps.items():
+        out[name], out[f"{name}_cpu"], out[f"{name}_own"] = wall, sum(cpu), max(cpu)
+    for suffix in ("", "_cpu", "_own"):
+        out[f"sharded{suffix}"] = out[f"shards{suffix}"] + out[f"merge{suffix}"]
+    return out
+
+
+def shard_report(args) -> None:
+    recipe = ["--config", "default", f"--episodes={args.episodes}", f"--image_size={args.image_size}"]
+    print(f"bench_sim --shards {args.shards}: {args.episodes} episodes, {args.image_size}x{args.image_size}, "
+          f"{args.repeats} repeats, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    runs = []
+    for r in range(args.repeats):
+        runs.append(sharded(recipe, args.shards, seed=r))
+    print(f"{'recording (fresh processes, imports included)':<46}{'wall s':>8}{'CPU s':>8}{'a core each s':>15}   (medians)")
+    for label, key in (
+        ("1 process, 1 worker", "one"),
+        (f"{args.shards} shards at once, 1 worker each", "shards"),
+        ("  then merge", "merge"),
+        (f"{args.shards} shards + merge", "sharded"),
+    ):
+        print(f"{label:<46}{_median(runs, key):>8.1f}{_median(runs, key + '_cpu'):>8.1f}{_median(runs, key + '_own'):>15.1f}")
+    ratio = {k: _median(runs, "one" + k) / _median(runs, "sharded" + k) for k in ("", "_own")}
+    parts = {k: _median(runs, "one" + k) / _median(runs, "shards" + k) for k in ("", "_own")}
+    print(f"ratio 1 process / {args.shards} shards: wall {parts['']:.2f}x recording, {ratio['']:.2f}x with the merge; "
+          f"a core each {parts['_own']:.2f}x recording, {ratio['_own']:.2f}x with the merge "
+          f"(load average now {os.getloadavg()[0]:.1f})")
+
+
 def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
@@ -117,7 +203,10 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--full", action="store_true", help="also record the default preset's recipe once")
+    p.add_argument("--shards", type=int, default=0, help="only time 1 process against this many shards plus merge")
     args = p.parse_args()
+    if args.shards:
+        return shard_report(args)
     import cap_torch.data  # noqa: F401  (lerobot's import, a few seconds, stays out of the timings)
 
     cfg = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}", f"--episodes={args.episodes}"])
