@@ -5,6 +5,7 @@ rerun with --resume completes it."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -232,6 +233,28 @@ def test_bad_merge_inputs_are_one_line_and_leave_nothing(recorded, strays, tmp_p
     line = _one_line(["merge", str(one), str(p1), str(p2)], capsys)
     assert "already exists; choose another OUT, or pass --overwrite" in line
     assert _snapshot(base) == before
+
+
+@contextlib.contextmanager
+def _small_disk(where: Path, size: str):
+    """A tmpfs of ``size`` at ``where`` (skips where mounting is refused)."""
+    where.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs for the full-disk case: {res.stderr.strip() or 'mount refused'}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_a_merge_onto_a_full_disk_is_one_line_and_leaves_nothing(recorded, tmp_path):
+    _, _, shards = recorded
+    with _small_disk(tmp_path / "disk", "400k") as disk:  # less than the merge needs
+        with pytest.raises(CapError, match=r"could not write .*the disk is full \(.* free\); nothing at .* was changed") as err:
+            merge_shards(disk / "ds", shards)
+        assert "\n" not in str(err.value)
+        assert list(disk.iterdir()) == []  # no OUT, no .ds.merging, no lock
 
 
 def test_a_failed_merge_leaves_nothing(recorded, tmp_path, monkeypatch):
