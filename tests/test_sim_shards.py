@@ -156,6 +156,31 @@ def test_merged_shards_read_the_same_through_plain_lerobot(recorded, merged, tmp
         assert a.meta.episodes["dataset_to_index"] == b.meta.episodes["dataset_to_index"]
 
 
+def test_shards_merge_to_the_bytes_of_a_chunked_one_process_recording(tmp_path):
+    """A recording of several chunks is itself joined by ``aggregate_datasets``; three shards
+    cut elsewhere (episodes 0-1, 2-3, 4-6 against chunks 0-1, 2-3, 4-5, 6) give the same files,
+    so :func:`cap_torch.data.dataset_identity` cannot tell them apart."""
+    from cap_torch.data import dataset_identity
+
+    cfg = load_config(SimConfig, "sim", "smoke", [*SMOKE, "--chunk_episodes=2"])
+    one = tmp_path / "one" / "ds"
+    rec.record(cfg, one, seed=SEED, progress=False)
+    parts = [tmp_path / f"part{i}" for i in (1, 2, 3)]
+    for i, path in enumerate(parts, 1):
+        rec.record(cfg, path, seed=SEED, progress=False, shard=Shard(i, 3))
+    out = tmp_path / "merged" / "ds"
+    merge_shards(out, parts)
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    for f in files:
+        if f.as_posix() != "meta/info.json":  # which holds the recorder's timings
+            assert (one / f).read_bytes() == (out / f).read_bytes(), f
+    assert _info(one) == _info(out)
+    assert {k: v for k, v in dataset_identity(one).items() if k != "path"} == {
+        k: v for k, v in dataset_identity(out).items() if k != "path"
+    }
+
+
 def _one_line(argv: list[str], capsys) -> str:
     assert run_cli(sim_main, argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
