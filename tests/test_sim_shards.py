@@ -325,7 +325,9 @@ def test_a_killed_shard_is_reported_and_resume_completes_it(recorded, tmp_path, 
         rec.record(cfg, p2, seed=SEED, progress=False, shard=Shard(1, 2), resume=True)
     rec.record(cfg, p2, seed=SEED, progress=False, shard=Shard(2, 2), resume=True)
     out = tmp_path / "ds"
-    merge_shards(out, [p1, p2])
+    assert run_cli(sim_main, ["merge", str(out), str(p2), str(p1)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith(f"wrote {out} from 2 shards in ") and printed[1].startswith("episodes 7, frames ")
     a, b = load_frames(one), load_frames(out)  # one chunk in one process vs 3 + 4 chunks in two shards
     for name in FIELDS:
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
