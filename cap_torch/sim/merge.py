@@ -158,8 +158,7 @@ class _Part:
     shard: Shard
     seed: int
     config: dict
-    counts: dict
-    episodes: int
+    counts: object  # Counts
 
 
 def _recording_now(path: Path) -> int | None:
@@ -190,7 +189,10 @@ def _unfinished(path: Path) -> str | None:
         episodes = part.episodes(int(manifest["config"]["episodes"]))
         chunk = int(manifest["config"]["chunk_episodes"])
     except (OSError, ValueError, KeyError, TypeError, CapError):
-        return f"shard {path} is unfinished ({work} holds an interrupted recording); finish it with its record command plus --resume, then merge again"
+        return (
+            f"shard {path} is unfinished ({work} holds an interrupted recording); finish it with its "
+            "record command plus --resume, then merge again"
+        )
     done = len(list(work.glob("chunk_*/meta/info.json")))
     return (
         f"shard {path} (part {part}, {_span(episodes)}) is unfinished: its recording stopped after {done} of "
@@ -224,7 +226,13 @@ def _read_part(path: Path) -> _Part:
             f"shard {path} holds {info.get('total_episodes')} episodes but part {shard} of "
             f"{own['config']['episodes']} is {_span(expected)} ({len(expected)}); record the shard again with --overwrite"
         )
-    return _Part(path, shard, int(own["seed"]), own["config"], own["counts"], len(expected))
+    from cap_torch.sim.record import Counts
+
+    try:
+        counts = Counts.from_json(own["counts"])
+    except (TypeError, ValueError, AttributeError):
+        raise CapError(f"{path}/meta/info.json has damaged counts; record the shard again with --overwrite") from None
+    return _Part(path, shard, int(own["seed"]), own["config"], counts)
 
 
 def _in_order(parts: list[_Part]) -> list[_Part]:
@@ -295,7 +303,7 @@ def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bo
     seed = parts[0].seed
     counts = Counts()
     for p in parts:
-        counts.merge(Counts.from_json(p.counts))
+        counts.merge(p.counts)
     t0 = time.perf_counter()
     with exclusive(out, "merge", "wait for it to finish or choose another OUT"):
         recover_swap(out)
