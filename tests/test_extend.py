@@ -71,7 +71,7 @@ def test_add_category_leaves_the_other_categories_untouched_and_saves(tmp_path):
     assert idx == 7
     for key, old in before.items():
         now = model.state_dict()[key]
-        if key.startswith(("category_head.", "heads.", "grown_heads.", "ood_feature_mean")):
+        if key.startswith(("category_head.", "heads.", "grown_heads.", "ood_feature_mean", "affordance_prior")):
             assert torch.equal(now[:7], old), key  # the old categories' rows are as they were
         else:
             assert torch.equal(now, old), key
@@ -197,7 +197,7 @@ def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, 
     for old, new in zip(getattr(src, "members", [src]), getattr(grown, "members", [grown])):
         now = new.state_dict()
         for key, value in old.state_dict().items():
-            rows = now[key][: value.shape[0]] if key.startswith(("category_head.", "heads.", "ood_feature_mean")) else now[key]
+            rows = now[key][: value.shape[0]] if key.startswith(("category_head.", "heads.", "ood_feature_mean", "affordance_prior")) else now[key]
             assert torch.equal(rows, value), key
     ground = frames.category == list(frames.category_names).index("ground")
     assert (lp1[torch.from_numpy(ground)].argmax(1) == 6).float().mean() > 0.5
