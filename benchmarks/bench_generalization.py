@@ -147,7 +147,8 @@ def curve_of(tag: str) -> tuple[str, int] | None:
     return (variant, int(n)) if sep and n.isdigit() else None
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`, see the ensembles below)",
+    "baseline": "one fit of the default preset (1,000-episode recording with the camera pitched 48-58 degrees down, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`, see the ensembles below)",
+    "pitch39": "as `baseline` on recordings with the previous camera, pitched 32-46 degrees down (same sim seeds: same objects and episodes), whose view loses an object's foot within about 0.5 m",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
     "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
@@ -181,6 +182,8 @@ def recording(name: str, preset: str = "default", variant: str = "") -> Path:
         suffix, sim, _ = RECIPES[variant]
         folder, extra = f"{folder}_{suffix}", [*extra, *sim]
     root = ROOT / folder
+    while not (root / "meta" / "info.json").is_file() and (root.parent / f".{root.name}.chunks").is_dir():
+        time.sleep(10)  # another benchmark process is recording it
     if not (root / "meta" / "info.json").is_file():
         cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root), "--seed", str(seed),
                "--workers", "2", "--quiet", *(["--episodes", str(episodes)] if episodes else []), *extra]
@@ -273,6 +276,19 @@ def rule_scores(model, train, sets: dict, batch_size: int) -> dict:
     return out
 
 
+def unflagged_error(model, frames, batch_size: int) -> dict:
+    """The frame group error (eq. 62) of the frames the out-of-distribution flag passes, and the
+    share it passes: a flag worth trusting leaves frames no worse than the familiar ones."""
+    from cap_torch import inference
+
+    data = frame_tensors(frames, model.config)
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    pred = inference.joint_map(log_post, logits)[0].numpy() > 0.5
+    wrong = ((pred != (data.gt_affordance.numpy() > 0.5)) & data.gt_mask.numpy()).any(1)
+    kept = ~model.out_of_distribution(data.images, batch_size=batch_size).numpy()
+    return {"group_error": float(wrong[kept].mean()) if kept.any() else float("nan"), "passed": float(kept.mean())}
+
+
 def oracle(train, frames, model_cfg) -> dict:
     """The floor of any prediction through the category alone: the true category and that
     category's majority affordances on the training frames (:func:`category_rule`). Its frame
@@ -335,12 +351,37 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
     fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[:EXCEPTION_FRAMES])
     result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
+    result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
     result["affordance_correlation"] = float(model.affordance_correlation)
     result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
     return result
+
+
+def rescore(variants, learners, seeds, preset: str) -> None:
+    """Add the per-variant / per-distance figures and the unflagged-frame error to cached runs from
+    their kept models (inference only; the rest of each run's figures stays as measured)."""
+    from cap_torch.models import CAPModel
+
+    cfg = load_config(JobConfig, "train", preset)
+    for variant in variants:
+        for learner in learners:
+            for seed in seeds:
+                path, folder = CACHE / variant / f"{learner}-seed{seed}.json", MODELS / variant / f"{learner}-seed{seed}"
+                if not (path.is_file() and folder.is_dir()):
+                    continue
+                result = json.loads(path.read_text())
+                model = CAPModel.from_pretrained(folder).eval()
+                train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
+                sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+                bs = cfg.fit.eval_batch_size
+                result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
+                result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+                result["affordance_correlation"] = float(model.affordance_correlation)
+                write_text_atomic(path, json.dumps(result, indent=1, default=float))
+                print(f"rescored {variant} {learner} seed {seed}", flush=True)
 
 
 def kept_models(pairs, learner: str) -> list:
@@ -721,6 +762,8 @@ def main() -> None:
     ap.add_argument("--config", default="default")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per training (1 when two benchmarks share the cores)")
     ap.add_argument("--report", action="store_true", help="only write the report from the cache")
+    ap.add_argument("--no-report", action="store_true", help="train and score only (several benchmark processes at once)")
+    ap.add_argument("--rescore", action="store_true", help="add the rule-breaking and unflagged-frame figures to cached runs from their kept models")
     ap.add_argument("--ensemble", action="store_true",
                     help="pool the kept models of --seeds of each --variants and --learners (no training)")
     ap.add_argument("--split-ensemble", action="store_true",
@@ -728,7 +771,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.split_ensemble:
+    if args.rescore:
+        rescore(args.variants, args.learners, args.seeds, args.config)
+    elif args.split_ensemble:
         split_ensemble(args.variants, args.learners, args.seeds, args.config)
     elif args.ensemble:
         for v in args.variants:
@@ -742,6 +787,8 @@ def main() -> None:
                   f"{100 * _get(r, 'new', 'frame', 'average'):.1f}/{100 * _get(r, 'new', 'frame', 'group'):.1f}/"
                   f"{100 * _get(r, 'new', 'frame', 'category'):.1f}%, object group {100 * _get(r, 'new', 'object', 'group'):.1f}%, "
                   f"ECE {r['raw']['new']['ece']:.3f} -> {r['calibrated']['new']['ece']:.3f}, {r['train_frames_per_s']:.0f} frames/s", flush=True)
+    if args.no_report:
+        return
     print(f"wrote {report(Path(args.out))}")
     rows = load_cache()
     print(table(rows, [v for v in [*VARIANTS, *LABELS] if v in rows]))
