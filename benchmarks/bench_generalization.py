@@ -361,9 +361,12 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
 
 
 def rescore(variants, learners, seeds, preset: str) -> None:
-    """Add the per-variant / per-distance figures and the unflagged-frame error to cached runs from
-    their kept models (inference only; the rest of each run's figures stays as measured)."""
+    """Refit the track fusion (the frame correlation and the affordance evidence, on the
+    validation objects; the temperatures stay) of cached runs' kept models, then score them
+    again: the calibrated figures, the per-variant / per-distance figures and the unflagged-frame
+    error (inference only; the raw figures and the training stay as measured)."""
     from cap_torch.models import CAPModel
+    from cap_torch.models.calibration import fit_affordance_fusion, fit_track_correlation
 
     cfg = load_config(JobConfig, "train", preset)
     for variant in variants:
@@ -374,9 +377,20 @@ def rescore(variants, learners, seeds, preset: str) -> None:
                     continue
                 result = json.loads(path.read_text())
                 model = CAPModel.from_pretrained(folder).eval()
-                train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
+                train, val, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
                 sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
                 bs = cfg.fit.eval_batch_size
+                vdata = frame_tensors(val, model.config)
+                model.affordance_correlation.fill_(1.0)
+                fit_track_correlation(model, vdata, batch_size=bs)
+                fit_affordance_fusion(model, vdata, batch_size=bs)
+                for name, frames in sets.items():
+                    scored = score(model, frames, bs)
+                    scored.pop("log_p_z", None)
+                    scored.pop("feature_score")
+                    result["calibrated"][name] = scored
+                result["track_correlation"] = float(model.track_correlation)
+                model.save_pretrained(folder)
                 result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
                 result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
                 result["affordance_correlation"] = float(model.affordance_correlation)
@@ -685,13 +699,16 @@ def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[s
     return lines
 
 
-#: Where the rows of the earlier ablation stand (their runs were not kept under version control).
+#: Where the rows of the earlier ablations stand (their runs are no longer on this page).
 EARLIER = (
-    "The rows measured on the earlier defaults, whose runs this page no longer holds (weight EMA, weight decay, zoom, "
-    "depth, residual blocks, dropout, the hue range, 2,400 steps, batch 128, an 80% split, avg+max pooling, "
-    "affordance-only dimensions, the 287-episode recording), are on this page as of commit 25e2635 "
-    "(`git show 25e2635:docs/results/generalization.md`); their overrides are the `PLAIN` rows of `VARIANTS`, "
-    "so `--variants long batch128 split80 ...` measures them again on today's code."
+    "The rows measured with the previous camera (pitched 32-46 degrees down) on another machine's recordings, "
+    "with the averaged track fusion: the ablation of the direct term and the value weights, 1,200 against 2,400 "
+    "steps, the ensembles, 128-pixel frames, mirrored test frames, the learning curve, are on this page as of "
+    "commit 5420410 (`git show 5420410:docs/results/generalization.md`; their runs under "
+    "`docs/results/generalization_runs/` at that commit). The rows of the defaults before those (weight EMA, "
+    "weight decay, zoom, depth, residual blocks, dropout, the hue range, batch 128, an 80% split, avg+max "
+    "pooling, affordance-only dimensions) are there as of commit 25e2635. `VARIANTS` keeps their overrides, "
+    "so `--variants plain steps1200 ...` measures them again on today's camera."
 )
 
 

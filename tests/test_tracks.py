@@ -190,3 +190,15 @@ def test_affordance_evidence_rejects_a_prior_of_the_wrong_shape_or_correlation()
         inference.fuse_tracks(log_post, logits, torch.zeros(3), affordance_prior=torch.zeros(3, 2), affordance_correlation=0.5)
     with pytest.raises(CapError, match="affordance_correlation"):
         inference.fuse_tracks(log_post, logits, torch.zeros(3), affordance_prior=torch.zeros(2, 2), affordance_correlation=1.5)
+
+
+def test_track_nll_is_finite_where_a_confident_track_rounds_to_certainty():
+    from cap_torch.models.calibration import track_nll
+
+    # 30 confident frames fused as independent: p(a) rounds to 1 in float32 on the unmeasured affordance
+    logits = torch.full((30, 1, 2), 25.0)
+    targets = torch.tensor([[1.0, 0.0]]).expand(30, 2)
+    mask = torch.tensor([[True, False]]).expand(30, 2)
+    nll = track_nll(torch.zeros(30, 1), logits, torch.zeros(30), targets, mask, correlation=0.0,
+                    affordance_prior=torch.zeros(1, 2), affordance_correlation=0.0)
+    assert np.isfinite(nll) and nll == pytest.approx(0.0, abs=1e-9)

@@ -97,10 +97,11 @@ def track_nll(log_post, logits, track, targets, mask, **fusion) -> float:
     from cap_torch import inference
 
     ids, fp, fl = inference.fuse_tracks(log_post, logits, track, **fusion)
-    p = inference.marginal(fp, fl).clamp(1e-12, 1 - 1e-12)[torch.searchsorted(ids, torch.as_tensor(track).long())]  # (B, K)
-    y, m = torch.as_tensor(targets, dtype=p.dtype), torch.as_tensor(mask).to(p.dtype)
-    ll = torch.where(y > 0.5, p.log(), (1 - p).log())
-    return float(-(ll * m).sum() / m.sum().clamp_min(1))
+    # in float64: a confident track's p rounds to 1 in float32, and 0 * log(0) would be NaN
+    p = inference.marginal(fp.double(), fl.double()).clamp(1e-12, 1 - 1e-12)[torch.searchsorted(ids, torch.as_tensor(track).long())]  # (B, K)
+    y, m = torch.as_tensor(targets, dtype=p.dtype), torch.as_tensor(mask).bool()
+    ll = torch.where(m, torch.where(y > 0.5, p.log(), torch.log1p(-p)), 0.0)
+    return float(-ll.sum() / m.sum().clamp_min(1))
 
 
 def _choose(scores: list[float]) -> float:
