@@ -82,8 +82,8 @@ RECORDINGS = {
 #: its own camera, so a camera variant shares it).
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     "res128": ("128", ["--image_size=128"], ("default", "new", "shifted", "many")),
-    # the camera before it was pitched down to keep the objects' bases in view
-    "pitch39": ("pitch39", ["--camera_pitch_deg=32,46"], ("default", "new", "many")),
+    # the camera pitched down to keep the approached object's foot in view to about 0.2 m
+    "pitch53": ("pitch53", ["--camera_pitch_deg=48,58"], ("default", "new", "many")),
 }
 #: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
@@ -108,7 +108,7 @@ VARIANTS: dict[str, list[str]] = {
     # 128-pixel frames folded 2x2 into channels: the encoder's maps keep their 64-pixel sizes;
     # the shift augmentation keeps its share of the frame
     "res128": [*SHORT, "--model.unshuffle=2", "--model.augment.shift=8"],
-    "pitch39": [],
+    "pitch53": [],
     "mirror": [*SHORT, "--model.test_mirror=true"],
     "dims": [*SHORT, "--model.embed_dim=32", "--model.category_dim=16"],
     "shared_heads": [*SHORT, *PLAIN, "--model.shared_heads=true"],
@@ -147,8 +147,8 @@ def curve_of(tag: str) -> tuple[str, int] | None:
     return (variant, int(n)) if sep and n.isdigit() else None
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "one fit of the default preset (1,000-episode recording with the camera pitched 48-58 degrees down, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`, see the ensembles below)",
-    "pitch39": "as `baseline` on recordings with the previous camera, pitched 32-46 degrees down (same sim seeds: same objects and episodes), whose view loses an object's foot within about 0.5 m",
+    "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`)",
+    "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
     "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",

@@ -97,11 +97,11 @@ class SimConfig:
     camera_height: float = 1.2
     """Camera height above the floor (m)."""
 
-    camera_pitch_deg: tuple[float, float] = (48.0, 58.0)
-    """Range of the camera's downward pitch per episode (degrees). Pitched this far down, the
-    camera keeps the foot of the approached object in view until the robot is about 0.2 m from
-    it, where the cues of its exceptions are (a bolted box's brackets, a chair's legs or caster
-    base); at 32-46 degrees the foot left the image below 0.5 m, in most labelled frames."""
+    camera_pitch_deg: tuple[float, float] = (32.0, 46.0)
+    """Range of the camera's downward pitch per episode (degrees). Pitched 48-58 degrees down, the
+    camera keeps the approached object's foot (a bolted box's brackets, a chair's legs) in view
+    down to about 0.2 m instead of 0.5 m, but on new objects that gained nothing (one seed:
+    `pitch53` in docs/results/generalization.md), so the default keeps the wider view."""
 
     camera_noise_std: float = 4.0
     """Standard deviation of the Gaussian pixel noise added to every frame (0..255 scale)."""
