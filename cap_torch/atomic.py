@@ -7,7 +7,7 @@ import contextlib
 import errno
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from cap_torch.errors import CapError
@@ -87,12 +87,21 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` through a hidden temporary file and ``os.replace``, so a
     reader never sees a half-written file; creates the parent folder if needed. A failed write
     (a full disk) leaves the old file as it was and raises a :class:`CapError`."""
+    return _replace(path, lambda tmp: tmp.write_text(text))
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """:func:`write_text_atomic` for bytes (a picture)."""
+    return _replace(path, lambda tmp: tmp.write_bytes(data))
+
+
+def _replace(path: str | Path, fill: Callable[[Path], object]) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with os_errors(path, "free some space and run the command again"):
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(text)
+            fill(tmp)
             os.replace(tmp, path)
     finally:
         with contextlib.suppress(OSError):
