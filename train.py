@@ -9,7 +9,7 @@ train (resuming from runs/NAME/.../checkpoints/last when present; ``jobs`` fits 
 worker processes; a learner named in ``members`` is a pool of that many fits), keep the
 selected model and score it on the test split; 4. write eval.json / eval.md and print the
 comparison.
-Outputs: runs/NAME/{model (safetensors + model.onnx), checkpoints/last, tb/, eval.json, eval.md}; baselines under
+Outputs: runs/NAME/{model (safetensors + model.onnx, card README.md + predictions.png), checkpoints/last, tb/, eval.json, eval.md}; baselines under
 runs/NAME/<learner>/. A pooled learner's fits are under <its folder>/members/member<m>/, and its
 model/ holds the pool (read it with ``cap_torch.models.load_pretrained``). One process at a time writes a run folder (a second fails at once, naming
 the first's PID), and a checkpoint resumes only the same run: same settings, same dataset
@@ -38,6 +38,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
+from cap_torch.model_card import write_card
 from cap_torch.models import JobConfig
 from cap_torch.models.learners import train_learners
 from cap_torch.models.training import frame_tensors
@@ -211,10 +212,13 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
     payload = {"config": to_dict(cfg), "identity": identity, "n_frames": {"train": len(train), "val": len(val), "test": len(test)}, "results": results}
     write_text_atomic(run_dir / "eval.json", json.dumps(payload, indent=2, default=float))
     write_text_atomic(run_dir / "eval.md", f"# Test error, run {cfg.name}\n\n{table}\n\n{rules_tables(results)}\n")
+    card = write_card(results[cfg.learners[0]]["model"], cfg=cfg, identity=identity, n_frames=payload["n_frames"], table=table,
+                      test=test, train=train)
     print("\n" + table + "\n")
     print(f"model:       {results[cfg.learners[0]]['model']}")
     print(f"logs:        {run_dir / 'tb'}  (tensorboard --logdir {run_dir / 'tb'})")
     print(f"evaluation:  {run_dir / 'eval.json'}, {run_dir / 'eval.md'}")
+    print(f"model card:  {card}")
 
 
 if __name__ == "__main__":
