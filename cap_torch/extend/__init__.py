@@ -17,9 +17,10 @@ P(a^k | c) for every affordance and, on a CA-full model, classifiers where its l
 chosen on validation the same way), leaving every other category's parameters as they were.
 
 The new folder holds the model (a pool stays a pool), its ONNX export when the source had one,
-and the source's model card ``README.md`` with a section appended: what was learned, from which
-dataset and how many frames, and the test figures on held-out objects. It is written next to
-``--out`` and renamed into place, so a failure leaves nothing; ``--out`` must not exist.
+the source's model card ``README.md`` with a section appended (what was learned, from which
+dataset and how many frames, and the test figures on held-out objects) and the card's picture
+``predictions.png`` when the source has one. It is written next to ``--out`` and renamed into
+place, so a failure leaves nothing; ``--out`` must not exist.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import argparse
 import copy
 import json
 import math
+import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +40,7 @@ import torch
 from cap_torch import inference
 from cap_torch.errors import CapError
 from cap_torch.extend.card import card_section, first_card, percent
+from cap_torch.model_card import FIGURE
 
 #: Train / validation / test fractions of the dataset's objects.
 SPLIT = (0.6, 0.2, 0.2)
@@ -356,9 +359,13 @@ def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: i
     card = old_card.read_text() if old_card.is_file() and not old_card.is_symlink() else first_card(source.model)
     card = card.rstrip("\n") + "\n\n" + card_section(record, len(extensions), source.path, dataset, dataset_identity(dataset), seed)
 
+    figure = source.path / FIGURE  # the card's picture (train.py's predictions), a plain file only
+
     def fill(tmp: Path) -> None:
         model.save_pretrained(tmp, extra=_finite(extra))
         (tmp / "README.md").write_text(card)
+        if figure.is_file() and not figure.is_symlink():
+            shutil.copyfile(figure, tmp / FIGURE)
         if (source.path / "model.onnx").is_file():
             export_onnx(model, tmp / "model.onnx", check=False)
             check_export(model, tmp / "model.onnx", images)  # a failure writes nothing
