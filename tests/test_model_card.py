@@ -14,15 +14,15 @@ from cap_torch.errors import run_cli
 
 @pytest.fixture(scope="module")
 def smoke_run(tiny_dataset, tmp_path_factory):  # noqa: F811
-    """train.py's smoke preset on two of the tiny dataset's three affordances (the third is left
-    for extend to learn), CA-full then DP, in this process."""
+    """train.py's smoke preset (CA-full alone) on two of the tiny dataset's three affordances
+    (the third is left for extend to learn), in this process."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
     out = tmp_path_factory.mktemp("card")
-    args = ["--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={out}", "--learners=ca_full,dp",
+    args = ["--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={out}", "--learners=ca_full",
             "--model.affordances=traversable,movable", "--fit.num_threads=1", "--jobs=1"]
     assert run_cli(train.main, args) == 0
     return out / "smoke"
@@ -73,11 +73,12 @@ def test_extend_appends_its_section_and_keeps_the_card(smoke_run, tmp_path, caps
     assert (out / model_card.FIGURE).read_bytes() == (src / model_card.FIGURE).read_bytes()  # the card's picture came along
 
 
-def test_a_dp_model_is_drawn_without_categories(smoke_run, tiny_dataset, tmp_path):  # noqa: F811
+def test_a_dp_model_is_drawn_without_categories(tiny_dataset, tmp_path):  # noqa: F811
     from cap_torch.data import load_frames
-    from cap_torch.models import load_pretrained
+    from cap_torch.models import CAPModel, ModelConfig
 
-    dp = load_pretrained(smoke_run / "dp" / "model")
+    dp = CAPModel(ModelConfig(learner="dp", affordances=("traversable", "movable"), image_size=16, channels=(4, 8),
+                              blocks_per_stage=0, embed_dim=3)).eval()
     path = model_card.predictions_figure(dp, load_frames(tiny_dataset), tmp_path / "dp.png", n=3)
     w, h = model_card.figure_inches(3, 2, has_categories=False)
     assert png_size(path) == (round(w * model_card.DPI), round(h * model_card.DPI))
