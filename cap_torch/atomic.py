@@ -83,16 +83,39 @@ def os_errors(path: str | Path, then: str) -> Iterator[None]:
         raise write_error(path, cause, then) from None
 
 
+def _create_new(path: Path) -> int:
+    """A descriptor on a file this call creates at ``path``: never an existing file, never
+    through a link (a link planted at the name makes ``O_EXCL`` fail rather than be followed)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(path)  # a leftover of a writer that was killed, or a link planted at the name
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
 def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` through a hidden temporary file and ``os.replace``, so a
     reader never sees a half-written file; creates the parent folder if needed. A failed write
-    (a full disk) leaves the old file as it was and raises a :class:`CapError`."""
+    (a full disk) leaves the old file as it was and raises a :class:`CapError`.
+
+    The temporary file is created anew (``O_EXCL | O_NOFOLLOW``) and renamed over ``path``,
+    which replaces a link at ``path`` rather than writing into what it points to."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with os_errors(path, "free some space and run the command again"):
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(text)
+            if path.is_dir() and not path.is_symlink():
+                raise CapError(f"cannot write {path}: a folder of that name is in the way; move it or choose another output folder")
+            fd = _create_new(tmp)
+            try:
+                _write_all(fd, text.encode())
+            finally:
+                os.close(fd)
             os.replace(tmp, path)
     finally:
         with contextlib.suppress(OSError):
