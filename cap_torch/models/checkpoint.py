@@ -20,6 +20,7 @@ import json
 import math
 import os
 import shutil
+import stat
 import struct
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -42,6 +43,9 @@ WEIGHTS_FILE = "model.safetensors"
 BEST_FILE = "best.safetensors"
 STATE_FILE = "training_state.pt"
 
+
+#: A model's ``config.json`` holds its settings and a little metadata: a few kilobytes.
+MAX_CONFIG_BYTES = 1 << 20
 
 #: What to do after a failed checkpoint write; the previous folder is still in place.
 RESUME_HINT = "the previous folder is kept; free some space and run again with --resume=true to continue"
@@ -113,14 +117,23 @@ def config_json(model, extra: Mapping[str, Any] | None = None) -> dict[str, Any]
     }
 
 
+def weights_metadata(model) -> dict[str, str]:
+    """The safetensors metadata of ``model``'s weights: the format, and the affordance and
+    category names in the order of the weights' rows, so that a ``config.json`` whose names were
+    reordered since is caught on loading (:func:`check_names`)."""
+    cfg = model.config
+    return {"format": FORMAT, "affordances": json.dumps(list(cfg.affordances)), "categories": json.dumps(list(cfg.categories))}
+
+
 def save_model(model, path: str | Path, *, extra: Mapping[str, Any] | None = None) -> Path:
     """Write ``config.json`` + ``model.safetensors`` for ``model`` into ``path``."""
     state = _state_for_disk(model)
     meta = config_json(model, extra)
+    names = weights_metadata(model)
 
     def write(tmp: Path) -> None:
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
-        save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT})
+        save_file(state, str(tmp / WEIGHTS_FILE), metadata=names)
 
     return write_folder_atomic(path, write, then="nothing was replaced; free some space and run the command again")
 
@@ -135,9 +148,12 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
         raise CapError(f"{path} holds an ensemble of models; load it with cap_torch.models.load_pretrained")
     if not cfg_path.is_file() or not (path / WEIGHTS_FILE).is_file():
         raise CapError(f"{path} is not a cap_torch checkpoint: it needs {CONFIG_FILE} and {WEIGHTS_FILE}")
+    if cfg_path.stat().st_size > MAX_CONFIG_BYTES:
+        raise CapError(f"{cfg_path} is {cfg_path.stat().st_size} bytes, past the {MAX_CONFIG_BYTES} a model's settings take; "
+                       "it is damaged: re-export the model or train it again")
     try:
         meta = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise CapError(f"{cfg_path} is corrupt ({brief(exc)}); re-export the model or train it again") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CapError(f"{cfg_path} is not a {FORMAT} config (format={meta.get('format') if isinstance(meta, dict) else None!r})")
@@ -166,13 +182,25 @@ def read_header(file: str | Path) -> dict[str, tuple[int, ...]]:
 
     Reads only the header: a damaged or hostile file is refused before any tensor is read.
     """
+    return _parse_header(file)[0]
+
+
+def read_metadata(file: str | Path) -> dict[str, str]:
+    """The ``__metadata__`` table of a safetensors file's header (empty when it has none)."""
+    return _parse_header(file)[1]
+
+
+def _parse_header(file: str | Path) -> tuple[dict[str, tuple[int, ...]], dict[str, str]]:
     file = Path(file)
 
     def bad(why: str) -> CapError:
         return CapError(f"{file} is corrupt or truncated ({why}); restore it or train again")
 
     try:
-        size = file.stat().st_size
+        st = file.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise bad("not a regular file")
+        size = st.st_size
         with open(file, "rb") as f:
             head = f.read(8)
             if len(head) < 8:
@@ -191,6 +219,9 @@ def read_header(file: str | Path) -> dict[str, tuple[int, ...]]:
         raise bad("the header is not a table")
     data_bytes = size - 8 - n
     shapes: dict[str, tuple[int, ...]] = {}
+    metadata = header.get("__metadata__") or {}
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise bad("the header's metadata is not a table of strings")
     for name, entry in header.items():
         if name == "__metadata__":
             continue
@@ -204,7 +235,60 @@ def read_header(file: str | Path) -> dict[str, tuple[int, ...]]:
         if not begin <= end <= data_bytes or end - begin != want:
             raise bad(f"tensor {name!r} of shape {shape} does not fit bytes {begin}..{end} of {data_bytes}")
         shapes[name] = tuple(shape)
-    return shapes
+    return shapes, metadata
+
+
+def check_names(file: Path, cfg: ModelConfig, cfg_path: Path) -> None:
+    """Refuse ``file`` when the affordance or category names its metadata records (in the order
+    of the weights' rows) differ from ``cfg``'s: reordered names would swap the predictions."""
+    meta = read_metadata(file)
+    for key in ("affordances", "categories"):
+        if key not in meta:
+            continue  # written before the names were recorded: nothing to compare with
+        try:
+            stored = json.loads(meta[key])
+        except (json.JSONDecodeError, RecursionError):
+            raise CapError(f"{file} is corrupt (its metadata {key!r} is not JSON); restore it or train again") from None
+        if stored != list(getattr(cfg, key)):
+            raise CapError(f"{cfg_path}: model.{key}={list(getattr(cfg, key))} but {file.name} holds the weights of "
+                           f"{stored} in that order; the names do not match the weights: restore config.json or train again")
+
+
+#: Buffers whose value may be -inf: a threshold of -inf flags nothing (no threshold fitted).
+_MAY_BE_MINUS_INF = ("ood_threshold", "ood_feature_threshold")
+#: Buffers with a range: ``name -> (low, high, low_open)``.
+_RANGES = {"category_temperature": (0.0, math.inf, True), "affordance_temperature": (0.0, math.inf, True),
+           "track_correlation": (0.0, 1.0, False)}
+
+
+def check_values(file: Path, tensors: Mapping[str, torch.Tensor], model: torch.nn.Module) -> None:
+    """Refuse weights stored as integers or booleans where the model has floating point ones,
+    any NaN or infinite weight (a threshold may be -inf: it flags nothing), and temperatures or
+    a frame correlation out of their range, naming the file, the tensor and the value."""
+    want = model.state_dict()
+    for name, t in tensors.items():
+        if name not in want:
+            continue
+        if want[name].is_floating_point() and not t.is_floating_point():
+            raise CapError(f"{file}: tensor {name!r} is stored as {str(t.dtype).removeprefix('torch.')}, but weights are "
+                           "floating point; the file is damaged or not a cap_torch model: restore it or train again")
+        if not t.is_floating_point():
+            continue
+        ok = torch.isfinite(t)
+        if name.rsplit(".", 1)[-1] in _MAY_BE_MINUS_INF:
+            ok |= t == -math.inf
+        if not bool(ok.all()):
+            bad = t[~ok]
+            raise CapError(f"{file}: tensor {name!r} holds {bad.numel()} non-finite value(s) (first {float(bad[0])}); "
+                           "predictions from it would be NaN: restore the file or train again")
+        limits = _RANGES.get(name.rsplit(".", 1)[-1])
+        if limits is not None and t.numel():
+            low, high, low_open = limits
+            bad = t[(t <= low if low_open else t < low) | (t > high)]
+            if bad.numel():
+                interval = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+                raise CapError(f"{file}: tensor {name!r} holds {float(bad[0])!r}, outside {interval}; the file is damaged: "
+                               "restore it or train again")
 
 
 #: Settings that make the model build one module per unit, with the most a checkpoint may
@@ -260,7 +344,9 @@ def load_weights(file: Path, model: torch.nn.Module, map_location: str = "cpu") 
     """Load a safetensors file into ``model``, refusing missing, extra or reshaped tensors
     (checked from the header, before the tensors are read)."""
     check_shapes(file, {k: tuple(v.shape) for k, v in model.state_dict().items()})
-    model.load_state_dict(_load_tensors(file, map_location))
+    tensors = _load_tensors(file, map_location)
+    check_values(file, tensors, model)
+    model.load_state_dict(tensors)
 
 
 def load_model(path: str | Path, *, map_location: str = "cpu"):
@@ -274,8 +360,11 @@ def load_model(path: str | Path, *, map_location: str = "cpu"):
     path = Path(path)
     cfg, _ = read_config(path)
     check_shapes(path / WEIGHTS_FILE, expected_shapes(cfg, path / CONFIG_FILE))
+    check_names(path / WEIGHTS_FILE, cfg, path / CONFIG_FILE)
     model = CAPModel(cfg)
-    model.load_state_dict(_load_tensors(path / WEIGHTS_FILE, map_location))
+    tensors = _load_tensors(path / WEIGHTS_FILE, map_location)
+    check_values(path / WEIGHTS_FILE, tensors, model)
+    model.load_state_dict(tensors)
     return model.to(map_location).eval()
 
 
@@ -291,11 +380,12 @@ def save_checkpoint(
     state = _state_for_disk(model)
     best = {k: v.detach().cpu().contiguous().clone() for k, v in best_state.items()}
     meta = config_json(model, extra)
+    names = weights_metadata(model)
 
     def write(tmp: Path) -> None:
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
-        save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT})
-        save_file(best, str(tmp / BEST_FILE), metadata={"format": FORMAT})
+        save_file(state, str(tmp / WEIGHTS_FILE), metadata=names)
+        save_file(best, str(tmp / BEST_FILE), metadata=names)
         torch.save(dict(training_state), tmp / STATE_FILE)
 
     return write_folder_atomic(path, write)
@@ -308,10 +398,12 @@ def load_checkpoint(path: str | Path, model, *, map_location: str = "cpu") -> tu
     ``meta`` with its own settings before calling this.
     """
     path = Path(path)
-    _, meta = read_config(path)
+    cfg, meta = read_config(path)
+    check_names(path / WEIGHTS_FILE, cfg, path / CONFIG_FILE)
     load_weights(path / WEIGHTS_FILE, model, map_location)
     if (path / BEST_FILE).is_file():
         check_shapes(path / BEST_FILE, {k: tuple(v.shape) for k, v in model.state_dict().items()})
+        check_names(path / BEST_FILE, cfg, path / CONFIG_FILE)
     try:
         best = load_file(str(path / BEST_FILE), device=map_location)
         state = torch.load(path / STATE_FILE, map_location=map_location, weights_only=True)
@@ -319,4 +411,5 @@ def load_checkpoint(path: str | Path, model, *, map_location: str = "cpu") -> tu
         raise CapError(f"training checkpoint {path} is incomplete ({exc.filename} missing); delete it to start over") from None
     except Exception as exc:  # an unpickling refusal or a truncated file
         raise CapError(f"training checkpoint {path} is corrupt ({brief(exc)}); delete it to start over") from None
+    check_values(path / BEST_FILE, best, model)
     return best, state, meta

@@ -35,6 +35,7 @@ from torch import nn
 
 from cap_torch.atomic import brief
 from cap_torch.errors import CapError
+from cap_torch.models.calibration import LIMIT
 
 FORMAT = "cap_torch.CAPEnsemble"
 FORMAT_VERSION = 1
@@ -153,39 +154,134 @@ class CAPEnsemble(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | Path, *, map_location: str = "cpu") -> CAPEnsemble:
-        """Load a folder written by :meth:`save_pretrained` (no pickles are read)."""
+        """Load a folder written by :meth:`save_pretrained` (no pickles are read).
+
+        Everything ``ensemble.json`` claims is checked before it is used: at most
+        :data:`MAX_MEMBERS` distinct member folders, each a real folder inside ``path`` (a link
+        to another run's model is refused), the config they share, temperatures finite and
+        within the range calibration fits, one per affordance, and the frame correlation in [0, 1].
+        """
         from cap_torch.models.checkpoint import load_model
 
         path = Path(path)
         file = path / ENSEMBLE_FILE
-        try:
-            meta = json.loads(file.read_text())
-        except FileNotFoundError:
-            raise CapError(f"{path} is not an ensemble folder: it has no {ENSEMBLE_FILE}") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CapError(f"{file} is corrupt ({brief(exc)}); save the ensemble again") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise CapError(f"{file} is not a {FORMAT} file (format={meta.get('format') if isinstance(meta, dict) else None!r})")
-        if not isinstance(meta.get("format_version"), int) or meta["format_version"] > FORMAT_VERSION:
-            raise CapError(f"{file} has format_version={meta.get('format_version')!r}; this cap_torch reads up to {FORMAT_VERSION}")
-        names = meta.get("members")
-        if not isinstance(names, list) or not names or not all(isinstance(n, str) and n and "/" not in n and not n.startswith(".")
-                                                              for n in names):
-            raise CapError(f"{file}: 'members' must list the member folders' names, got {names!r}")
-        ens = cls([load_model(path / n, map_location=map_location) for n in names])
-        try:
-            ens.category_temperature.fill_(float(meta["category_temperature"]))
-            ens.affordance_temperature.copy_(torch.as_tensor(meta["affordance_temperature"], dtype=torch.float32))
-            ens.track_correlation.fill_(float(meta["track_correlation"]))
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise CapError(f"{file}: the pool's temperatures or track correlation are missing or malformed ({brief(exc)})") from None
+        meta = _read_meta(file)
+        names = _member_names(file, meta.get("members"))
+        members = [_member_folder(path, n) for n in names]
+        ens = cls([load_model(m, map_location=map_location) for m in members])
+        stored = meta.get("model")
+        if stored is not None:
+            from cap_torch.config import to_dict
+
+            mine = to_dict(ens.config)
+            if not isinstance(stored, dict) or stored != mine:
+                keys = sorted(k for k in mine if not isinstance(stored, dict) or stored.get(k) != mine[k]) or ["model"]
+                k = keys[0]
+                raise CapError(f"{file}: 'model.{k}' is {stored.get(k) if isinstance(stored, dict) else stored!r} but the members' "
+                               f"config.json say {mine.get(k)!r}; the pool's files do not belong together, save it again")
+        k = ens.config.n_affordances
+        t_c = _number(file, "category_temperature", meta.get("category_temperature"), *TEMPERATURE_RANGE)
+        t_a = meta.get("affordance_temperature")
+        if not isinstance(t_a, list) or len(t_a) != k:
+            raise CapError(f"{file}: 'affordance_temperature' must list {k} numbers (one per affordance "
+                           f"{list(ens.affordances)}), got {_show(t_a)}")
+        t_a = [_number(file, f"affordance_temperature[{i}]", v, *TEMPERATURE_RANGE) for i, v in enumerate(t_a)]
+        rho = _number(file, "track_correlation", meta.get("track_correlation"), 0.0, 1.0)
+        ens.category_temperature.fill_(t_c)
+        ens.affordance_temperature.copy_(torch.tensor(t_a, dtype=torch.float32))
+        ens.track_correlation.fill_(rho)
         return ens.to(map_location).eval()
+
+
+#: The most member folders a pool may name (a pool of a few fits is the use; past this the file
+#: is damaged or hostile, and loading it would take minutes and gigabytes).
+MAX_MEMBERS = 64
+#: ``ensemble.json`` holds the pool's numbers, names and settings: a few kilobytes.
+MAX_META_BYTES = 1 << 20
+#: Temperatures as calibration fits them (:data:`cap_torch.models.calibration.LIMIT`), with
+#: float32 rounding; 0, negative, NaN or infinite ones would give NaN or constant probabilities.
+TEMPERATURE_RANGE = (1 / LIMIT * (1 - 1e-6), LIMIT * (1 + 1e-6))
+
+
+def _show(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _read_meta(file: Path) -> dict:
+    import os
+    import stat
+
+    try:
+        st = os.stat(file, follow_symlinks=False)
+    except FileNotFoundError:
+        raise CapError(f"{file.parent} is not an ensemble folder: it has no {ENSEMBLE_FILE}") from None
+    except OSError as exc:
+        raise CapError(f"cannot read {file}: {exc.strerror or brief(exc)}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise CapError(f"{file} is a link; a pool's files are its own, so it is refused: save the ensemble again")
+    if not stat.S_ISREG(st.st_mode):
+        raise CapError(f"{file} is not a regular file; save the ensemble again")
+    if st.st_size > MAX_META_BYTES:
+        raise CapError(f"{file} is {st.st_size} bytes, past the {MAX_META_BYTES} a pool's description takes; it is damaged")
+    try:
+        meta = json.loads(file.read_bytes())
+    except OSError as exc:
+        raise CapError(f"cannot read {file}: {exc.strerror or brief(exc)}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise CapError(f"{file} is corrupt ({brief(exc)}); save the ensemble again") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CapError(f"{file} is not a {FORMAT} file (format={_show(meta.get('format')) if isinstance(meta, dict) else None})")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= FORMAT_VERSION:
+        raise CapError(f"{file} has format_version={_show(version)}; this cap_torch reads 1..{FORMAT_VERSION}")
+    return meta
+
+
+def _member_names(file: Path, names) -> list[str]:
+    if not isinstance(names, list) or not names:
+        raise CapError(f"{file}: 'members' must list the member folders' names, got {_show(names)}")
+    if len(names) > MAX_MEMBERS:
+        raise CapError(f"{file}: 'members' lists {len(names)} folders; a pool has at most {MAX_MEMBERS}, so the file is damaged")
+    for n in names:
+        if not isinstance(n, str) or not n or "/" in n or "\\" in n or "\0" in n or n.startswith(".") or len(n) > 128:
+            raise CapError(f"{file}: 'members' must list the member folders' names, got {_show(n)} among them")
+    seen = set()
+    for n in names:
+        if n in seen:
+            raise CapError(f"{file}: 'members' names {n!r} twice; each fit is pooled once")
+        seen.add(n)
+    return names
+
+
+def _member_folder(path: Path, name: str) -> Path:
+    """``path / name``, refused unless it and its files are the pool's own (no links)."""
+    from cap_torch.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+
+    folder = path / name
+    if folder.is_symlink():
+        raise CapError(f"{folder} is a link (to {folder.readlink()}); a pool's members are its own folders, "
+                       "so a linked one is refused: copy the model there or save the pool again")
+    for f in (CONFIG_FILE, WEIGHTS_FILE):
+        if (folder / f).is_symlink():
+            raise CapError(f"{folder / f} is a link; a pool member's files are its own, so it is refused: save the pool again")
+    return folder
+
+
+def _number(file: Path, key: str, value, low: float, high: float) -> float:
+    """``value`` as a float in ``[low, high]``, else one line naming the file, key and value."""
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
+        raise CapError(f"{file}: {key} is missing or malformed ({_show(value)}): it must be a finite number in [{low:.4g}, {high:.4g}]; "
+                       "the file is damaged, save the ensemble again")
+    return float(value)
 
 
 def load_pretrained(path: str | Path, *, map_location: str = "cpu"):
     """The model in folder ``path``: a :class:`CAPEnsemble` when it holds ``ensemble.json``,
     else a :class:`~cap_torch.models.CAPModel`."""
-    if (Path(path) / ENSEMBLE_FILE).is_file():
+    if (Path(path) / ENSEMBLE_FILE).exists() or (Path(path) / ENSEMBLE_FILE).is_symlink():
         return CAPEnsemble.from_pretrained(path, map_location=map_location)
     from cap_torch.models.checkpoint import load_model
 
