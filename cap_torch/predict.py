@@ -70,6 +70,20 @@ def read_image(path: str | Path, size: int, *, resize: bool = False) -> np.ndarr
     return img
 
 
+def fit_size(images: np.ndarray, size: int, *, resize: bool, source) -> np.ndarray:
+    """A dataset's frames ``(B, H, W, 3)`` at the model's ``size``: as they are, rescaled with
+    ``resize`` (as :func:`read_image` rescales a file), else an error saying so."""
+    import cv2
+
+    if images.shape[1:3] == (size, size):
+        return images
+    if not resize:
+        raise CapError(f"{source} holds {images.shape[2]}x{images.shape[1]} frames but the model takes {size}x{size}; "
+                       "pass --resize to rescale them")
+    return np.stack([cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) for img in images]) if len(images) else \
+        np.zeros((0, size, size, 3), np.uint8)
+
+
 def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
     """Frames ``(B, size, size, 3)`` uint8 and a name per frame from arrays, Frames, files or dataset folders."""
     from cap_torch.data import Frames, load_frames
@@ -86,7 +100,7 @@ def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> t
         if p.is_dir():
             frames = load_frames(p)
             n = len(frames) if not limit else min(limit, len(frames))
-            images.extend(frames.images[:n])
+            images.extend(fit_size(frames.images[:n], size, resize=resize, source=p))
             names.extend(f"{p}#{i}" for i in range(n))
         else:
             images.append(read_image(p, size, resize=resize))
@@ -119,15 +133,31 @@ def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: 
     joint, lp = inference.joint_map(log_post, logits)  # eq. 62, raises past MAX_JOINT_K
     ood = model.out_of_distribution(images).numpy() if getattr(model, "has_categories", False) else None
     cats = tuple(cfg.categories) if getattr(model, "has_categories", False) else ("-",)
-    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood)
+    return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood))
 
 
-def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
+def _finite(pred: Prediction) -> Prediction:
+    """``pred``, unless a probability is NaN or infinite (non-finite weights or temperatures):
+    then an error, since such a prediction says nothing and its ``out_of_distribution`` is false."""
+    n = len(pred.names)
+    for what, arr in (("p(affordance)", pred.probability), ("the joint set's probability", pred.joint_probability),
+                      ("the category posterior", pred.category_posterior)):
+        a = np.asarray(arr, dtype=np.float64).reshape(n, -1)
+        rows = np.flatnonzero(~np.isfinite(a).all(1))
+        if len(rows):
+            i = int(rows[0])
+            raise CapError(f"the model gave {what} = {a[i][~np.isfinite(a[i])][0]} for {pred.names[i]}: its weights or "
+                           "temperatures are not finite; restore the model folder or train again")
+    return pred
+
+
+def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Prediction:
     """One prediction per object track: the frames of each episode of the dataset folders (or
     :class:`cap_torch.data.Frames`) in ``inputs`` fused by :func:`cap_torch.inference.fuse_tracks`
     with the model's calibrated frame correlation, then eqs. 60 and 62. ``limit`` keeps at most
     that many episodes per folder. Only frames that carry a label are used, as in training's
-    splits, when the folder has any: those are the frames that show the episode's object."""
+    splits, when the folder has any: those are the frames that show the episode's object.
+    ``resize`` rescales frames of another size to the model's."""
     from cap_torch.data import Frames, load_frames
 
     cfg = model.config
@@ -142,8 +172,8 @@ def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
     if not parts or not any(len(f) for _, f in parts):
         raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
     log_posts, logits_all, tracks, names = [], [], [], []
-    for i, (_, frames) in enumerate(parts):
-        lp, lg = model.factors(frames.images)
+    for i, (source, frames) in enumerate(parts):
+        lp, lg = model.factors(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
         log_posts.append(lp)
         logits_all.append(lg)
         tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
@@ -157,7 +187,8 @@ def predict_tracks(model, inputs, *, limit: int = 0) -> Prediction:
     prob = inference.marginal(log_post, logits)  # eq. 60 on the fused factors
     joint, lpj = inference.joint_map(log_post, logits)  # eq. 62
     cats = tuple(cfg.categories) if has_cats else ("-",)
-    return Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(), log_post.exp().numpy(), None)
+    return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(),
+                              log_post.exp().numpy(), None))
 
 
 def format_table(pred: Prediction, top: int = 3) -> str:
@@ -194,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors, or an ensemble's ensemble.json + members), e.g. runs/default/model")
     ap.add_argument("inputs", nargs="+", help="image files or LeRobot dataset folders")
     ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
-    ap.add_argument("--resize", action="store_true", help="rescale images of another size to the model's")
+    ap.add_argument("--resize", action="store_true", help="rescale images (files or dataset frames) of another size to the model's")
     ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")
     ap.add_argument("--json", action="store_true", help="print JSON records instead of a table")
     ap.add_argument("--per-episode", action="store_true",
@@ -206,10 +237,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.per_episode:
         if args.measured:
             raise CapError("--measured is not supported with --per-episode; predict the frames one by one to condition on it")
-        pred = predict_tracks(model, args.inputs, limit=args.limit)
+        pred = predict_tracks(model, args.inputs, limit=args.limit, resize=args.resize)
     else:
         pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
-    print(json.dumps(pred.records(), indent=2) if args.json else format_table(pred))
+    print(json.dumps(pred.records(), indent=2, allow_nan=False) if args.json else format_table(pred))  # JSON has no NaN
 
 
 if __name__ == "__main__":
