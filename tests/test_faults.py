@@ -343,7 +343,7 @@ def test_text_write_failure_is_one_line(tmp_path, monkeypatch):
 
     target = tmp_path / "eval.json"
     target.write_text("old")
-    monkeypatch.setattr(Path, "write_text", _enospc)
+    monkeypatch.setattr("cap_torch.atomic._write_all", _enospc)
     with pytest.raises(CapError, match="could not write .*eval.json: the disk is full"):
         write_text_atomic(target, "new")
     monkeypatch.undo()
@@ -814,3 +814,190 @@ def test_two_train_runs_with_one_name_at_once(tiny_dataset, tmp_path):
         first.kill()
         first.wait()
     assert not (tmp_path / "smoke" / "model").exists() and not (tmp_path / "smoke" / "eval.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. planted links, lying model files, label values, dying workers (second round)
+
+
+def _plant_link(tmp_path: Path, at: Path) -> Path:
+    """A file the user keeps, and a link to it planted at ``at``."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    at.parent.mkdir(parents=True, exist_ok=True)
+    at.symlink_to(notes)
+    return notes
+
+
+def test_lock_refuses_a_planted_link_a_fifo_or_a_hard_link(tmp_path):
+    folder = tmp_path / "runs" / "x"
+    notes = _plant_link(tmp_path, lock_path(folder))
+    with pytest.raises(CapError, match=r"\.x\.lock is not a lock file this program made.*rm "):
+        with exclusive(folder, "writer"):
+            pass
+    assert notes.read_text() == "my notes" and lock_path(folder).is_symlink()  # neither written nor removed
+    lock_path(folder).unlink()
+    os.link(notes, lock_path(folder))  # a second name of the user's file
+    with pytest.raises(CapError, match="is not a lock file this program made"):
+        with exclusive(folder, "writer"):
+            pass
+    assert notes.read_text() == "my notes"
+    lock_path(folder).unlink()
+    os.mkfifo(lock_path(folder))
+    with _deadline(10), pytest.raises(CapError, match="is not a lock file this program made"):
+        with exclusive(folder, "writer"):
+            pass
+    lock_path(folder).unlink()
+    with exclusive(folder, "writer"):  # the stale lock of a killed writer is still taken over
+        pass
+
+
+def test_train_and_record_refuse_a_planted_lock_link(tiny_dataset, tmp_path, run_train):
+    notes = _plant_link(tmp_path, tmp_path / "runs" / ".smoke.lock")
+    res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, ".smoke.lock is not a lock file")
+    out = tmp_path / "data" / "ds"
+    _plant_link(tmp_path / "data", lock_path(out))
+    with pytest.raises(CapError, match=r"\.ds\.lock is not a lock file"):
+        rec.record(SIM, out, seed=0, progress=False)
+    assert notes.read_text() == "my notes" and (tmp_path / "data" / "notes.txt").read_text() == "my notes"
+    assert not out.exists()
+
+
+def test_atomic_text_write_never_writes_through_a_link(tmp_path):
+    from cap_torch.atomic import write_text_atomic
+
+    target = tmp_path / "eval.json"
+    notes = _plant_link(tmp_path, target.with_name(f".eval.json.{os.getpid()}.tmp"))  # the temporary file's name
+    write_text_atomic(target, "{}")
+    assert target.read_text() == "{}" and notes.read_text() == "my notes"
+    target.unlink()
+    target.symlink_to(notes)  # a link at the destination is replaced, not written through
+    write_text_atomic(target, "[]")
+    assert not target.is_symlink() and target.read_text() == "[]" and notes.read_text() == "my notes"
+
+
+@pytest.fixture
+def pool(tmp_path):
+    from cap_torch.models.ensemble import CAPEnsemble
+
+    torch.manual_seed(0)
+    return CAPEnsemble([CAPModel(TINY_MODEL), CAPModel(TINY_MODEL)]).save_pretrained(tmp_path / "pool")
+
+
+def test_pool_refuses_linked_members_and_weights(pool, tmp_path):
+    from cap_torch.models import load_pretrained
+
+    other = tmp_path / "other_run_model"
+    shutil.copytree(pool / "member1", other)
+    shutil.rmtree(pool / "member1")
+    (pool / "member1").symlink_to(other)
+    with pytest.raises(CapError, match=r"member1 is a link .*other_run_model.*refused"):
+        load_pretrained(pool)
+    (pool / "member1").unlink()
+    shutil.copytree(other, pool / "member1")
+    (pool / "member1" / "model.safetensors").unlink()
+    (pool / "member1" / "model.safetensors").symlink_to(other / "model.safetensors")
+    with pytest.raises(CapError, match=r"member1/model.safetensors is a link"):
+        load_pretrained(pool)
+    (pool / "member1" / "model.safetensors").unlink()
+    shutil.copy(other / "model.safetensors", pool / "member1" / "model.safetensors")
+    assert len(load_pretrained(pool).members) == 2
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda m: m.update(category_temperature=0), "category_temperature is missing or malformed (0)"),
+    (lambda m: m.update(category_temperature=-1.5), "category_temperature is missing or malformed (-1.5)"),
+    (lambda m: m.update(category_temperature=float("nan")), "category_temperature is missing or malformed (nan)"),
+    (lambda m: m.update(category_temperature=float("inf")), "category_temperature is missing or malformed (inf)"),
+    (lambda m: m.update(category_temperature=True), "category_temperature is missing or malformed (True)"),
+    (lambda m: m["affordance_temperature"].__setitem__(1, 0.0), "affordance_temperature[1] is missing or malformed (0.0)"),
+    (lambda m: m.update(affordance_temperature=[1.0, 1.0]), "'affordance_temperature' must list 3 numbers"),
+    (lambda m: m.update(track_correlation=1.5), "track_correlation is missing or malformed (1.5)"),
+    (lambda m: m.update(members=[f"member{i}" for i in range(3000)]), "lists 3000 folders; a pool has at most 64"),
+    (lambda m: m.update(members=["member0", "member0"]), "names 'member0' twice"),
+    (lambda m: m.update(members=[".."]), "'members' must list"),
+    (lambda m: m["model"].update(affordances=m["model"]["affordances"][::-1]), "'model.affordances' is ['supportive'"),
+    (lambda m: m.update(format_version=True), "format_version=True"),
+])
+def test_pool_numbers_that_lie_end_in_one_line(pool, edit, needle):
+    from cap_torch.models import load_pretrained
+
+    meta = json.loads((pool / "ensemble.json").read_text())
+    edit(meta)
+    (pool / "ensemble.json").write_text(json.dumps(meta))
+    t0 = time.perf_counter()
+    with pytest.raises(CapError) as err:
+        load_pretrained(pool)
+    assert needle in str(err.value) and "ensemble.json" in str(err.value) and "\n" not in str(err.value)
+    assert time.perf_counter() - t0 < 5
+
+
+def test_pool_description_that_is_huge_or_not_a_file_is_refused(pool):
+    from cap_torch.models import load_pretrained
+
+    (pool / "ensemble.json").write_bytes(b" " * (2 << 20))
+    with pytest.raises(CapError, match="past the 1048576"):
+        load_pretrained(pool)
+    (pool / "ensemble.json").unlink()
+    os.mkfifo(pool / "ensemble.json")
+    with _deadline(10), pytest.raises(CapError, match="is not a regular file"):
+        load_pretrained(pool)
+
+
+def test_config_with_reordered_names_is_refused(tmp_path):
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    meta = json.loads((folder / "config.json").read_text())
+    for key in ("affordances", "categories"):
+        edited = json.loads(json.dumps(meta))
+        edited["model"][key] = edited["model"][key][::-1]
+        (folder / "config.json").write_text(json.dumps(edited))
+        with pytest.raises(CapError, match=rf"config.json: model.{key}=.* but model.safetensors holds the weights of"):
+            ckpt.load_model(folder)
+    (folder / "config.json").write_text(json.dumps(meta))
+    assert isinstance(ckpt.load_model(folder), CAPModel)
+
+
+def _rewrite_weights(folder: Path, change) -> None:
+    from safetensors.torch import load_file, save_file
+
+    file = folder / "model.safetensors"
+    state = load_file(str(file))
+    change(state)
+    save_file(state, str(file), metadata=ckpt.read_metadata(file))
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda s: s.update({k: v.round().long() for k, v in s.items() if v.is_floating_point()}), "is stored as int64"),
+    (lambda s: s.update({k: v > 0 for k, v in s.items() if v.is_floating_point()}), "is stored as bool"),
+    (lambda s: next(v for v in s.values() if v.is_floating_point() and v.numel() > 1).view(-1).__setitem__(0, math.nan),
+     "non-finite value(s) (first nan)"),
+    (lambda s: s["affordance_temperature"].fill_(-1.0), "'affordance_temperature' holds -1.0, outside (0, inf]"),
+    (lambda s: s["track_correlation"].fill_(3.0), "'track_correlation' holds 3.0, outside [0, 1]"),
+])
+def test_weights_that_are_not_finite_floats_are_refused(tmp_path, change, needle):
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    _rewrite_weights(folder, change)
+    with pytest.raises(CapError) as err:
+        ckpt.load_model(folder)
+    assert needle in str(err.value) and "model.safetensors: tensor '" in str(err.value)
+
+
+def test_prediction_from_non_finite_weights_is_an_error_and_json_has_no_nan(tmp_path, capsys):
+    from cap_torch.predict import main as predict_main
+    from cap_torch.predict import predict
+
+    model = CAPModel(TINY_MODEL).eval()
+    images = np.zeros((2, 16, 16, 3), np.uint8)
+    with torch.no_grad():
+        model.affordance_temperature.fill_(math.nan)  # in memory: the loader refuses it on disk
+    with pytest.raises(CapError, match=r"gave p\(affordance\) = nan for \[0\].*not finite"):
+        predict(model, images)
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "x.png"), images[0])
+    rc = run_cli(predict_main, [str(folder), str(tmp_path / "x.png"), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0 and json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in --json output"))
