@@ -549,9 +549,9 @@ def _check_files(root: Path, info: dict) -> list[str]:
 
     again = f"record the dataset again with `{record_command(root)} --overwrite`"
     feats = info["features"]
-    for meta_file in [root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))]:
+    for meta_file in _regular_files([root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))], again):
         _read_parquet(meta_file, again)
-    paths = sorted((root / "data").glob("*/*.parquet"))
+    paths = _regular_files(sorted((root / "data").glob("*/*.parquet")), again)
     if not paths:
         raise CapError(f"dataset at {root} has no parquet files under data/; {again}")
     keys = [k for k, spec in feats.items() if spec["dtype"] != "video"]
@@ -571,14 +571,52 @@ def _check_files(root: Path, info: dict) -> list[str]:
     cols = {k: _column(table, k, feats[k], n, where) for k in keys if feats[k]["dtype"] != "image"}
     _embedded_images(table.column(ft.IMAGE), where)
     names = _names(feats[ft.AFFORDANCE], ft.AFFORDANCES, where)
-    _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
+    categories = _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
     for key in (ft.AFFORDANCE, ft.AFFORDANCE_MASK, ft.GT_AFFORDANCE):
         if cols[key].shape[1:] != (len(names),):
             raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
     for key in (ft.CATEGORY, ft.GT_CATEGORY, ft.GT_OBJECT_ID, "episode_index"):
         if key not in cols or cols[key].size != n:
             raise CapError(f"{where}: {key} must hold one value per frame; {again}")
+    problem = label_problem(cols, names, categories)
+    if problem:
+        raise CapError(f"{where}: {problem}; {again}")
     return keys
+
+
+def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categories: Sequence[str]) -> str | None:
+    """What is wrong with the label columns ``cols`` (by feature key), or None: a measured
+    affordance outcome not 0 or 1, a category outside ``-1..N-1`` (-1: not given), a true
+    category outside ``0..N-1``, a true affordance not 0 or 1 (a NaN one included)."""
+    aff = np.asarray(cols[ft.AFFORDANCE], dtype=np.float64).reshape(len(cols[ft.AFFORDANCE]), -1)
+    mask = np.asarray(cols[ft.AFFORDANCE_MASK]).reshape(aff.shape)
+    gt = np.asarray(cols[ft.GT_AFFORDANCE], dtype=np.float64).reshape(aff.shape)
+    checks = [
+        (ft.AFFORDANCE_MASK, (mask != 0) & (mask != 1), mask, "a measured flag is 0 or 1"),
+        (ft.AFFORDANCE, (mask != 0) & (aff != 0) & (aff != 1), aff, "a measured outcome is 0 or 1"),
+        (ft.GT_AFFORDANCE, (gt != 0) & (gt != 1), gt, "a true outcome is 0 or 1"),
+    ]
+    for key, bad, values, rule in checks:
+        if bad.any():
+            i, k = np.argwhere(bad)[0]
+            return f"column {key!r} ({names[k]!r}) holds {float(values[i, k])!r} at frame {i}, but {rule}"
+    n = len(categories)
+    for key, low in ((ft.CATEGORY, -1), (ft.GT_CATEGORY, 0)):
+        c = np.asarray(cols[key]).reshape(-1)
+        bad = (c < low) | (c >= n)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            return f"column {key!r} holds {int(c[i])} at frame {i}, outside {low}..{n - 1} ({n} categories)"
+    return None
+
+
+def _regular_files(paths: Sequence[Path], fix: str) -> list[Path]:
+    """``paths``, refused unless each is a regular file (after links): a FIFO or a device such
+    as /dev/zero would block a reader, or feed a hash for ever."""
+    for p in paths:
+        if not p.is_file():
+            raise CapError(f"{p} is not a regular file (a FIFO, a device, or a link to one); {fix}")
+    return list(paths)
 
 
 def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -633,7 +671,8 @@ def dataset_identity(root: str | Path) -> dict[str, object]:
     if isinstance(timing, dict):
         timing.pop("timing", None)
     h = hashlib.sha256(json.dumps(info, sort_keys=True).encode())
-    for path in [root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))]:
+    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    for path in _regular_files([root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))], again):
         h.update(path.relative_to(root).as_posix().encode())
         with open(path, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):

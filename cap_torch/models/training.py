@@ -66,6 +66,29 @@ def _category_map(names, model_names) -> np.ndarray:
     return np.array([model_names.index(n) if n in model_names else -1 for n in names] + [-1], dtype=np.int64)
 
 
+def _check_labels(frames, cols, aff, mask, gt) -> None:
+    """Labels in their domains, one line naming the column and the value otherwise: measured
+    outcomes 0 or 1, categories -1 (not given) .. N-1, true outcomes finite."""
+    names = list(frames.affordance_names)
+    bad = mask & (aff != 0) & (aff != 1)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise CapError(f"dataset column 'affordance' ({names[cols[k]]!r}) holds {float(aff[i, k])!r} at frame {i}, but a "
+                       "measured outcome is 0 or 1; record it again")
+    if not np.isfinite(gt).all():
+        i, k = np.argwhere(~np.isfinite(gt))[0]
+        raise CapError(f"dataset column 'gt.affordance' ({names[cols[k]]!r}) holds {float(gt[i, k])!r} at frame {i}; "
+                       "true outcomes are finite (0 or 1); record it again")
+    n = len(frames.category_names)
+    for key, values in (("category", frames.category), ("gt.category", frames.gt_category)):
+        c = np.asarray(values, dtype=np.int64)
+        out = (c < -1) | (c >= n)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            raise CapError(f"dataset column {key!r} holds {int(c[i])} at frame {i}, outside -1..{n - 1} ({n} categories); "
+                           "record it again")
+
+
 def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     """Pick the model's affordance columns and category slots out of ``frames``, checked."""
     imgs = np.asarray(frames.images)
@@ -86,6 +109,7 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     gt = np.asarray(frames.gt_affordance, dtype=np.float32)[:, cols]
     if not np.isfinite(np.where(mask, aff, 0)).all():
         raise CapError("dataset has NaN or infinite observed affordance values; record it again")
+    _check_labels(frames, cols, aff, mask, gt)
     return FrameTensors(
         images=torch.from_numpy(np.ascontiguousarray(imgs)),
         affordance=torch.from_numpy(np.where(mask, aff, 0.0).astype(np.float32)),
