@@ -28,6 +28,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse
 import json
 import math
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -39,7 +40,7 @@ from cap_torch.config import load_config, to_dict
 from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
 from cap_torch.models import JobConfig
-from cap_torch.models.learners import train_learners
+from cap_torch.models.learners import FitWorkerDied, train_learners
 from cap_torch.models.training import frame_tensors
 from cap_torch.models.training import score as score_frames
 
@@ -126,13 +127,38 @@ def markdown_table(results: dict[str, dict], affordances: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def rerun_command(argv: Sequence[str] | None) -> str:
+    """This command again, resuming: ``python train.py ARGS --resume=true``."""
+    args = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("--resume")]
+    return shlex.join(["python", "train.py", *args, "--resume=true"])
+
+
+def check_run_folder(cfg: JobConfig) -> Path:
+    """``out_dir/name``, refused in one line when it cannot be a run folder (a name too long for
+    its lock file, an ``out_dir`` that is a file)."""
+    if len(cfg.name.encode()) > MAX_NAME_BYTES:
+        raise CapError(f"--name is {len(cfg.name.encode())} bytes long; a run name may have at most {MAX_NAME_BYTES} "
+                       "(the file system allows 255 for its lock file .NAME.lock)")
+    for folder in (cfg.out_dir, *cfg.out_dir.parents):
+        if folder.exists() and not folder.is_dir():
+            raise CapError(f"--out_dir={cfg.out_dir}: {folder} is a file, not a folder; choose another --out_dir")
+    return cfg.out_dir / cfg.name
+
+
+#: The longest run name: its lock file ``.NAME.lock`` must fit the file system's 255 bytes.
+MAX_NAME_BYTES = 200
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     # 1. config
     cfg, args = parse(argv)
-    run_dir = cfg.out_dir / cfg.name
+    run_dir = check_run_folder(cfg)
     ensure_dataset(cfg, args.config, args.record_missing)
     with exclusive(run_dir, "train.py run", "wait for it to finish or choose another --name"):
-        run(cfg, run_dir)
+        try:
+            run(cfg, run_dir)
+        except FitWorkerDied as exc:
+            raise CapError(f"{exc}: `{rerun_command(argv)}`") from None
 
 
 def run(cfg: JobConfig, run_dir: Path) -> None:

@@ -12,17 +12,15 @@ report is the same whatever ``jobs`` is.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-import queue
 import warnings
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import replace
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from cap_torch import process_pool
 from cap_torch.data import Frames
 from cap_torch.experiments.config import ExperimentsConfig
 
@@ -32,18 +30,22 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 #: One job: ``(cfg, frames, out, protocols, on_unit) -> units computed``.
 Work = Callable[[ExperimentsConfig, Frames, str, list[str], Callable[[str], None]], int]
 
-_frames: Frames | None = None
-_events = None
+_shared: dict = {}
 
 
-def _init(frames: Frames, events, filters) -> None:
-    global _frames, _events
-    _frames, _events = frames, events
+def _init(frames: Frames, filters, work: Work, out: str, protocols: list[str]) -> None:
+    _shared.update(frames=frames, work=work, out=out, protocols=protocols)
     warnings.filters[:] = filters  # the caller's warning filters (a benchmark silences them)
 
 
-def _job(work: Work, cfg: ExperimentsConfig, out: str, protocols: list[str]) -> int:
-    return work(cfg, _frames, out, protocols, _events.put)
+def _job(cfg: ExperimentsConfig) -> int:
+    s = _shared
+    return s["work"](cfg, s["frames"], s["out"], s["protocols"], process_pool.send)
+
+
+def job_label(cfg: ExperimentsConfig) -> str:
+    """``seed S, pipeline P``: what one job computes."""
+    return f"seed {cfg.seeds[0]}, pipeline {cfg.pipelines[0]}"
 
 
 def jobs_of(cfg: ExperimentsConfig, needed: set[tuple[int, str]]) -> list[ExperimentsConfig]:
@@ -59,26 +61,33 @@ def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: lis
 
     ``work(cfg, frames, out, protocols, on_unit) -> units computed`` is one job (a module-level
     function or a partial of one, so that a spawned process can unpickle it); ``count(cfg,
-    protocols)`` its units.
+    protocols)`` its units. A worker that dies (kill -9, the out-of-memory killer), while it
+    starts or while it computes, ends the run at once with one line naming the job and the
+    signal (:mod:`cap_torch.process_pool`); the units finished before are in the cache, so the
+    same command run again computes only the rest.
     """
-    ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
-    events = ctx.Queue()
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     os.environ.update({k: "1" for k in _THREAD_VARS})  # read by the children when they start
     jobs = jobs_of(cfg, needed)
     n_units = sum(count(j, protocols) for j in jobs)
     bar = tqdm(total=n_units, desc=f"experiments ({cfg.jobs} processes)", unit="unit", disable=not cfg.progress)
     computed = 0
+
+    def on_unit(_job_label: str, label: str) -> None:
+        bar.set_postfix_str(label)
+        bar.update(1)
+
+    def describe(label: str | None, exitcode: int | None, pid: int) -> str:
+        what = f"the experiments job {label}" if label is not None else "an experiments worker starting up"
+        kept = f"{bar.n} finished unit(s) are in the cache" if bar.n else "no unit had finished"
+        return (f"{what} died with {process_pool.exit_reason(exitcode)} (process {pid}; a kill -9 or the out-of-memory "
+                f"killer); the other jobs were stopped, {kept}: run the same command again to compute the rest")
+
     try:
-        init = (frames, events, list(warnings.filters))
-        with ProcessPoolExecutor(min(cfg.jobs, len(jobs)), mp_context=ctx, initializer=_init, initargs=init) as pool:
-            pending = {pool.submit(_job, work, job, str(out), protocols) for job in jobs}
-            while pending:
-                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    computed += fut.result()  # a job's error is raised here, in the caller
-                _drain(events, bar)
-        _drain(events, bar, wait_s=0.2)
+        init = (frames, list(warnings.filters), work, str(out), protocols)
+        for _, n in process_pool.run_jobs(_job, [(job_label(j), j) for j in jobs], min(cfg.jobs, len(jobs)),
+                                              initializer=_init, initargs=init, on_message=on_unit, describe=describe):
+            computed += n  # a job's error is raised in the loop, in the caller
     finally:
         bar.close()
         for k, v in saved.items():
@@ -87,14 +96,3 @@ def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: lis
             else:
                 os.environ[k] = v
     return computed
-
-
-def _drain(events, bar, wait_s: float = 0.0) -> None:
-    """Move the finished units the workers reported onto the progress bar."""
-    while True:
-        try:
-            label = events.get(timeout=wait_s) if wait_s else events.get_nowait()
-        except queue.Empty:
-            return
-        bar.set_postfix_str(label)
-        bar.update(1)

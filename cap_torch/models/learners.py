@@ -19,14 +19,15 @@ its temperatures and frame correlation fitted on the validation frames) and its 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from cap_torch import process_pool
 from cap_torch.config import to_dict
+from cap_torch.errors import CapError
 from cap_torch.models.checkpoint import recover_folder
 from cap_torch.models.config import JobConfig, ModelConfig
 from cap_torch.models.ensemble import CAPEnsemble, load_pretrained
@@ -87,9 +88,54 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, ident
     return model, history, seconds, out / "model"
 
 
-def _train_in_worker(job: tuple) -> tuple[str, int, list, float, Path]:
-    cfg, learner, member, train, val, run_dir, identity = job
-    _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, member=member, progress=False)
+class FitWorkerDied(CapError):
+    """A worker process ended while it held a fit (kill -9, the out-of-memory killer, a crash):
+    the job stops at once; the fits finished before are kept and a rerun resumes the others."""
+
+
+class _ProgressToParent:
+    """The ``tqdm`` that :func:`~cap_torch.models.training.fit` draws in a worker process: it
+    passes the step count and the last evaluation's errors to the parent, which draws one bar
+    per running fit, instead of drawing into the terminal the processes share."""
+
+    every_s = 0.5
+
+    def __init__(self, total=None, initial=0, **_) -> None:
+        self.total, self.n, self.postfix, self._sent = total, initial, {}, 0.0
+        self._send(force=True)
+
+    def _send(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._sent >= self.every_s:
+            self._sent = now
+            process_pool.send((self.n, self.total, dict(self.postfix)))
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        self._send()
+
+    def set_postfix(self, postfix=None, **kw) -> None:
+        self.postfix = {**dict(postfix or {}), **kw}
+        self._send(force=True)
+
+    def close(self) -> None:
+        self._send(force=True)
+
+
+_shared: dict = {}
+
+
+def _init_worker(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> None:
+    from cap_torch.models import training
+
+    _shared.update(cfg=cfg, train=train, val=val, run_dir=run_dir, identity=identity)
+    training.tqdm = _ProgressToParent  # this process's fits report to the parent (see the class)
+
+
+def _train_in_worker(unit: tuple[str, int]) -> tuple[str, int, list, float, Path]:
+    s = _shared
+    learner, member = unit
+    _, history, seconds, model_dir = train_learner(s["cfg"], learner, s["train"], s["val"], s["run_dir"], s["identity"], member=member)
     return learner, member, history, seconds, model_dir  # the model is read back from model_dir: no tensors through the pipe
 
 
@@ -102,22 +148,42 @@ def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator
             yield learner, m, history, seconds, model_dir
         return
     n = min(cfg.jobs, len(units))
-    jobs = [(cfg, learner, m, train, val, run_dir, identity) for learner, m in units]
-    bar = tqdm(total=len(jobs), desc=f"fits ({n} processes)", unit="fit")
-    # spawned, not forked (no copy of a process holding OpenMP state); a worker inherits the
-    # environment, so train.py's OMP_WAIT_POLICY, read when torch loads, holds there too
-    pool = mp.get_context("spawn").Pool(n)
+    label = {u: u[0] if cfg.n_members(u[0]) == 1 else f"{u[0]} member {u[1]}" for u in units}
+    total = tqdm(total=len(units), desc=f"fits ({n} processes)", unit="fit")
+    bars: dict[str, tqdm] = {}
+    finished: list[str] = []
+
+    def progress(fit: str, message) -> None:  # one bar per running fit: its steps, loss and validation error
+        step, steps, postfix = message
+        if fit not in bars:
+            bars[fit] = tqdm(total=steps, initial=step, desc=fit, unit="step", leave=False)
+        bars[fit].n = step
+        bars[fit].set_postfix(postfix, refresh=True)
+
+    def describe(fit: str | None, exitcode: int | None, pid: int) -> str:
+        what = f"the fit {fit}" if fit is not None else "a fit worker starting up"
+        kept = f"the finished fit(s) {', '.join(finished)} are kept" if finished else "no fit had finished yet"
+        return (f"{what} died with {process_pool.exit_reason(exitcode)} (process {pid}; a kill -9 or the out-of-memory "
+                f"killer); the other fits were stopped, {kept}, and a rerun with --resume=true continues the rest "
+                "from their last checkpoints")
+
+    # a worker inherits the environment, so train.py's OMP_WAIT_POLICY, read when torch loads, holds there too
+    jobs = [(label[u], u) for u in units]
     try:
-        for result in pool.imap_unordered(_train_in_worker, jobs):
-            bar.update(1)
+        for fit_label, result in process_pool.run_jobs(_train_in_worker, jobs, n, initializer=_init_worker,
+                                                       initargs=(cfg, train, val, run_dir, identity),
+                                                       on_message=progress, describe=describe):
+            if fit_label in bars:
+                bars.pop(fit_label).close()
+            finished.append(fit_label)
+            total.update(1)
             yield result
-        pool.close()  # the workers exit on their own and release what they hold
-    except BaseException:
-        pool.terminate()  # an error, a kill or a consumer that stopped early: the others stop at once
-        raise
+    except process_pool.WorkerDied as exc:
+        raise FitWorkerDied(str(exc)) from None
     finally:
-        pool.join()
-        bar.close()
+        for bar in bars.values():
+            bar.close()
+        total.close()
 
 
 def pool_members(cfg: JobConfig, learner: str, member_dirs: list[Path], val, run_dir: Path, identity: dict) -> tuple[CAPEnsemble, Path]:
@@ -139,7 +205,8 @@ def train_learners(cfg: JobConfig, train, val, run_dir: Path, identity: dict) ->
     order they finish: in this process, in order, when ``cfg.jobs`` is 1; otherwise the fits
     (every learner's members) in ``min(jobs, fits)`` worker processes. An error in one worker
     is raised here, as it would be in-process, and stops the others at once (what they wrote is
-    kept: a rerun resumes from their last checkpoints)."""
+    kept: a rerun resumes from their last checkpoints); a worker that dies raises
+    :class:`FitWorkerDied` naming the fit and the signal."""
     done: dict[str, dict[int, tuple[list, float, Path]]] = {}
     for learner, m, history, seconds, model_dir in _fits(cfg, train, val, run_dir, identity):
         done.setdefault(learner, {})[m] = (history, seconds, model_dir)
