@@ -56,21 +56,33 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(json.dumps({"model": str(path), "positive_cells": int((labels == 1).sum()),
                           "negative_cells": int((labels == 0).sum())}))
         return
-    from cap_torch.nav.loop import demonstrate, run_world
-    from cap_torch.nav.record import write_dataset
+    from cap_torch.nav.record import check_out, write_dataset
 
-    world = make_world(cfg.world, cfg.seed)
-    if cfg.world.layout.endswith("_demo"):
-        results = demonstrate(world, cfg)
-    else:
-        results = [run_world(world, cfg, cfg.method, record=cfg.record)]
     if cfg.record:
-        write_dataset(cfg.out, [r.frames for r in results], cfg.fps / cfg.perceive_every, overwrite=cfg.overwrite)
+        check_out(Path(cfg.out), cfg.overwrite)  # before the run, not after it
+        from cap_torch.locks import exclusive
+
+        # one recording at a time into one --out: they would share the work folder
+        with exclusive(cfg.out, "nav recording", "wait for it to finish or choose another --out"):
+            check_out(Path(cfg.out), cfg.overwrite)
+            results = _run(cfg, make_world)
+            write_dataset(cfg.out, [r.frames for r in results], cfg.fps / cfg.perceive_every, overwrite=cfg.overwrite)
+    else:
+        results = _run(cfg, make_world)
     for r in results:
         print(json.dumps({"success": r.success, "reason": r.reason, "time_s": round(r.time, 2),
                           "path_m": round(r.path_length, 2), "collisions": r.collisions,
                           "loop_hz_wall": round(r.steps / max(r.wall, 1e-9), 1),
                           "stage_ms": {k: round(v, 2) for k, v in r.stage_ms.items()}}))
+
+
+def _run(cfg, make_world) -> list:
+    from cap_torch.nav.loop import demonstrate, run_world
+
+    world = make_world(cfg.world, cfg.seed)
+    if cfg.world.layout.endswith("_demo"):
+        return demonstrate(world, cfg)
+    return [run_world(world, cfg, cfg.method, record=cfg.record)]
 
 
 if __name__ == "__main__":

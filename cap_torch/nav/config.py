@@ -285,6 +285,17 @@ class NavConfig:
                               "of camera frames per second (a recording's frame rate)")
         if self.physics_dt > 0.5 / self.fps:
             raise ConfigError(f"physics_dt={self.physics_dt!r} must be at most half the loop period 1/fps")
+        longest = (self.world.size_x**2 + self.world.size_y**2) ** 0.5
+        budget = self.time_factor * longest / self.robot.max_speed + 20.0  # the run's limit on the world's diagonal
+        if budget > MAX_RUN_S:
+            raise ConfigError(f"time_factor={self.time_factor!r} with robot.max_speed={self.robot.max_speed!r} m/s gives a "
+                              f"run across this {self.world.size_x:g} x {self.world.size_y:g} m world up to {budget:.3g} s "
+                              f"of simulated time, past the {MAX_RUN_S:g} s a run may take; raise robot.max_speed or lower time_factor")
+
+
+#: The most simulated seconds a run may be allowed (``time_factor`` times the straight-line
+#: time to the goal, plus 20 s): past it a run of a slow robot would go on for hours.
+MAX_RUN_S = 1800.0
 
 
 def load_nav_config(preset: str = "default", overrides=()) -> NavConfig:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cap_torch.atomic import remove_tree
 from cap_torch.errors import CapError
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -40,10 +41,9 @@ def write_dataset(root: Path, episodes: list[list[dict]], fps: float, overwrite:
     episodes = [e for e in episodes if e]
     if not episodes:
         raise CapError("nothing to record: the run has no frames")
-    if root.exists() and not overwrite:
-        raise CapError(f"output folder {root} already exists; choose another --out, or pass --overwrite=true")
-    work = root.with_name(f".{root.name}.partial")
-    shutil.rmtree(work, ignore_errors=True)
+    check_out(root, overwrite)
+    work = root.with_name(f".{root.name}.partial-{os.getpid()}")  # this writer's own
+    remove_tree(work)
     work.parent.mkdir(parents=True, exist_ok=True)
     h, w = episodes[0][0]["rgb"].shape[:2]
     ds = LeRobotDataset.create(repo_id=f"cap_torch/{root.name}", fps=int(round(fps)), features=features(h, w),
@@ -62,10 +62,19 @@ def write_dataset(root: Path, episodes: list[list[dict]], fps: float, overwrite:
         ds.save_episode()
     ds.finalize()
     shutil.rmtree(work / "images", ignore_errors=True)
-    if root.exists():
-        shutil.rmtree(root)
+    if root.exists() or root.is_symlink():
+        remove_tree(root)  # a link is removed, never followed
     os.replace(work, root)
     return root
+
+
+def check_out(root: Path, overwrite: bool) -> None:
+    """Refuse ``--out`` before a run when the recording could not be written there."""
+    if (root.exists() or root.is_symlink()) and not overwrite:
+        raise CapError(f"output folder {root} already exists; choose another --out, or pass --overwrite=true")
+    for folder in root.parents:
+        if folder.exists() and not folder.is_dir():
+            raise CapError(f"--out={root}: {folder} is a file, not a folder; choose another --out")
 
 
 def read_episodes(root: Path) -> list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
