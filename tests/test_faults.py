@@ -11,6 +11,7 @@ where mounting is refused; the same cases also run everywhere with the failing w
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import importlib.util
 import json
@@ -121,7 +122,8 @@ def one_error_line(res, *needles) -> str:
     assert "Traceback" not in res.stderr, res.stderr
     before, sep, line = res.stderr.partition("error: ")
     assert sep, res.stderr
-    assert all("%|" in x for x in re.split(r"[\r\n]", before) if x.strip()), res.stderr
+    bars = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", before)  # several bars move the cursor between them
+    assert all("%|" in x for x in re.split(r"[\r\n]", bars) if x.strip()), res.stderr
     line = (sep + line).strip()
     assert "\n" not in line, res.stderr
     for needle in needles:
@@ -1001,3 +1003,214 @@ def test_prediction_from_non_finite_weights_is_an_error_and_json_has_no_nan(tmp_
     rc = run_cli(predict_main, [str(folder), str(tmp_path / "x.png"), "--json"])
     out = capsys.readouterr().out
     assert rc == 0 and json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in --json output"))
+
+
+def test_process_pool_names_a_dead_job_and_its_signal_at_once():
+    from cap_torch.process_pool import WorkerDied, run_jobs
+
+    # builtins as jobs: a spawned worker needs nothing imported to run them
+    assert sorted(run_jobs(abs, [("a", -1), ("b", -2), ("c", -3)], 2)) == [("a", 1), ("b", 2), ("c", 3)]
+    with pytest.raises(ValueError, match="invalid literal"):  # a job's own error is raised here, as in-process
+        list(run_jobs(int, [("bad", "x")], 2))
+    for target, jobs, init, needle in [
+        (signal.raise_signal, [("killed", signal.SIGKILL)], None, "the job killed died with signal SIGKILL"),
+        (abs, [("first", -1), ("second", -2)], signal.raise_signal, "died with signal SIGKILL"),  # in start-up
+        (os._exit, [("exits", 3)], None, "the job exits died with exit status 3"),
+    ]:
+        t0 = time.perf_counter()
+        with _deadline(60), pytest.raises(WorkerDied) as err:
+            list(run_jobs(target, jobs, 2, initializer=init, initargs=(signal.SIGKILL,) if init else ()))
+        assert needle in str(err.value) and "\n" not in str(err.value)
+        assert time.perf_counter() - t0 < 30
+
+
+def _spawned_children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            for child in (task / "children").read_text().split():
+                with contextlib.suppress(OSError):
+                    if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                        out.append(int(child))
+    return out
+
+
+@contextlib.contextmanager
+def _kill_a_worker_when(ready, sig=signal.SIGKILL):
+    """Kill one of this process's spawned workers with ``sig`` once ``ready()`` holds."""
+    import threading
+
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def watch():
+        while not stop.is_set() and not killed:
+            kids = _spawned_children(os.getpid())
+            if kids and ready():
+                os.kill(kids[0], sig)
+                killed.append(kids[0])
+            time.sleep(0.05)
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    try:
+        yield killed
+    finally:
+        stop.set()
+        t.join()
+
+
+@pytest.mark.faults_slow
+def test_train_worker_killed_with_9_ends_the_job_in_one_line_and_a_rerun_resumes(tiny_dataset, tmp_path, run_train):
+    args = ["--config", "smoke", "--learners=ca_full", "--members.ca_full=3", "--jobs=2", "--fit.steps=40",
+            "--fit.checkpoint_every=2", "--fit.eval_every=20", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}"]
+    members = tmp_path / "smoke" / "members"
+    t0 = time.perf_counter()
+    with _deadline(240), _kill_a_worker_when(lambda: any(members.glob("member*/checkpoints/last"))) as killed:
+        res = run_train(*args)
+    assert killed, "no worker was seen"
+    line = one_error_line(res, "died with signal SIGKILL", f"process {killed[0]}", "--resume=true",
+                          "`python train.py --config smoke --learners=ca_full")
+    assert re.search(r"the fit ca_full member \d died", line), line
+    assert time.perf_counter() - t0 < 240
+    again = run_train(*args, "--resume=true")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert json.loads((tmp_path / "smoke" / "eval.json").read_text())["results"]["ca_full"]["members"] == 3
+
+
+def test_train_jobs_show_each_fit_s_steps(tiny_dataset, tmp_path, run_train):
+    res = run_train("--config", "smoke", "--learners=ca_full,dp", "--jobs=2", "--fit.steps=6", "--fit.eval_every=3",
+                    f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    for fit in ("ca_full", "dp"):  # a bar per fit with its steps and validation error, drawn by the parent
+        assert re.search(rf"{fit}: .*\| *\d/6 \[.*val=", res.stderr), res.stderr[-3000:]
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero"])
+def test_special_files_among_the_parquet_files_are_refused_not_read(tiny_dataset, tmp_path, kind, run_train):
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    planted = sorted(ds.glob("data/*/*.parquet"))[-1].with_name("file-999.parquet")
+    os.mkfifo(planted) if kind == "fifo" else planted.symlink_to("/dev/zero")
+    with _deadline(20):
+        with pytest.raises(CapError, match=r"file-999.parquet is not a regular file"):
+            dataset_identity(ds)
+        with pytest.raises(CapError, match=r"file-999.parquet is not a regular file"):
+            load_frames(ds)
+        res = run_train(*TRAIN_FAST, f"--dataset={ds}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, "file-999.parquet is not a regular file")
+
+
+def _frames_with(**change) -> Frames:
+    frames = synthetic_frames(3, 2, image_size=16, seed=1)
+    for name, (index, value) in change.items():
+        arr = getattr(frames, name).copy()
+        arr[index] = value
+        frames = dataclasses.replace(frames, **{name: arr})
+    return frames
+
+
+LABEL_CASES = [
+    ({"affordance": ((0, 1), 7.0), "affordance_mask": ((0, 1), True)}, "column 'affordance' ('movable') holds 7.0 at frame 0"),
+    ({"affordance": ((2, 0), math.nan), "affordance_mask": ((2, 0), True)}, "'affordance'"),
+    ({"category": (1, 99)}, "column 'category' holds 99 at frame 1, outside -1..6"),
+    ({"category": (1, -5)}, "column 'category' holds -5 at frame 1"),
+    ({"gt_category": (0, 7)}, "column 'gt.category' holds 7 at frame 0"),
+    ({"gt_affordance": ((3, 2), math.nan)}, "column 'gt.affordance' ('supportive') holds nan at frame 3"),
+]
+
+
+@pytest.mark.parametrize("change, needle", LABEL_CASES)
+def test_label_values_out_of_their_domain_are_one_line(change, needle):
+    from cap_torch.models.training import frame_tensors
+
+    frames = _frames_with(**change)
+    with pytest.raises(CapError) as err:
+        frame_tensors(frames, ModelConfig(image_size=16))
+    assert needle in str(err.value) or (needle == "'affordance'" and "NaN or infinite observed" in str(err.value)), str(err.value)
+
+
+def test_dataset_with_labels_out_of_their_domain_names_dataset_column_and_value(tmp_path, run_train):
+    frames = _frames_with(affordance=((0, 1), 7.0), affordance_mask=((0, 1), True))
+    root = write_dataset(tmp_path / "ds7", frames)
+    with pytest.raises(CapError, match=rf"dataset at {root}: column 'affordance' \('movable'\) holds 7.0 at frame \d+, but a measured outcome is 0 or 1"):
+        load_frames(root)
+    res = run_train(*TRAIN_FAST, f"--dataset={root}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, "holds 7.0")
+    root = write_dataset(tmp_path / "ds99", _frames_with(category=(1, 99)))
+    with pytest.raises(CapError, match=r"column 'category' holds 99 at frame \d+, outside -1..6"):
+        load_frames(root)
+
+
+def _nav(*args, capsys):
+    from cap_torch.nav.__main__ import main as nav_main
+
+    rc = run_cli(nav_main, list(args))
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
+
+
+def test_nav_recording_into_an_existing_or_held_out_fails_before_the_run(tmp_path, capsys, monkeypatch):
+    import cap_torch.nav.loop as loop
+
+    monkeypatch.setattr(loop.Navigator, "run", lambda self, *a: pytest.fail("the run started"))
+    out = tmp_path / "nav"
+    out.mkdir()
+    res = _nav("run", "--config", "smoke", f"--out={out}", "--record=true", capsys=capsys)
+    one_error_line(res, f"output folder {out} already exists", "--overwrite=true")
+    out.rmdir()
+    with exclusive(out, "nav recording"):  # another recording holds it
+        res = _nav("run", "--config", "smoke", f"--out={out}", "--record=true", capsys=capsys)
+    one_error_line(res, f"{out} is in use by process {os.getpid()}", "another --out")
+    (tmp_path / "file").write_text("x")
+    res = _nav("run", "--config", "smoke", f"--out={tmp_path / 'file' / 'nav'}", "--record=true", capsys=capsys)
+    one_error_line(res, "is a file, not a folder")
+    assert not out.exists()
+
+
+def test_nav_recording_work_folder_is_its_own(tmp_path, monkeypatch):
+    from cap_torch.nav import record as nav_record
+
+    out = tmp_path / "nav"
+    other = tmp_path / ".nav.partial"  # what an older writer named its work folder
+    other.mkdir()
+    (other / "theirs").write_text("kept")
+    with pytest.raises(CapError, match="nothing to record"):
+        nav_record.write_dataset(out, [[]], fps=10)
+    assert (other / "theirs").read_text() == "kept"
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("--robot.max_speed=1e-6", "robot.max_speed=1e-06 m/s gives a run"),
+    ("--time_factor=1e9", "time_factor=1000000000.0"),
+])
+def test_nav_options_that_make_a_run_endless_are_refused(override, needle, capsys):
+    t0 = time.perf_counter()
+    res = _nav("run", "--config", "smoke", override, capsys=capsys)
+    one_error_line(res, needle, "past the 1800 s a run may take")
+    assert time.perf_counter() - t0 < 20
+
+
+def test_long_name_and_out_dir_that_is_a_file_are_one_line(tiny_dataset, tmp_path, run_train):
+    res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--name=" + "n" * 250)
+    one_error_line(res, "--name is 250 bytes long; a run name may have at most 200")
+    (tmp_path / "afile").write_text("x")
+    for out_dir in (tmp_path / "afile", tmp_path / "afile" / "deeper"):
+        res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={out_dir}")
+        one_error_line(res, f"{tmp_path / 'afile'} is a file, not a folder")
+    with pytest.raises(CapError, match=r"too long for its lock file"):  # the lock says so too, for any writer
+        with exclusive(tmp_path / ("n" * 250), "writer"):
+            pass
+
+
+def test_predict_resize_hint_works_for_datasets(tiny_dataset, tmp_path, capsys):
+    from cap_torch.predict import main as predict_main
+
+    folder = CAPModel(dataclasses.replace(TINY_MODEL, image_size=8)).save_pretrained(tmp_path / "model8")
+    rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2"])
+    one_error_line(SimpleNamespace(returncode=rc, stdout="", stderr=capsys.readouterr().err),
+                   f"{tiny_dataset} holds 16x16 frames but the model takes 8x8; pass --resize")
+    for extra in ([], ["--per-episode"]):  # the hint it gives works, frame by frame and per episode
+        rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2", "--resize", "--json", *extra])
+        records = json.loads(capsys.readouterr().out)
+        assert rc == 0 and len(records) == 2 and all(0 <= p <= 1 for r in records for p in r["affordance_probability"].values())
