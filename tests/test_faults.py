@@ -1214,3 +1214,26 @@ def test_predict_resize_hint_works_for_datasets(tiny_dataset, tmp_path, capsys):
         rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2", "--resize", "--json", *extra])
         records = json.loads(capsys.readouterr().out)
         assert rc == 0 and len(records) == 2 and all(0 <= p <= 1 for r in records for p in r["affordance_probability"].values())
+
+
+@pytest.mark.faults_slow
+@pytest.mark.parametrize("when", ["start-up", "work"])
+def test_experiments_worker_killed_with_9_is_one_line_then_a_rerun_completes(tmp_path, capsys, when):
+    from cap_torch.experiments.__main__ import main as experiments_main
+
+    frames = synthetic_frames(4, 5, image_size=16, measured=ft.AFFORDANCES, seed=1)
+    root = write_dataset(tmp_path / "ds", frames)
+    argv = ["run", "--quick", "--config", "smoke", "--dataset", str(root), "--out", str(tmp_path / "out"),
+            "--progress=false", "--seeds=0,1", "--protocol", "small", "--jobs=2"]
+    cache = tmp_path / "out" / "cache"
+    ready = (lambda: True) if when == "start-up" else (lambda: cache.is_dir() and any(cache.glob("*.json")))
+    t0 = time.perf_counter()
+    with _deadline(300), _kill_a_worker_when(ready) as killed:
+        rc = run_cli(experiments_main, argv)
+    err = capsys.readouterr().err
+    assert killed and time.perf_counter() - t0 < 300
+    line = one_error_line(SimpleNamespace(returncode=rc, stdout="", stderr=err), "died with signal SIGKILL",
+                          "run the same command again")
+    assert "BrokenProcessPool" not in err and re.search(r"experiments (job seed \d, pipeline \w+|worker starting up)", line), line
+    assert run_cli(experiments_main, argv) == 0
+    assert "units computed" in capsys.readouterr().out

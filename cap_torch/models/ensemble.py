@@ -167,6 +167,13 @@ class CAPEnsemble(nn.Module):
         file = path / ENSEMBLE_FILE
         meta = _read_meta(file)
         names = _member_names(file, meta.get("members"))
+        # the numbers first, before any member is read: a damaged file is refused at once
+        t_c = _number(file, "category_temperature", meta.get("category_temperature"), *TEMPERATURE_RANGE)
+        t_a = meta.get("affordance_temperature")
+        if not isinstance(t_a, list) or not 1 <= len(t_a) <= MAX_AFFORDANCES:
+            raise CapError(f"{file}: 'affordance_temperature' must list one number per affordance, got {_show(t_a)}")
+        t_a = [_number(file, f"affordance_temperature[{i}]", v, *TEMPERATURE_RANGE) for i, v in enumerate(t_a)]
+        rho = _number(file, "track_correlation", meta.get("track_correlation"), 0.0, 1.0)
         members = [_member_folder(path, n) for n in names]
         ens = cls([load_model(m, map_location=map_location) for m in members])
         stored = meta.get("model")
@@ -179,14 +186,9 @@ class CAPEnsemble(nn.Module):
                 k = keys[0]
                 raise CapError(f"{file}: 'model.{k}' is {stored.get(k) if isinstance(stored, dict) else stored!r} but the members' "
                                f"config.json say {mine.get(k)!r}; the pool's files do not belong together, save it again")
-        k = ens.config.n_affordances
-        t_c = _number(file, "category_temperature", meta.get("category_temperature"), *TEMPERATURE_RANGE)
-        t_a = meta.get("affordance_temperature")
-        if not isinstance(t_a, list) or len(t_a) != k:
-            raise CapError(f"{file}: 'affordance_temperature' must list {k} numbers (one per affordance "
-                           f"{list(ens.affordances)}), got {_show(t_a)}")
-        t_a = [_number(file, f"affordance_temperature[{i}]", v, *TEMPERATURE_RANGE) for i, v in enumerate(t_a)]
-        rho = _number(file, "track_correlation", meta.get("track_correlation"), 0.0, 1.0)
+        if len(t_a) != ens.config.n_affordances:
+            raise CapError(f"{file}: 'affordance_temperature' must list {ens.config.n_affordances} numbers (one per affordance "
+                           f"{list(ens.affordances)}), got {len(t_a)}")
         ens.category_temperature.fill_(t_c)
         ens.affordance_temperature.copy_(torch.tensor(t_a, dtype=torch.float32))
         ens.track_correlation.fill_(rho)
@@ -196,6 +198,8 @@ class CAPEnsemble(nn.Module):
 #: The most member folders a pool may name (a pool of a few fits is the use; past this the file
 #: is damaged or hostile, and loading it would take minutes and gigabytes).
 MAX_MEMBERS = 64
+#: The most affordances a model has (as :data:`cap_torch.models.checkpoint.MAX_MODULE_COUNTS`).
+MAX_AFFORDANCES = 64
 #: ``ensemble.json`` holds the pool's numbers, names and settings: a few kilobytes.
 MAX_META_BYTES = 1 << 20
 #: Temperatures as calibration fits them (:data:`cap_torch.models.calibration.LIMIT`), with
