@@ -1237,3 +1237,34 @@ def test_experiments_worker_killed_with_9_is_one_line_then_a_rerun_completes(tmp
     assert "BrokenProcessPool" not in err and re.search(r"experiments (job seed \d, pipeline \w+|worker starting up)", line), line
     assert run_cli(experiments_main, argv) == 0
     assert "units computed" in capsys.readouterr().out
+
+
+def test_checkpoint_writer_removes_planted_work_links_and_never_puts_one_in_place(tmp_path):
+    notes_dir = tmp_path / "theirs"
+    notes_dir.mkdir()
+    (notes_dir / "keep.txt").write_text("kept")
+    folder = tmp_path / "model"
+    (tmp_path / f".model.tmp-{os.getpid()}").symlink_to(notes_dir)  # the writer's own work folder name
+    dead = 4_000_000  # no such process
+    (tmp_path / f".model.old-{dead}").symlink_to(notes_dir)  # "a killed writer's moved-aside folder"
+    assert ckpt.recover_folder(folder) and not folder.exists()  # the link is removed, not put in place
+    (tmp_path / f".model.old-{dead}").symlink_to(notes_dir)
+    CAPModel(TINY_MODEL).save_pretrained(folder)
+    assert (notes_dir / "keep.txt").read_text() == "kept" and sorted(p.name for p in notes_dir.iterdir()) == ["keep.txt"]
+    assert not folder.is_symlink() and isinstance(ckpt.load_model(folder), CAPModel)
+    assert hidden_siblings(folder) == []
+
+
+def test_damaged_experiments_cache_entries_are_computed_again(tmp_path):
+    from cap_torch.experiments.cache import Cache
+
+    cache = Cache(tmp_path / "cache")
+    cache.put("k", {"error": 0.25})
+    assert cache.get("k") == {"error": 0.25}
+    for data in (b"\xff\xfe\x00garbage", b"[1, 2]", b"{", b"[" * 100_000, b"null"):
+        (tmp_path / "cache" / "k.json").write_bytes(data)
+        assert cache.get("k") is None
+    (tmp_path / "cache" / "k.json").unlink()
+    os.mkfifo(tmp_path / "cache" / "k.json")
+    with _deadline(10):
+        assert cache.get("k") is None

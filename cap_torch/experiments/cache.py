@@ -74,9 +74,10 @@ class Cache:
         if not path.is_file():
             return None
         try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError, RecursionError):  # damaged (JSONDecodeError, UnicodeDecodeError): computed again
             return None
+        return entry if isinstance(entry, dict) else None
 
     def put(self, key: str, value: dict) -> None:
         write_text_atomic(self.root / f"{key}.json", json.dumps(value, default=_json_default))

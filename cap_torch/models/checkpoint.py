@@ -42,6 +42,8 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 BEST_FILE = "best.safetensors"
 STATE_FILE = "training_state.pt"
+#: The one key of a weights file's safetensors metadata (:func:`weights_metadata`).
+METADATA_KEY = "cap_torch"
 
 
 #: A model's ``config.json`` holds its settings and a little metadata: a few kilobytes.
@@ -59,7 +61,7 @@ def recover_folder(path: str | Path) -> list[Path]:
     """
     path = Path(path)
     stale = stale_work_folders(path, ("tmp", "old"))
-    olds = [p for p in stale if ".old-" in p.name]
+    olds = [p for p in stale if ".old-" in p.name and not p.is_symlink()]  # a link was planted, never a writer's
     if olds and not path.exists():
         os.replace(olds[-1], path)
         stale.remove(olds[-1])
@@ -82,8 +84,8 @@ def write_folder_atomic(path: str | Path, write: Callable[[Path], None], then: s
         path.parent.mkdir(parents=True, exist_ok=True)
         recover_folder(path)
         for p in (tmp, old):
-            if p.exists():
-                shutil.rmtree(p)
+            if p.exists() or p.is_symlink():
+                remove_tree(p)  # a link there is removed, never followed
         tmp.mkdir()
         write(tmp)
         for f in sorted(tmp.rglob("*")):  # an ensemble's folder holds member folders
@@ -118,11 +120,12 @@ def config_json(model, extra: Mapping[str, Any] | None = None) -> dict[str, Any]
 
 
 def weights_metadata(model) -> dict[str, str]:
-    """The safetensors metadata of ``model``'s weights: the format, and the affordance and
-    category names in the order of the weights' rows, so that a ``config.json`` whose names were
-    reordered since is caught on loading (:func:`check_names`)."""
+    """The safetensors metadata of ``model``'s weights: one key (safetensors keeps the keys of
+    its metadata in no fixed order, and a file must not differ between processes) holding the
+    format and the affordance and category names in the order of the weights' rows, so that a
+    ``config.json`` whose names were reordered since is caught on loading (:func:`check_names`)."""
     cfg = model.config
-    return {"format": FORMAT, "affordances": json.dumps(list(cfg.affordances)), "categories": json.dumps(list(cfg.categories))}
+    return {METADATA_KEY: json.dumps({"format": FORMAT, "affordances": list(cfg.affordances), "categories": list(cfg.categories)})}
 
 
 def save_model(model, path: str | Path, *, extra: Mapping[str, Any] | None = None) -> Path:
@@ -242,16 +245,18 @@ def check_names(file: Path, cfg: ModelConfig, cfg_path: Path) -> None:
     """Refuse ``file`` when the affordance or category names its metadata records (in the order
     of the weights' rows) differ from ``cfg``'s: reordered names would swap the predictions."""
     meta = read_metadata(file)
+    if METADATA_KEY not in meta:
+        return  # written before the names were recorded: nothing to compare with
+    try:
+        stored = json.loads(meta[METADATA_KEY])
+    except (json.JSONDecodeError, RecursionError):
+        stored = None
+    if not isinstance(stored, dict):
+        raise CapError(f"{file} is corrupt (its metadata {METADATA_KEY!r} is not a JSON table); restore it or train again")
     for key in ("affordances", "categories"):
-        if key not in meta:
-            continue  # written before the names were recorded: nothing to compare with
-        try:
-            stored = json.loads(meta[key])
-        except (json.JSONDecodeError, RecursionError):
-            raise CapError(f"{file} is corrupt (its metadata {key!r} is not JSON); restore it or train again") from None
-        if stored != list(getattr(cfg, key)):
+        if key in stored and stored[key] != list(getattr(cfg, key)):
             raise CapError(f"{cfg_path}: model.{key}={list(getattr(cfg, key))} but {file.name} holds the weights of "
-                           f"{stored} in that order; the names do not match the weights: restore config.json or train again")
+                           f"{stored[key]!r} in that order; the names do not match the weights: restore config.json or train again")
 
 
 #: Buffers whose value may be -inf: a threshold of -inf flags nothing (no threshold fitted).
