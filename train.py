@@ -133,6 +133,10 @@ def rerun_command(argv: Sequence[str] | None) -> str:
     return shlex.join(["python", "train.py", *args, "--resume=true"])
 
 
+#: The longest run name: its lock file ``.NAME.lock`` must fit the file system's 255 bytes.
+MAX_NAME_BYTES = 200
+
+
 def check_run_folder(cfg: JobConfig) -> Path:
     """``out_dir/name``, refused in one line when it cannot be a run folder (a name too long for
     its lock file, an ``out_dir`` that is a file)."""
@@ -143,10 +147,6 @@ def check_run_folder(cfg: JobConfig) -> Path:
         if folder.exists() and not folder.is_dir():
             raise CapError(f"--out_dir={cfg.out_dir}: {folder} is a file, not a folder; choose another --out_dir")
     return cfg.out_dir / cfg.name
-
-
-#: The longest run name: its lock file ``.NAME.lock`` must fit the file system's 255 bytes.
-MAX_NAME_BYTES = 200
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import pickle
 import signal
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing import connection as mp_connection
@@ -50,6 +51,17 @@ def send(message: object) -> None:
         _send(message)
 
 
+def _portable(exc: Exception) -> Exception:
+    """``exc`` if the parent can unpickle it, else one of the same kind (a :class:`CapError`
+    stays one) with its text: an exception whose ``__init__`` takes other arguments than its
+    ``args`` would fail to unpickle in the parent, as a traceback."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001
+        return CapError(str(exc)) if isinstance(exc, CapError) else RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
 def _worker(conn, target, initializer) -> None:
     global _send
     _send = lambda m: conn.send(("message", m))  # noqa: E731
@@ -74,7 +86,7 @@ def _worker(conn, target, initializer) -> None:
                 raise failed
             reply = ("done", target(job))
         except Exception as exc:  # noqa: BLE001 - raised again in the parent
-            reply = ("error", exc)
+            reply = ("error", _portable(exc))
         try:
             conn.send(reply)
         except Exception:  # noqa: BLE001 - a result or an exception that does not pickle: its text
