@@ -259,8 +259,9 @@ def check_names(file: Path, cfg: ModelConfig, cfg_path: Path) -> None:
                            f"{stored[key]!r} in that order; the names do not match the weights: restore config.json or train again")
 
 
-#: Buffers whose value may be -inf: a threshold of -inf flags nothing (no threshold fitted).
-_MAY_BE_MINUS_INF = ("ood_threshold", "ood_feature_threshold")
+#: Buffers that may be -inf or NaN: a threshold not fitted (-inf, or NaN once the weight average
+#: of training has averaged two -inf), which ``CAPModel.ood_margin`` treats as no threshold.
+_UNFITTED_OK = ("ood_threshold", "ood_feature_threshold")
 #: Buffers with a range: ``name -> (low, high, low_open)``.
 _RANGES = {"category_temperature": (0.0, math.inf, True), "affordance_temperature": (0.0, math.inf, True),
            "track_correlation": (0.0, 1.0, False)}
@@ -268,7 +269,7 @@ _RANGES = {"category_temperature": (0.0, math.inf, True), "affordance_temperatur
 
 def check_values(file: Path, tensors: Mapping[str, torch.Tensor], model: torch.nn.Module) -> None:
     """Refuse weights stored as integers or booleans where the model has floating point ones,
-    any NaN or infinite weight (a threshold may be -inf: it flags nothing), and temperatures or
+    any NaN or infinite weight (an unfitted threshold may be -inf or NaN), and temperatures or
     a frame correlation out of their range, naming the file, the tensor and the value."""
     want = model.state_dict()
     for name, t in tensors.items():
@@ -280,8 +281,8 @@ def check_values(file: Path, tensors: Mapping[str, torch.Tensor], model: torch.n
         if not t.is_floating_point():
             continue
         ok = torch.isfinite(t)
-        if name.rsplit(".", 1)[-1] in _MAY_BE_MINUS_INF:
-            ok |= t == -math.inf
+        if name.rsplit(".", 1)[-1] in _UNFITTED_OK:
+            ok |= (t == -math.inf) | torch.isnan(t)
         if not bool(ok.all()):
             bad = t[~ok]
             raise CapError(f"{file}: tensor {name!r} holds {bad.numel()} non-finite value(s) (first {float(bad[0])}); "
