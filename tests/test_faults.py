@@ -1,5 +1,7 @@
 """Faults and bad inputs a new user meets: concurrent writers, stale resumes, full disks,
-damaged files, and a fuzz test of the dataset and checkpoint loaders.
+damaged files, and a fuzz test of the dataset and checkpoint loaders; and (section 7) planted
+links, model files and labels whose numbers lie, special files, dying worker processes, nav
+recordings and endless runs (the pool and label fuzz tests are in ``test_fuzz_models.py``).
 
 Every case ends in a correct result or one clear ``error:`` line. The kill -9 cases and the
 real two-process races are marked ``faults_slow`` and run only when selected
