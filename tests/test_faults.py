@@ -1,5 +1,7 @@
 """Faults and bad inputs a new user meets: concurrent writers, stale resumes, full disks,
-damaged files, and a fuzz test of the dataset and checkpoint loaders.
+damaged files, and a fuzz test of the dataset and checkpoint loaders; and (section 7) planted
+links, model files and labels whose numbers lie, special files, dying worker processes, nav
+recordings and endless runs (the pool and label fuzz tests are in ``test_fuzz_models.py``).
 
 Every case ends in a correct result or one clear ``error:`` line. The kill -9 cases and the
 real two-process races are marked ``faults_slow`` and run only when selected
@@ -11,6 +13,7 @@ where mounting is refused; the same cases also run everywhere with the failing w
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import importlib.util
 import json
@@ -121,7 +124,8 @@ def one_error_line(res, *needles) -> str:
     assert "Traceback" not in res.stderr, res.stderr
     before, sep, line = res.stderr.partition("error: ")
     assert sep, res.stderr
-    assert all("%|" in x for x in re.split(r"[\r\n]", before) if x.strip()), res.stderr
+    bars = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", before)  # several bars move the cursor between them
+    assert all("%|" in x for x in re.split(r"[\r\n]", bars) if x.strip()), res.stderr
     line = (sep + line).strip()
     assert "\n" not in line, res.stderr
     for needle in needles:
@@ -343,7 +347,7 @@ def test_text_write_failure_is_one_line(tmp_path, monkeypatch):
 
     target = tmp_path / "eval.json"
     target.write_text("old")
-    monkeypatch.setattr(Path, "write_text", _enospc)
+    monkeypatch.setattr("cap_torch.atomic._write_all", _enospc)
     with pytest.raises(CapError, match="could not write .*eval.json: the disk is full"):
         write_text_atomic(target, "new")
     monkeypatch.undo()
@@ -814,3 +818,455 @@ def test_two_train_runs_with_one_name_at_once(tiny_dataset, tmp_path):
         first.kill()
         first.wait()
     assert not (tmp_path / "smoke" / "model").exists() and not (tmp_path / "smoke" / "eval.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. planted links, lying model files, label values, dying workers (second round)
+
+
+def _plant_link(tmp_path: Path, at: Path) -> Path:
+    """A file the user keeps, and a link to it planted at ``at``."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    at.parent.mkdir(parents=True, exist_ok=True)
+    at.symlink_to(notes)
+    return notes
+
+
+def test_lock_refuses_a_planted_link_a_fifo_or_a_hard_link(tmp_path):
+    folder = tmp_path / "runs" / "x"
+    notes = _plant_link(tmp_path, lock_path(folder))
+    with pytest.raises(CapError, match=r"\.x\.lock is not a lock file this program made.*rm "):
+        with exclusive(folder, "writer"):
+            pass
+    assert notes.read_text() == "my notes" and lock_path(folder).is_symlink()  # neither written nor removed
+    lock_path(folder).unlink()
+    os.link(notes, lock_path(folder))  # a second name of the user's file
+    with pytest.raises(CapError, match="is not a lock file this program made"):
+        with exclusive(folder, "writer"):
+            pass
+    assert notes.read_text() == "my notes"
+    lock_path(folder).unlink()
+    os.mkfifo(lock_path(folder))
+    with _deadline(10), pytest.raises(CapError, match="is not a lock file this program made"):
+        with exclusive(folder, "writer"):
+            pass
+    lock_path(folder).unlink()
+    with exclusive(folder, "writer"):  # the stale lock of a killed writer is still taken over
+        pass
+
+
+def test_train_and_record_refuse_a_planted_lock_link(tiny_dataset, tmp_path, run_train):
+    notes = _plant_link(tmp_path, tmp_path / "runs" / ".smoke.lock")
+    res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, ".smoke.lock is not a lock file")
+    out = tmp_path / "data" / "ds"
+    _plant_link(tmp_path / "data", lock_path(out))
+    with pytest.raises(CapError, match=r"\.ds\.lock is not a lock file"):
+        rec.record(SIM, out, seed=0, progress=False)
+    assert notes.read_text() == "my notes" and (tmp_path / "data" / "notes.txt").read_text() == "my notes"
+    assert not out.exists()
+
+
+def test_atomic_text_write_never_writes_through_a_link(tmp_path):
+    from cap_torch.atomic import write_text_atomic
+
+    target = tmp_path / "eval.json"
+    notes = _plant_link(tmp_path, target.with_name(f".eval.json.{os.getpid()}.tmp"))  # the temporary file's name
+    write_text_atomic(target, "{}")
+    assert target.read_text() == "{}" and notes.read_text() == "my notes"
+    target.unlink()
+    target.symlink_to(notes)  # a link at the destination is replaced, not written through
+    write_text_atomic(target, "[]")
+    assert not target.is_symlink() and target.read_text() == "[]" and notes.read_text() == "my notes"
+
+
+@pytest.fixture
+def pool(tmp_path):
+    from cap_torch.models.ensemble import CAPEnsemble
+
+    torch.manual_seed(0)
+    return CAPEnsemble([CAPModel(TINY_MODEL), CAPModel(TINY_MODEL)]).save_pretrained(tmp_path / "pool")
+
+
+def test_pool_refuses_linked_members_and_weights(pool, tmp_path):
+    from cap_torch.models import load_pretrained
+
+    other = tmp_path / "other_run_model"
+    shutil.copytree(pool / "member1", other)
+    shutil.rmtree(pool / "member1")
+    (pool / "member1").symlink_to(other)
+    with pytest.raises(CapError, match=r"member1 is a link .*other_run_model.*refused"):
+        load_pretrained(pool)
+    (pool / "member1").unlink()
+    shutil.copytree(other, pool / "member1")
+    (pool / "member1" / "model.safetensors").unlink()
+    (pool / "member1" / "model.safetensors").symlink_to(other / "model.safetensors")
+    with pytest.raises(CapError, match=r"member1/model.safetensors is a link"):
+        load_pretrained(pool)
+    (pool / "member1" / "model.safetensors").unlink()
+    shutil.copy(other / "model.safetensors", pool / "member1" / "model.safetensors")
+    assert len(load_pretrained(pool).members) == 2
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda m: m.update(category_temperature=0), "category_temperature is missing or malformed (0)"),
+    (lambda m: m.update(category_temperature=-1.5), "category_temperature is missing or malformed (-1.5)"),
+    (lambda m: m.update(category_temperature=float("nan")), "category_temperature is missing or malformed (nan)"),
+    (lambda m: m.update(category_temperature=float("inf")), "category_temperature is missing or malformed (inf)"),
+    (lambda m: m.update(category_temperature=True), "category_temperature is missing or malformed (True)"),
+    (lambda m: m["affordance_temperature"].__setitem__(1, 0.0), "affordance_temperature[1] is missing or malformed (0.0)"),
+    (lambda m: m.update(affordance_temperature=[1.0, 1.0]), "'affordance_temperature' must list 3 numbers"),
+    (lambda m: m.update(track_correlation=1.5), "track_correlation is missing or malformed (1.5)"),
+    (lambda m: m.update(members=[f"member{i}" for i in range(3000)]), "lists 3000 folders; a pool has at most 64"),
+    (lambda m: m.update(members=["member0", "member0"]), "names 'member0' twice"),
+    (lambda m: m.update(members=[".."]), "'members' must list"),
+    (lambda m: m["model"].update(affordances=m["model"]["affordances"][::-1]), "'model.affordances' is ['supportive'"),
+    (lambda m: m.update(format_version=True), "format_version=True"),
+])
+def test_pool_numbers_that_lie_end_in_one_line(pool, edit, needle):
+    from cap_torch.models import load_pretrained
+
+    meta = json.loads((pool / "ensemble.json").read_text())
+    edit(meta)
+    (pool / "ensemble.json").write_text(json.dumps(meta))
+    t0 = time.perf_counter()
+    with pytest.raises(CapError) as err:
+        load_pretrained(pool)
+    assert needle in str(err.value) and "ensemble.json" in str(err.value) and "\n" not in str(err.value)
+    assert time.perf_counter() - t0 < 5
+
+
+def test_pool_description_that_is_huge_or_not_a_file_is_refused(pool):
+    from cap_torch.models import load_pretrained
+
+    (pool / "ensemble.json").write_bytes(b" " * (2 << 20))
+    with pytest.raises(CapError, match="past the 1048576"):
+        load_pretrained(pool)
+    (pool / "ensemble.json").unlink()
+    os.mkfifo(pool / "ensemble.json")
+    with _deadline(10), pytest.raises(CapError, match="is not a regular file"):
+        load_pretrained(pool)
+
+
+def test_config_with_reordered_names_is_refused(tmp_path):
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    meta = json.loads((folder / "config.json").read_text())
+    for key in ("affordances", "categories"):
+        edited = json.loads(json.dumps(meta))
+        edited["model"][key] = edited["model"][key][::-1]
+        (folder / "config.json").write_text(json.dumps(edited))
+        with pytest.raises(CapError, match=rf"config.json: model.{key}=.* but model.safetensors holds the weights of"):
+            ckpt.load_model(folder)
+    (folder / "config.json").write_text(json.dumps(meta))
+    assert isinstance(ckpt.load_model(folder), CAPModel)
+
+
+def _rewrite_weights(folder: Path, change) -> None:
+    from safetensors.torch import load_file, save_file
+
+    file = folder / "model.safetensors"
+    state = load_file(str(file))
+    change(state)
+    save_file(state, str(file), metadata=ckpt.read_metadata(file))
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda s: s.update({k: v.round().long() for k, v in s.items() if v.is_floating_point()}), "is stored as int64"),
+    (lambda s: s.update({k: v > 0 for k, v in s.items() if v.is_floating_point()}), "is stored as bool"),
+    (lambda s: next(v for v in s.values() if v.is_floating_point() and v.numel() > 1).view(-1).__setitem__(0, math.nan),
+     "non-finite value(s) (first nan)"),
+    (lambda s: s["affordance_temperature"].fill_(-1.0), "'affordance_temperature' holds -1.0, outside (0, inf]"),
+    (lambda s: s["track_correlation"].fill_(3.0), "'track_correlation' holds 3.0, outside [0, 1]"),
+])
+def test_weights_that_are_not_finite_floats_are_refused(tmp_path, change, needle):
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    _rewrite_weights(folder, change)
+    with pytest.raises(CapError) as err:
+        ckpt.load_model(folder)
+    assert needle in str(err.value) and "model.safetensors: tensor '" in str(err.value)
+
+
+def test_prediction_from_non_finite_weights_is_an_error_and_json_has_no_nan(tmp_path, capsys):
+    from cap_torch.predict import main as predict_main
+    from cap_torch.predict import predict
+
+    model = CAPModel(TINY_MODEL).eval()
+    images = np.zeros((2, 16, 16, 3), np.uint8)
+    with torch.no_grad():
+        model.affordance_temperature.fill_(math.nan)  # in memory: the loader refuses it on disk
+    with pytest.raises(CapError, match=r"gave p\(affordance\) = nan for \[0\].*not finite"):
+        predict(model, images)
+    folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "x.png"), images[0])
+    rc = run_cli(predict_main, [str(folder), str(tmp_path / "x.png"), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0 and json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in --json output"))
+
+
+def test_process_pool_names_a_dead_job_and_its_signal_at_once():
+    from cap_torch.process_pool import WorkerDied, run_jobs
+
+    # builtins as jobs: a spawned worker needs nothing imported to run them
+    assert sorted(run_jobs(abs, [("a", -1), ("b", -2), ("c", -3)], 2)) == [("a", 1), ("b", 2), ("c", 3)]
+    with pytest.raises(ValueError, match="invalid literal"):  # a job's own error is raised here, as in-process
+        list(run_jobs(int, [("bad", "x")], 2))
+    for target, jobs, init, needle in [
+        (signal.raise_signal, [("killed", signal.SIGKILL)], None, "the job killed died with signal SIGKILL"),
+        (abs, [("first", -1), ("second", -2)], signal.raise_signal, "died with signal SIGKILL"),  # in start-up
+        (os._exit, [("exits", 3)], None, "the job exits died with exit status 3"),
+    ]:
+        t0 = time.perf_counter()
+        with _deadline(60), pytest.raises(WorkerDied) as err:
+            list(run_jobs(target, jobs, 2, initializer=init, initargs=(signal.SIGKILL,) if init else ()))
+        assert needle in str(err.value) and "\n" not in str(err.value)
+        assert time.perf_counter() - t0 < 30
+
+
+def _spawned_children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            for child in (task / "children").read_text().split():
+                with contextlib.suppress(OSError):
+                    if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                        out.append(int(child))
+    return out
+
+
+@contextlib.contextmanager
+def _kill_a_worker_when(ready, sig=signal.SIGKILL):
+    """Kill one of this process's spawned workers with ``sig`` once ``ready()`` holds."""
+    import threading
+
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def watch():
+        while not stop.is_set() and not killed:
+            kids = _spawned_children(os.getpid())
+            if kids and ready():
+                os.kill(kids[0], sig)
+                killed.append(kids[0])
+            time.sleep(0.05)
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    try:
+        yield killed
+    finally:
+        stop.set()
+        t.join()
+
+
+@pytest.mark.faults_slow
+def test_train_worker_killed_with_9_ends_the_job_in_one_line_and_a_rerun_resumes(tiny_dataset, tmp_path, run_train):
+    args = ["--config", "smoke", "--learners=ca_full", "--members.ca_full=3", "--jobs=2", "--fit.steps=40",
+            "--fit.checkpoint_every=2", "--fit.eval_every=20", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}"]
+    members = tmp_path / "smoke" / "members"
+    t0 = time.perf_counter()
+    with _deadline(240), _kill_a_worker_when(lambda: any(members.glob("member*/checkpoints/last"))) as killed:
+        res = run_train(*args)
+    assert killed, "no worker was seen"
+    line = one_error_line(res, "died with signal SIGKILL", f"process {killed[0]}", "--resume=true",
+                          "`python train.py --config smoke --learners=ca_full")
+    assert re.search(r"the fit ca_full member \d died", line), line
+    assert time.perf_counter() - t0 < 240
+    again = run_train(*args, "--resume=true")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert json.loads((tmp_path / "smoke" / "eval.json").read_text())["results"]["ca_full"]["members"] == 3
+
+
+def test_train_jobs_show_each_fit_s_steps(tiny_dataset, tmp_path, run_train):
+    res = run_train("--config", "smoke", "--learners=ca_full,dp", "--jobs=2", "--fit.steps=6", "--fit.eval_every=3",
+                    f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    for fit in ("ca_full", "dp"):  # a bar per fit with its steps and validation error, drawn by the parent
+        assert re.search(rf"{fit}: .*\| *\d/6 \[.*val=", res.stderr), res.stderr[-3000:]
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero"])
+def test_special_files_among_the_parquet_files_are_refused_not_read(tiny_dataset, tmp_path, kind, run_train):
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    planted = sorted(ds.glob("data/*/*.parquet"))[-1].with_name("file-999.parquet")
+    os.mkfifo(planted) if kind == "fifo" else planted.symlink_to("/dev/zero")
+    with _deadline(20):
+        with pytest.raises(CapError, match=r"file-999.parquet is not a regular file"):
+            dataset_identity(ds)
+        with pytest.raises(CapError, match=r"file-999.parquet is not a regular file"):
+            load_frames(ds)
+        res = run_train(*TRAIN_FAST, f"--dataset={ds}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, "file-999.parquet is not a regular file")
+
+
+def _frames_with(**change) -> Frames:
+    frames = synthetic_frames(3, 2, image_size=16, seed=1)
+    for name, (index, value) in change.items():
+        arr = getattr(frames, name).copy()
+        arr[index] = value
+        frames = dataclasses.replace(frames, **{name: arr})
+    return frames
+
+
+LABEL_CASES = [
+    ({"affordance": ((0, 1), 7.0), "affordance_mask": ((0, 1), True)}, "column 'affordance' ('movable') holds 7.0 at frame 0"),
+    ({"affordance": ((2, 0), math.nan), "affordance_mask": ((2, 0), True)}, "'affordance'"),
+    ({"category": (1, 99)}, "column 'category' holds 99 at frame 1, outside -1..6"),
+    ({"category": (1, -5)}, "column 'category' holds -5 at frame 1"),
+    ({"gt_category": (0, 7)}, "column 'gt.category' holds 7 at frame 0"),
+    ({"gt_affordance": ((3, 2), math.nan)}, "column 'gt.affordance' ('supportive') holds nan at frame 3"),
+]
+
+
+@pytest.mark.parametrize("change, needle", LABEL_CASES)
+def test_label_values_out_of_their_domain_are_one_line(change, needle):
+    from cap_torch.models.training import frame_tensors
+
+    frames = _frames_with(**change)
+    with pytest.raises(CapError) as err:
+        frame_tensors(frames, ModelConfig(image_size=16))
+    assert needle in str(err.value) or (needle == "'affordance'" and "NaN or infinite observed" in str(err.value)), str(err.value)
+
+
+def test_dataset_with_labels_out_of_their_domain_names_dataset_column_and_value(tmp_path, run_train):
+    frames = _frames_with(affordance=((0, 1), 7.0), affordance_mask=((0, 1), True))
+    root = write_dataset(tmp_path / "ds7", frames)
+    with pytest.raises(CapError, match=rf"dataset at {root}: column 'affordance' \('movable'\) holds 7.0 at frame \d+, but a measured outcome is 0 or 1"):
+        load_frames(root)
+    res = run_train(*TRAIN_FAST, f"--dataset={root}", f"--out_dir={tmp_path / 'runs'}")
+    one_error_line(res, "holds 7.0")
+    root = write_dataset(tmp_path / "ds99", _frames_with(category=(1, 99)))
+    with pytest.raises(CapError, match=r"column 'category' holds 99 at frame \d+, outside -1..6"):
+        load_frames(root)
+
+
+def _nav(*args, capsys):
+    from cap_torch.nav.__main__ import main as nav_main
+
+    rc = run_cli(nav_main, list(args))
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
+
+
+def test_nav_recording_into_an_existing_or_held_out_fails_before_the_run(tmp_path, capsys, monkeypatch):
+    import cap_torch.nav.loop as loop
+
+    monkeypatch.setattr(loop.Navigator, "run", lambda self, *a: pytest.fail("the run started"))
+    out = tmp_path / "nav"
+    out.mkdir()
+    res = _nav("run", "--config", "smoke", f"--out={out}", "--record=true", capsys=capsys)
+    one_error_line(res, f"output folder {out} already exists", "--overwrite=true")
+    out.rmdir()
+    with exclusive(out, "nav recording"):  # another recording holds it
+        res = _nav("run", "--config", "smoke", f"--out={out}", "--record=true", capsys=capsys)
+    one_error_line(res, f"{out} is in use by process {os.getpid()}", "another --out")
+    (tmp_path / "file").write_text("x")
+    res = _nav("run", "--config", "smoke", f"--out={tmp_path / 'file' / 'nav'}", "--record=true", capsys=capsys)
+    one_error_line(res, "is a file, not a folder")
+    assert not out.exists()
+
+
+def test_nav_recording_work_folder_is_its_own(tmp_path, monkeypatch):
+    from cap_torch.nav import record as nav_record
+
+    out = tmp_path / "nav"
+    other = tmp_path / ".nav.partial"  # what an older writer named its work folder
+    other.mkdir()
+    (other / "theirs").write_text("kept")
+    with pytest.raises(CapError, match="nothing to record"):
+        nav_record.write_dataset(out, [[]], fps=10)
+    assert (other / "theirs").read_text() == "kept"
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("--robot.max_speed=1e-6", "robot.max_speed=1e-06 m/s gives a run"),
+    ("--time_factor=1e9", "time_factor=1000000000.0"),
+])
+def test_nav_options_that_make_a_run_endless_are_refused(override, needle, capsys):
+    t0 = time.perf_counter()
+    res = _nav("run", "--config", "smoke", override, capsys=capsys)
+    one_error_line(res, needle, "past the 1800 s a run may take")
+    assert time.perf_counter() - t0 < 20
+
+
+def test_long_name_and_out_dir_that_is_a_file_are_one_line(tiny_dataset, tmp_path, run_train):
+    res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--name=" + "n" * 250)
+    one_error_line(res, "--name is 250 bytes long; a run name may have at most 200")
+    (tmp_path / "afile").write_text("x")
+    for out_dir in (tmp_path / "afile", tmp_path / "afile" / "deeper"):
+        res = run_train(*TRAIN_FAST, f"--dataset={tiny_dataset}", f"--out_dir={out_dir}")
+        one_error_line(res, f"{tmp_path / 'afile'} is a file, not a folder")
+    with pytest.raises(CapError, match=r"too long for its lock file"):  # the lock says so too, for any writer
+        with exclusive(tmp_path / ("n" * 250), "writer"):
+            pass
+
+
+def test_predict_resize_hint_works_for_datasets(tiny_dataset, tmp_path, capsys):
+    from cap_torch.predict import main as predict_main
+
+    folder = CAPModel(dataclasses.replace(TINY_MODEL, image_size=8)).save_pretrained(tmp_path / "model8")
+    rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2"])
+    one_error_line(SimpleNamespace(returncode=rc, stdout="", stderr=capsys.readouterr().err),
+                   f"{tiny_dataset} holds 16x16 frames but the model takes 8x8; pass --resize")
+    for extra in ([], ["--per-episode"]):  # the hint it gives works, frame by frame and per episode
+        rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2", "--resize", "--json", *extra])
+        records = json.loads(capsys.readouterr().out)
+        assert rc == 0 and len(records) == 2 and all(0 <= p <= 1 for r in records for p in r["affordance_probability"].values())
+
+
+@pytest.mark.faults_slow
+@pytest.mark.parametrize("when", ["start-up", "work"])
+def test_experiments_worker_killed_with_9_is_one_line_then_a_rerun_completes(tmp_path, capsys, when):
+    from cap_torch.experiments.__main__ import main as experiments_main
+
+    frames = synthetic_frames(4, 5, image_size=16, measured=ft.AFFORDANCES, seed=1)
+    root = write_dataset(tmp_path / "ds", frames)
+    argv = ["run", "--quick", "--config", "smoke", "--dataset", str(root), "--out", str(tmp_path / "out"),
+            "--progress=false", "--seeds=0,1", "--protocol", "small", "--jobs=2"]
+    cache = tmp_path / "out" / "cache"
+    ready = (lambda: True) if when == "start-up" else (lambda: cache.is_dir() and any(cache.glob("*.json")))
+    t0 = time.perf_counter()
+    with _deadline(300), _kill_a_worker_when(ready) as killed:
+        rc = run_cli(experiments_main, argv)
+    err = capsys.readouterr().err
+    assert killed and time.perf_counter() - t0 < 300
+    line = one_error_line(SimpleNamespace(returncode=rc, stdout="", stderr=err), "died with signal SIGKILL",
+                          "run the same command again")
+    assert "BrokenProcessPool" not in err and re.search(r"experiments (job seed \d, pipeline \w+|worker starting up)", line), line
+    assert run_cli(experiments_main, argv) == 0
+    assert "units computed" in capsys.readouterr().out
+
+
+def test_checkpoint_writer_removes_planted_work_links_and_never_puts_one_in_place(tmp_path):
+    notes_dir = tmp_path / "theirs"
+    notes_dir.mkdir()
+    (notes_dir / "keep.txt").write_text("kept")
+    folder = tmp_path / "model"
+    (tmp_path / f".model.tmp-{os.getpid()}").symlink_to(notes_dir)  # the writer's own work folder name
+    dead = 4_000_000  # no such process
+    (tmp_path / f".model.old-{dead}").symlink_to(notes_dir)  # "a killed writer's moved-aside folder"
+    assert ckpt.recover_folder(folder) and not folder.exists()  # the link is removed, not put in place
+    (tmp_path / f".model.old-{dead}").symlink_to(notes_dir)
+    CAPModel(TINY_MODEL).save_pretrained(folder)
+    assert (notes_dir / "keep.txt").read_text() == "kept" and sorted(p.name for p in notes_dir.iterdir()) == ["keep.txt"]
+    assert not folder.is_symlink() and isinstance(ckpt.load_model(folder), CAPModel)
+    assert hidden_siblings(folder) == []
+
+
+def test_damaged_experiments_cache_entries_are_computed_again(tmp_path):
+    from cap_torch.experiments.cache import Cache
+
+    cache = Cache(tmp_path / "cache")
+    cache.put("k", {"error": 0.25})
+    assert cache.get("k") == {"error": 0.25}
+    for data in (b"\xff\xfe\x00garbage", b"[1, 2]", b"{", b"[" * 100_000, b"null"):
+        (tmp_path / "cache" / "k.json").write_bytes(data)
+        assert cache.get("k") is None
+    (tmp_path / "cache" / "k.json").unlink()
+    os.mkfifo(tmp_path / "cache" / "k.json")
+    with _deadline(10):
+        assert cache.get("k") is None
