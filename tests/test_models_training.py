@@ -200,6 +200,31 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
         CAPModel.from_pretrained(other)
 
 
+def test_a_checkpoint_with_removed_settings_loads_only_at_their_old_defaults(tmp_path):
+    # a model saved before the settings were removed holds them in its config.json
+    from cap_torch.models.checkpoint import REMOVED_MODEL_KEYS
+
+    model = CAPModel(ModelConfig(**TINY)).eval()
+    path = model.save_pretrained(tmp_path / "m")
+    meta = json.loads((path / "config.json").read_text())
+    for key, off in REMOVED_MODEL_KEYS.items():
+        section, _, name = key.rpartition(".")
+        (meta["model"][section] if section else meta["model"])[name] = off
+    (path / "config.json").write_text(json.dumps(meta))
+    imgs = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    loaded = CAPModel.from_pretrained(path)
+    assert loaded.config == model.config
+    assert all(torch.equal(a, b) for a, b in zip(loaded.factors(imgs), model.factors(imgs)))
+    for key, off in REMOVED_MODEL_KEYS.items():
+        section, _, name = key.rpartition(".")
+        changed = json.loads(json.dumps(meta))
+        table = changed["model"][section] if section else changed["model"]
+        table[name] = not off if isinstance(off, bool) else "avgmax" if isinstance(off, str) else off + 1
+        (path / "config.json").write_text(json.dumps(changed))
+        with pytest.raises(CapError, match=rf"holds model\.{key}=.*no longer has \(only its old default {off!r} loads\)"):
+            CAPModel.from_pretrained(path)
+
+
 def test_training_state_is_never_unpickled(splits, tmp_path):
     train, val, _ = splits
     fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path)

@@ -47,10 +47,9 @@ def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
     assert model.out_of_distribution(noisy).float().mean() > 0.5  # an untrained tiny encoder already sees the noise
 
 
-@pytest.mark.parametrize("pool", ["avg", "avgmax"])
-def test_training_pass_gives_in_one_pass_what_the_three_passes_give(pool):
+def test_training_pass_gives_in_one_pass_what_the_three_passes_give():
     torch.manual_seed(0)
-    model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3, pool=pool)).eval()
+    model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3)).eval()
     images = synthetic_frames(4, 6, image_size=16, seed=2).images
     feats, labels, lpz = ood.training_pass(model, images, batch_size=7)
     pixels = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255
@@ -59,7 +58,3 @@ def test_training_pass_gives_in_one_pass_what_the_three_passes_give(pool):
         torch.testing.assert_close(ood.stage_features(model.encoder, pixels, with_z=True)[1], model.embed(images), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(lpz, model.log_p_z(images), rtol=1e-5, atol=1e-4)
     assert torch.equal(labels, model.factors(images)[0].argmax(1))
-    mirrored = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3, test_mirror=True)).eval()
-    _, labels_m, lpz_m = ood.training_pass(mirrored, images)  # z is not one encoder output: the passes apart
-    torch.testing.assert_close(lpz_m, mirrored.log_p_z(images))
-    assert torch.equal(labels_m, mirrored.factors(images)[0].argmax(1))

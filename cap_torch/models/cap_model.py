@@ -70,12 +70,10 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool,
-                                                  unshuffle=c.unshuffle) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool,
-                                   unshuffle=c.unshuffle)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
             n = c.n_categories
             self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d, shared=c.shared_heads and n > 1)
         # the auxiliary direct-perception classifiers of config.direct_weight (training only)
@@ -109,15 +107,7 @@ class CAPModel(nn.Module):
         return self.config.learner != "dp"
 
     def embed_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
-        """z: ``(B, D)``, or ``(B, K, D)`` for DP with separate encoders. With
-        ``config.test_mirror``, outside training z is the mean of the embeddings of the frame and
-        of its mirror image (the training frames are mirrored at random, ``augment.flip``)."""
-        if self.config.test_mirror and not self.training:
-            both = self._embed(torch.cat([pixels, pixels.flip(-1)]))  # (2B, ...)
-            return both.reshape(2, -1, *both.shape[1:]).mean(0)  # no batch size in an exported graph
-        return self._embed(pixels)
-
-    def _embed(self, pixels: torch.Tensor) -> torch.Tensor:
+        """z: ``(B, D)``, or ``(B, K, D)`` for DP with separate encoders."""
         if self.separate:
             return torch.stack([enc(pixels) for enc in self.encoders], dim=1)  # (B, K, D)
         return self.encoder(pixels)  # (B, D)

@@ -125,6 +125,32 @@ def save_model(model, path: str | Path, *, extra: Mapping[str, Any] | None = Non
     return write_folder_atomic(path, write, then="nothing was replaced; free some space and run the command again")
 
 
+#: Model settings that were removed (set by no preset, no gain measured; the rows of
+#: docs/results/generalization.md keep the measurements), each with the value that meant "off".
+#: A config.json written before holds them: at that value they are dropped, at another the
+#: model cannot be rebuilt by this version and is refused.
+REMOVED_MODEL_KEYS: dict[str, Any] = {"unshuffle": 1, "residual": False, "dropout": 0.0, "pool": "avg", "test_mirror": False}
+
+
+def without_removed_keys(model_meta: Mapping[str, Any], source: str | Path) -> dict[str, Any]:
+    """``model_meta`` (a config.json's ``model`` table) without the removed settings at their
+    old defaults; a removed setting at any other value raises one :class:`CapError` line."""
+    out = dict(model_meta)
+    for key, off in REMOVED_MODEL_KEYS.items():
+        table, name = out, key
+        if "." in key:
+            section, name = key.split(".", 1)
+            if not isinstance(out.get(section), Mapping):
+                continue
+            table = out[section] = dict(out[section])
+        if name in table:
+            value = table.pop(name)
+            if value != off or isinstance(value, bool) != isinstance(off, bool):
+                raise CapError(f"{source} holds model.{key}={value!r}, a setting this version no longer has (only its "
+                               f"old default {off!r} loads); load the model with the cap_torch that trained it, or train it again")
+    return out
+
+
 def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     """The :class:`ModelConfig` and the whole metadata of the folder ``path``."""
     path = Path(path)
@@ -150,7 +176,7 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     if not isinstance(model_meta, dict):
         raise CapError(f"{cfg_path}: 'model' must be a table of settings, got {model_meta!r}")
     try:
-        cfg = from_dict(ModelConfig, model_meta)
+        cfg = from_dict(ModelConfig, without_removed_keys(model_meta, cfg_path))
     except ConfigError as exc:
         raise CapError(f"{cfg_path} holds an invalid model config: {exc}") from None
     return cfg, meta

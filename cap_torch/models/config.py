@@ -77,24 +77,10 @@ class ModelConfig:
     image_size: int = 64
     """Height and width of the square RGB frames the model takes; other sizes are refused.
     0 = the training dataset's size (resolved by ``fit``; a saved model always has a number)."""
-    unshuffle: int = 1
-    """The encoder first folds each ``unshuffle`` x ``unshuffle`` block of pixels into channels
-    (pixel unshuffle), so its convolutions run on a frame of side ``image_size / unshuffle``:
-    a 128-pixel recording at about the cost of a 64-pixel one, its small parts (casters,
-    brackets, lock plates) not averaged away by a resize. 1 = off. (On the default recordings
-    made at 128 pixels, CA-full did worse on new objects than at 64: the ``res128`` row of
-    ``docs/results/generalization.md``.)"""
     channels: tuple[int, ...] = (16, 32, 64, 64)
     """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
     blocks_per_stage: int = 1
     """Extra stride-1 conv blocks after each stride-2 block (0 = one conv per stage)."""
-    residual: bool = False
-    """The stride-1 blocks are residual blocks (two conv-BatchNorm layers and a shortcut)."""
-    dropout: float = 0.0
-    """Dropout on the pooled encoder features during training (0 disables it)."""
-    pool: Literal["avg", "avgmax"] = "avg"
-    """Global pooling of the encoder's last feature map: its average, or average and maximum
-    concatenated (keeps small parts that fire at one position)."""
     embed_dim: int = 16
     """Dimension D of the embedding z on which the mixtures and heads work."""
     category_dim: int = 0
@@ -114,10 +100,6 @@ class ModelConfig:
     The per-category biases explain each category's rule, so the CLL alone sends the encoder
     little of the affordance signal; this term makes z carry what looks fixed, heavy or
     supportive across categories, where a category's exceptions can be told apart. 0 = off."""
-    test_mirror: bool = False
-    """Outside training, embed each frame as the mean of its own and its mirror image's
-    embeddings (the training frames are mirrored at random, so both are frames the encoder
-    knows): test-time augmentation at twice the inference cost, in the ONNX export too."""
     n_components: int = 2
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
@@ -145,25 +127,13 @@ class ModelConfig:
             raise ConfigError(f"image_size={self.image_size} must be 0 (match the dataset) or in 8..512")
         if not self.channels or any(c <= 0 for c in self.channels):
             raise ConfigError(f"channels={list(self.channels)} must be a non-empty list of positive widths")
-        if not 1 <= self.unshuffle <= 8:
-            raise ConfigError(f"model.unshuffle={self.unshuffle!r} must be in 1..8 (1 = off)")
-        if self.image_size and self.image_size % self.unshuffle:
+        if self.image_size and self.image_size < 2 ** len(self.channels):
             raise ConfigError(
-                f"image_size={self.image_size} is not a multiple of model.unshuffle={self.unshuffle}; "
-                f"use an unshuffle factor that divides the frame side"
-            )
-        side = self.image_size // self.unshuffle
-        if self.image_size and side < 2 ** len(self.channels):
-            raise ConfigError(
-                f"image_size={self.image_size} (side {side} after model.unshuffle={self.unshuffle}) is too small for "
-                f"{len(self.channels)} stride-2 stages; use at most {max(1, side.bit_length() - 1)} channels entries"
+                f"image_size={self.image_size} is too small for {len(self.channels)} stride-2 stages; "
+                f"use at most {max(1, self.image_size.bit_length() - 1)} channels entries"
             )
         _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
         _positive("embed_dim", self.embed_dim)
-        if self.pool not in ("avg", "avgmax"):
-            raise ConfigError(f"model.pool={self.pool!r} must be avg or avgmax")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ConfigError(f"model.dropout={self.dropout!r} must be in [0, 1)")
         if not 0 <= self.category_dim <= self.embed_dim:
             raise ConfigError(f"model.category_dim={self.category_dim} must be in 0..embed_dim ({self.embed_dim}); 0 = all of z")
         if not 0.0 <= self.direct_weight <= 10.0:

@@ -16,72 +16,37 @@ PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
 #: Channels-last activations (NHWC) for the convolutions; a module switch for benchmarks.
 CHANNELS_LAST = True
-#: Global pooling of the last feature map (``Encoder(pool=...)``).
-POOLS = ("avg", "avgmax")
 #: Luma weights (ITU-R BT.601) of the grey a saturation change blends towards.
 LUMA = torch.tensor([0.299, 0.587, 0.114])
 
 
-class ResidualBlock(nn.Module):
-    """Two 3x3 conv-BatchNorm layers with an identity shortcut (a ResNet basic block)."""
-
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.body = nn.Sequential(
-            Conv2dNormActivation(channels, channels, kernel_size=3, stride=1),
-            Conv2dNormActivation(channels, channels, kernel_size=3, stride=1, activation_layer=None),
-        )
-        nn.init.zeros_(self.body[1][1].weight)  # each block starts as the identity
-        self.act = nn.ReLU(inplace=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(x + self.body(x))
-
-
 class Encoder(nn.Module):
-    """Stride-2 conv stages, global pooling and a linear map to ``embed_dim``.
+    """Stride-2 conv stages, global average pooling and a linear map to ``embed_dim``.
 
-    Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks,
-    or residual blocks with ``residual``. ``unshuffle=f`` first rearranges each f x f block of
-    pixels into channels (``nn.PixelUnshuffle``: a ``(3, S, S)`` frame becomes
-    ``(3 f^2, S/f, S/f)``), so a frame recorded at f times the side is seen at full resolution
-    by a network that costs about what it costs on the smaller frame: only the first conv gets
-    wider. ``pool="avg"`` averages the last feature map over space; ``"avgmax"`` concatenates its average and its maximum, so a part a few pixels wide
-    (a bracket, a caster) that lights up one position is not averaged away. ``dropout`` drops
-    pooled features in training. Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z``
-    of shape ``(B, D)``.
+    Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks.
+    Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``.
     """
 
-    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, *, residual: bool = False,
-                 dropout: float = 0.0, pool: str = "avg", unshuffle: int = 1) -> None:
+    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1) -> None:
         super().__init__()
         self.stage_channels = tuple(channels)
-        # no parameters, so a model without it keeps its checkpoint keys
-        self.unshuffle = nn.PixelUnshuffle(unshuffle) if unshuffle > 1 else nn.Identity()
         layers: list[nn.Module] = []
-        c_in = 3 * unshuffle**2
+        c_in = 3
         for c_out in channels:
             layers.append(Conv2dNormActivation(c_in, c_out, kernel_size=3, stride=2))
             for _ in range(blocks_per_stage):
-                layers.append(ResidualBlock(c_out) if residual else Conv2dNormActivation(c_out, c_out, kernel_size=3, stride=1))
+                layers.append(Conv2dNormActivation(c_out, c_out, kernel_size=3, stride=1))
             c_in = c_out
         self.features = nn.Sequential(*layers)
-        self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-        if pool not in POOLS:
-            raise ValueError(f"pool={pool!r} is not one of {POOLS}")
-        self.pool = pool
-        self.proj = nn.Linear(c_in * (2 if pool == "avgmax" else 1), embed_dim)
+        self.proj = nn.Linear(c_in, embed_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         # channels-last activations make the CPU convolutions about 15-20% faster
         x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
         if CHANNELS_LAST:
             x = x.contiguous(memory_format=torch.channels_last)
-        x = self.features(self.unshuffle(x))  # (B, C, H', W')
-        h = x.mean(dim=(2, 3))  # (B, C)
-        if self.pool == "avgmax":
-            h = torch.cat([h, x.amax(dim=(2, 3))], dim=1)  # (B, 2C)
-        return self.proj(self.dropout(h))  # (B, D)
+        x = self.features(x)  # (B, C, H', W')
+        return self.proj(x.mean(dim=(2, 3)))  # (B, D)
 
 
 def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:

@@ -31,10 +31,9 @@ def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
 def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
     of ``encoder``: ``(B, 3 + sum(channels))``. With ``with_z``, also the embedding z ``(B, D)``
-    the encoder's forward gives (eval mode: no dropout), from the same activations."""
+    the encoder's forward gives, from the same activations."""
     x = (pixels - 0.5) / 0.25  # as Encoder.forward
     pooled = [high_pass_energy(x)]
-    x = encoder.unshuffle(x)
     blocks = list(encoder.features)
     per_stage = len(blocks) // len(encoder.stage_channels)
     for i, block in enumerate(blocks):
@@ -44,17 +43,16 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     feats = torch.cat(pooled, dim=1)  # (B, F)
     if not with_z:
         return feats
-    h = pooled[-1] if encoder.pool == "avg" else torch.cat([pooled[-1], x.amax(dim=(2, 3))], dim=1)
-    return feats, encoder.proj(encoder.dropout(h))  # as Encoder.forward
+    return feats, encoder.proj(pooled[-1])  # as Encoder.forward
 
 
 @torch.no_grad()
 def training_pass(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """What the two flags are fitted on, for frames ``images``: the stage features ``(F, C)``,
     the posterior's argmax category ``(F,)`` (0 for DP) and log p(z) ``(F,)`` (None for DP). One
-    encoder pass per frame where z is the encoder's output (no mirror averaging, one encoder)."""
+    encoder pass per frame where z is the encoder's output (one encoder: not DP's separate ones)."""
     enc = model.encoders[0] if model.separate else model.encoder
-    if model.separate or model.config.test_mirror:
+    if model.separate:
         feats = model._batched(images, lambda p: stage_features(enc, p), batch_size)
         labels = model.factors(images, batch_size=batch_size)[0].argmax(1)
         return feats, labels, model.log_p_z(images, batch_size=batch_size) if model.has_categories else None
