@@ -46,27 +46,6 @@ def test_mixture_log_density_matches_torch_distributions():
     assert torch.allclose(h.log_posterior(z).exp().sum(1), torch.ones(6))
 
 
-def test_category_dim_models_the_leading_dims_and_leaves_the_rest_to_the_heads():
-    torch.manual_seed(0)
-    model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), embed_dim=6, category_dim=4))
-    h = model.category_head
-    assert h.dims == 4 and h.mean.shape[-1] == 4 and model.heads.weight.shape[-1] == 6
-    z = torch.randn(5, 6)
-    moved = z.clone()
-    moved[:, 4:] += 3.0  # the affordance-only dimensions
-    torch.testing.assert_close(h.log_p_z_given_c(moved), h.log_p_z_given_c(z))  # the mixtures ignore them
-    ref = []
-    for c in range(h.n_categories):  # the mixture density on the first 4 dimensions, by torch.distributions
-        var = h.log_var[c].exp() + h.reg_covar
-        ref.append(MixtureSameFamily(Categorical(logits=h.weight_logit[c]), Independent(Normal(h.mean[c], var.sqrt()), 1)).log_prob(z[:, :4]))
-    torch.testing.assert_close(h.log_p_z_given_c(z), torch.stack(ref, 1), atol=1e-5, rtol=1e-5)
-    with torch.no_grad():
-        model.heads.weight[:, :, 4:] = 1.0
-    assert not torch.allclose(model.factors_from_z(moved)[1], model.factors_from_z(z)[1])  # the heads see them
-    with pytest.raises(Exception, match="category_dim=7"):
-        ModelConfig(image_size=16, embed_dim=6, category_dim=7)
-
-
 def test_posterior_is_finite_far_from_every_component():
     h = _head()
     z = torch.full((2, 4), 1e4)
@@ -214,34 +193,6 @@ def test_weighted_terms_are_maximised_at_the_true_logit(p_true):
     expected = p_true * ll[0] + (1 - p_true) * ll[1]  # (G,)
     best = float(grid[int(expected.argmax())])
     assert best == pytest.approx(math.log(p_true / (1 - p_true)), abs=1e-3)
-
-
-def test_shared_heads_are_eq41_with_the_summed_weight():
-    from cap_torch.models.affordance_heads import FullHeads
-
-    torch.manual_seed(0)
-    shared = FullHeads(3, 2, 5, shared=True)
-    with torch.no_grad():
-        shared.shared.normal_(0, 1)
-        shared.bias.normal_(0, 1)
-    plain = FullHeads(3, 2, 5)
-    with torch.no_grad():
-        plain.weight.copy_(shared.weight + shared.shared)
-        plain.bias.copy_(shared.bias)
-    z = torch.randn(7, 5)
-    torch.testing.assert_close(shared(z), plain(z))
-    by_hand = torch.stack([torch.stack([z @ (shared.weight[c, k] + shared.shared[k]) + shared.bias[c, k] for k in range(2)], -1)
-                           for c in range(3)], 1)  # (B, N, K)
-    torch.testing.assert_close(shared(z), by_hand)
-    # a category added afterwards gets exactly the classifier it is given
-    w, b = torch.randn(2, 5), torch.randn(2)
-    shared.add_category(w, b)
-    torch.testing.assert_close(shared(z)[:, 3], z @ w.T + b)
-    torch.testing.assert_close(shared(z)[:, :3], plain(z))
-    # the shared direction is trained by every category's frames
-    loss = shared(z)[:, 0].sum()
-    loss.backward()
-    assert shared.shared.grad.abs().sum() > 0 and shared.weight.grad[1:].abs().sum() == 0
 
 
 def test_direct_term_adds_eq9_on_the_same_embedding():

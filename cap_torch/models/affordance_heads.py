@@ -16,32 +16,20 @@ from torch import nn
 
 
 class FullHeads(nn.Module):
-    """Category-specific logistic regression on z: ``logits[b, c, k] = w_ck . z_b + b_ck``.
+    """Category-specific logistic regression on z: ``logits[b, c, k] = w_ck . z_b + b_ck``."""
 
-    With ``shared``, ``w_ck = u_k + v_ck``: a direction ``u_k`` per affordance that every
-    category's frames train, plus a per-category ``v_ck`` (``weight``). The model is the same
-    (eq. 41); what changes is that an appearance cue of, say, not being movable that one
-    category's few exceptions show is learned from every category that is not movable.
-    """
-
-    def __init__(self, n_categories: int, n_affordances: int, embed_dim: int, *, shared: bool = False) -> None:
+    def __init__(self, n_categories: int, n_affordances: int, embed_dim: int) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.randn(n_categories, n_affordances, embed_dim) * embed_dim**-0.5 * 0.1)  # (N, K, D)
         self.bias = nn.Parameter(torch.zeros(n_categories, n_affordances))  # (N, K)
-        self.shared = nn.Parameter(torch.zeros(n_affordances, embed_dim)) if shared else None  # (K, D)
-
-    def effective_weight(self) -> torch.Tensor:
-        """``w_ck`` of eq. 41: ``(N, K, D)``."""
-        return self.weight if self.shared is None else self.weight + self.shared
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return torch.einsum("bd,nkd->bnk", z, self.effective_weight()) + self.bias  # (B, N, K) eq. 41
+        return torch.einsum("bd,nkd->bnk", z, self.weight) + self.bias  # (B, N, K) eq. 41
 
     @torch.no_grad()
     def add_category(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
         """Append one category's classifiers: ``weight (K, D)`` (its ``w_ck``), ``bias (K,)``."""
-        own = weight.to(self.weight) - (0 if self.shared is None else self.shared)
-        self.weight = nn.Parameter(torch.cat([self.weight, own[None]]))
+        self.weight = nn.Parameter(torch.cat([self.weight, weight.to(self.weight)[None]]))
         self.bias = nn.Parameter(torch.cat([self.bias, bias[None].to(self.bias)]))
 
 

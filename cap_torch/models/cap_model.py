@@ -75,13 +75,11 @@ class CAPModel(nn.Module):
         else:
             self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
             n = c.n_categories
-            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d, shared=c.shared_heads and n > 1)
+            self.heads = ChainHeads(n, k) if c.learner == "ca_chain" else FullHeads(n, k, d)
         # the auxiliary direct-perception classifiers of config.direct_weight (training only)
         self.direct_heads = FullHeads(1, k, d) if c.direct_weight > 0 and c.learner != "dp" and not self.separate else None
         if c.learner != "dp":
-            self.category_head = MixtureCategoryHead(
-                c.n_categories, c.n_components, c.category_dim or d, reg_covar=c.reg_covar, init_scale=c.init_scale
-            )
+            self.category_head = MixtureCategoryHead(c.n_categories, c.n_components, d, reg_covar=c.reg_covar)
         # frames with log p(z) below this are flagged out of distribution (set by fit)
         self.register_buffer("ood_threshold", torch.tensor(float("-inf")))
         # temperature scaling (cap_torch.models.calibration): 1 until fitted on held-out frames

@@ -40,10 +40,10 @@ def mixture_log_prob(z: torch.Tensor, *, mean: torch.Tensor, log_var: torch.Tens
 class MixtureCategoryHead(nn.Module):
     """N categories, each a mixture of M diagonal Gaussians in z, with learnable log priors."""
 
-    def __init__(self, n_categories: int, n_components: int, embed_dim: int, *, reg_covar: float = 1e-3, init_scale: float = 1.0) -> None:
+    def __init__(self, n_categories: int, n_components: int, embed_dim: int, *, reg_covar: float = 1e-3) -> None:
         super().__init__()
         self.reg_covar = reg_covar
-        self.mean = nn.Parameter(torch.randn(n_categories, n_components, embed_dim) * init_scale)  # (N, M, D)
+        self.mean = nn.Parameter(torch.randn(n_categories, n_components, embed_dim))  # (N, M, D)
         self.log_var = nn.Parameter(torch.zeros(n_categories, n_components, embed_dim))  # (N, M, D)
         self.weight_logit = nn.Parameter(torch.zeros(n_categories, n_components))  # (N, M)
         self.prior_logit = nn.Parameter(torch.zeros(n_categories))  # (N,)
@@ -60,14 +60,9 @@ class MixtureCategoryHead(nn.Module):
         """log w_cm, ``(N, M)``."""
         return torch.log_softmax(self.weight_logit, dim=1)
 
-    @property
-    def dims(self) -> int:
-        """How many leading dimensions of z the mixtures model (the rest are ignored here)."""
-        return self.mean.shape[-1]
-
     def log_p_z_given_c(self, z: torch.Tensor) -> torch.Tensor:
-        """log p(z | c) of z's first :attr:`dims` dimensions: ``(B, N)``."""
-        return mixture_log_prob(z[:, : self.dims], mean=self.mean, log_var=self.log_var, log_weight=self.log_weight(), reg_covar=self.reg_covar)
+        """log p(z | c): ``(B, N)``."""
+        return mixture_log_prob(z, mean=self.mean, log_var=self.log_var, log_weight=self.log_weight(), reg_covar=self.reg_covar)
 
     def log_joint(self, z: torch.Tensor) -> torch.Tensor:
         """log pi_c + log p(z | c): ``(B, N)``."""
@@ -92,9 +87,8 @@ class MixtureCategoryHead(nn.Module):
         the new one gets prior ``prior`` (default 1 / (N + 1)). Returns the new index.
         """
         m, d = self.mean.shape[1:]
-        if z.ndim != 2 or z.shape[1] < d:
-            raise CapError(f"add_category needs embeddings (S, {d}) or wider, got {tuple(z.shape)}")
-        z = z[:, :d]
+        if z.ndim != 2 or z.shape[1] != d:
+            raise CapError(f"add_category needs embeddings (S, {d}), got {tuple(z.shape)}")
         if z.shape[0] < m:
             raise CapError(f"add_category needs at least {m} frames (one per component), got {z.shape[0]}")
         prior = 1.0 / (self.n_categories + 1) if prior is None else float(prior)

@@ -83,16 +83,6 @@ class ModelConfig:
     """Extra stride-1 conv blocks after each stride-2 block (0 = one conv per stage)."""
     embed_dim: int = 16
     """Dimension D of the embedding z on which the mixtures and heads work."""
-    category_dim: int = 0
-    """How many leading dimensions of z the category mixtures model (0 = all D). With fewer,
-    the other D - category_dim dimensions are seen by the affordance heads alone: room for what
-    varies within a category (a bolted box, a chair without casters) that the mixtures, which
-    pull a category's frames together, would not keep."""
-    shared_heads: bool = False
-    """CA-full: each category's classifier of affordance k is a direction shared by all
-    categories plus the category's own (:class:`~cap_torch.models.affordance_heads.FullHeads`),
-    so a cue of one category's rare exceptions is also learned from the categories where it is
-    the rule (a bolted box looks fixed as a cabinet does). The same model class as without."""
     direct_weight: float = 0.0
     """CA-full and CA-chain: weight of an auxiliary direct-perception term added to the training
     objective, the log-likelihood of the affordances under one category-independent logistic
@@ -104,8 +94,6 @@ class ModelConfig:
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
     """Added to every mixture variance, so no component collapses onto a point."""
-    init_scale: float = 1.0
-    """Standard deviation of the initial mixture means in z."""
     ood_quantile: float = 0.01
     """Frames whose log p(z) is below this quantile of the training frames' are flagged as
     out of distribution."""
@@ -134,13 +122,10 @@ class ModelConfig:
             )
         _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
         _positive("embed_dim", self.embed_dim)
-        if not 0 <= self.category_dim <= self.embed_dim:
-            raise ConfigError(f"model.category_dim={self.category_dim} must be in 0..embed_dim ({self.embed_dim}); 0 = all of z")
         if not 0.0 <= self.direct_weight <= 10.0:
             raise ConfigError(f"model.direct_weight={self.direct_weight!r} must be in [0, 10] (0 = no auxiliary direct term)")
         _positive("n_components", self.n_components)
         _positive("reg_covar", self.reg_covar)
-        _positive("init_scale", self.init_scale)
         if not 0.0 <= self.ood_quantile < 1.0:
             raise ConfigError(f"ood_quantile={self.ood_quantile!r} must be in [0, 1)")
 
