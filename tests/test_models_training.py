@@ -71,20 +71,6 @@ def test_balanced_training_keeps_the_category_rates(splits, balance):
     assert checked >= 2
 
 
-@pytest.mark.parametrize("learner", ["ca_full", "ca_chain", "dp"])
-def test_param_groups_put_every_classifier_and_nothing_else_at_the_head_rate(learner):
-    model = CAPModel(ModelConfig(**TINY, learner=learner, direct_weight=1.0))
-    groups = training.param_groups(model, TrainConfig(head_lr_scale=10.0))
-    assert [g["lr_scale"] for g in groups] == [1.0, 10.0]
-    named = {id(p): n for n, p in model.named_parameters()}
-    fast = {named[id(p)] for p in groups[1]["params"]}
-    slow = {named[id(p)] for p in groups[0]["params"]}
-    assert not fast & slow and fast | slow == set(named.values())
-    want = {n for n in named.values() if n.startswith(("heads.", "direct_heads."))}
-    assert fast == want and want
-    assert any(n.startswith("direct_heads.") for n in fast) == (learner != "dp")
-
-
 def test_balance_out_of_range_is_refused():
     with pytest.raises(ConfigError, match=r"fit.balance=1.5 must be in \[0, 1\]"):
         TrainConfig(balance=1.5)

@@ -149,10 +149,6 @@ class TrainConfig:
     """Frames per update."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to ``lr * min_lr_ratio``)."""
-    head_lr_scale: float = 1.0
-    """The affordance classifiers learn at this multiple of ``lr``: Adam moves a weight by about
-    the learning rate per step whatever its gradient, so a classifier that needs large weights
-    to turn a faint cue into a confident prediction is held back at 1."""
     min_lr_ratio: float = 0.05
     """Final learning rate as a fraction of ``lr``."""
     warmup_steps: int = 50
@@ -203,7 +199,6 @@ class TrainConfig:
         for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads", "train_eval_frames"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("lr", self.lr)
-        _positive("head_lr_scale", self.head_lr_scale)
         if not 0.0 <= self.balance <= 1.0:
             raise ConfigError(f"fit.balance={self.balance!r} must be in [0, 1] (0 = unweighted, 1 = rare values weighed up fully)")
         if not 0.0 <= self.ema_decay < 1.0:

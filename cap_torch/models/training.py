@@ -321,18 +321,6 @@ def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState
         ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
 
 
-def param_groups(model: CAPModel, cfg: TrainConfig) -> list[dict]:
-    """The optimizer's parameter groups: the affordance classifiers (and the direct term's) at
-    ``cfg.head_lr_scale`` times the learning rate, everything else at 1 (``lr_scale``)."""
-    heads = [p for name, p in model.named_parameters() if name.startswith(("heads.", "direct_heads."))]
-    ids = {id(p) for p in heads}
-    rest = [p for p in model.parameters() if id(p) not in ids]
-    groups = [{"params": rest, "lr_scale": 1.0}]
-    if heads:
-        groups.append({"params": heads, "lr_scale": cfg.head_lr_scale})
-    return groups
-
-
 def fit(
     train,
     val,
@@ -378,7 +366,7 @@ def fit(
 
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
-    optimizer = torch.optim.AdamW(param_groups(model, train_cfg), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     ema = make_ema(model, train_cfg.ema_decay)
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
     run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
@@ -395,7 +383,7 @@ def fit(
     bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
     while run.step < train_cfg.steps:
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(run.step, train_cfg) * group.get("lr_scale", 1.0)
+            group["lr"] = learning_rate(run.step, train_cfg)
         idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
         batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
         try:
