@@ -1,4 +1,4 @@
-"""Training-time augmentation (colour turns, saturation, zoom) against hand-computed references."""
+"""Training-time augmentation (colour turns, saturation) against hand-computed references."""
 
 import math
 
@@ -63,16 +63,3 @@ def test_bad_colour_settings_name_the_value(key, value):
     with pytest.raises(ConfigError, match=f"augment.{key}={value}"):
         AugmentConfig(**{key: value})
 
-
-def test_zoom_scales_a_ramp_about_the_centre_by_a_bounded_factor():
-    # a frame whose value rises linearly left to right; zooming by f about the centre makes
-    # its slope f times steeper (away from the replicated borders)
-    w = 32
-    ramp = (torch.arange(w, dtype=torch.float32) / (w - 1)).view(1, 1, 1, w).expand(16, 3, w, w)
-    cfg = AugmentConfig(**COLOUR_ONLY, scale=0.25)
-    y = augment(ramp * 0.5 + 0.25, cfg, torch.Generator().manual_seed(0))
-    mid = y[:, 0, w // 2, w // 2 - 4 : w // 2 + 4]  # (B, 8) centre row, inside every frame's field
-    slope = (mid[:, -1] - mid[:, 0]) / 7 / (0.5 / (w - 1))  # (B,) zoom factor per frame
-    assert ((slope > 1 / 1.25 - 1e-3) & (slope < 1.25 + 1e-3)).all()
-    assert slope.max() > 1.05 and slope.min() < 0.95  # both zooming in and out happen
-    torch.testing.assert_close(y[:, 0, w // 2, w // 2 - 1 : w // 2 + 1].mean(1), torch.full((16,), 0.5), atol=0.02, rtol=0)

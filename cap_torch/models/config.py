@@ -32,9 +32,6 @@ class AugmentConfig:
     """Mirror a frame left-right with probability 1/2 (affordances do not depend on handedness)."""
     shift: int = 4
     """Largest translation in pixels, both axes (edges are padded by replication); 0 disables it."""
-    scale: float = 0.0
-    """Largest zoom: a frame is scaled about its centre by a factor in [1 / (1 + scale), 1 + scale]
-    (log-uniform; edges replicated), as objects are seen from nearer and farther; 0 disables it."""
     brightness: float = 0.15
     """Largest relative change of brightness (a frame's pixels are scaled by 1 +- this)."""
     contrast: float = 0.15
@@ -47,8 +44,6 @@ class AugmentConfig:
 
     def __post_init__(self) -> None:
         _positive("augment.shift", self.shift, allow_zero=True)
-        if not 0.0 <= self.scale <= 1.0:
-            raise ConfigError(f"augment.scale={self.scale!r} must be in [0, 1]")
         for name in ("brightness", "contrast", "saturation"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:

@@ -50,7 +50,7 @@ class Encoder(nn.Module):
 
 
 def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
-    """Randomly flip, zoom, shift, turn the hue of and jitter a batch ``(B, 3, H, W)`` in [0, 1].
+    """Randomly flip, shift, turn the hue of and jitter a batch ``(B, 3, H, W)`` in [0, 1].
 
     All randomness comes from ``generator`` (a CPU generator), so a run is reproducible and a
     resumed run draws the same changes as an uninterrupted one.
@@ -61,12 +61,6 @@ def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator
     if cfg.flip:
         flip = torch.rand(b, generator=generator) < 0.5  # (B,)
         out = torch.where(flip.to(dev)[:, None, None, None], out.flip(-1), out)
-    if cfg.scale > 0:
-        log_zoom = math.log1p(cfg.scale) * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
-        theta = torch.zeros(b, 2, 3)
-        theta[:, 0, 0] = theta[:, 1, 1] = torch.exp(-log_zoom)  # sampling grid shrinks to zoom in
-        grid = nn.functional.affine_grid(theta.to(dev), [b, 3, h, w], align_corners=False)  # (B, H, W, 2)
-        out = nn.functional.grid_sample(out, grid, mode="bilinear", padding_mode="border", align_corners=False)
     if cfg.shift > 0:
         s = cfg.shift
         padded = nn.functional.pad(out, (s, s, s, s), mode="replicate")  # (B, 3, H+2s, W+2s)
