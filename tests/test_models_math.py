@@ -120,9 +120,10 @@ def test_ll_is_cll_plus_log_px(tiny_case):
     log_px = torch.randn(5, dtype=torch.float64)
     cll = L.cll_per_frame(log_post=log_post, aff_ll=L.affordance_log_lik(logits=logits, targets=targets, mask=mask))
     torch.testing.assert_close(L.ll_per_frame(cll=cll, log_p_x=log_px), cll + log_px)  # eq. 29
-    l0, _ = L.ca_objective(log_post=log_post, logits=logits, targets=targets, mask=mask, log_p_x=log_px)
-    l1, _ = L.ca_objective(log_post=log_post, logits=logits, targets=targets, mask=mask, log_p_x=log_px, density_weight=1.0)
-    assert float(l1) == pytest.approx(float(l0) - float(log_px[1:].mean()), rel=1e-12)
+    l0, t0 = L.ca_objective(log_post=log_post, logits=logits, targets=targets, mask=mask, log_p_x=log_px)
+    l1, _ = L.ca_objective(log_post=log_post, logits=logits, targets=targets, mask=mask)
+    assert float(l0) == float(l1)  # log p(x) is reported, not trained on
+    assert float(t0["log_p_x"]) == pytest.approx(float(log_px[1:].mean()), rel=1e-12)  # over the frames that contribute
 
 
 @pytest.mark.parametrize("fixed", [False, True])

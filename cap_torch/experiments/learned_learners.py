@@ -98,6 +98,6 @@ class LearnedPipeline:
             return head, head.p.double().cpu().numpy(), None
 
         return Fitted(spec=spec, model=model, inputs=_images, appearance_fn=lambda fr: model.embed(fr.images),
-                      objective="LL" if cfg.fit.density_weight >= 1.0 else "CLL",
+                      objective="CLL",
                       fixed=None if mcfg.learner == "dp" else mcfg.fixed_labels,
                       history=learned_history(history), new_affordance=new_affordance)

@@ -121,7 +121,7 @@ class CAPModel(nn.Module):
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
         return self.factors_from_z(self.embed_pixels(pixels))
 
-    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None, density_weight: float = 0.0,
+    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None,
                 value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
         ``affordance_mask (B, K)`` and optionally ``category (B,)``.
@@ -145,7 +145,6 @@ class CAPModel(nn.Module):
             category=batch.get("category"),
             fixed_labels=fixed and self.has_categories,
             log_p_x=log_p_x,
-            density_weight=density_weight if self.has_categories else 0.0,
             value_weight=value_weight,
         )
         if self.direct_heads is not None:

@@ -155,8 +155,6 @@ class TrainConfig:
     label_warmup: float = 0.2
     """With ``fixed_labels=false``: fraction of the steps trained with eq. 57 first, so learned
     categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
-    density_weight: float = 0.0
-    """Weight of (1/B) sum log p(z) added to the CLL (1 = LL of eq. 27 via eq. 29 in z space)."""
     balance: float = 0.0
     """Weigh each affordance's rare value within a category by its rate to the power -balance
     (:func:`cap_torch.models.likelihood.balance_weights`; 0 = the plain CLL, 1 = both values
@@ -191,7 +189,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "eval_every", "checkpoint_every", "eval_batch_size"):
             _positive(name, getattr(self, name))
-        for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads", "train_eval_frames"):
+        for name in ("warmup_steps", "weight_decay", "grad_clip", "num_threads", "train_eval_frames"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("lr", self.lr)
         if not 0.0 <= self.balance <= 1.0:

@@ -114,16 +114,16 @@ def ca_objective(
     category: torch.Tensor | None = None,
     fixed_labels: bool = False,
     log_p_x: torch.Tensor | None = None,
-    density_weight: float = 0.0,
     value_weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative mean objective over contributing frames, and its terms.
 
     With ``fixed_labels`` (and ``category`` given) the objective is eq. 57, else eq. 28 for every
     frame. A frame contributes when it has an observed affordance, or (eq. 57 only) a category
-    label. ``log_p_x (B,)`` times ``density_weight`` adds the log p(x) of eq. 29 (weight 1 turns
-    the CLL into the LL of eq. 27 / eq. 56). ``value_weight (N, K, 2)`` weighs the affordance
-    terms (:func:`affordance_log_lik`). A batch with nothing to learn gives loss 0.
+    label. ``log_p_x (B,)``, the log p(x) of eq. 29, is averaged over the same frames and
+    reported, not trained on (the CLL plus it is the LL of eq. 27 / eq. 56). ``value_weight
+    (N, K, 2)`` weighs the affordance terms (:func:`affordance_log_lik`). A batch with nothing
+    to learn gives loss 0.
 
     Returns ``(loss, terms)`` with ``terms`` holding (detached) ``cll_weak`` and ``cll_strong``
     (sums over their frames), ``n_weak``, ``n_strong``, ``log_p_x`` (mean) and ``nll`` ``(K,)``.
@@ -153,8 +153,5 @@ def ca_objective(
         "nll": marginal_nll(log_post=log_post.detach(), logits=logits.detach(), targets=targets, mask=mask),
     }
     if log_p_x is not None:
-        density = torch.where(used, log_p_x, zero).sum() / n_used
-        terms["log_p_x"] = density.detach()
-        if density_weight:
-            objective = objective + density_weight * density  # eq. 29
+        terms["log_p_x"] = (torch.where(used, log_p_x, zero).sum() / n_used).detach()
     return -objective, terms

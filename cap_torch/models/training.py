@@ -139,7 +139,7 @@ def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainC
            value_weight: torch.Tensor | None = None) -> dict[str, float]:
     """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
-    loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight, value_weight=value_weight)
+    loss, info = model(batch, fixed_labels=fixed_labels, value_weight=value_weight)
     if not torch.isfinite(loss):
         raise NonFiniteLoss(f"the loss is {float(loss.detach())}")
     optimizer.zero_grad(set_to_none=True)
