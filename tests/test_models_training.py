@@ -133,10 +133,8 @@ def test_fit_refuses_other_image_sizes_and_missing_affordances(splits):
         fit(train, val, ModelConfig(**{**TINY, "affordances": ("sittable",)}), TrainConfig(**FAST), progress=False)
 
 
-def test_unfixed_labels_and_separate_dp_train(splits):
-    train, val, _ = splits
-    m, h = fit(train, val, ModelConfig(**{**TINY, "fixed_labels": False}), TrainConfig(**{**FAST, "select_by": "train"}), progress=False)
-    assert np.isfinite(h[-1]["val/error/category"])
+def test_separate_dp_trains_without_categories(splits):
+    train, _, _ = splits
     m, h = fit(train, None, ModelConfig(**{**TINY, "learner": "dp", "dp_mode": "separate"}), TrainConfig(**FAST), progress=False)
     assert "val/error/average" not in h[-1] and np.isnan(h[-1]["train/error/category"])
 

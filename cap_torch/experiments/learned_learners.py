@@ -99,5 +99,5 @@ class LearnedPipeline:
 
         return Fitted(spec=spec, model=model, inputs=_images, appearance_fn=lambda fr: model.embed(fr.images),
                       objective="CLL",
-                      fixed=None if mcfg.learner == "dp" else mcfg.fixed_labels,
+                      fixed=None if mcfg.learner == "dp" else True,
                       history=learned_history(history), new_affordance=new_affordance)

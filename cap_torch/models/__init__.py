@@ -5,8 +5,8 @@ Public API (used by ``train.py``, ``cap_torch.predict`` and ``cap_torch.experime
 - :class:`ModelConfig`, :class:`TrainConfig`, :class:`JobConfig`: settings (``cap_torch.models.config``).
   ``ModelConfig.learner`` is ``"ca_full"`` (eq. 22), ``"ca_chain"`` (eq. 18) or ``"dp"`` (eq. 9);
   ``dp_mode`` is ``"shared"`` (one encoder, a head per affordance) or ``"separate"`` (an encoder
-  per affordance); ``fixed_labels`` picks eq. 57 (posterior fixed to given labels, eq. 58) over
-  eq. 28 for frames whose category is given.
+  per affordance). Frames whose category is given are trained with eq. 57 (posterior fixed to
+  the label, eq. 58), the others with eq. 28.
 - :class:`CAPModel`: ``forward(batch) -> (loss, info)``; ``factors(images) -> (log_post (B, N),
   logits (B, N, K))`` for uint8 ``(B, H, W, 3)`` arrays or float ``(B, 3, H, W)`` tensors
   (``log_post`` is zeros ``(B, 1)`` for DP); ``embed(images) -> z (B, D)``; ``log_p_z(images)``;
@@ -24,8 +24,7 @@ Public API (used by ``train.py``, ``cap_torch.predict`` and ``cap_torch.experime
 - ``learn_continuous_affordance(model, images, targets, ...) -> RegressionHead`` (eq. 87).
 - ``export_onnx(model, path)`` / ``check_onnx(model, path, images)``.
 
-Learned categories without labels are identified up to a permutation; with ``fixed_labels``
-category slot i is ``ModelConfig.categories[i]``.
+Category slot i is ``ModelConfig.categories[i]``.
 """
 
 from cap_torch.models.cap_model import CAPModel

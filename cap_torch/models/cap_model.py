@@ -121,12 +121,11 @@ class CAPModel(nn.Module):
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
         return self.factors_from_z(self.embed_pixels(pixels))
 
-    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None,
-                value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: Mapping[str, torch.Tensor], *, value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
         ``affordance_mask (B, K)`` and optionally ``category (B,)``.
 
-        ``fixed_labels`` overrides ``config.fixed_labels`` (eq. 57 vs eq. 28); DP ignores it.
+        Frames with a category are trained with eq. 57, the others with eq. 28; DP has no category.
         ``value_weight (N, K, 2)`` weighs the affordance terms (``fit.balance``).
         """
         pixels = batch["pixels"]
@@ -135,7 +134,6 @@ class CAPModel(nn.Module):
             raise CapError("the batch contains NaN or infinite values (pixels or observed affordances)")
         z = self.embed_pixels(pixels)
         log_post, logits = self.factors_from_z(z)
-        fixed = self.config.fixed_labels if fixed_labels is None else fixed_labels
         log_p_x = self.category_head.log_p_z(z) if self.has_categories else None
         loss, terms = likelihood.ca_objective(
             log_post=log_post,
@@ -143,7 +141,7 @@ class CAPModel(nn.Module):
             targets=targets,
             mask=mask,
             category=batch.get("category"),
-            fixed_labels=fixed and self.has_categories,
+            fixed_labels=self.has_categories,
             log_p_x=log_p_x,
             value_weight=value_weight,
         )

@@ -131,7 +131,7 @@ def save_model(model, path: str | Path, *, extra: Mapping[str, Any] | None = Non
 #: model cannot be rebuilt by this version and is refused.
 REMOVED_MODEL_KEYS: dict[str, Any] = {"unshuffle": 1, "residual": False, "dropout": 0.0, "pool": "avg", "test_mirror": False,
                                        "category_dim": 0, "shared_heads": False, "init_scale": 1.0,
-                                       "augment.scale": 0.0}
+                                       "fixed_labels": True, "augment.scale": 0.0}
 
 
 def without_removed_keys(model_meta: Mapping[str, Any], source: str | Path) -> dict[str, Any]:

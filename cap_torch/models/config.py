@@ -61,11 +61,9 @@ class ModelConfig:
     affordances: tuple[str, ...] = ft.BASE_AFFORDANCES
     """Affordances the model predicts (K = their number); dataset columns are picked by name."""
     categories: tuple[str, ...] = ft.CATEGORIES
-    """Category slots (N = their number). With ``fixed_labels`` slot i is the dataset category of
-    that name; without, slots are learned and carry no meaning beyond their index."""
-    fixed_labels: bool = True
-    """Frames with a given category use eq. 57 (posterior fixed to the label, eq. 58); otherwise
-    every frame uses eq. 28 and category labels are ignored."""
+    """Category slots (N = their number): slot i is the dataset category of that name. Frames with
+    a given category are trained with eq. 57 (posterior fixed to the label, eq. 58), the others
+    with eq. 28."""
     dp_mode: Literal["shared", "separate"] = "shared"
     """DP only: ``shared`` = one encoder, a head per affordance; ``separate`` = one encoder
     network per affordance (affordances learned independently, as in eq. 9)."""
@@ -152,9 +150,6 @@ class TrainConfig:
     """AdamW decoupled weight decay."""
     grad_clip: float = 5.0
     """Clip the gradient norm to this (0 disables)."""
-    label_warmup: float = 0.2
-    """With ``fixed_labels=false``: fraction of the steps trained with eq. 57 first, so learned
-    categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
     balance: float = 0.0
     """Weigh each affordance's rare value within a category by its rate to the power -balance
     (:func:`cap_torch.models.likelihood.balance_weights`; 0 = the plain CLL, 1 = both values
@@ -198,8 +193,6 @@ class TrainConfig:
             raise ConfigError(f"fit.ema_decay={self.ema_decay!r} must be in [0, 1)")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ConfigError(f"min_lr_ratio={self.min_lr_ratio!r} must be in [0, 1]")
-        if not 0.0 <= self.label_warmup <= 1.0:
-            raise ConfigError(f"label_warmup={self.label_warmup!r} must be in [0, 1]")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device={self.device!r} must be auto, cpu or cuda[:N]")
 

@@ -28,7 +28,7 @@ def confusion_image(conf: np.ndarray, cfg: ModelConfig) -> np.ndarray:
     rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
     ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
     names = list(cfg.categories)
-    ax.set_xticks(range(conf.shape[1]), names[: conf.shape[1]] if cfg.fixed_labels else range(conf.shape[1]), rotation=90)
+    ax.set_xticks(range(conf.shape[1]), names[: conf.shape[1]], rotation=90)
     ax.set_yticks(range(conf.shape[0]), names[: conf.shape[0]])
     for i in range(conf.shape[0]):
         for j in range(conf.shape[1]):

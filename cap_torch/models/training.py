@@ -135,11 +135,11 @@ def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     }
 
 
-def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, fixed_labels: bool | None = None,
+def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *,
            value_weight: torch.Tensor | None = None) -> dict[str, float]:
     """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
-    loss, info = model(batch, fixed_labels=fixed_labels, value_weight=value_weight)
+    loss, info = model(batch, value_weight=value_weight)
     if not torch.isfinite(loss):
         raise NonFiniteLoss(f"the loss is {float(loss.detach())}")
     optimizer.zero_grad(set_to_none=True)
@@ -168,7 +168,6 @@ def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_si
         log_post, logits, t.numpy(), m.numpy(),
         true_category=data.gt_category.numpy() if model.has_categories else None,
         n_categories=model.config.n_categories,
-        match_categories=not model.config.fixed_labels,
     )
 
 
@@ -180,8 +179,7 @@ def score(model: CAPModel, data: FrameTensors, *, batch_size: int = 512) -> dict
     log_post, logits = model.factors(data.images, batch_size=batch_size)
     names = list(model.config.affordances)
     truth, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
-    kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories,
-              match_categories=not model.config.fixed_labels)
+    kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories)
     out = metrics.evaluate(log_post, logits, truth, known, **kw).as_dict(names)
     obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, **fusion(model), **kw)
     out.update({f"object/{k}": v for k, v in obj.as_dict(names).items()})
@@ -377,7 +375,6 @@ def fit(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(log_dir), purge_step=run.step or None)
-    warm_label_steps = int(train_cfg.label_warmup * train_cfg.steps) if not model_cfg.fixed_labels else 0
     t0 = time.perf_counter() - run.elapsed
     running: dict[str, list[float]] = {}
     bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
@@ -387,8 +384,7 @@ def fit(
         idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
         batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
         try:
-            terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if run.step < warm_label_steps else None,
-                           value_weight=value_weight)
+            terms = update(model, batch, optimizer, train_cfg, value_weight=value_weight)
         except NonFiniteLoss as exc:
             check_finite(model, run.step, last)  # names the weights when they went first
             kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
