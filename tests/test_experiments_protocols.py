@@ -203,6 +203,20 @@ def test_config_validation_names_the_value(kw, match):
         ExperimentsConfig(**kw)
 
 
+@pytest.mark.parametrize(
+    "table,name,value",
+    [("classic", "algorithms", ["C1"]), ("classic", "affordances", ["movable"]), ("classic", "test_fraction", 0.5),
+     ("classic", "split_seed", 3), ("model", "learner", "dp"), ("model", "dp_mode", "separate"),
+     ("model", "affordances", ["movable"]), ("model", "image_size", 32)],
+)
+def test_keys_every_run_sets_itself_are_refused_naming_the_key(table, name, value):
+    from cap_torch.config import from_dict, to_dict
+
+    with pytest.raises(ConfigError, match=rf"^experiments\.{table}\.{name}=.* is not read: every run sets it from "):
+        from_dict(ExperimentsConfig, {table: {name: value}})
+    from_dict(ExperimentsConfig, {table: {name: to_dict(ExperimentsConfig())[table][name]}})  # the default is accepted
+
+
 def test_quickened_shrinks_every_protocol():
     q = ExperimentsConfig().quickened()
     assert q.seeds == (0,) and q.large.per_category <= 12 and q.new_affordance.draws <= 2

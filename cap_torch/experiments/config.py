@@ -27,6 +27,20 @@ LEARNED: tuple[str, ...] = ("dp_separate", "dp_shared", "ca_chain", "ca_full")
 #: Learners of the new-affordance protocol (section 6.6) and where each one comes from.
 NEW_AFFORDANCE_LEARNERS: tuple[str, ...] = ("ca_chain", "ca_full", "dp", "probe")
 
+#: Keys of ``[experiments.classic]`` and ``[experiments.model]`` that every run sets itself, and
+#: what it sets them from: a value other than the default would be ignored, so it is refused.
+SET_PER_RUN: dict[str, str] = {
+    "classic.algorithms": "experiments.algorithms",
+    "classic.affordances": "experiments.base_affordances and experiments.new_affordance.affordances",
+    "classic.test_fraction": "experiments.test_fraction",
+    "classic.split_seed": "experiments.seeds",
+    "model.learner": "experiments.learned",
+    "model.dp_mode": "experiments.learned (dp_separate, dp_shared)",
+    "model.affordances": "experiments.base_affordances and experiments.new_affordance.affordances",
+    "model.image_size": "the dataset's frames",
+}
+_DEFAULTS = {"classic": ClassicConfig(), "model": ModelConfig()}
+
 
 def _need(ok: bool, msg: str) -> None:
     if not ok:
@@ -185,10 +199,11 @@ class ExperimentsConfig:
     utility: UtilityConfig = field(default_factory=UtilityConfig)
     """Section 7.1.4."""
     classic: ClassicConfig = field(default_factory=ClassicConfig)
-    """The classic pipeline's settings (its ``algorithms``/``affordances`` keys are ignored here)."""
+    """The classic pipeline's settings (not ``algorithms``, ``affordances``, ``test_fraction`` or
+    ``split_seed``: each run sets those, :data:`SET_PER_RUN`)."""
     model: ModelConfig = field(default_factory=ModelConfig)
-    """The learned models' architecture (``learner``, ``dp_mode``, ``affordances`` and
-    ``image_size`` are set per run from the learner and the dataset)."""
+    """The learned models' architecture (not ``learner``, ``dp_mode``, ``affordances`` or
+    ``image_size``: each run sets those from the learner and the dataset, :data:`SET_PER_RUN`)."""
     fit: TrainConfig = field(default_factory=TrainConfig)
     """The learned models' training loop."""
     progress: bool = True
@@ -213,6 +228,11 @@ class ExperimentsConfig:
         _need(self.new_affordance_base in ALGORITHMS and self.new_affordance_base != "DP",
               f"experiments.new_affordance_base={self.new_affordance_base!r} must be a CA algorithm "
               f"({', '.join(a for a in ALGORITHMS if a != 'DP')})")
+        for key, source in SET_PER_RUN.items():
+            table, name = key.split(".")
+            value = getattr(getattr(self, table), name)
+            _need(value == getattr(_DEFAULTS[table], name),
+                  f"experiments.{key}={value!r} is not read: every run sets it from {source}; remove the key")
         overlap = set(self.base_affordances) & set(self.new_affordance.affordances)
         _need(not overlap, f"affordances {sorted(overlap)} are both base and new; a new affordance "
               "must be unseen while the categorization is learned")
