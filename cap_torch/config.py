@@ -8,8 +8,8 @@ Overrides address dataclass fields by name, nested ones with dots (``--model.emb
 gets for free: a ``float`` setting must be a finite number (``nan`` and ``inf`` are refused),
 and an integer setting named ``seed``, ``*_seed`` or ``seeds`` must lie in ``0..2**32 - 1``.
 Range checks live in each dataclass's ``__post_init__``; :func:`check_positive`,
-:func:`check_range` and :func:`check_finite` word them the same way everywhere
-(``fit.lr=-1.0 must be > 0``).
+:func:`check_range`, :func:`check_count` and :func:`check_finite` word them the same way
+everywhere, with the section's prefix (``fit.lr=-1.0 must be > 0``).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import tomllib
 import types
 import typing
@@ -78,11 +79,23 @@ def check_positive(section: str, name: str, value: float, *, allow_zero: bool = 
         raise ConfigError(f"{_label(section, name)}={value!r} must be {'>= 0' if allow_zero else '> 0'}")
 
 
-def check_range(section: str, name: str, value: float, low: float, high: float, unit: str = "") -> None:
-    """Raise a :class:`ConfigError` unless ``low <= value <= high`` (and finite)."""
+def check_range(section: str, name: str, value: float, low: float, high: float, unit: str = "", *,
+                open_low: bool = False, open_high: bool = False) -> None:
+    """Raise a :class:`ConfigError` unless ``low <= value <= high`` (and finite); ``open_low`` /
+    ``open_high`` leave that end out, and the message then writes the interval as ``[0, 1)``.
+    ``unit`` follows the range in the message (``m/s``, or a note such as ``(0 = off)``)."""
     check_finite(section, name, value)
-    if not low <= value <= high:
-        raise ConfigError(f"{_label(section, name)}={value!r} must lie in {low}..{high}{' ' + unit if unit else ''}")
+    if not ((value > low if open_low else value >= low) and (value < high if open_high else value <= high)):
+        span = f"{'(' if open_low else '['}{low}, {high}{')' if open_high else ']'}" if open_low or open_high else f"{low}..{high}"
+        raise ConfigError(f"{_label(section, name)}={value!r} must lie in {span}{' ' + unit if unit else ''}")
+
+
+def check_count(section: str, name: str, value: int, low: int = 1, high: int | None = None, unit: str = "") -> None:
+    """Raise a :class:`ConfigError` unless ``value`` is an integer (not a bool) in ``low..high``
+    (``high=None``: no upper bound)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in {low}..{high}"
+        raise ConfigError(f"{_label(section, name)}={value!r} must be an integer {bound}{' ' + unit if unit else ''}")
 
 
 def _is_seed(key: str) -> bool:

@@ -1,5 +1,6 @@
 """Presets and overrides: typos and bad values are errors that name the key."""
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -98,3 +99,64 @@ def test_run_cli_prints_one_line(capsys):
 
 def test_parse_overrides_nests():
     assert parse_overrides(["--a.b=1", "--c", "2"]) == {"a": {"b": "1"}, "c": "2"}
+
+
+@pytest.mark.parametrize(
+    "section, kw, message",
+    [
+        ("fit", {"lr": math.nan}, r"^fit\.lr=nan must be a finite number$"),
+        ("fit", {"weight_decay": math.nan}, r"^fit\.weight_decay=nan must be a finite number$"),
+        ("fit", {"steps": 0}, r"^fit\.steps=0 must be an integer >= 1$"),
+        ("fit", {"ema_decay": 1.0}, r"^fit\.ema_decay=1\.0 must lie in \[0, 1\)$"),
+        ("model", {"reg_covar": math.nan}, r"^model\.reg_covar=nan must be a finite number$"),
+        ("model", {"embed_dim": 0}, r"^model\.embed_dim=0 must be an integer >= 1$"),
+        ("model.augment", {"hue": math.nan}, r"^model\.augment\.hue=nan must be a finite number$"),
+        ("train", {"split": (0.5, 0.5, math.nan)}, r"^split=nan must be a finite number$"),
+        ("classic", {"eps": math.nan}, r"^classic\.eps=nan must be a finite number$"),
+        ("classic", {"eps": 0.5}, r"^classic\.eps=0\.5 must lie in \(0, 0\.5\) \(e\.g\. 0\.05\)$"),
+        ("experiments", {"test_fraction": math.nan}, r"^experiments\.test_fraction=nan must be a finite number$"),
+        ("experiments.large", {"label_fraction": math.nan}, r"^experiments\.large\.label_fraction=nan must be a finite"),
+        ("experiments.new_affordance", {"l2": -1.0}, r"^experiments\.new_affordance\.l2=-1\.0 must be >= 0$"),
+        ("sim", {"carpet_fraction": math.nan}, r"^sim\.carpet_fraction=nan must be a finite number$"),
+        ("nav.world", {"cell": math.nan}, r"^world\.cell=nan must be a finite number$"),
+    ],
+)
+def test_every_section_refuses_nan_and_bad_values_naming_its_prefix(section, kw, message):
+    # built directly, so only __post_init__ stands between a NaN and the run (from_dict refuses it earlier)
+    from cap_torch.classic.config import ClassicConfig
+    from cap_torch.experiments.config import ExperimentsConfig, LargeConfig, NewAffordanceConfig
+    from cap_torch.models.config import AugmentConfig, JobConfig, ModelConfig, TrainConfig
+    from cap_torch.nav.config import WorldConfig
+    from cap_torch.sim.config import SimConfig
+
+    cls = {"fit": TrainConfig, "model": ModelConfig, "model.augment": AugmentConfig, "train": JobConfig,
+           "classic": ClassicConfig, "experiments": ExperimentsConfig, "experiments.large": LargeConfig,
+           "experiments.new_affordance": NewAffordanceConfig, "sim": SimConfig, "nav.world": WorldConfig}[section]
+    with pytest.raises(ConfigError, match=message):
+        cls(**kw)
+
+
+def test_shared_checks_word_counts_and_half_open_ranges():
+    from cap_torch.config import check_count, check_range
+
+    with pytest.raises(ConfigError, match=r"^fit\.steps=2\.5 must be an integer >= 1$"):
+        check_count("fit", "steps", 2.5)
+    with pytest.raises(ConfigError, match=r"^jobs=True must be an integer in 1\.\.64$"):
+        check_count("", "jobs", True, 1, 64)
+    with pytest.raises(ConfigError, match=r"^a\.b=0 must lie in \(0, 1\]$"):
+        check_range("a", "b", 0, 0, 1, open_low=True)
+    check_count("fit", "warmup_steps", 0, low=0)
+    check_range("a", "b", 1, 0, 1, open_low=True)
+
+
+@pytest.mark.parametrize("name", ["default", "smoke"])
+def test_shipped_presets_build_every_section(name):
+    from cap_torch.classic.config import ClassicConfig
+    from cap_torch.experiments.config import ExperimentsConfig
+    from cap_torch.models.config import JobConfig
+    from cap_torch.nav.config import NavConfig
+    from cap_torch.sim.config import SimConfig
+
+    for cls, section in ((JobConfig, "train"), (ClassicConfig, "classic"), (ExperimentsConfig, "experiments"),
+                         (SimConfig, "sim"), (NavConfig, "nav")):
+        load_config(cls, section, name)

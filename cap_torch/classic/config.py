@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from cap_torch.config import check_count, check_finite, check_positive, check_range
 from cap_torch.errors import ConfigError
 
 #: Table 4's ten learning algorithms, in its order.
@@ -86,26 +87,26 @@ class ClassicConfig:
         for name in ("n_categories", "n_components", "dp_components", "max_iter", "n_restarts",
                      "gmm_steps", "irls_steps", "subset_steps", "dp_iter", "hs_components",
                      "edge_components"):
-            value = getattr(self, name)
-            need(isinstance(value, int) and value >= 1, f"classic.{name}={value!r} must be an integer >= 1")
-        need(self.init_iter >= 0, f"classic.init_iter={self.init_iter!r} must be >= 0")
-        need(0.0 < self.eps < 0.5, f"classic.eps={self.eps!r} must lie in (0, 0.5), e.g. 0.05")
+            check_count("classic", name, getattr(self, name))
+        check_count("classic", "init_iter", self.init_iter, low=0)
+        check_range("classic", "eps", self.eps, 0, 0.5, "(e.g. 0.05)", open_low=True, open_high=True)
         for name in ("l2", "l2_bias", "reg_covar", "tol"):
-            value = getattr(self, name)
-            need(value >= 0.0, f"classic.{name}={value!r} must be >= 0")
+            check_positive("classic", name, getattr(self, name), allow_zero=True)
+        check_finite("classic", "min_log_var", self.min_log_var)
         need(self.dp_model in ("gmm", "logistic"),
              f"classic.dp_model={self.dp_model!r} must be 'gmm' or 'logistic'")
-        need(len(self.hs_bins) == 2 and all(b >= 1 for b in self.hs_bins),
+        need(len(self.hs_bins) == 2 and all(isinstance(b, int) and b >= 1 for b in self.hs_bins),
              f"classic.hs_bins={self.hs_bins!r} must be two positive bin counts, e.g. 18,16")
         need(self.hs_components <= self.hs_bins[0] * self.hs_bins[1],
              f"classic.hs_components={self.hs_components} exceeds the {self.hs_bins[0] * self.hs_bins[1]} "
              "histogram bins")
         need(self.edge_components <= 15, f"classic.edge_components={self.edge_components} must be <= 15")
-        need(0 <= self.canny_low <= self.canny_high,
+        check_positive("classic", "canny_low", self.canny_low, allow_zero=True)
+        check_finite("classic", "canny_high", self.canny_high)
+        need(self.canny_low <= self.canny_high,
              f"classic.canny_low={self.canny_low} and canny_high={self.canny_high} need 0 <= low <= high")
         bad = [a for a in self.algorithms if a not in ALGORITHMS]
         need(not bad and len(self.algorithms) > 0,
              f"classic.algorithms has unknown {bad or 'empty list'}; choose from {list(ALGORITHMS)}")
-        need(0.0 < self.test_fraction < 1.0,
-             f"classic.test_fraction={self.test_fraction!r} must lie in (0, 1)")
+        check_range("classic", "test_fraction", self.test_fraction, 0, 1, open_low=True, open_high=True)
         need(len(self.affordances) > 0, "classic.affordances is empty; name at least one affordance")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from cap_torch import features as ft
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
+from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 from cap_torch.experiments import registry
 from cap_torch.models.config import ModelConfig, TrainConfig
@@ -55,8 +56,8 @@ def _check_names(key: str, names, allowed) -> None:
 
 def _check_draw(table: str, per_category: int, label_fraction: float) -> None:
     """The training-set draw shared by the large, small and unbalanced protocols."""
-    _need(per_category >= 2, f"experiments.{table}.per_category={per_category} must be >= 2")
-    _need(0.0 <= label_fraction <= 1.0, f"experiments.{table}.label_fraction={label_fraction} must lie in [0, 1]")
+    check_count(f"experiments.{table}", "per_category", per_category, low=2)
+    check_range(f"experiments.{table}", "label_fraction", label_fraction, 0, 1)
 
 
 @dataclass
@@ -115,13 +116,12 @@ class NewAffordanceConfig:
         _check_names("new_affordance.affordances", self.affordances, ft.AFFORDANCES)
         _need(len(self.sizes) > 0 and all(s >= 2 for s in self.sizes) and list(self.sizes) == sorted(set(self.sizes)),
               f"experiments.new_affordance.sizes={list(self.sizes)} must be increasing sizes >= 2")
-        _need(self.draws >= 1, f"experiments.new_affordance.draws={self.draws} must be >= 1")
-        _need(self.learned_dp_draws >= 0,
-              f"experiments.new_affordance.learned_dp_draws={self.learned_dp_draws} must be >= 0")
-        _need(self.learned_dp_steps >= 0,
-              f"experiments.new_affordance.learned_dp_steps={self.learned_dp_steps} must be >= 0")
-        _need(0.0 < self.eps < 0.5, f"experiments.new_affordance.eps={self.eps} must lie in (0, 0.5)")
-        _need(self.l2 >= 0, f"experiments.new_affordance.l2={self.l2} must be >= 0")
+        section = "experiments.new_affordance"
+        check_count(section, "draws", self.draws)
+        check_count(section, "learned_dp_draws", self.learned_dp_draws, low=0)
+        check_count(section, "learned_dp_steps", self.learned_dp_steps, low=0)
+        check_range(section, "eps", self.eps, 0, 0.5, open_low=True, open_high=True)
+        check_positive(section, "l2", self.l2, allow_zero=True)
         _check_names("new_affordance.learners", self.learners, NEW_AFFORDANCE_LEARNERS)
 
 
@@ -141,7 +141,7 @@ class UnbalancedConfig:
     def __post_init__(self) -> None:
         _need(self.rare in ft.BASE_AFFORDANCES,
               f"experiments.unbalanced.rare={self.rare!r} must be one of {list(ft.BASE_AFFORDANCES)}")
-        _need(self.rare_labels >= 1, f"experiments.unbalanced.rare_labels={self.rare_labels} must be >= 1")
+        check_count("experiments.unbalanced", "rare_labels", self.rare_labels)
         _check_draw("unbalanced", self.per_category, self.label_fraction)
 
 
@@ -158,8 +158,7 @@ class UtilityConfig:
     def __post_init__(self) -> None:
         _need(self.source in ("large", "small"),
               f"experiments.utility.source={self.source!r} must be 'large' or 'small'")
-        _need(self.new_per_category >= 1,
-              f"experiments.utility.new_per_category={self.new_per_category} must be >= 1")
+        check_count("experiments.utility", "new_per_category", self.new_per_category)
 
 
 @dataclass
@@ -215,10 +214,10 @@ class ExperimentsConfig:
     def __post_init__(self) -> None:
         _need(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
               f"experiments.seeds={list(self.seeds)} must be distinct integers, at least one")
-        _need(0.0 < self.test_fraction < 1.0, f"experiments.test_fraction={self.test_fraction} must lie in (0, 1)")
-        _need(self.max_test_frames >= 0, f"experiments.max_test_frames={self.max_test_frames} must be >= 0")
-        _need(self.record_episodes >= 0, f"experiments.record_episodes={self.record_episodes} must be >= 0")
-        _need(1 <= self.jobs <= 64, f"experiments.jobs={self.jobs} must lie in 1..64 (worker processes)")
+        check_range("experiments", "test_fraction", self.test_fraction, 0, 1, open_low=True, open_high=True)
+        check_count("experiments", "max_test_frames", self.max_test_frames, low=0)
+        check_count("experiments", "record_episodes", self.record_episodes, low=0)
+        check_count("experiments", "jobs", self.jobs, 1, 64, "(worker processes)")
         _check_names("pipelines", self.pipelines, registry.known())
         if "classic" in self.pipelines:
             _check_names("algorithms", self.algorithms, ALGORITHMS)

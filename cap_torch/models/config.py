@@ -13,15 +13,10 @@ from pathlib import Path
 from typing import Literal
 
 from cap_torch import features as ft
+from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 
 LEARNERS = ("ca_full", "ca_chain", "dp")
-
-
-def _positive(name: str, value, allow_zero: bool = False) -> None:
-    if value < 0 or (value == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ConfigError(f"{name}={value!r} must be {bound}")
 
 
 @dataclass
@@ -43,13 +38,10 @@ class AugmentConfig:
     come in many colours, so colour alone should not name the category."""
 
     def __post_init__(self) -> None:
-        _positive("augment.shift", self.shift, allow_zero=True)
+        check_count("model.augment", "shift", self.shift, low=0)
         for name in ("brightness", "contrast", "saturation"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise ConfigError(f"augment.{name}={v!r} must be in [0, 1)")
-        if not 0.0 <= self.hue <= 0.5:
-            raise ConfigError(f"augment.hue={self.hue!r} must be in [0, 0.5] (a fraction of a full turn)")
+            check_range("model.augment", name, getattr(self, name), 0, 1, open_high=True)
+        check_range("model.augment", "hue", self.hue, 0, 0.5, "(a fraction of a full turn)")
 
 
 @dataclass
@@ -95,32 +87,28 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
-            raise ConfigError(f"learner={self.learner!r} is not one of {list(LEARNERS)}")
+            raise ConfigError(f"model.learner={self.learner!r} is not one of {list(LEARNERS)}")
         if not self.affordances:
-            raise ConfigError("affordances=[] : a model needs at least one affordance")
+            raise ConfigError("model.affordances=[] : a model needs at least one affordance")
         if len(set(self.affordances)) != len(self.affordances):
-            raise ConfigError(f"affordances={list(self.affordances)} has a duplicate name")
+            raise ConfigError(f"model.affordances={list(self.affordances)} has a duplicate name")
         if not self.categories or len(set(self.categories)) != len(self.categories):
-            raise ConfigError(f"categories={list(self.categories)} must be non-empty and distinct")
-        if self.image_size == 0:
-            pass  # resolved from the data by fit()
-        elif not 8 <= self.image_size <= 512:
-            raise ConfigError(f"image_size={self.image_size} must be 0 (match the dataset) or in 8..512")
-        if not self.channels or any(c <= 0 for c in self.channels):
-            raise ConfigError(f"channels={list(self.channels)} must be a non-empty list of positive widths")
+            raise ConfigError(f"model.categories={list(self.categories)} must be non-empty and distinct")
+        if self.image_size != 0:  # 0 is resolved from the data by fit()
+            check_count("model", "image_size", self.image_size, 8, 512, "(or 0: match the dataset)")
+        if not self.channels or any(isinstance(c, bool) or not isinstance(c, int) or c <= 0 for c in self.channels):
+            raise ConfigError(f"model.channels={list(self.channels)} must be a non-empty list of positive widths")
         if self.image_size and self.image_size < 2 ** len(self.channels):
             raise ConfigError(
-                f"image_size={self.image_size} is too small for {len(self.channels)} stride-2 stages; "
+                f"model.image_size={self.image_size} is too small for {len(self.channels)} stride-2 stages; "
                 f"use at most {max(1, self.image_size.bit_length() - 1)} channels entries"
             )
-        _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
-        _positive("embed_dim", self.embed_dim)
-        if not 0.0 <= self.direct_weight <= 10.0:
-            raise ConfigError(f"model.direct_weight={self.direct_weight!r} must be in [0, 10] (0 = no auxiliary direct term)")
-        _positive("n_components", self.n_components)
-        _positive("reg_covar", self.reg_covar)
-        if not 0.0 <= self.ood_quantile < 1.0:
-            raise ConfigError(f"ood_quantile={self.ood_quantile!r} must be in [0, 1)")
+        check_count("model", "blocks_per_stage", self.blocks_per_stage, low=0)
+        check_count("model", "embed_dim", self.embed_dim)
+        check_range("model", "direct_weight", self.direct_weight, 0, 10, "(0 = no auxiliary direct term)")
+        check_count("model", "n_components", self.n_components)
+        check_positive("model", "reg_covar", self.reg_covar)
+        check_range("model", "ood_quantile", self.ood_quantile, 0, 1, open_high=True)
 
     @property
     def n_affordances(self) -> int:
@@ -183,18 +171,17 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "eval_every", "checkpoint_every", "eval_batch_size"):
-            _positive(name, getattr(self, name))
-        for name in ("warmup_steps", "weight_decay", "grad_clip", "num_threads", "train_eval_frames"):
-            _positive(name, getattr(self, name), allow_zero=True)
-        _positive("lr", self.lr)
-        if not 0.0 <= self.balance <= 1.0:
-            raise ConfigError(f"fit.balance={self.balance!r} must be in [0, 1] (0 = unweighted, 1 = rare values weighed up fully)")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ConfigError(f"fit.ema_decay={self.ema_decay!r} must be in [0, 1)")
-        if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ConfigError(f"min_lr_ratio={self.min_lr_ratio!r} must be in [0, 1]")
+            check_count("fit", name, getattr(self, name))
+        for name in ("warmup_steps", "num_threads", "train_eval_frames"):
+            check_count("fit", name, getattr(self, name), low=0)
+        for name in ("weight_decay", "grad_clip"):
+            check_positive("fit", name, getattr(self, name), allow_zero=True)
+        check_positive("fit", "lr", self.lr)
+        check_range("fit", "balance", self.balance, 0, 1, "(0 = unweighted, 1 = rare values weighed up fully)")
+        check_range("fit", "ema_decay", self.ema_decay, 0, 1, open_high=True)
+        check_range("fit", "min_lr_ratio", self.min_lr_ratio, 0, 1)
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device={self.device!r} must be auto, cpu or cuda[:N]")
+            raise ConfigError(f"fit.device={self.device!r} must be auto, cpu or cuda[:N]")
 
 
 @dataclass
@@ -240,11 +227,13 @@ class JobConfig:
         bad = [x for x in self.learners if x not in LEARNERS]
         if bad or len(set(self.learners)) != len(self.learners):
             raise ConfigError(f"learners={list(self.learners)} must be distinct names from {list(LEARNERS)}")
-        if any(f < 0 for f in self.split) or abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] == 0:
+        for f in self.split:
+            check_range("", "split", f, 0, 1, "(each of the 3 fractions)")
+        if abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] == 0:
             raise ConfigError(f"split={list(self.split)} must be 3 non-negative fractions summing to 1")
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ConfigError(f"name={self.name!r} must be a plain folder name")
-        _positive("max_train_frames", self.max_train_frames, allow_zero=True)
+        check_count("", "max_train_frames", self.max_train_frames, low=0)
         members = {}
         for learner, n in dict(self.members).items():
             if learner not in LEARNERS:
@@ -254,5 +243,4 @@ class JobConfig:
                 raise ConfigError(f"members.{learner}={n!r} must be a whole number of fits in 1..16 (1 = no ensemble)")
             members[learner] = int(n)
         self.members = members
-        if not 1 <= self.jobs <= 64:
-            raise ConfigError(f"jobs={self.jobs!r} must lie in 1..64 (fits trained at once, one worker process each)")
+        check_count("", "jobs", self.jobs, 1, 64, "(fits trained at once, one worker process each)")
