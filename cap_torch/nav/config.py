@@ -11,18 +11,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from cap_torch.config import load_config
+from cap_torch.config import check_positive, load_config
 from cap_torch.errors import ConfigError
 
 LAYOUTS = ("grass", "mulch", "mulch_demo", "trail", "trail_demo", "open", "walled")
 EXPERIMENTS = ("traverse", "mulch", "trail")
 
 
+#: The table (under ``[nav]``) of each settings class, the prefix of its messages.
+_SECTION = {"WorldConfig": "world", "RobotConfig": "robot", "CameraConfig": "camera", "LearnerConfig": "learner",
+            "PreferenceConfig": "preference", "PlannerConfig": "planner", "NavConfig": ""}
+
+
 def _positive(obj, *names: str) -> None:
     for name in names:
-        v = getattr(obj, name)
-        if not v > 0:
-            raise ConfigError(f"{type(obj).__name__}.{name}={v!r} must be > 0")
+        check_positive(_SECTION[type(obj).__name__], name, getattr(obj, name))
 
 
 @dataclass

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cap_torch import features as ft
+from cap_torch.config import check_range
 from cap_torch.errors import ConfigError
 
 #: Physical properties whose per-category range a config may change, with their unit and the
@@ -23,8 +24,7 @@ RANGE_KEYS: dict[str, tuple[str, float]] = {
 
 
 def _check_fraction(name: str, value: float) -> None:
-    if not 0.0 <= value <= 1.0:
-        raise ConfigError(f"sim.{name}={value!r} must lie in [0, 1]")
+    check_range("sim", name, value, 0, 1)
 
 
 def _check_names(name: str, values: tuple[str, ...], allowed: tuple[str, ...]) -> None:
