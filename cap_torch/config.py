@@ -93,9 +93,13 @@ def check_range(section: str, name: str, value: float, low: float, high: float, 
 def check_count(section: str, name: str, value: int, low: int = 1, high: int | None = None, unit: str = "") -> None:
     """Raise a :class:`ConfigError` unless ``value`` is an integer (not a bool) in ``low..high``
     (``high=None``: no upper bound)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low or (high is not None and value > high):
-        bound = f">= {low}" if high is None else f"in {low}..{high}"
-        raise ConfigError(f"{_label(section, name)}={value!r} must be an integer {bound}{' ' + unit if unit else ''}")
+    whole = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if not whole or value < low or (high is not None and value > high):
+        if high is None:
+            need = f"must be an integer >= {low}"
+        else:
+            need = f"must lie in {low}..{high}" if whole else f"must be an integer in {low}..{high}"
+        raise ConfigError(f"{_label(section, name)}={value!r} {need}{' ' + unit if unit else ''}")
 
 
 def _is_seed(key: str) -> bool:
