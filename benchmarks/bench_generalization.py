@@ -81,7 +81,6 @@ RECORDINGS = {
 #: and episodes): folder suffix, sim overrides, and the recordings they apply to (``shifted`` sets
 #: its own camera, so a camera variant shares it).
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
-    "res128": ("128", ["--image_size=128"], ("default", "new", "shifted", "many")),
     # the camera pitched down to keep the approached object's foot in view to about 0.2 m
     "pitch53": ("pitch53", ["--camera_pitch_deg=48,58"], ("default", "new", "many")),
 }
@@ -103,31 +102,18 @@ VARIANTS: dict[str, list[str]] = {
     "no_balance": [*SHORT, "--fit.balance=0"],
     "no_direct": [*SHORT, "--model.direct_weight=0"],
     "direct3": [*SHORT, "--model.direct_weight=3"],
-    "head_lr10": [*SHORT, "--fit.head_lr_scale=10"],
     "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
-    # 128-pixel frames folded 2x2 into channels: the encoder's maps keep their 64-pixel sizes;
-    # the shift augmentation keeps its share of the frame
-    "res128": [*SHORT, "--model.unshuffle=2", "--model.augment.shift=8"],
     "pitch53": [],
-    "mirror": [*SHORT, "--model.test_mirror=true"],
-    "dims": [*SHORT, "--model.embed_dim=32", "--model.category_dim=16"],
-    "shared_heads": [*SHORT, *PLAIN, "--model.shared_heads=true"],
-    "shared_balance": [*SHORT, "--model.direct_weight=0", "--model.shared_heads=true"],
     "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
     "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
-    "zoom": [*SHORT, *PLAIN, "--model.augment.scale=0.25"],
     "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
-    "residual": [*SHORT, *PLAIN, "--model.residual=true"],
-    "dropout": [*SHORT, *PLAIN, "--model.dropout=0.3"],
     "long": [*PLAIN, "--fit.steps=2400"],
     "no_ema": [*SHORT, *PLAIN, "--fit.ema_decay=0"],
     "hue_any": [*SHORT, *PLAIN, "--model.augment.hue=0.5"],
     "hue_none": [*SHORT, *PLAIN, "--model.augment.hue=0"],
     "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
     "split80": [*SHORT, *PLAIN, "--split=0.8,0.1,0.1"],
-    "avgmax": [*SHORT, *PLAIN, "--model.pool=avgmax"],
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
-    "affordance_dims": [*SHORT, *PLAIN, "--model.embed_dim=32", "--model.category_dim=16"],
 }
 #: The learning curve's runs: ``--curve`` trains this variant (``--curve-variant``) on fewer or
 #: more objects; its 85-objects point is this variant's row. The curve measured at the previous
@@ -156,13 +142,7 @@ LABELS = {
     "no_balance": "as `steps1200` without the value weights (`fit.balance=0`)",
     "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",
     "direct3": "as `steps1200` with the direct term weighted 3",
-    "head_lr10": "as `steps1200` with the affordance classifiers at 10 times the learning rate",
     "saturation15": "as `steps1200` with saturation changed by up to 15% instead of 50%",
-    "shared_heads": "`plain` with affordance classifiers shared across categories plus per-category ones",
-    "shared_balance": "`shared_heads` with the value weights",
-    "mirror": "as `steps1200`, each frame embedded as the mean of its own and its mirror image's embeddings outside training (`model.test_mirror`)",
-    "dims": "as `steps1200` with a 32-dimensional z whose first 16 dimensions the category mixtures model (the other 16 are seen by the affordance classifiers alone)",
-    "res128": "as `steps1200` on the recordings made at 128 pixels (same seeds: same objects and episodes), each 2x2 block of pixels folded into channels (`model.unshuffle=2`, shift up to 8 pixels)",
 }
 #: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
@@ -708,7 +688,9 @@ EARLIER = (
     "`docs/results/generalization_runs/` at that commit). The rows of the defaults before those (weight EMA, "
     "weight decay, zoom, depth, residual blocks, dropout, the hue range, batch 128, an 80% split, avg+max "
     "pooling, affordance-only dimensions) are there as of commit 25e2635. `VARIANTS` keeps their overrides, "
-    "so `--variants plain steps1200 ...` measures them again on today's camera."
+    "so `--variants plain steps1200 ...` measures them again. The rows of options the models no longer have "
+    "(`head_lr10`, `res128`, `mirror`, `dims`, `shared_heads`, `zoom`, `residual`, `dropout`, `avgmax`, "
+    "`affordance_dims`: none measured a gain) are measured again by `--variants` at commit 5420410."
 )
 
 

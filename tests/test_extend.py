@@ -17,10 +17,10 @@ def _images(n, seed=0, low=0):
     return np.random.default_rng(seed).integers(low, 256, (n, 16, 16, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("learner, shared", [("ca_full", False), ("ca_full", True), ("ca_chain", False)])
-def test_add_affordance_keeps_every_old_output_bit_identical(learner, shared, tmp_path):
+@pytest.mark.parametrize("learner", ["ca_full", "ca_chain"])
+def test_add_affordance_keeps_every_old_output_bit_identical(learner, tmp_path):
     torch.manual_seed(0)
-    model = CAPModel(ModelConfig(learner=learner, shared_heads=shared, direct_weight=1.0, **TINY)).eval()
+    model = CAPModel(ModelConfig(learner=learner, direct_weight=1.0, **TINY)).eval()
     with torch.no_grad():
         model.affordance_temperature.copy_(torch.tensor([0.7, 1.3, 1.1]))
     images = _images(600)  # more than one chunk of model.factors

@@ -71,22 +71,8 @@ def test_balanced_training_keeps_the_category_rates(splits, balance):
     assert checked >= 2
 
 
-@pytest.mark.parametrize("learner", ["ca_full", "ca_chain", "dp"])
-def test_param_groups_put_every_classifier_and_nothing_else_at_the_head_rate(learner):
-    model = CAPModel(ModelConfig(**TINY, learner=learner, direct_weight=1.0))
-    groups = training.param_groups(model, TrainConfig(head_lr_scale=10.0))
-    assert [g["lr_scale"] for g in groups] == [1.0, 10.0]
-    named = {id(p): n for n, p in model.named_parameters()}
-    fast = {named[id(p)] for p in groups[1]["params"]}
-    slow = {named[id(p)] for p in groups[0]["params"]}
-    assert not fast & slow and fast | slow == set(named.values())
-    want = {n for n in named.values() if n.startswith(("heads.", "direct_heads."))}
-    assert fast == want and want
-    assert any(n.startswith("direct_heads.") for n in fast) == (learner != "dp")
-
-
 def test_balance_out_of_range_is_refused():
-    with pytest.raises(ConfigError, match=r"fit.balance=1.5 must be in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"^fit\.balance=1\.5 must lie in 0\.\.1 "):
         TrainConfig(balance=1.5)
 
 
@@ -147,10 +133,8 @@ def test_fit_refuses_other_image_sizes_and_missing_affordances(splits):
         fit(train, val, ModelConfig(**{**TINY, "affordances": ("sittable",)}), TrainConfig(**FAST), progress=False)
 
 
-def test_unfixed_labels_and_separate_dp_train(splits):
-    train, val, _ = splits
-    m, h = fit(train, val, ModelConfig(**{**TINY, "fixed_labels": False}), TrainConfig(**{**FAST, "select_by": "train"}), progress=False)
-    assert np.isfinite(h[-1]["val/error/category"])
+def test_separate_dp_trains_without_categories(splits):
+    train, _, _ = splits
     m, h = fit(train, None, ModelConfig(**{**TINY, "learner": "dp", "dp_mode": "separate"}), TrainConfig(**FAST), progress=False)
     assert "val/error/average" not in h[-1] and np.isnan(h[-1]["train/error/category"])
 
@@ -198,6 +182,31 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
     (other / "config.json").write_text("{not json")
     with pytest.raises(CapError, match="corrupt"):
         CAPModel.from_pretrained(other)
+
+
+def test_a_checkpoint_with_removed_settings_loads_only_at_their_old_defaults(tmp_path):
+    # a model saved before the settings were removed holds them in its config.json
+    from cap_torch.models.checkpoint import REMOVED_MODEL_KEYS
+
+    model = CAPModel(ModelConfig(**TINY)).eval()
+    path = model.save_pretrained(tmp_path / "m")
+    meta = json.loads((path / "config.json").read_text())
+    for key, off in REMOVED_MODEL_KEYS.items():
+        section, _, name = key.rpartition(".")
+        (meta["model"][section] if section else meta["model"])[name] = off
+    (path / "config.json").write_text(json.dumps(meta))
+    imgs = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
+    loaded = CAPModel.from_pretrained(path)
+    assert loaded.config == model.config
+    assert all(torch.equal(a, b) for a, b in zip(loaded.factors(imgs), model.factors(imgs)))
+    for key, off in REMOVED_MODEL_KEYS.items():
+        section, _, name = key.rpartition(".")
+        changed = json.loads(json.dumps(meta))
+        table = changed["model"][section] if section else changed["model"]
+        table[name] = not off if isinstance(off, bool) else "avgmax" if isinstance(off, str) else off + 1
+        (path / "config.json").write_text(json.dumps(changed))
+        with pytest.raises(CapError, match=rf"holds model\.{key}=.*no longer has \(only its old default {off!r} loads\)"):
+            CAPModel.from_pretrained(path)
 
 
 def test_training_state_is_never_unpickled(splits, tmp_path):

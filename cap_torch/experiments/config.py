@@ -15,6 +15,7 @@ from pathlib import Path
 
 from cap_torch import features as ft
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
+from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 from cap_torch.experiments import registry
 from cap_torch.models.config import ModelConfig, TrainConfig
@@ -26,6 +27,20 @@ LEARNED: tuple[str, ...] = ("dp_separate", "dp_shared", "ca_chain", "ca_full")
 
 #: Learners of the new-affordance protocol (section 6.6) and where each one comes from.
 NEW_AFFORDANCE_LEARNERS: tuple[str, ...] = ("ca_chain", "ca_full", "dp", "probe")
+
+#: Keys of ``[experiments.classic]`` and ``[experiments.model]`` that every run sets itself, and
+#: what it sets them from: a value other than the default would be ignored, so it is refused.
+SET_PER_RUN: dict[str, str] = {
+    "classic.algorithms": "experiments.algorithms",
+    "classic.affordances": "experiments.base_affordances and experiments.new_affordance.affordances",
+    "classic.test_fraction": "experiments.test_fraction",
+    "classic.split_seed": "experiments.seeds",
+    "model.learner": "experiments.learned",
+    "model.dp_mode": "experiments.learned (dp_separate, dp_shared)",
+    "model.affordances": "experiments.base_affordances and experiments.new_affordance.affordances",
+    "model.image_size": "the dataset's frames",
+}
+_DEFAULTS = {"classic": ClassicConfig(), "model": ModelConfig()}
 
 
 def _need(ok: bool, msg: str) -> None:
@@ -41,8 +56,8 @@ def _check_names(key: str, names, allowed) -> None:
 
 def _check_draw(table: str, per_category: int, label_fraction: float) -> None:
     """The training-set draw shared by the large, small and unbalanced protocols."""
-    _need(per_category >= 2, f"experiments.{table}.per_category={per_category} must be >= 2")
-    _need(0.0 <= label_fraction <= 1.0, f"experiments.{table}.label_fraction={label_fraction} must lie in [0, 1]")
+    check_count(f"experiments.{table}", "per_category", per_category, low=2)
+    check_range(f"experiments.{table}", "label_fraction", label_fraction, 0, 1)
 
 
 @dataclass
@@ -101,13 +116,12 @@ class NewAffordanceConfig:
         _check_names("new_affordance.affordances", self.affordances, ft.AFFORDANCES)
         _need(len(self.sizes) > 0 and all(s >= 2 for s in self.sizes) and list(self.sizes) == sorted(set(self.sizes)),
               f"experiments.new_affordance.sizes={list(self.sizes)} must be increasing sizes >= 2")
-        _need(self.draws >= 1, f"experiments.new_affordance.draws={self.draws} must be >= 1")
-        _need(self.learned_dp_draws >= 0,
-              f"experiments.new_affordance.learned_dp_draws={self.learned_dp_draws} must be >= 0")
-        _need(self.learned_dp_steps >= 0,
-              f"experiments.new_affordance.learned_dp_steps={self.learned_dp_steps} must be >= 0")
-        _need(0.0 < self.eps < 0.5, f"experiments.new_affordance.eps={self.eps} must lie in (0, 0.5)")
-        _need(self.l2 >= 0, f"experiments.new_affordance.l2={self.l2} must be >= 0")
+        section = "experiments.new_affordance"
+        check_count(section, "draws", self.draws)
+        check_count(section, "learned_dp_draws", self.learned_dp_draws, low=0)
+        check_count(section, "learned_dp_steps", self.learned_dp_steps, low=0)
+        check_range(section, "eps", self.eps, 0, 0.5, open_low=True, open_high=True)
+        check_positive(section, "l2", self.l2, allow_zero=True)
         _check_names("new_affordance.learners", self.learners, NEW_AFFORDANCE_LEARNERS)
 
 
@@ -127,7 +141,7 @@ class UnbalancedConfig:
     def __post_init__(self) -> None:
         _need(self.rare in ft.BASE_AFFORDANCES,
               f"experiments.unbalanced.rare={self.rare!r} must be one of {list(ft.BASE_AFFORDANCES)}")
-        _need(self.rare_labels >= 1, f"experiments.unbalanced.rare_labels={self.rare_labels} must be >= 1")
+        check_count("experiments.unbalanced", "rare_labels", self.rare_labels)
         _check_draw("unbalanced", self.per_category, self.label_fraction)
 
 
@@ -144,8 +158,7 @@ class UtilityConfig:
     def __post_init__(self) -> None:
         _need(self.source in ("large", "small"),
               f"experiments.utility.source={self.source!r} must be 'large' or 'small'")
-        _need(self.new_per_category >= 1,
-              f"experiments.utility.new_per_category={self.new_per_category} must be >= 1")
+        check_count("experiments.utility", "new_per_category", self.new_per_category)
 
 
 @dataclass
@@ -185,10 +198,11 @@ class ExperimentsConfig:
     utility: UtilityConfig = field(default_factory=UtilityConfig)
     """Section 7.1.4."""
     classic: ClassicConfig = field(default_factory=ClassicConfig)
-    """The classic pipeline's settings (its ``algorithms``/``affordances`` keys are ignored here)."""
+    """The classic pipeline's settings (not ``algorithms``, ``affordances``, ``test_fraction`` or
+    ``split_seed``: each run sets those, :data:`SET_PER_RUN`)."""
     model: ModelConfig = field(default_factory=ModelConfig)
-    """The learned models' architecture (``learner``, ``dp_mode``, ``affordances`` and
-    ``image_size`` are set per run from the learner and the dataset)."""
+    """The learned models' architecture (not ``learner``, ``dp_mode``, ``affordances`` or
+    ``image_size``: each run sets those from the learner and the dataset, :data:`SET_PER_RUN`)."""
     fit: TrainConfig = field(default_factory=TrainConfig)
     """The learned models' training loop."""
     progress: bool = True
@@ -200,10 +214,10 @@ class ExperimentsConfig:
     def __post_init__(self) -> None:
         _need(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
               f"experiments.seeds={list(self.seeds)} must be distinct integers, at least one")
-        _need(0.0 < self.test_fraction < 1.0, f"experiments.test_fraction={self.test_fraction} must lie in (0, 1)")
-        _need(self.max_test_frames >= 0, f"experiments.max_test_frames={self.max_test_frames} must be >= 0")
-        _need(self.record_episodes >= 0, f"experiments.record_episodes={self.record_episodes} must be >= 0")
-        _need(1 <= self.jobs <= 64, f"experiments.jobs={self.jobs} must lie in 1..64 (worker processes)")
+        check_range("experiments", "test_fraction", self.test_fraction, 0, 1, open_low=True, open_high=True)
+        check_count("experiments", "max_test_frames", self.max_test_frames, low=0)
+        check_count("experiments", "record_episodes", self.record_episodes, low=0)
+        check_count("experiments", "jobs", self.jobs, 1, 64, "(worker processes)")
         _check_names("pipelines", self.pipelines, registry.known())
         if "classic" in self.pipelines:
             _check_names("algorithms", self.algorithms, ALGORITHMS)
@@ -213,6 +227,11 @@ class ExperimentsConfig:
         _need(self.new_affordance_base in ALGORITHMS and self.new_affordance_base != "DP",
               f"experiments.new_affordance_base={self.new_affordance_base!r} must be a CA algorithm "
               f"({', '.join(a for a in ALGORITHMS if a != 'DP')})")
+        for key, source in SET_PER_RUN.items():
+            table, name = key.split(".")
+            value = getattr(getattr(self, table), name)
+            _need(value == getattr(_DEFAULTS[table], name),
+                  f"experiments.{key}={value!r} is not read: every run sets it from {source}; remove the key")
         overlap = set(self.base_affordances) & set(self.new_affordance.affordances)
         _need(not overlap, f"affordances {sorted(overlap)} are both base and new; a new affordance "
               "must be unseen while the categorization is learned")

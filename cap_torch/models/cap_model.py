@@ -70,14 +70,12 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool,
-                                                  unshuffle=c.unshuffle) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, residual=c.residual, dropout=c.dropout, pool=c.pool,
-                                   unshuffle=c.unshuffle)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
             n, g = c.n_categories, c.grown_affordances
-            self.heads = ChainHeads(n, k - g) if c.learner == "ca_chain" else FullHeads(n, k - g, d, shared=c.shared_heads and n > 1)
+            self.heads = ChainHeads(n, k - g) if c.learner == "ca_chain" else FullHeads(n, k - g, d)
         # affordances added after training (add_affordance): a head each, so that the trained
         # ones' logits come from the same operations on the same shapes as before
         self.grown_heads = nn.ModuleList(ChainHeads(c.n_categories, 1) if c.learner == "ca_chain" else FullHeads(c.n_categories, 1, d)
@@ -85,9 +83,7 @@ class CAPModel(nn.Module):
         # the auxiliary direct-perception classifiers of config.direct_weight (training only)
         self.direct_heads = FullHeads(1, k, d) if c.direct_weight > 0 and c.learner != "dp" and not self.separate else None
         if c.learner != "dp":
-            self.category_head = MixtureCategoryHead(
-                c.n_categories, c.n_components, c.category_dim or d, reg_covar=c.reg_covar, init_scale=c.init_scale
-            )
+            self.category_head = MixtureCategoryHead(c.n_categories, c.n_components, d, reg_covar=c.reg_covar)
         # frames with log p(z) below this are flagged out of distribution (set by fit)
         self.register_buffer("ood_threshold", torch.tensor(float("-inf")))
         # temperature scaling (cap_torch.models.calibration): 1 until fitted on held-out frames
@@ -113,15 +109,7 @@ class CAPModel(nn.Module):
         return self.config.learner != "dp"
 
     def embed_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
-        """z: ``(B, D)``, or ``(B, K, D)`` for DP with separate encoders. With
-        ``config.test_mirror``, outside training z is the mean of the embeddings of the frame and
-        of its mirror image (the training frames are mirrored at random, ``augment.flip``)."""
-        if self.config.test_mirror and not self.training:
-            both = self._embed(torch.cat([pixels, pixels.flip(-1)]))  # (2B, ...)
-            return both.reshape(2, -1, *both.shape[1:]).mean(0)  # no batch size in an exported graph
-        return self._embed(pixels)
-
-    def _embed(self, pixels: torch.Tensor) -> torch.Tensor:
+        """z: ``(B, D)``, or ``(B, K, D)`` for DP with separate encoders."""
         if self.separate:
             return torch.stack([enc(pixels) for enc in self.encoders], dim=1)  # (B, K, D)
         return self.encoder(pixels)  # (B, D)
@@ -140,12 +128,11 @@ class CAPModel(nn.Module):
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
         return self.factors_from_z(self.embed_pixels(pixels))
 
-    def forward(self, batch: Mapping[str, torch.Tensor], *, fixed_labels: bool | None = None, density_weight: float = 0.0,
-                value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: Mapping[str, torch.Tensor], *, value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
         ``affordance_mask (B, K)`` and optionally ``category (B,)``.
 
-        ``fixed_labels`` overrides ``config.fixed_labels`` (eq. 57 vs eq. 28); DP ignores it.
+        Frames with a category are trained with eq. 57, the others with eq. 28; DP has no category.
         ``value_weight (N, K, 2)`` weighs the affordance terms (``fit.balance``).
         """
         pixels = batch["pixels"]
@@ -154,7 +141,6 @@ class CAPModel(nn.Module):
             raise CapError("the batch contains NaN or infinite values (pixels or observed affordances)")
         z = self.embed_pixels(pixels)
         log_post, logits = self.factors_from_z(z)
-        fixed = self.config.fixed_labels if fixed_labels is None else fixed_labels
         log_p_x = self.category_head.log_p_z(z) if self.has_categories else None
         loss, terms = likelihood.ca_objective(
             log_post=log_post,
@@ -162,9 +148,8 @@ class CAPModel(nn.Module):
             targets=targets,
             mask=mask,
             category=batch.get("category"),
-            fixed_labels=fixed and self.has_categories,
+            fixed_labels=self.has_categories,
             log_p_x=log_p_x,
-            density_weight=density_weight if self.has_categories else 0.0,
             value_weight=value_weight,
         )
         if self.direct_heads is not None:

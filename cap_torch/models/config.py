@@ -13,15 +13,10 @@ from pathlib import Path
 from typing import Literal
 
 from cap_torch import features as ft
+from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 
 LEARNERS = ("ca_full", "ca_chain", "dp")
-
-
-def _positive(name: str, value, allow_zero: bool = False) -> None:
-    if value < 0 or (value == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ConfigError(f"{name}={value!r} must be {bound}")
 
 
 @dataclass
@@ -32,9 +27,6 @@ class AugmentConfig:
     """Mirror a frame left-right with probability 1/2 (affordances do not depend on handedness)."""
     shift: int = 4
     """Largest translation in pixels, both axes (edges are padded by replication); 0 disables it."""
-    scale: float = 0.0
-    """Largest zoom: a frame is scaled about its centre by a factor in [1 / (1 + scale), 1 + scale]
-    (log-uniform; edges replicated), as objects are seen from nearer and farther; 0 disables it."""
     brightness: float = 0.15
     """Largest relative change of brightness (a frame's pixels are scaled by 1 +- this)."""
     contrast: float = 0.15
@@ -46,15 +38,10 @@ class AugmentConfig:
     come in many colours, so colour alone should not name the category."""
 
     def __post_init__(self) -> None:
-        _positive("augment.shift", self.shift, allow_zero=True)
-        if not 0.0 <= self.scale <= 1.0:
-            raise ConfigError(f"augment.scale={self.scale!r} must be in [0, 1]")
+        check_count("model.augment", "shift", self.shift, low=0)
         for name in ("brightness", "contrast", "saturation"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise ConfigError(f"augment.{name}={v!r} must be in [0, 1)")
-        if not 0.0 <= self.hue <= 0.5:
-            raise ConfigError(f"augment.hue={self.hue!r} must be in [0, 0.5] (a fraction of a full turn)")
+            check_range("model.augment", name, getattr(self, name), 0, 1, open_high=True)
+        check_range("model.augment", "hue", self.hue, 0, 0.5, "(a fraction of a full turn)")
 
 
 @dataclass
@@ -66,47 +53,21 @@ class ModelConfig:
     affordances: tuple[str, ...] = ft.BASE_AFFORDANCES
     """Affordances the model predicts (K = their number); dataset columns are picked by name."""
     categories: tuple[str, ...] = ft.CATEGORIES
-    """Category slots (N = their number). With ``fixed_labels`` slot i is the dataset category of
-    that name; without, slots are learned and carry no meaning beyond their index."""
-    fixed_labels: bool = True
-    """Frames with a given category use eq. 57 (posterior fixed to the label, eq. 58); otherwise
-    every frame uses eq. 28 and category labels are ignored."""
+    """Category slots (N = their number): slot i is the dataset category of that name. Frames with
+    a given category are trained with eq. 57 (posterior fixed to the label, eq. 58), the others
+    with eq. 28."""
     dp_mode: Literal["shared", "separate"] = "shared"
     """DP only: ``shared`` = one encoder, a head per affordance; ``separate`` = one encoder
     network per affordance (affordances learned independently, as in eq. 9)."""
     image_size: int = 64
     """Height and width of the square RGB frames the model takes; other sizes are refused.
     0 = the training dataset's size (resolved by ``fit``; a saved model always has a number)."""
-    unshuffle: int = 1
-    """The encoder first folds each ``unshuffle`` x ``unshuffle`` block of pixels into channels
-    (pixel unshuffle), so its convolutions run on a frame of side ``image_size / unshuffle``:
-    a 128-pixel recording at about the cost of a 64-pixel one, its small parts (casters,
-    brackets, lock plates) not averaged away by a resize. 1 = off. (On the default recordings
-    made at 128 pixels, CA-full did worse on new objects than at 64: the ``res128`` row of
-    ``docs/results/generalization.md``.)"""
     channels: tuple[int, ...] = (16, 32, 64, 64)
     """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
     blocks_per_stage: int = 1
     """Extra stride-1 conv blocks after each stride-2 block (0 = one conv per stage)."""
-    residual: bool = False
-    """The stride-1 blocks are residual blocks (two conv-BatchNorm layers and a shortcut)."""
-    dropout: float = 0.0
-    """Dropout on the pooled encoder features during training (0 disables it)."""
-    pool: Literal["avg", "avgmax"] = "avg"
-    """Global pooling of the encoder's last feature map: its average, or average and maximum
-    concatenated (keeps small parts that fire at one position)."""
     embed_dim: int = 16
     """Dimension D of the embedding z on which the mixtures and heads work."""
-    category_dim: int = 0
-    """How many leading dimensions of z the category mixtures model (0 = all D). With fewer,
-    the other D - category_dim dimensions are seen by the affordance heads alone: room for what
-    varies within a category (a bolted box, a chair without casters) that the mixtures, which
-    pull a category's frames together, would not keep."""
-    shared_heads: bool = False
-    """CA-full: each category's classifier of affordance k is a direction shared by all
-    categories plus the category's own (:class:`~cap_torch.models.affordance_heads.FullHeads`),
-    so a cue of one category's rare exceptions is also learned from the categories where it is
-    the rule (a bolted box looks fixed as a cabinet does). The same model class as without."""
     direct_weight: float = 0.0
     """CA-full and CA-chain: weight of an auxiliary direct-perception term added to the training
     objective, the log-likelihood of the affordances under one category-independent logistic
@@ -114,16 +75,10 @@ class ModelConfig:
     The per-category biases explain each category's rule, so the CLL alone sends the encoder
     little of the affordance signal; this term makes z carry what looks fixed, heavy or
     supportive across categories, where a category's exceptions can be told apart. 0 = off."""
-    test_mirror: bool = False
-    """Outside training, embed each frame as the mean of its own and its mirror image's
-    embeddings (the training frames are mirrored at random, so both are frames the encoder
-    knows): test-time augmentation at twice the inference cost, in the ONNX export too."""
     n_components: int = 2
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
     """Added to every mixture variance, so no component collapses onto a point."""
-    init_scale: float = 1.0
-    """Standard deviation of the initial mixture means in z."""
     ood_quantile: float = 0.01
     """Frames whose log p(z) is below this quantile of the training frames' are flagged as
     out of distribution."""
@@ -136,47 +91,28 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
-            raise ConfigError(f"learner={self.learner!r} is not one of {list(LEARNERS)}")
+            raise ConfigError(f"model.learner={self.learner!r} is not one of {list(LEARNERS)}")
         if not self.affordances:
-            raise ConfigError("affordances=[] : a model needs at least one affordance")
+            raise ConfigError("model.affordances=[] : a model needs at least one affordance")
         if len(set(self.affordances)) != len(self.affordances):
-            raise ConfigError(f"affordances={list(self.affordances)} has a duplicate name")
+            raise ConfigError(f"model.affordances={list(self.affordances)} has a duplicate name")
         if not self.categories or len(set(self.categories)) != len(self.categories):
-            raise ConfigError(f"categories={list(self.categories)} must be non-empty and distinct")
-        if self.image_size == 0:
-            pass  # resolved from the data by fit()
-        elif not 8 <= self.image_size <= 512:
-            raise ConfigError(f"image_size={self.image_size} must be 0 (match the dataset) or in 8..512")
-        if not self.channels or any(c <= 0 for c in self.channels):
-            raise ConfigError(f"channels={list(self.channels)} must be a non-empty list of positive widths")
-        if not 1 <= self.unshuffle <= 8:
-            raise ConfigError(f"model.unshuffle={self.unshuffle!r} must be in 1..8 (1 = off)")
-        if self.image_size and self.image_size % self.unshuffle:
+            raise ConfigError(f"model.categories={list(self.categories)} must be non-empty and distinct")
+        if self.image_size != 0:  # 0 is resolved from the data by fit()
+            check_count("model", "image_size", self.image_size, 8, 512, "(or 0: match the dataset)")
+        if not self.channels or any(isinstance(c, bool) or not isinstance(c, int) or c <= 0 for c in self.channels):
+            raise ConfigError(f"model.channels={list(self.channels)} must be a non-empty list of positive widths")
+        if self.image_size and self.image_size < 2 ** len(self.channels):
             raise ConfigError(
-                f"image_size={self.image_size} is not a multiple of model.unshuffle={self.unshuffle}; "
-                f"use an unshuffle factor that divides the frame side"
+                f"model.image_size={self.image_size} is too small for {len(self.channels)} stride-2 stages; "
+                f"use at most {max(1, self.image_size.bit_length() - 1)} channels entries"
             )
-        side = self.image_size // self.unshuffle
-        if self.image_size and side < 2 ** len(self.channels):
-            raise ConfigError(
-                f"image_size={self.image_size} (side {side} after model.unshuffle={self.unshuffle}) is too small for "
-                f"{len(self.channels)} stride-2 stages; use at most {max(1, side.bit_length() - 1)} channels entries"
-            )
-        _positive("blocks_per_stage", self.blocks_per_stage, allow_zero=True)
-        _positive("embed_dim", self.embed_dim)
-        if self.pool not in ("avg", "avgmax"):
-            raise ConfigError(f"model.pool={self.pool!r} must be avg or avgmax")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ConfigError(f"model.dropout={self.dropout!r} must be in [0, 1)")
-        if not 0 <= self.category_dim <= self.embed_dim:
-            raise ConfigError(f"model.category_dim={self.category_dim} must be in 0..embed_dim ({self.embed_dim}); 0 = all of z")
-        if not 0.0 <= self.direct_weight <= 10.0:
-            raise ConfigError(f"model.direct_weight={self.direct_weight!r} must be in [0, 10] (0 = no auxiliary direct term)")
-        _positive("n_components", self.n_components)
-        _positive("reg_covar", self.reg_covar)
-        _positive("init_scale", self.init_scale)
-        if not 0.0 <= self.ood_quantile < 1.0:
-            raise ConfigError(f"ood_quantile={self.ood_quantile!r} must be in [0, 1)")
+        check_count("model", "blocks_per_stage", self.blocks_per_stage, low=0)
+        check_count("model", "embed_dim", self.embed_dim)
+        check_range("model", "direct_weight", self.direct_weight, 0, 10, "(0 = no auxiliary direct term)")
+        check_count("model", "n_components", self.n_components)
+        check_positive("model", "reg_covar", self.reg_covar)
+        check_range("model", "ood_quantile", self.ood_quantile, 0, 1, open_high=True)
         if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and self.learner == "dp"):
             raise ConfigError(f"model.grown_affordances={self.grown_affordances!r} must be 0, or for ca_full and ca_chain fewer "
                               f"than the {len(self.affordances)} affordances")
@@ -201,10 +137,6 @@ class TrainConfig:
     """Frames per update."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to ``lr * min_lr_ratio``)."""
-    head_lr_scale: float = 1.0
-    """The affordance classifiers learn at this multiple of ``lr``: Adam moves a weight by about
-    the learning rate per step whatever its gradient, so a classifier that needs large weights
-    to turn a faint cue into a confident prediction is held back at 1."""
     min_lr_ratio: float = 0.05
     """Final learning rate as a fraction of ``lr``."""
     warmup_steps: int = 50
@@ -213,11 +145,6 @@ class TrainConfig:
     """AdamW decoupled weight decay."""
     grad_clip: float = 5.0
     """Clip the gradient norm to this (0 disables)."""
-    label_warmup: float = 0.2
-    """With ``fixed_labels=false``: fraction of the steps trained with eq. 57 first, so learned
-    categories start from the labelled ones (section 6.2 initialises from a labelled model)."""
-    density_weight: float = 0.0
-    """Weight of (1/B) sum log p(z) added to the CLL (1 = LL of eq. 27 via eq. 29 in z space)."""
     balance: float = 0.0
     """Weigh each affordance's rare value within a category by its rate to the power -balance
     (:func:`cap_torch.models.likelihood.balance_weights`; 0 = the plain CLL, 1 = both values
@@ -251,21 +178,17 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "eval_every", "checkpoint_every", "eval_batch_size"):
-            _positive(name, getattr(self, name))
-        for name in ("warmup_steps", "weight_decay", "grad_clip", "density_weight", "num_threads", "train_eval_frames"):
-            _positive(name, getattr(self, name), allow_zero=True)
-        _positive("lr", self.lr)
-        _positive("head_lr_scale", self.head_lr_scale)
-        if not 0.0 <= self.balance <= 1.0:
-            raise ConfigError(f"fit.balance={self.balance!r} must be in [0, 1] (0 = unweighted, 1 = rare values weighed up fully)")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ConfigError(f"fit.ema_decay={self.ema_decay!r} must be in [0, 1)")
-        if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ConfigError(f"min_lr_ratio={self.min_lr_ratio!r} must be in [0, 1]")
-        if not 0.0 <= self.label_warmup <= 1.0:
-            raise ConfigError(f"label_warmup={self.label_warmup!r} must be in [0, 1]")
+            check_count("fit", name, getattr(self, name))
+        for name in ("warmup_steps", "num_threads", "train_eval_frames"):
+            check_count("fit", name, getattr(self, name), low=0)
+        for name in ("weight_decay", "grad_clip"):
+            check_positive("fit", name, getattr(self, name), allow_zero=True)
+        check_positive("fit", "lr", self.lr)
+        check_range("fit", "balance", self.balance, 0, 1, "(0 = unweighted, 1 = rare values weighed up fully)")
+        check_range("fit", "ema_decay", self.ema_decay, 0, 1, open_high=True)
+        check_range("fit", "min_lr_ratio", self.min_lr_ratio, 0, 1)
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device={self.device!r} must be auto, cpu or cuda[:N]")
+            raise ConfigError(f"fit.device={self.device!r} must be auto, cpu or cuda[:N]")
 
 
 @dataclass
@@ -311,11 +234,13 @@ class JobConfig:
         bad = [x for x in self.learners if x not in LEARNERS]
         if bad or len(set(self.learners)) != len(self.learners):
             raise ConfigError(f"learners={list(self.learners)} must be distinct names from {list(LEARNERS)}")
-        if any(f < 0 for f in self.split) or abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] == 0:
+        for f in self.split:
+            check_range("", "split", f, 0, 1, "(each of the 3 fractions)")
+        if abs(sum(self.split) - 1.0) > 1e-6 or self.split[0] == 0:
             raise ConfigError(f"split={list(self.split)} must be 3 non-negative fractions summing to 1")
         if not self.name or "/" in self.name or self.name.startswith("."):
             raise ConfigError(f"name={self.name!r} must be a plain folder name")
-        _positive("max_train_frames", self.max_train_frames, allow_zero=True)
+        check_count("", "max_train_frames", self.max_train_frames, low=0)
         members = {}
         for learner, n in dict(self.members).items():
             if learner not in LEARNERS:
@@ -325,5 +250,4 @@ class JobConfig:
                 raise ConfigError(f"members.{learner}={n!r} must be a whole number of fits in 1..16 (1 = no ensemble)")
             members[learner] = int(n)
         self.members = members
-        if not 1 <= self.jobs <= 64:
-            raise ConfigError(f"jobs={self.jobs!r} must lie in 1..64 (fits trained at once, one worker process each)")
+        check_count("", "jobs", self.jobs, 1, 64, "(fits trained at once, one worker process each)")

@@ -159,11 +159,11 @@ def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     }
 
 
-def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, fixed_labels: bool | None = None,
+def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *,
            value_weight: torch.Tensor | None = None) -> dict[str, float]:
     """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
-    loss, info = model(batch, fixed_labels=fixed_labels, density_weight=cfg.density_weight, value_weight=value_weight)
+    loss, info = model(batch, value_weight=value_weight)
     if not torch.isfinite(loss):
         raise NonFiniteLoss(f"the loss is {float(loss.detach())}")
     optimizer.zero_grad(set_to_none=True)
@@ -192,7 +192,6 @@ def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_si
         log_post, logits, t.numpy(), m.numpy(),
         true_category=data.gt_category.numpy() if model.has_categories else None,
         n_categories=model.config.n_categories,
-        match_categories=not model.config.fixed_labels,
     )
 
 
@@ -204,8 +203,7 @@ def score(model: CAPModel, data: FrameTensors, *, batch_size: int = 512) -> dict
     log_post, logits = model.factors(data.images, batch_size=batch_size)
     names = list(model.config.affordances)
     truth, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
-    kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories,
-              match_categories=not model.config.fixed_labels)
+    kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories)
     out = metrics.evaluate(log_post, logits, truth, known, **kw).as_dict(names)
     obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, **fusion(model), **kw)
     out.update({f"object/{k}": v for k, v in obj.as_dict(names).items()})
@@ -345,18 +343,6 @@ def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState
         ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
 
 
-def param_groups(model: CAPModel, cfg: TrainConfig) -> list[dict]:
-    """The optimizer's parameter groups: the affordance classifiers (and the direct term's) at
-    ``cfg.head_lr_scale`` times the learning rate, everything else at 1 (``lr_scale``)."""
-    heads = [p for name, p in model.named_parameters() if name.startswith(("heads.", "direct_heads."))]
-    ids = {id(p) for p in heads}
-    rest = [p for p in model.parameters() if id(p) not in ids]
-    groups = [{"params": rest, "lr_scale": 1.0}]
-    if heads:
-        groups.append({"params": heads, "lr_scale": cfg.head_lr_scale})
-    return groups
-
-
 def fit(
     train,
     val,
@@ -402,7 +388,7 @@ def fit(
 
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
-    optimizer = torch.optim.AdamW(param_groups(model, train_cfg), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     ema = make_ema(model, train_cfg.ema_decay)
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
     run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
@@ -413,18 +399,16 @@ def fit(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(log_dir), purge_step=run.step or None)
-    warm_label_steps = int(train_cfg.label_warmup * train_cfg.steps) if not model_cfg.fixed_labels else 0
     t0 = time.perf_counter() - run.elapsed
     running: dict[str, list[float]] = {}
     bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
     while run.step < train_cfg.steps:
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(run.step, train_cfg) * group.get("lr_scale", 1.0)
+            group["lr"] = learning_rate(run.step, train_cfg)
         idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
         batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
         try:
-            terms = update(model, batch, optimizer, train_cfg, fixed_labels=True if run.step < warm_label_steps else None,
-                           value_weight=value_weight)
+            terms = update(model, batch, optimizer, train_cfg, value_weight=value_weight)
         except NonFiniteLoss as exc:
             check_finite(model, run.step, last)  # names the weights when they went first
             kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
