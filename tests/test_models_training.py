@@ -330,10 +330,19 @@ def test_non_finite_loss_stops_at_once_and_keeps_the_good_checkpoint(splits, tmp
     assert all(torch.isfinite(v).all() for k, v in weights.items() if not k.endswith("threshold"))  # -inf until calibrated
 
 
-def test_weights_that_go_non_finite_are_never_saved(splits, tmp_path):
+def test_weights_that_go_non_finite_are_never_saved(splits, tmp_path, monkeypatch):
     train, val, _ = splits
+    step = torch.optim.AdamW.step
+
+    def overflowing(self, *args, **kwargs):  # a step that overflows the weights, as a far too large lr would
+        out = step(self, *args, **kwargs)
+        with torch.no_grad():
+            self.param_groups[0]["params"][0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", overflowing)
     with pytest.raises(CapError, match="diverged at step"):
-        fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "lr": float("inf"), "warmup_steps": 0}), progress=False, checkpoint_dir=tmp_path)
+        fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "warmup_steps": 0}), progress=False, checkpoint_dir=tmp_path)
     assert not (tmp_path / "last").exists()
 
 
