@@ -77,9 +77,8 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
     true category and the rule it breaks, every affordance's true value and p(a = 1 | x)
     (eq. 60; red where the likelier value is wrong), the top of p(c | x) with the true category
     marked, and the out-of-distribution flag. Returns ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    # the Agg canvas: no display needed, and pyplot's backend is left as it is
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     from cap_torch.models.training import frame_tensors
@@ -139,7 +138,7 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
         ood = bool(pred.out_of_distribution[i])
         text(4 + k + TOP, f"out of distribution: {'yes' if ood else 'no'}", FLAG if ood else GREY, bold=ood)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    FigureCanvasAgg(fig).print_png(buf)
     return write_bytes_atomic(path, buf.getvalue())
 
 
