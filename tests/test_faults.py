@@ -1171,15 +1171,26 @@ def test_nav_recording_into_an_existing_or_held_out_fails_before_the_run(tmp_pat
 
 
 def test_nav_recording_work_folder_is_its_own(tmp_path, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from cap_torch.nav import record as nav_record
 
     out = tmp_path / "nav"
-    other = tmp_path / ".nav.partial"  # what an older writer named its work folder
+    other = tmp_path / ".nav.partial"  # the work folder another writer of the same --out had used
     other.mkdir()
     (other / "theirs").write_text("kept")
-    with pytest.raises(CapError, match="nothing to record"):
-        nav_record.write_dataset(out, [[]], fps=10)
+    roots = []
+
+    def create(*args, root, **kw):  # stop at the writer's first step: only its folder matters here
+        roots.append(Path(root))
+        raise CapError("stopped")
+
+    monkeypatch.setattr(LeRobotDataset, "create", create)
+    frame = {"rgb": np.zeros((8, 8, 3), np.uint8)}
+    with pytest.raises(CapError, match="stopped"):
+        nav_record.write_dataset(out, [[frame]], fps=10)
     assert (other / "theirs").read_text() == "kept"
+    assert roots == [tmp_path / f".nav.partial-{os.getpid()}"]
 
 
 @pytest.mark.parametrize("override, needle", [
