@@ -183,7 +183,7 @@ class TrainConfig:
             check_count("fit", name, getattr(self, name), low=0)
         for name in ("weight_decay", "grad_clip"):
             check_positive("fit", name, getattr(self, name), allow_zero=True)
-        check_range("fit", "lr", self.lr, 0, 10, "(larger ones only diverge)", open_low=True)
+        check_positive("fit", "lr", self.lr)
         check_range("fit", "balance", self.balance, 0, 1, "(0 = unweighted, 1 = rare values weighed up fully)")
         check_range("fit", "ema_decay", self.ema_decay, 0, 1, open_high=True)
         check_range("fit", "min_lr_ratio", self.min_lr_ratio, 0, 1)
