@@ -119,7 +119,7 @@ def score_rules(model, train, test, cfg: JobConfig) -> dict:
     from cap_torch.models.scoring import rule_breakdown, training_rule
     from cap_torch.rules import camera_distance
 
-    rule = training_rule(model, frame_tensors(train, model.config))
+    rule = training_rule(model.config, frame_tensors(train, model.config))
     return rule_breakdown(model, frame_tensors(test, model.config), rule, distance=camera_distance(test.state),
                           batch_size=cfg.fit.eval_batch_size)
 

@@ -204,35 +204,19 @@ def score(model, frames, batch_size: int) -> dict:
     return out
 
 
-def category_rule(data) -> np.ndarray:
-    """Each category's majority affordances on frames ``data`` (:class:`FrameTensors`, their true
-    values where known): ``(N, K)`` bool, a category without frames all False."""
-    cats = data.gt_category.numpy()
-    y, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
-    rule = np.zeros((int(cats.max()) + 1, y.shape[1]), dtype=bool)
-    for c in np.unique(cats):
-        rows = cats == c
-        rule[c] = [(y[rows, k][known[rows, k]].mean() if known[rows, k].any() else 0.5) > 0.5 for k in range(y.shape[1])]
-    return rule
-
-
-def rule_breaks(rule: np.ndarray, data) -> np.ndarray:
-    """``(F, K)`` bool: the observed (frame, affordance) pairs of ``data`` (:class:`FrameTensors`)
-    whose true value differs from their category's ``rule`` (:func:`category_rule`)."""
-    return data.gt_mask.numpy() & (data.gt_affordance.numpy() != rule[data.gt_category.numpy()])
-
-
 def exceptions(model, train, frames, batch_size: int) -> dict:
     """How the model does where an object breaks its category's rule: the (frame, affordance)
     pairs whose true value differs from the majority of that category's training frames (a
     bolted box, a chair without casters). ``error``: the share of them predicted wrong (p(a|x)
     on the wrong side of 0.5); ``pairs``: how many there are."""
     from cap_torch import inference
+    from cap_torch.models.scoring import training_rule
+    from cap_torch.rules import breaks
 
-    rule = category_rule(frame_tensors(train, model.config))
+    rule = training_rule(model.config, frame_tensors(train, model.config))
     data = frame_tensors(frames, model.config)
     truth = data.gt_affordance.numpy()
-    odd = rule_breaks(rule, data)  # (F, K)
+    odd = breaks(rule, data.gt_category.numpy(), truth, data.gt_mask.numpy())  # (F, K)
     if not odd.any():
         return {"error": float("nan"), "pairs": 0}
     prob = inference.marginal(*model.factors(data.images, batch_size=batch_size)).numpy()
@@ -247,7 +231,7 @@ def rule_scores(model, train, sets: dict, batch_size: int) -> dict:
     from cap_torch.models.scoring import rule_breakdown, training_rule
     from cap_torch.rules import camera_distance
 
-    rule = training_rule(model, frame_tensors(train, model.config))
+    rule = training_rule(model.config, frame_tensors(train, model.config))
     out = {}
     for name, frames in sets.items():
         data, dist = frame_tensors(frames, model.config), camera_distance(frames.state)
@@ -271,11 +255,15 @@ def unflagged_error(model, frames, batch_size: int) -> dict:
 
 def oracle(train, frames, model_cfg) -> dict:
     """The floor of any prediction through the category alone: the true category and that
-    category's majority affordances on the training frames (:func:`category_rule`). Its frame
-    and object group errors (an object is wrong if any frame is) are the share of frames and
-    objects that break their category's rule."""
-    rule = category_rule(frame_tensors(train, model_cfg))
-    wrong = rule_breaks(rule, frame_tensors(frames, model_cfg)).any(1)
+    category's majority affordances on the training frames (:func:`cap_torch.rules.category_rule`).
+    Its frame and object group errors (an object is wrong if any frame is) are the share of frames
+    and objects that break their category's rule."""
+    from cap_torch.models.scoring import training_rule
+    from cap_torch.rules import breaks
+
+    rule = training_rule(model_cfg, frame_tensors(train, model_cfg))
+    data = frame_tensors(frames, model_cfg)
+    wrong = breaks(rule, data.gt_category.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy()).any(1)
     objects = np.unique(frames.object_id)
     return {"frame": float(wrong.mean()), "object": float(np.mean([wrong[frames.object_id == o].any() for o in objects]))}
 

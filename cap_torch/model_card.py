@@ -81,14 +81,15 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from cap_torch.models.scoring import training_rule
     from cap_torch.models.training import frame_tensors
     from cap_torch.predict import predict
-    from cap_torch.rules import breaks, category_rule, variants
+    from cap_torch.rules import breaks, variants
 
     cfg = model.config
     t = frame_tensors(frames, cfg)
     r = frame_tensors(reference, cfg) if reference is not None else t
-    rule = category_rule(r.gt_category.numpy(), r.gt_affordance.numpy(), r.gt_mask.numpy(), n_categories=len(cfg.categories))
+    rule = training_rule(cfg, r)
     cat, truth, known = t.gt_category.numpy(), t.gt_affordance.numpy(), t.gt_mask.numpy()
     idx = pick_frames(cat, frames.object_id, breaks(rule, cat, truth, known).any(1), n=n, seed=seed)
     cat, truth, known = cat[idx], truth[idx] > 0.5, known[idx]

@@ -104,9 +104,10 @@ def track_nll(log_post, logits, track, targets, mask, **fusion) -> float:
     return float(-ll.sum() / m.sum().clamp_min(1))
 
 
-def _choose(scores: list[float]) -> float:
-    """The correlation of the least score; ties keep the smaller correlation."""
-    return CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], i))]
+def _choose(scores: list[float], *, ties_keep_larger: bool = False) -> float:
+    """The correlation of the least score; ties keep the smaller correlation (the larger with
+    ``ties_keep_larger``)."""
+    return CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], -i if ties_keep_larger else i))]
 
 
 @torch.no_grad()
@@ -142,8 +143,7 @@ def fit_affordance_fusion(model, data, *, batch_size: int = 512) -> float:
     log_post, logits = model.factors(data.images, batch_size=batch_size)
     rate = affordance_rates(log_post, logits).clamp(RATE_EPS, 1 - RATE_EPS)
     model.affordance_prior.copy_(torch.logit(rate).to(model.affordance_prior))
-    scores = [track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, affordance_correlation=r))
-              for r in CORRELATIONS]
-    best = CORRELATIONS[min(range(len(scores)), key=lambda i: (scores[i], -i))]
+    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, affordance_correlation=r))
+                    for r in CORRELATIONS], ties_keep_larger=True)
     model.affordance_correlation.fill_(best)
     return best

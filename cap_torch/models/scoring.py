@@ -33,7 +33,8 @@ def rule_breakdown(model, data, rule: np.ndarray, *, distance=None, batch_size: 
     return out
 
 
-def training_rule(model, data) -> np.ndarray:
-    """The category rule ``(N, K)`` of the training frames ``data`` (a ``FrameTensors``)."""
+def training_rule(config, data) -> np.ndarray:
+    """The category rule ``(N, K)`` of a model of ``config`` (its category slots) on the training
+    frames ``data`` (a ``FrameTensors``)."""
     return rules.category_rule(data.gt_category.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy(),
-                               n_categories=len(model.config.categories))
+                               n_categories=len(config.categories))
