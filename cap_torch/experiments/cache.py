@@ -20,7 +20,7 @@ from cap_torch.data import Frames
 
 _PKG = Path(cap_torch.__file__).resolve().parent
 #: Sources whose change invalidates cached results.
-CODE_PATHS = ("classic", "models", "experiments", "metrics.py", "inference.py", "utility.py", "data.py")
+CODE_PATHS = ("classic", "models", "experiments", "metrics.py", "inference.py", "utility.py", "data")
 #: ...except those that only render cached results (tables and figures are remade on every run).
 RENDERING = ("experiments/report.py", "experiments/claims.py", "experiments/plots.py")
 #: Bumped whenever what a cached unit means changes (2: new affordances by the libraries' learners).
