@@ -36,8 +36,8 @@ _EXPORTS = {
     "ClassicCA": "cap_torch.classic.estimator",
     "Factors": "cap_torch.interface",
     "FittedModel": "cap_torch.interface",
-    "Frames": "cap_torch.data",
-    "load_frames": "cap_torch.data",
+    "Frames": "cap_torch.data.frames",
+    "load_frames": "cap_torch.data.reader",
     "load_pretrained": "cap_torch.models.ensemble",
 }
 

@@ -1,22 +1,24 @@
-"""cap_torch datasets on disk: LeRobot datasets written and read offline (:mod:`cap_torch.data.reader`)."""
+"""cap_torch datasets on disk: LeRobot datasets written and read offline.
 
-from cap_torch.data.reader import (
-    DatasetWriter,
-    Frames,
-    _image_stats,  # noqa: F401  (tests/test_sim_record.py checks it)
-    check_dataset_root,
-    dataset_identity,
-    datasets_cache,
-    exact_stats,
-    label_problem,
-    lerobot_features,
-    load_frames,
-    move_into_place,
-    read_json,
-    record_command,
-    recover_swap,
-    split_by_object,
-)
+- :mod:`~cap_torch.data.frames`: :class:`Frames`, a recording's frames as NumPy arrays, and
+  :func:`split_by_object`;
+- :mod:`~cap_torch.data.writer`: :class:`DatasetWriter`, the feature specs it writes
+  (:func:`lerobot_features`), the default dataset card, and the final rename
+  (:func:`move_into_place`, :func:`recover_swap`);
+- :mod:`~cap_torch.data.reader`: :func:`load_frames` and the checks it makes first
+  (:func:`check_dataset_root`, every file, column and label: :func:`label_problem`), PNG decoding,
+  :func:`read_json`, :func:`record_command`;
+- :mod:`~cap_torch.data.stats`: the image statistics and :func:`exact_stats`;
+- :mod:`~cap_torch.data.identity`: :func:`dataset_identity`;
+- :mod:`~cap_torch.data.offline`: lerobot kept off the Hub, :func:`datasets_cache`.
+"""
+
+from cap_torch.data.frames import Frames, split_by_object
+from cap_torch.data.identity import dataset_identity
+from cap_torch.data.offline import datasets_cache
+from cap_torch.data.reader import check_dataset_root, label_problem, load_frames, read_json, record_command
+from cap_torch.data.stats import _image_stats, exact_stats  # noqa: F401  (_image_stats: tests/test_sim_record.py)
+from cap_torch.data.writer import DatasetWriter, lerobot_features, move_into_place, recover_swap
 
 __all__ = [
     "DatasetWriter",

@@ -1,0 +1,34 @@
+"""What makes a dataset this dataset: :func:`dataset_identity`, the fingerprint a run is resumed on."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from cap_torch.data.reader import _regular_files, check_dataset_root, record_command
+
+
+def dataset_identity(root: str | Path) -> dict[str, object]:
+    """What makes the dataset at ``root`` this dataset: its resolved path, its frame and episode
+    counts and a SHA-256 over its content (``meta/info.json`` without the recorder's timings,
+    ``meta/stats.json`` and the ``data/`` parquet files). Two recordings with the same seed and
+    config have the same fingerprint."""
+    root = check_dataset_root(root)
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    timing = info.get("cap_torch", {}).get("counts", {}) if isinstance(info.get("cap_torch"), dict) else {}
+    if isinstance(timing, dict):
+        timing.pop("timing", None)
+    h = hashlib.sha256(json.dumps(info, sort_keys=True).encode())
+    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    for path in _regular_files([root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))], again):
+        h.update(path.relative_to(root).as_posix().encode())
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return {
+        "path": str(root.resolve()),
+        "frames": int(info["total_frames"]),
+        "episodes": int(info["total_episodes"]),
+        "sha256": h.hexdigest(),
+    }
