@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _timing import median_seconds  # noqa: E402
 
-from cap_torch import features as ft  # noqa: E402
+from cap_torch import schema as ft  # noqa: E402
 from cap_torch.experiments import learners as L  # noqa: E402
 from cap_torch.experiments import protocols as P  # noqa: E402
 from cap_torch.experiments.__main__ import build_config  # noqa: E402

@@ -14,7 +14,7 @@ object (a cue one pixel wide at 2 m covers several at 0.7 m).
 
 Everything here works on arrays: true categories and affordances per frame, predictions from
 :mod:`cap_torch.inference`. Nothing depends on the simulator beyond the dataset contract of
-:mod:`cap_torch.features` (``observation.state`` holds the robot pose ``x, y, theta`` in a frame
+:mod:`cap_torch.schema` (``observation.state`` holds the robot pose ``x, y, theta`` in a frame
 whose origin is the target's near face).
 """
 

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import (
     DatasetWriter,
     Frames,

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.errors import CapError, ConfigError
 from cap_torch.experiments import learners as L
 from cap_torch.experiments import protocols as P

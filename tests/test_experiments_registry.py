@@ -101,7 +101,7 @@ def test_the_feature_cache_never_serves_another_arrays_extractor():
     live objects: a later seed's training set could take a freed one's id and be served its PCA
     (the cause of a serial run differing from the worker processes). A stale entry under the same
     id is ignored, and the fit equals one made without any cache."""
-    from cap_torch import features as ft
+    from cap_torch import schema as ft
     from cap_torch.models.synthetic import synthetic_frames
 
     cfg = ExperimentsConfig(pipelines=("classic",))

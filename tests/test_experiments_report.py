@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import DatasetWriter
 from cap_torch.errors import run_cli
 from cap_torch.experiments import report as Rep

@@ -98,7 +98,7 @@ def runs(tmp_path_factory):
 
     from test_train import ROOT, write_dataset
 
-    from cap_torch import features as ft
+    from cap_torch import schema as ft
     from cap_torch.errors import run_cli
     from cap_torch.models.synthetic import synthetic_frames
 
@@ -243,7 +243,7 @@ def _no_partial_output(out):
 def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
     from test_train import write_dataset
 
-    from cap_torch import features as ft
+    from cap_torch import schema as ft
     from cap_torch.models.synthetic import synthetic_frames
 
     out = tmp_path / "out"

@@ -34,7 +34,7 @@ import pytest
 import torch
 
 import cap_torch.sim.record as rec
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.config import from_dict, load_config
 from cap_torch.data import (
     DatasetWriter,

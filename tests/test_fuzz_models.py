@@ -19,7 +19,7 @@ import pytest
 import torch
 from test_faults import FUZZ_CASES, TINY_MODEL, _deadline, _fuzz, _Overran, one_error_line
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import label_problem
 from cap_torch.errors import CapError, run_cli
 from cap_torch.models import load_pretrained

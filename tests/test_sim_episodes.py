@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Label, associate, run_episode
 from cap_torch.sim.gl import OffscreenRenderer

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.config import load_config
 from cap_torch.errors import ConfigError
 from cap_torch.sim.config import SimConfig

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import cap_torch.sim.record as rec
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import load_frames
 from cap_torch.errors import CapError
 from cap_torch.sim.config import SimConfig

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import DatasetWriter
 from cap_torch.errors import run_cli
 from cap_torch.models.synthetic import synthetic_frames

@@ -73,7 +73,7 @@ class ClassicConfig:
     algorithms: tuple[str, ...] = ALGORITHMS
     """Algorithms that ``python -m cap_torch.classic`` fits."""
     affordances: tuple[str, ...] = ("traversable", "movable", "supportive")
-    """Affordance columns to learn; names from ``cap_torch.features.AFFORDANCES``."""
+    """Affordance columns to learn; names from ``cap_torch.schema.AFFORDANCES``."""
     test_fraction: float = 0.3
     """Fraction of object instances held out for testing by the command line."""
     split_seed: int = 0

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cap_torch.features import CATEGORIES
+from cap_torch.schema import CATEGORIES
 
 #: Table 3's affordances per category (traversable, movable, supportive); -1 is "yes or no".
 TABLE3 = np.array([
@@ -113,7 +113,7 @@ def record_synthetic_dataset(root, *, objects_per_category: int = 4, frames_per_
     """Write a small cap_torch dataset of :func:`render_object` images through
     ``cap_torch.data.DatasetWriter``: one episode per object, every affordance measured, the
     category given on a ``labelled_fraction`` of the episodes. Returns the dataset folder."""
-    from cap_torch import features as ft
+    from cap_torch import schema as ft
     from cap_torch.data import DatasetWriter
 
     rng = np.random.default_rng(seed)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.errors import CapError
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.atomic import brief
 from cap_torch.data.frames import Frames
 from cap_torch.data.offline import _quiet_datasets, datasets_cache

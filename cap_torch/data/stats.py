@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data.reader import _column, _decode_images, _read_parquet, check_dataset_root, record_command
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
 from cap_torch import lerobot_shim
+from cap_torch import schema as ft
 from cap_torch.atomic import os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.data.offline import _quiet_datasets
 from cap_torch.data.stats import _image_stats

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.atomic import write_text_atomic
 from cap_torch.experiments import plots
 from cap_torch.experiments.claims import claims, verdict

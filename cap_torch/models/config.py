@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.data import Frames
 
 # category -> (RGB colour, block width, block height) as fractions of the frame

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.config import check_range
 from cap_torch.errors import ConfigError
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.gl import OffscreenRenderer
 from cap_torch.sim.objects import Instance, affordances, property_values, sample_instance

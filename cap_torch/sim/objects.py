@@ -6,7 +6,7 @@ is a function of Y too (eq. 7), stored with the instance. Appearance is rendered
 :mod:`cap_torch.sim.scene` with random viewing conditions, so it is only noisily related to Y
 (eq. 5).
 
-The affordance functions (index order of :data:`cap_torch.features.AFFORDANCES`):
+The affordance functions (index order of :data:`cap_torch.schema.AFFORDANCES`):
 
 - traversable: the object's height is below the robot's ground clearance, so the robot's
   chassis passes over it (only floor patches are that flat).
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.sim.config import SimConfig
 
 GRAVITY = 9.81

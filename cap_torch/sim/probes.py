@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.sim.gl import import_mujoco
 from cap_torch.sim.objects import ROBOT, Instance, Robot, affordances
 from cap_torch.sim.scene import CUP_HALF_HEIGHT, CUP_PARK, SURROUND, Scene

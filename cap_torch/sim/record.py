@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.config import MAX_SEED, to_dict
 from cap_torch.errors import CapError

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
+from cap_torch import schema as ft
 
 TILE = 128
 _SHORT = {"traversable": "T", "movable": "M", "supportive": "S", "magnetic": "g", "lockable": "l", "flammable": "f"}

@@ -1,7 +1,11 @@
-"""The dataset contract: feature names, affordances and categories.
+"""The dataset schema: the names a cap_torch recording is written and read by.
 
-The simulator writes these LeRobot features and every model reads them; nothing else crosses
-between the two. Names here are public API: renaming one breaks recorded datasets.
+The LeRobot feature keys every recording has (:data:`REQUIRED_FEATURES`), the affordance and
+category names in index order, and the values that stand for an unmeasured outcome or a category
+not given. The simulator writes datasets under these names and every learner reads them by
+these names; each feature's dtype and shape are in :func:`cap_torch.data.lerobot_features`, the
+optional object properties in :data:`cap_torch.sim.objects.PROPERTY_FEATURES`. The names are
+public API: renaming one breaks recorded datasets.
 """
 
 from __future__ import annotations
