@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _timing import median_seconds  # noqa: E402
 
-from cap_torch import schema as ft  # noqa: E402
+from cap_torch import schema  # noqa: E402
 from cap_torch.experiments import learners as L  # noqa: E402
 from cap_torch.experiments import protocols as P  # noqa: E402
 from cap_torch.experiments.__main__ import build_config  # noqa: E402
@@ -41,7 +41,7 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     cfg = dataclasses.replace(build_config(args.config, [], False, None), progress=False)
     frames = synthetic_frames(objects_per_category=args.objects, frames_per_object=30, image_size=64,
-                              measured=ft.AFFORDANCES, seed=0)
+                              measured=schema.AFFORDANCES, seed=0)
     pool, test = P.object_split(frames, cfg.test_fraction, 0)
     large = P.large(pool, test, affordances=cfg.base_affordances, per_category=cfg.large.per_category,
                     label_fraction=cfg.large.label_fraction, seed=0)
@@ -111,7 +111,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         qcfg = dataclasses.replace(cfg.quickened(), progress=False)
         qframes = synthetic_frames(objects_per_category=4, frames_per_object=10, image_size=64,
-                                   measured=ft.AFFORDANCES, seed=1)
+                                   measured=schema.AFFORDANCES, seed=1)
         t0 = time.perf_counter()
         res = Runner(qcfg, qframes, Path(tmp)).run(PROTOCOLS)
         cold = time.perf_counter() - t0

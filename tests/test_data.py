@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import (
     DatasetWriter,
     Frames,
@@ -25,15 +25,15 @@ def _frame(rng, size, cat, obj, labelled):
     if labelled:
         mask[:3] = True
     return {
-        ft.IMAGE: rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        ft.STATE: rng.normal(size=6),
-        ft.ACTION: rng.normal(size=2),
-        ft.AFFORDANCE: np.where(mask, aff, ft.UNKNOWN_AFFORDANCE),
-        ft.AFFORDANCE_MASK: mask,
-        ft.CATEGORY: cat if labelled else ft.UNKNOWN_CATEGORY,
-        ft.GT_AFFORDANCE: aff,
-        ft.GT_CATEGORY: cat,
-        ft.GT_OBJECT_ID: obj,
+        schema.IMAGE: rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        schema.STATE: rng.normal(size=6),
+        schema.ACTION: rng.normal(size=2),
+        schema.AFFORDANCE: np.where(mask, aff, schema.UNKNOWN_AFFORDANCE),
+        schema.AFFORDANCE_MASK: mask,
+        schema.CATEGORY: cat if labelled else schema.UNKNOWN_CATEGORY,
+        schema.GT_AFFORDANCE: aff,
+        schema.GT_CATEGORY: cat,
+        schema.GT_OBJECT_ID: obj,
         "gt.mass": np.float32(obj * 0.5),
     }
 
@@ -58,20 +58,20 @@ def test_round_trip_is_exact(recorded):
     frames = load_frames(root)
     flat = [f for ep in episodes for f in ep]
     assert len(frames) == len(flat) == 42
-    np.testing.assert_array_equal(frames.images, np.stack([f[ft.IMAGE] for f in flat]))
-    np.testing.assert_array_equal(frames.affordance, np.stack([f[ft.AFFORDANCE] for f in flat]))
-    np.testing.assert_array_equal(frames.affordance_mask, np.stack([f[ft.AFFORDANCE_MASK] for f in flat]))
-    np.testing.assert_array_equal(frames.category, [f[ft.CATEGORY] for f in flat])
-    np.testing.assert_array_equal(frames.object_id, [f[ft.GT_OBJECT_ID] for f in flat])
+    np.testing.assert_array_equal(frames.images, np.stack([f[schema.IMAGE] for f in flat]))
+    np.testing.assert_array_equal(frames.affordance, np.stack([f[schema.AFFORDANCE] for f in flat]))
+    np.testing.assert_array_equal(frames.affordance_mask, np.stack([f[schema.AFFORDANCE_MASK] for f in flat]))
+    np.testing.assert_array_equal(frames.category, [f[schema.CATEGORY] for f in flat])
+    np.testing.assert_array_equal(frames.object_id, [f[schema.GT_OBJECT_ID] for f in flat])
     np.testing.assert_array_equal(frames.episode, np.repeat(np.arange(14), 3))
     np.testing.assert_allclose(frames.properties["mass"].reshape(-1), [f["gt.mass"] for f in flat])
-    assert frames.affordance_names == ft.AFFORDANCES and frames.category_names == ft.CATEGORIES
+    assert frames.affordance_names == schema.AFFORDANCES and frames.category_names == schema.CATEGORIES
 
 
 def test_image_stats_are_exact(recorded):
     root, episodes = recorded
-    imgs = np.stack([f[ft.IMAGE] for ep in episodes for f in ep]).astype(np.float64) / 255
-    stats = json.loads((root / "meta" / "stats.json").read_text())[ft.IMAGE]
+    imgs = np.stack([f[schema.IMAGE] for ep in episodes for f in ep]).astype(np.float64) / 255
+    stats = json.loads((root / "meta" / "stats.json").read_text())[schema.IMAGE]
     np.testing.assert_allclose(np.ravel(stats["mean"]), imgs.reshape(-1, 3).mean(0), rtol=1e-12)
     np.testing.assert_allclose(np.ravel(stats["std"]), imgs.reshape(-1, 3).std(0), rtol=1e-12)
 
@@ -91,13 +91,13 @@ def test_load_frames_gives_what_lerobot_returns(recorded, tmp_path):
         return np.stack([item[key].numpy() for item in items])
 
     # lerobot returns images as float (3, H, W) in [0, 1], the uint8 pixels divided by 255
-    pixels = np.round(stacked(ft.IMAGE).transpose(0, 2, 3, 1) * 255)
+    pixels = np.round(stacked(schema.IMAGE).transpose(0, 2, 3, 1) * 255)
     np.testing.assert_array_equal(frames.images, pixels.astype(np.uint8))
     for got, key in [
-        (frames.state, ft.STATE), (frames.action, ft.ACTION), (frames.affordance, ft.AFFORDANCE),
-        (frames.affordance_mask, ft.AFFORDANCE_MASK), (frames.category, ft.CATEGORY),
-        (frames.gt_affordance, ft.GT_AFFORDANCE), (frames.gt_category, ft.GT_CATEGORY),
-        (frames.object_id, ft.GT_OBJECT_ID), (frames.episode, "episode_index"),
+        (frames.state, schema.STATE), (frames.action, schema.ACTION), (frames.affordance, schema.AFFORDANCE),
+        (frames.affordance_mask, schema.AFFORDANCE_MASK), (frames.category, schema.CATEGORY),
+        (frames.gt_affordance, schema.GT_AFFORDANCE), (frames.gt_category, schema.GT_CATEGORY),
+        (frames.object_id, schema.GT_OBJECT_ID), (frames.episode, "episode_index"),
         (frames.properties["mass"], "gt.mass"),
     ]:
         want = stacked(key)
@@ -202,7 +202,7 @@ def test_faster_save_episode_writes_the_bytes_lerobot_writes(tmp_path, monkeypat
     rng = np.random.default_rng(4)
     # an episode past 100 frames makes lerobot sample a subset of its images for the statistics
     episodes = [[_frame(rng, 12, 1, 7, labelled=i % 3 == 0) for i in range(n)] for n in (3, 120, 2)]
-    episodes[1][5][ft.IMAGE][..., 2] = 77  # a constant channel somewhere does not matter
+    episodes[1][5][schema.IMAGE][..., 2] = 77  # a constant channel somewhere does not matter
     root = tmp_path / "ds"
     calls = []
     batched = lerobot_shim.embed_images_batched

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.errors import CapError, ConfigError
 from cap_torch.experiments import learners as L
 from cap_torch.experiments import protocols as P
@@ -16,14 +16,14 @@ from cap_torch.experiments.config import ExperimentsConfig
 from cap_torch.interface import FittedModel
 from cap_torch.models.synthetic import synthetic_frames
 
-BASE = ft.BASE_AFFORDANCES
+BASE = schema.BASE_AFFORDANCES
 
 
 @pytest.fixture(scope="module")
 def frames():
     # every affordance measured, so the protocols decide what survives
     return synthetic_frames(objects_per_category=6, frames_per_object=12, image_size=16,
-                            measured=ft.AFFORDANCES, seed=3)
+                            measured=schema.AFFORDANCES, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_large_protocol(split):
     cols = P.columns(tr, BASE)
     assert tr.affordance_mask[:, cols].all()
     assert not np.delete(tr.affordance_mask, cols, axis=1).any()  # new affordances hidden
-    assert (tr.affordance[~tr.affordance_mask] == ft.UNKNOWN_AFFORDANCE).all()
+    assert (tr.affordance[~tr.affordance_mask] == schema.UNKNOWN_AFFORDANCE).all()
     per_cat = [(tr.category[tr.gt_category == c] >= 0).sum() for c in range(7)]
     assert per_cat == [10] * 7
     labelled = tr.category >= 0
@@ -81,24 +81,24 @@ def test_unbalanced_keeps_few_rare_labels(split):
     task = P.unbalanced(pool, test, affordances=BASE, rare="supportive", rare_labels=5, per_category=10,
                         label_fraction=0.5, seed=0)
     m = task.train.affordance_mask
-    assert m[:, ft.AFFORDANCES.index("supportive")].sum() == 5
-    assert m[:, ft.AFFORDANCES.index("traversable")].all()
+    assert m[:, schema.AFFORDANCES.index("supportive")].sum() == 5
+    assert m[:, schema.AFFORDANCES.index("traversable")].all()
 
 
 def test_new_affordance_draws(split):
     pool, test = split
-    d = P.new_affordance_draws(pool, test, affordances=ft.NEW_AFFORDANCES, sizes=(5, 10, 10_000), draws=3, seed=0)
+    d = P.new_affordance_draws(pool, test, affordances=schema.NEW_AFFORDANCES, sizes=(5, 10, 10_000), draws=3, seed=0)
     assert len(d.sets) == 3 * 2 * 3
     assert any("10000" in n for n in d.notes)
     for (name, size, _), idx in d.sets.items():
         assert len(set(idx)) == size
         sub = d.pool.subset(idx)
-        assert sub.affordance_mask[:, ft.AFFORDANCES.index(name)].all()
+        assert sub.affordance_mask[:, schema.AFFORDANCES.index(name)].all()
         assert not sub.affordance_mask[:, : len(BASE)].any()  # base outcomes hidden
         assert not set(sub.object_id) & set(test.object_id)
     # independent draws differ
     assert not np.array_equal(d.sets[("magnetic", 5, 0)], d.sets[("magnetic", 5, 1)])
-    again = P.new_affordance_draws(pool, test, affordances=ft.NEW_AFFORDANCES, sizes=(5, 10), draws=3, seed=0)
+    again = P.new_affordance_draws(pool, test, affordances=schema.NEW_AFFORDANCES, sizes=(5, 10), draws=3, seed=0)
     np.testing.assert_array_equal(again.sets[("lockable", 10, 2)], d.sets[("lockable", 10, 2)])
 
 
@@ -143,7 +143,7 @@ def test_new_affordance_learners_match_references(split):
     train = d.pool.subset(d.sets[("flammable", 60, 0)])
     base, post, feats = _fake_base(d.pool)
     rows = np.flatnonzero(np.isin(P.rows(d.pool), P.rows(train)))
-    y = train.affordance[:, ft.AFFORDANCES.index("flammable")]
+    y = train.affordance[:, schema.AFFORDANCES.index("flammable")]
     chain = L.learn_new_affordance("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
     q = post[rows]
     expected = np.clip((q * y[:, None]).sum(0) / q.sum(0), 0.05, 0.95)
@@ -166,7 +166,7 @@ def test_new_affordance_learners_match_references(split):
 
 def test_label_noise_and_oracle_hand_cases(frames):
     noisy = replace(frames, affordance=frames.affordance.copy())
-    col = ft.AFFORDANCES.index("movable")
+    col = schema.AFFORDANCES.index("movable")
     flip = np.flatnonzero(noisy.affordance_mask[:, col])[:9]
     noisy.affordance[flip, col] = 1 - noisy.affordance[flip, col]
     ln = R.label_noise(noisy)
@@ -183,7 +183,7 @@ def test_label_noise_and_oracle_hand_cases(frames):
 
 
 def test_true_categorization_utilities_prefer_seven_categories(frames):
-    t = R.true_categorization(frames, ft.AFFORDANCES)
+    t = R.true_categorization(frames, schema.AFFORDANCES)
     assert t["7 categories"]["model"] > t["furniture / other"]["model"]
     assert t["7 categories"]["gluck"] >= 0 and t["furniture / other"]["gluck"] >= 0
 
@@ -235,7 +235,7 @@ def test_ca_full_new_affordance_is_the_classic_library(split):
     assert base.model.__class__.__name__ == "ClassicCA" and isinstance(base.model, FittedModel)
     d = P.new_affordance_draws(pool, test, affordances=("flammable",), sizes=(40,), draws=1, seed=1)
     train = d.pool.subset(d.sets[("flammable", 40, 0)])
-    col = ft.AFFORDANCES.index("flammable")
+    col = schema.AFFORDANCES.index("flammable")
     y = train.affordance[:, col].astype(np.float64)
     # the library, called directly on the base's features
     fx = FeatureExtractor(L.classic_config(cfg, BASE, 0)).fit(pool.images)

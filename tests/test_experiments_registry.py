@@ -101,13 +101,13 @@ def test_the_feature_cache_never_serves_another_arrays_extractor():
     live objects: a later seed's training set could take a freed one's id and be served its PCA
     (the cause of a serial run differing from the worker processes). A stale entry under the same
     id is ignored, and the fit equals one made without any cache."""
-    from cap_torch import schema as ft
+    from cap_torch import schema
     from cap_torch.models.synthetic import synthetic_frames
 
     cfg = ExperimentsConfig(pipelines=("classic",))
     aff = ("traversable", "movable")
-    train = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=ft.AFFORDANCES, seed=2)
-    other = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=ft.AFFORDANCES, seed=5)
+    train = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=schema.AFFORDANCES, seed=2)
+    other = synthetic_frames(objects_per_category=3, frames_per_object=3, image_size=16, measured=schema.AFFORDANCES, seed=5)
     spec = Spec("classic", "DP")
     stale = L.fit(spec, other, aff, cfg, seed=0, feature_cache={}).inputs
     fresh = L.fit(spec, train, aff, cfg, seed=0)

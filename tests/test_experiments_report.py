@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import DatasetWriter
 from cap_torch.errors import run_cli
 from cap_torch.experiments import report as Rep
@@ -19,16 +19,16 @@ from cap_torch.models.synthetic import synthetic_frames
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """A small LeRobot dataset written through the project's writer (every affordance measured)."""
-    fr = synthetic_frames(objects_per_category=4, frames_per_object=5, image_size=16, measured=ft.AFFORDANCES, seed=1)
+    fr = synthetic_frames(objects_per_category=4, frames_per_object=5, image_size=16, measured=schema.AFFORDANCES, seed=1)
     root = tmp_path_factory.mktemp("data") / "ds"
     w = DatasetWriter(root, fps=4, image_size=16)
     for obj in np.unique(fr.object_id):
         idx = np.flatnonzero(fr.object_id == obj)
         w.add_episode([{
-            ft.IMAGE: fr.images[i], ft.STATE: fr.state[i], ft.ACTION: fr.action[i],
-            ft.AFFORDANCE: fr.affordance[i], ft.AFFORDANCE_MASK: fr.affordance_mask[i],
-            ft.CATEGORY: fr.category[i], ft.GT_AFFORDANCE: fr.gt_affordance[i],
-            ft.GT_CATEGORY: fr.gt_category[i], ft.GT_OBJECT_ID: fr.object_id[i],
+            schema.IMAGE: fr.images[i], schema.STATE: fr.state[i], schema.ACTION: fr.action[i],
+            schema.AFFORDANCE: fr.affordance[i], schema.AFFORDANCE_MASK: fr.affordance_mask[i],
+            schema.CATEGORY: fr.category[i], schema.GT_AFFORDANCE: fr.gt_affordance[i],
+            schema.GT_CATEGORY: fr.gt_category[i], schema.GT_OBJECT_ID: fr.object_id[i],
         } for i in idx])
     w.finalize()
     return root
@@ -160,7 +160,7 @@ def test_error_table_formats_mean_and_std():
     units = [{"learner": "C3", "objective": "CLL", "fixed": True,
               "test": {"affordance": [a, 0.0, 0.5], "average": a, "group": float("nan"), "category": 0.2}}
              for a in (0.1, 0.3)]
-    table = Rep.error_table(units, "test", ft.BASE_AFFORDANCES).splitlines()
+    table = Rep.error_table(units, "test", schema.BASE_AFFORDANCES).splitlines()
     assert table[2] == "| C3 | 20.0 ± 14.1% | 0.0 ± 0.0% | 50.0 ± 0.0% | 20.0 ± 14.1% | _ | 20.0 ± 0.0% | CLL | Yes |"
 
 

@@ -98,15 +98,15 @@ def runs(tmp_path_factory):
 
     from test_train import ROOT, write_dataset
 
-    from cap_torch import schema as ft
+    from cap_torch import schema
     from cap_torch.errors import run_cli
     from cap_torch.models.synthetic import synthetic_frames
 
     root = tmp_path_factory.mktemp("extend")
-    ds6 = write_dataset(root / "ds6", synthetic_frames(4, 4, image_size=16, seed=1, label_fraction=1.0, measured=ft.AFFORDANCES,
+    ds6 = write_dataset(root / "ds6", synthetic_frames(4, 4, image_size=16, seed=1, label_fraction=1.0, measured=schema.AFFORDANCES,
                                                        categories=SIX))
-    ds7 = write_dataset(root / "ds7", synthetic_frames(4, 4, image_size=16, seed=2, label_fraction=1.0, measured=ft.AFFORDANCES))
-    ds32 = write_dataset(root / "ds32", synthetic_frames(1, 2, image_size=32, seed=3, measured=ft.AFFORDANCES, categories=SIX))
+    ds7 = write_dataset(root / "ds7", synthetic_frames(4, 4, image_size=16, seed=2, label_fraction=1.0, measured=schema.AFFORDANCES))
+    ds32 = write_dataset(root / "ds32", synthetic_frames(1, 2, image_size=32, seed=3, measured=schema.AFFORDANCES, categories=SIX))
     spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
@@ -243,13 +243,13 @@ def _no_partial_output(out):
 def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
     from test_train import write_dataset
 
-    from cap_torch import schema as ft
+    from cap_torch import schema
     from cap_torch.models.synthetic import synthetic_frames
 
     out = tmp_path / "out"
     model, dataset, what = runs["full"], runs["ds6"], ["--new-affordance", "sittable" if case == "no such affordance" else "magnetic"]
     if case == "not measured":
-        dataset = write_dataset(tmp_path / "base", synthetic_frames(1, 2, image_size=16, seed=4, measured=ft.BASE_AFFORDANCES))
+        dataset = write_dataset(tmp_path / "base", synthetic_frames(1, 2, image_size=16, seed=4, measured=schema.BASE_AFFORDANCES))
     elif case == "image size":
         dataset = runs["ds32"]
     elif case == "not a model":

@@ -34,7 +34,7 @@ import pytest
 import torch
 
 import cap_torch.sim.record as rec
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.config import from_dict, load_config
 from cap_torch.data import (
     DatasetWriter,
@@ -78,10 +78,10 @@ def write_dataset(root: Path, frames: Frames) -> Path:
     w = DatasetWriter(root, fps=4, image_size=frames.images.shape[1])
     for obj in np.unique(frames.object_id):
         w.add_episode([
-            {ft.IMAGE: frames.images[i], ft.STATE: frames.state[i], ft.ACTION: frames.action[i],
-             ft.AFFORDANCE: frames.affordance[i], ft.AFFORDANCE_MASK: frames.affordance_mask[i],
-             ft.CATEGORY: frames.category[i], ft.GT_AFFORDANCE: frames.gt_affordance[i],
-             ft.GT_CATEGORY: frames.gt_category[i], ft.GT_OBJECT_ID: frames.object_id[i]}
+            {schema.IMAGE: frames.images[i], schema.STATE: frames.state[i], schema.ACTION: frames.action[i],
+             schema.AFFORDANCE: frames.affordance[i], schema.AFFORDANCE_MASK: frames.affordance_mask[i],
+             schema.CATEGORY: frames.category[i], schema.GT_AFFORDANCE: frames.gt_affordance[i],
+             schema.GT_CATEGORY: frames.gt_category[i], schema.GT_OBJECT_ID: frames.object_id[i]}
             for i in np.flatnonzero(frames.object_id == obj)
         ])
     return w.finalize()
@@ -1234,7 +1234,7 @@ def test_predict_resize_hint_works_for_datasets(tiny_dataset, tmp_path, capsys):
 def test_experiments_worker_killed_with_9_is_one_line_then_a_rerun_completes(tmp_path, capsys, when):
     from cap_torch.experiments.__main__ import main as experiments_main
 
-    frames = synthetic_frames(4, 5, image_size=16, measured=ft.AFFORDANCES, seed=1)
+    frames = synthetic_frames(4, 5, image_size=16, measured=schema.AFFORDANCES, seed=1)
     root = write_dataset(tmp_path / "ds", frames)
     argv = ["run", "--quick", "--config", "smoke", "--dataset", str(root), "--out", str(tmp_path / "out"),
             "--progress=false", "--seeds=0,1", "--protocol", "small", "--jobs=2"]

@@ -19,7 +19,7 @@ import pytest
 import torch
 from test_faults import FUZZ_CASES, TINY_MODEL, _deadline, _fuzz, _Overran, one_error_line
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import label_problem
 from cap_torch.errors import CapError, run_cli
 from cap_torch.models import load_pretrained
@@ -130,7 +130,7 @@ def _mutate_labels(frames, rng):
 
 
 def test_fuzz_label_values():
-    base = synthetic_frames(2, 2, image_size=16, seed=4, measured=ft.AFFORDANCES)
+    base = synthetic_frames(2, 2, image_size=16, seed=4, measured=schema.AFFORDANCES)
     cfg = dataclasses.replace(TINY_MODEL, affordances=("movable", "supportive", "lockable"))
     model_cols = [list(base.affordance_names).index(a) for a in cfg.affordances]
     rng = np.random.default_rng(5)
@@ -154,8 +154,8 @@ def test_fuzz_label_values():
         except (Exception, _Overran):  # noqa: BLE001 - the point of the test
             failures.append(f"case {case} (frame_tensors): {traceback.format_exc(limit=4)}")
         # 2. what the dataset reader checks (every column) names the value it refuses
-        cols = {ft.AFFORDANCE: frames.affordance, ft.AFFORDANCE_MASK: frames.affordance_mask, ft.CATEGORY: frames.category,
-                ft.GT_AFFORDANCE: frames.gt_affordance, ft.GT_CATEGORY: frames.gt_category}
+        cols = {schema.AFFORDANCE: frames.affordance, schema.AFFORDANCE_MASK: frames.affordance_mask, schema.CATEGORY: frames.category,
+                schema.GT_AFFORDANCE: frames.gt_affordance, schema.GT_CATEGORY: frames.gt_category}
         try:
             problem = label_problem(cols, frames.affordance_names, frames.category_names)
             assert (problem is None) == _valid(frames), (problem, case)

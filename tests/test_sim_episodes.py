@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Label, associate, run_episode
 from cap_torch.sim.gl import OffscreenRenderer
 from cap_torch.sim.objects import sample_instance
 
-K = ft.AFFORDANCES.index
+K = schema.AFFORDANCES.index
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_association_on_a_scripted_trajectory():
     assert mask.sum() == 11  # nothing else
     assert (values[mask[:, K("movable")], K("movable")] == 1).all()
     assert (values[mask[:, K("supportive")], K("supportive")] == 0).all()
-    assert (values[~mask] == ft.UNKNOWN_AFFORDANCE).all()
+    assert (values[~mask] == schema.UNKNOWN_AFFORDANCE).all()
 
 
 def test_scripted_episode_labels_frames_near_the_spot_before_the_outcome(renderer):
@@ -45,11 +45,11 @@ def test_scripted_episode_labels_frames_near_the_spot_before_the_outcome(rendere
     box = sample_instance(np.random.default_rng(0), "box", 77, cfg)
     box = dataclasses.replace(box, anchoring="free", mass=2.0)
     ep = run_episode(0, 5, cfg, renderer, instance=box)
-    pos = np.stack([f[ft.STATE][:2] for f in ep.frames])  # (F, 2)
-    mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
-    values = np.stack([f[ft.AFFORDANCE] for f in ep.frames])  # (F, K)
+    pos = np.stack([f[schema.STATE][:2] for f in ep.frames])  # (F, 2)
+    mask = np.stack([f[schema.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
+    values = np.stack([f[schema.AFFORDANCE] for f in ep.frames])  # (F, K)
     by_name = {lab.affordance: lab for lab in ep.labels}
-    assert set(by_name) == set(ft.AFFORDANCES)
+    assert set(by_name) == set(schema.AFFORDANCES)
     for name, lab in by_name.items():
         dist = np.linalg.norm(pos - np.asarray(lab.spot), axis=1)
         expect = (dist <= 1.5) & (np.arange(len(pos)) < lab.arrived) & (ep.visible >= cfg.min_visible_fraction)
@@ -58,19 +58,19 @@ def test_scripted_episode_labels_frames_near_the_spot_before_the_outcome(rendere
     assert (values[mask[:, K("movable")], K("movable")] == 1).all()
     assert not mask[0].any()  # the robot starts further than 1.5 m away
     assert mask.any(1).sum() >= 15
-    cats = np.array([f[ft.CATEGORY][0] for f in ep.frames])
-    assert (cats[mask.any(1)] == ft.CATEGORIES.index("box")).all()
-    assert (cats[~mask.any(1)] == ft.UNKNOWN_CATEGORY).all()
+    cats = np.array([f[schema.CATEGORY][0] for f in ep.frames])
+    assert (cats[mask.any(1)] == schema.CATEGORIES.index("box")).all()
+    assert (cats[~mask.any(1)] == schema.UNKNOWN_CATEGORY).all()
     for f in ep.frames:
-        assert f[ft.GT_OBJECT_ID][0] == 77 and f[ft.GT_CATEGORY][0] == 0
-        assert f[ft.IMAGE].shape == (32, 32, 3) and f[ft.IMAGE].dtype == np.uint8
+        assert f[schema.GT_OBJECT_ID][0] == 77 and f[schema.GT_CATEGORY][0] == 0
+        assert f[schema.IMAGE].shape == (32, 32, 3) and f[schema.IMAGE].dtype == np.uint8
 
 
 def test_motion_is_straight_lines_and_point_turns(renderer):
     ep = run_episode(3, 0, SimConfig(image_size=32), renderer)
-    act = np.stack([f[ft.ACTION] for f in ep.frames])  # (F, 2)
+    act = np.stack([f[schema.ACTION] for f in ep.frames])  # (F, 2)
     assert not ((act[:, 0] != 0) & (act[:, 1] != 0)).any()  # never both at once
-    st = np.stack([f[ft.STATE] for f in ep.frames])  # (F, 6)
+    st = np.stack([f[schema.STATE] for f in ep.frames])  # (F, 6)
     dt = 1.0 / 4
     turning = act[:, 1] != 0
     # during point turns the robot stays put and turns by omega * dt per frame
@@ -97,17 +97,17 @@ def test_episode_is_deterministic_and_depends_on_the_seed(renderer):
 def test_measured_subset_and_weak_episodes(renderer):
     cfg = SimConfig(image_size=32, measured=("movable", "flammable"), strong_fraction=0.0)
     ep = run_episode(0, 0, cfg, renderer)
-    mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames])
+    mask = np.stack([f[schema.AFFORDANCE_MASK] for f in ep.frames])
     assert mask[:, K("movable")].any() and mask[:, K("flammable")].any()
-    others = [K(a) for a in ft.AFFORDANCES if a not in ("movable", "flammable")]
+    others = [K(a) for a in schema.AFFORDANCES if a not in ("movable", "flammable")]
     assert not mask[:, others].any()
-    assert all(f[ft.CATEGORY][0] == ft.UNKNOWN_CATEGORY for f in ep.frames)
+    assert all(f[schema.CATEGORY][0] == schema.UNKNOWN_CATEGORY for f in ep.frames)
 
 
 def test_camera_height_and_noise(renderer):
     quiet = run_episode(1, 0, SimConfig(image_size=32, camera_noise_std=0.0), renderer)
     noisy = run_episode(1, 0, SimConfig(image_size=32, camera_noise_std=8.0), renderer)
-    d = noisy.frames[0][ft.IMAGE].astype(float) - quiet.frames[0][ft.IMAGE].astype(float)
+    d = noisy.frames[0][schema.IMAGE].astype(float) - quiet.frames[0][schema.IMAGE].astype(float)
     assert 5.0 < d.std() < 11.0  # Gaussian noise of std 8, clipped at 0 and 255
     assert math.isclose(SimConfig().camera_height, 1.2)
 
@@ -162,11 +162,11 @@ def test_frames_that_do_not_show_the_object_get_no_label(renderer):
     cfg = SimConfig(image_size=32, min_visible_fraction=0.12)
     box = sample_instance(np.random.default_rng(0), "box", 77, cfg)
     ep = run_episode(0, 5, cfg, renderer, instance=box)
-    mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames]).any(1)  # (F,)
+    mask = np.stack([f[schema.AFFORDANCE_MASK] for f in ep.frames]).any(1)  # (F,)
     assert ep.visible.shape == (len(ep.frames),)
     assert mask.any() and (ep.visible[mask] >= 0.12).all()
     loose = run_episode(0, 5, dataclasses.replace(cfg, min_visible_fraction=0.0), renderer, instance=box)
-    loose_mask = np.stack([f[ft.AFFORDANCE_MASK] for f in loose.frames]).any(1)
+    loose_mask = np.stack([f[schema.AFFORDANCE_MASK] for f in loose.frames]).any(1)
     np.testing.assert_array_equal(loose.visible, ep.visible)  # the same episode
     assert (mask <= loose_mask).all() and (loose_mask & (ep.visible < 0.12)).any()
     assert (mask == (loose_mask & (ep.visible >= 0.12))).all()

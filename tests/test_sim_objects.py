@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.config import load_config
 from cap_torch.errors import ConfigError
 from cap_torch.sim.config import SimConfig
@@ -25,18 +25,18 @@ TYPICAL = {
 }
 
 
-@pytest.mark.parametrize("category", ft.CATEGORIES)
+@pytest.mark.parametrize("category", schema.CATEGORIES)
 def test_sampled_instances_follow_tables_3_and_8(category):
     rng = np.random.default_rng(0)
     for i in range(300):
         a = affordances(sample_instance(rng, category, i))
         for name, want in TYPICAL[category].items():
-            assert a[ft.AFFORDANCES.index(name)] == want, (category, name, i)
+            assert a[schema.AFFORDANCES.index(name)] == want, (category, name, i)
 
 
 def _rate(category: str, affordance: str, n: int, cfg: SimConfig, seed: int = 1) -> float:
     rng = np.random.default_rng(seed)
-    k = ft.AFFORDANCES.index(affordance)
+    k = schema.AFFORDANCES.index(affordance)
     return float(np.mean([affordances(sample_instance(rng, category, i, cfg))[k] for i in range(n)]))
 
 
@@ -69,7 +69,7 @@ def test_affordance_functions_on_hand_built_instances():
     light = dataclasses.replace(box, anchoring="free", mass=2.0, friction=0.5)
     heavy = dataclasses.replace(light, mass=2.0 * ROBOT.push_force / (0.5 * 9.81))
     bolted = dataclasses.replace(light, anchoring="bolted")
-    k = ft.AFFORDANCES.index
+    k = schema.AFFORDANCES.index
     assert affordances(light)[k("movable")] == 1
     assert affordances(heavy)[k("movable")] == 0  # friction beats the robot's push
     assert affordances(bolted)[k("movable")] == 0
@@ -116,7 +116,7 @@ def test_bad_config_is_one_clear_error(overrides, fragment):
 def test_presets_load():
     default = load_config(SimConfig, "sim", "default")
     smoke = load_config(SimConfig, "sim", "smoke")
-    assert default.categories == ft.CATEGORIES and default.fps == 4 and default.image_size == 64
+    assert default.categories == schema.CATEGORIES and default.fps == 4 and default.image_size == 64
     assert smoke.episodes < default.episodes
     cfg = load_config(SimConfig, "sim", "smoke", ["--ranges={\"box\": {\"mass\": [1, 2]}}"])
     assert cfg.ranges["box"]["mass"] == (1.0, 2.0)

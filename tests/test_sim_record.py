@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import cap_torch.sim.record as rec
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import load_frames
 from cap_torch.errors import CapError
 from cap_torch.sim.config import SimConfig
@@ -42,12 +42,12 @@ def test_round_trip_through_lerobot_matches_the_episodes(recorded):
         ep = run_episode(i, SEED, CFG, renderer)
         sel = frames.episode == i
         assert sel.sum() == len(ep.frames)
-        assert np.array_equal(frames.images[sel], np.stack([f[ft.IMAGE] for f in ep.frames]))
+        assert np.array_equal(frames.images[sel], np.stack([f[schema.IMAGE] for f in ep.frames]))
         for attr, key in [
-            ("affordance", ft.AFFORDANCE),
-            ("affordance_mask", ft.AFFORDANCE_MASK),
-            ("state", ft.STATE),
-            ("gt_affordance", ft.GT_AFFORDANCE),
+            ("affordance", schema.AFFORDANCE),
+            ("affordance_mask", schema.AFFORDANCE_MASK),
+            ("state", schema.STATE),
+            ("gt_affordance", schema.GT_AFFORDANCE),
         ]:
             assert np.array_equal(getattr(frames, attr)[sel], np.stack([f[key] for f in ep.frames])), attr
         assert (frames.object_id[sel] == i).all()
@@ -59,7 +59,7 @@ def test_categories_are_balanced_and_truth_follows_the_sampler(recorded):
     out, counts, frames = recorded
     per_episode = {int(e): int(frames.gt_category[frames.episode == e][0]) for e in np.unique(frames.episode)}
     assert [per_episode[e] for e in range(14)] == [e % 7 for e in range(14)]
-    assert counts.episodes_per_category == {c: 2 for c in ft.CATEGORIES}
+    assert counts.episodes_per_category == {c: 2 for c in schema.CATEGORIES}
     # gt.affordance is A(Y) of the instance the episode's generator draws
     from cap_torch.sim.episodes import episode_rng
 
@@ -90,10 +90,10 @@ def test_card_and_counts_agree_with_the_arrays(recorded):
     card = (out / "README.md").read_text()
     assert "label noise" in card and "| box | 2 |" in card
     info = json.loads((out / "meta" / "info.json").read_text())
-    assert info["features"][ft.AFFORDANCE]["names"] == list(ft.AFFORDANCES)
-    assert info["features"][ft.CATEGORY]["names"] == list(ft.CATEGORIES)
+    assert info["features"][schema.AFFORDANCE]["names"] == list(schema.AFFORDANCES)
+    assert info["features"][schema.CATEGORY]["names"] == list(schema.CATEGORIES)
     assert info["cap_torch"]["seed"] == SEED
-    stats = json.loads((out / "meta" / "stats.json").read_text())[ft.IMAGE]
+    stats = json.loads((out / "meta" / "stats.json").read_text())[schema.IMAGE]
     mean = frames.images.reshape(-1, 3).mean(0) / 255.0
     assert np.allclose(np.ravel(stats["mean"]), mean, atol=1e-6)  # not lerobot's uint8 sums
     assert not any(p.name.startswith(".") for p in out.parent.iterdir())  # no work folders left
@@ -215,7 +215,7 @@ def test_workers_simulate_without_lerobot_or_torch_and_match_this_process():
     for ep in episodes:
         here = run_episode(ep.index, SEED, CFG, renderer)
         assert len(ep.frames) == len(here.frames)
-        for key in (ft.IMAGE, ft.STATE, ft.AFFORDANCE_MASK, ft.CATEGORY):
+        for key in (schema.IMAGE, schema.STATE, schema.AFFORDANCE_MASK, schema.CATEGORY):
             assert all(np.array_equal(a[key], b[key]) for a, b in zip(ep.frames, here.frames)), key
     renderer.close()
 

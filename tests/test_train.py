@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import DatasetWriter
 from cap_torch.errors import run_cli
 from cap_torch.models.synthetic import synthetic_frames
@@ -26,15 +26,15 @@ def write_dataset(root: Path, frames) -> Path:
         rows = []
         for i in np.flatnonzero(frames.object_id == obj):
             rows.append({
-                ft.IMAGE: frames.images[i],
-                ft.STATE: frames.state[i],
-                ft.ACTION: frames.action[i],
-                ft.AFFORDANCE: frames.affordance[i],
-                ft.AFFORDANCE_MASK: frames.affordance_mask[i],
-                ft.CATEGORY: frames.category[i],
-                ft.GT_AFFORDANCE: frames.gt_affordance[i],
-                ft.GT_CATEGORY: frames.gt_category[i],
-                ft.GT_OBJECT_ID: frames.object_id[i],
+                schema.IMAGE: frames.images[i],
+                schema.STATE: frames.state[i],
+                schema.ACTION: frames.action[i],
+                schema.AFFORDANCE: frames.affordance[i],
+                schema.AFFORDANCE_MASK: frames.affordance_mask[i],
+                schema.CATEGORY: frames.category[i],
+                schema.GT_AFFORDANCE: frames.gt_affordance[i],
+                schema.GT_CATEGORY: frames.gt_category[i],
+                schema.GT_OBJECT_ID: frames.object_id[i],
             })
         w.add_episode(rows)
     return w.finalize()
@@ -100,7 +100,7 @@ def test_dataset_without_expected_features_is_refused(tiny_dataset, tmp_path, ru
     broken = tmp_path / "broken"
     shutil.copytree(tiny_dataset, broken)
     info = json.loads((broken / "meta" / "info.json").read_text())
-    del info["features"][ft.AFFORDANCE]
+    del info["features"][schema.AFFORDANCE]
     (broken / "meta" / "info.json").write_text(json.dumps(info))
     out = run_inproc("--config", "smoke", f"--dataset={broken}", f"--out_dir={tmp_path}")
     assert out.returncode == 2 and "has no feature" in out.stderr and "Traceback" not in out.stderr

@@ -113,7 +113,7 @@ def record_synthetic_dataset(root, *, objects_per_category: int = 4, frames_per_
     """Write a small cap_torch dataset of :func:`render_object` images through
     ``cap_torch.data.DatasetWriter``: one episode per object, every affordance measured, the
     category given on a ``labelled_fraction`` of the episodes. Returns the dataset folder."""
-    from cap_torch import schema as ft
+    from cap_torch import schema
     from cap_torch.data import DatasetWriter
 
     rng = np.random.default_rng(seed)
@@ -124,15 +124,15 @@ def record_synthetic_dataset(root, *, objects_per_category: int = 4, frames_per_
             aff = TABLE8[c].astype(np.float32)
             mixed = aff < 0
             aff[mixed] = rng.random(mixed.sum()) < 0.6
-            label = c if rng.random() < labelled_fraction else ft.UNKNOWN_CATEGORY
+            label = c if rng.random() < labelled_fraction else schema.UNKNOWN_CATEGORY
             frames = []
             for _ in range(frames_per_object):
                 frames.append({
-                    ft.IMAGE: render_object(c, bool(aff[1]), rng, size),
-                    ft.STATE: np.zeros(6, np.float32), ft.ACTION: np.zeros(2, np.float32),
-                    ft.AFFORDANCE: aff, ft.AFFORDANCE_MASK: np.ones(len(aff), bool),
-                    ft.CATEGORY: np.array([label]), ft.GT_AFFORDANCE: aff, ft.GT_CATEGORY: np.array([c]),
-                    ft.GT_OBJECT_ID: np.array([obj]),
+                    schema.IMAGE: render_object(c, bool(aff[1]), rng, size),
+                    schema.STATE: np.zeros(6, np.float32), schema.ACTION: np.zeros(2, np.float32),
+                    schema.AFFORDANCE: aff, schema.AFFORDANCE_MASK: np.ones(len(aff), bool),
+                    schema.CATEGORY: np.array([label]), schema.GT_AFFORDANCE: aff, schema.GT_CATEGORY: np.array([c]),
+                    schema.GT_OBJECT_ID: np.array([obj]),
                 })
             writer.add_episode(frames)
             obj += 1

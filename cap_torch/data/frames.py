@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.errors import CapError
 
 
@@ -31,8 +31,8 @@ class Frames:
     object_id: np.ndarray  # (F,) int64
     episode: np.ndarray  # (F,) int64
     properties: dict[str, np.ndarray] = field(default_factory=dict)  # gt.<name> -> (F, ...)
-    affordance_names: tuple[str, ...] = ft.AFFORDANCES
-    category_names: tuple[str, ...] = ft.CATEGORIES
+    affordance_names: tuple[str, ...] = schema.AFFORDANCES
+    category_names: tuple[str, ...] = schema.CATEGORIES
     fps: float = 4.0
 
     def __post_init__(self) -> None:

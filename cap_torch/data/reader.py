@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.atomic import brief
 from cap_torch.data.frames import Frames
 from cap_torch.data.offline import _quiet_datasets, datasets_cache
@@ -112,7 +112,7 @@ def check_dataset_root(root: str | Path) -> Path:
     if problem:
         raise CapError(f"{root / 'meta' / 'info.json'} is damaged: {problem}; {again}")
     read_json(root / "meta" / "stats.json", again)
-    absent = [k for k in ft.REQUIRED_FEATURES if k not in info["features"]]
+    absent = [k for k in schema.REQUIRED_FEATURES if k not in info["features"]]
     if absent:
         raise CapError(
             f"dataset at {root} has no feature(s) {absent}; it was not recorded by cap_torch.sim "
@@ -174,22 +174,22 @@ def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
     props = {
         k[len("gt.") :]: cols[k]
         for k in cols
-        if k.startswith("gt.") and k not in (ft.GT_AFFORDANCE, ft.GT_CATEGORY, ft.GT_OBJECT_ID)
+        if k.startswith("gt.") and k not in (schema.GT_AFFORDANCE, schema.GT_CATEGORY, schema.GT_OBJECT_ID)
     }
     return Frames(
         images=images,
-        state=cols[ft.STATE].astype(np.float32),
-        action=cols[ft.ACTION].astype(np.float32),
-        affordance=cols[ft.AFFORDANCE].reshape(n, -1).astype(np.float32),
-        affordance_mask=cols[ft.AFFORDANCE_MASK].reshape(n, -1).astype(bool),
-        category=cols[ft.CATEGORY].reshape(-1).astype(np.int64),
-        gt_affordance=cols[ft.GT_AFFORDANCE].reshape(n, -1).astype(np.float32),
-        gt_category=cols[ft.GT_CATEGORY].reshape(-1).astype(np.int64),
-        object_id=cols[ft.GT_OBJECT_ID].reshape(-1).astype(np.int64),
+        state=cols[schema.STATE].astype(np.float32),
+        action=cols[schema.ACTION].astype(np.float32),
+        affordance=cols[schema.AFFORDANCE].reshape(n, -1).astype(np.float32),
+        affordance_mask=cols[schema.AFFORDANCE_MASK].reshape(n, -1).astype(bool),
+        category=cols[schema.CATEGORY].reshape(-1).astype(np.int64),
+        gt_affordance=cols[schema.GT_AFFORDANCE].reshape(n, -1).astype(np.float32),
+        gt_category=cols[schema.GT_CATEGORY].reshape(-1).astype(np.int64),
+        object_id=cols[schema.GT_OBJECT_ID].reshape(-1).astype(np.int64),
         episode=cols["episode_index"].reshape(-1).astype(np.int64),
         properties=props,
-        affordance_names=tuple(_names(feats[ft.AFFORDANCE], ft.AFFORDANCES, f"dataset at {root}")),
-        category_names=tuple(_names(feats[ft.CATEGORY], ft.CATEGORIES, f"dataset at {root}")),
+        affordance_names=tuple(_names(feats[schema.AFFORDANCE], schema.AFFORDANCES, f"dataset at {root}")),
+        category_names=tuple(_names(feats[schema.CATEGORY], schema.CATEGORIES, f"dataset at {root}")),
         fps=float(info["fps"]),
     )
 
@@ -227,13 +227,13 @@ def _check_files(root: Path, info: dict) -> list[str]:
         raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
     where = f"dataset at {root}"
     cols = {k: _column(table, k, feats[k], n, where) for k in keys if feats[k]["dtype"] != "image"}
-    _embedded_images(table.column(ft.IMAGE), where)
-    names = _names(feats[ft.AFFORDANCE], ft.AFFORDANCES, where)
-    categories = _names(feats[ft.CATEGORY], ft.CATEGORIES, where)
-    for key in (ft.AFFORDANCE, ft.AFFORDANCE_MASK, ft.GT_AFFORDANCE):
+    _embedded_images(table.column(schema.IMAGE), where)
+    names = _names(feats[schema.AFFORDANCE], schema.AFFORDANCES, where)
+    categories = _names(feats[schema.CATEGORY], schema.CATEGORIES, where)
+    for key in (schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.GT_AFFORDANCE):
         if cols[key].shape[1:] != (len(names),):
             raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
-    for key in (ft.CATEGORY, ft.GT_CATEGORY, ft.GT_OBJECT_ID, "episode_index"):
+    for key in (schema.CATEGORY, schema.GT_CATEGORY, schema.GT_OBJECT_ID, "episode_index"):
         if key not in cols or cols[key].size != n:
             raise CapError(f"{where}: {key} must hold one value per frame; {again}")
     problem = label_problem(cols, names, categories)
@@ -246,20 +246,20 @@ def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categori
     """What is wrong with the label columns ``cols`` (by feature key), or None: a measured
     affordance outcome not 0 or 1, a category outside ``-1..N-1`` (-1: not given), a true
     category outside ``0..N-1``, a true affordance not 0 or 1 (a NaN one included)."""
-    aff = np.asarray(cols[ft.AFFORDANCE], dtype=np.float64).reshape(len(cols[ft.AFFORDANCE]), -1)
-    mask = np.asarray(cols[ft.AFFORDANCE_MASK]).reshape(aff.shape)
-    gt = np.asarray(cols[ft.GT_AFFORDANCE], dtype=np.float64).reshape(aff.shape)
+    aff = np.asarray(cols[schema.AFFORDANCE], dtype=np.float64).reshape(len(cols[schema.AFFORDANCE]), -1)
+    mask = np.asarray(cols[schema.AFFORDANCE_MASK]).reshape(aff.shape)
+    gt = np.asarray(cols[schema.GT_AFFORDANCE], dtype=np.float64).reshape(aff.shape)
     checks = [
-        (ft.AFFORDANCE_MASK, (mask != 0) & (mask != 1), mask, "a measured flag is 0 or 1"),
-        (ft.AFFORDANCE, (mask != 0) & (aff != 0) & (aff != 1), aff, "a measured outcome is 0 or 1"),
-        (ft.GT_AFFORDANCE, (gt != 0) & (gt != 1), gt, "a true outcome is 0 or 1"),
+        (schema.AFFORDANCE_MASK, (mask != 0) & (mask != 1), mask, "a measured flag is 0 or 1"),
+        (schema.AFFORDANCE, (mask != 0) & (aff != 0) & (aff != 1), aff, "a measured outcome is 0 or 1"),
+        (schema.GT_AFFORDANCE, (gt != 0) & (gt != 1), gt, "a true outcome is 0 or 1"),
     ]
     for key, bad, values, rule in checks:
         if bad.any():
             i, k = np.argwhere(bad)[0]
             return f"column {key!r} ({names[k]!r}) holds {float(values[i, k])!r} at frame {i}, but {rule}"
     n = len(categories)
-    for key, low in ((ft.CATEGORY, -1), (ft.GT_CATEGORY, 0)):
+    for key, low in ((schema.CATEGORY, -1), (schema.GT_CATEGORY, 0)):
         c = np.asarray(cols[key]).reshape(-1)
         bad = (c < low) | (c >= n)
         if bad.any():
@@ -302,13 +302,13 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
             n = len(hf)
             table = hf.with_format("numpy", columns=numeric)[:]
             cols = {k: np.asarray(table[k]).astype(feats[k]["dtype"]).reshape(n, *feats[k]["shape"]) for k in numeric}
-            raw = hf.select_columns([ft.IMAGE]).cast_column(ft.IMAGE, datasets.Image(decode=False)).with_format(None)[:][ft.IMAGE]
+            raw = hf.select_columns([schema.IMAGE]).cast_column(schema.IMAGE, datasets.Image(decode=False)).with_format(None)[:][schema.IMAGE]
             pngs = [item["bytes"] if isinstance(item, dict) else None for item in raw]
     except Exception as exc:  # noqa: BLE001 - lerobot raises many types for a dataset it cannot open
         raise CapError(f"lerobot could not open the dataset at {root}: {brief(exc, 200)}") from None
     finally:
         datasets.logging.set_verbosity(verbosity)
-    return cols, _decode_pngs(pngs, tuple(feats[ft.IMAGE]["shape"]), where)
+    return cols, _decode_pngs(pngs, tuple(feats[schema.IMAGE]["shape"]), where)
 
 
 def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
@@ -324,7 +324,7 @@ def _embedded_images(column, where: str):
 
     col = column.combine_chunks()
     if not pa.types.is_struct(col.type) or col.type.get_field_index("bytes") < 0:
-        raise CapError(f"{where}: column {ft.IMAGE!r} is {col.type}, not embedded images")
+        raise CapError(f"{where}: column {schema.IMAGE!r} is {col.type}, not embedded images")
     data = col.field("bytes")
     if data.null_count or col.null_count:
         i = int(np.flatnonzero(np.asarray(data.is_null().to_numpy(zero_copy_only=False)) | np.asarray(col.is_null().to_numpy(zero_copy_only=False)))[0])

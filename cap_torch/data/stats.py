@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data.reader import _column, _decode_images, _read_parquet, check_dataset_root, record_command
 
 
@@ -88,5 +88,5 @@ def exact_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
             ep_stats = compute_episode_stats({k: v[sel] for k, v in cols.items()}, numeric)
             stats = aggregate_stats([stats, ep_stats]) if stats is not None else ep_stats
     stats = dict(stats or {})
-    stats[ft.IMAGE] = _image_stats(_decode_images(table.column(ft.IMAGE), tuple(feats[ft.IMAGE]["shape"]), f"dataset at {root}"))
+    stats[schema.IMAGE] = _image_stats(_decode_images(table.column(schema.IMAGE), tuple(feats[schema.IMAGE]["shape"]), f"dataset at {root}"))
     return stats

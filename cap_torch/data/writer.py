@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import lerobot_shim
-from cap_torch import schema as ft
+from cap_torch import lerobot_shim, schema
 from cap_torch.atomic import os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.data.offline import _quiet_datasets
 from cap_torch.data.stats import _image_stats
@@ -38,17 +37,17 @@ def lerobot_features(
     image_size: int, property_features: Mapping[str, Mapping] | None = None
 ) -> dict[str, dict]:
     """The LeRobot ``features`` dict of a cap_torch dataset (names are part of the API)."""
-    k = len(ft.AFFORDANCES)
+    k = len(schema.AFFORDANCES)
     feats: dict[str, dict] = {
-        ft.IMAGE: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
-        ft.STATE: {"dtype": "float32", "shape": (6,), "names": ["x", "y", "theta", "v", "vy", "omega"]},
-        ft.ACTION: {"dtype": "float32", "shape": (2,), "names": ["linear", "angular"]},
-        ft.AFFORDANCE: {"dtype": "float32", "shape": (k,), "names": list(ft.AFFORDANCES)},
-        ft.AFFORDANCE_MASK: {"dtype": "bool", "shape": (k,), "names": list(ft.AFFORDANCES)},
-        ft.CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(ft.CATEGORIES)},
-        ft.GT_AFFORDANCE: {"dtype": "float32", "shape": (k,), "names": list(ft.AFFORDANCES)},
-        ft.GT_CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(ft.CATEGORIES)},
-        ft.GT_OBJECT_ID: {"dtype": "int64", "shape": (1,), "names": None},
+        schema.IMAGE: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        schema.STATE: {"dtype": "float32", "shape": (6,), "names": ["x", "y", "theta", "v", "vy", "omega"]},
+        schema.ACTION: {"dtype": "float32", "shape": (2,), "names": ["linear", "angular"]},
+        schema.AFFORDANCE: {"dtype": "float32", "shape": (k,), "names": list(schema.AFFORDANCES)},
+        schema.AFFORDANCE_MASK: {"dtype": "bool", "shape": (k,), "names": list(schema.AFFORDANCES)},
+        schema.CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(schema.CATEGORIES)},
+        schema.GT_AFFORDANCE: {"dtype": "float32", "shape": (k,), "names": list(schema.AFFORDANCES)},
+        schema.GT_CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(schema.CATEGORIES)},
+        schema.GT_OBJECT_ID: {"dtype": "int64", "shape": (1,), "names": None},
     }
     for name, spec in (property_features or {}).items():
         key = name if name.startswith("gt.") else f"gt.{name}"
@@ -167,13 +166,13 @@ class DatasetWriter:
         # the PNGs lerobot wrote while recording are embedded in the parquet files by now
         shutil.rmtree(self.work / "images", ignore_errors=True)
         stats = dict(self._dataset.meta.stats or {})
-        stats[ft.IMAGE] = _image_stats(np.stack(self._all_images))
+        stats[schema.IMAGE] = _image_stats(np.stack(self._all_images))
         write_stats(stats, self.work)
         info_path = self.work / "meta" / "info.json"
         info = json.loads(info_path.read_text())
         info["cap_torch"] = {
-            "affordances": list(ft.AFFORDANCES),
-            "categories": list(ft.CATEGORIES),
+            "affordances": list(schema.AFFORDANCES),
+            "categories": list(schema.CATEGORIES),
             **dict(extra_info or {}),
         }
         write_text_atomic(info_path, json.dumps(info, indent=4))
@@ -219,6 +218,6 @@ def move_into_place(work: Path, root: Path, *, overwrite: bool) -> None:
 def default_card(repo_id: str, n_episodes: int, n_frames: int) -> str:
     return (
         f"# {repo_id}\n\nA cap_torch affordance dataset: {n_episodes} episodes, {n_frames} frames.\n\n"
-        f"Affordances (index order): {', '.join(ft.AFFORDANCES)}.\n"
-        f"Categories (index order): {', '.join(ft.CATEGORIES)}.\n"
+        f"Affordances (index order): {', '.join(schema.AFFORDANCES)}.\n"
+        f"Categories (index order): {', '.join(schema.CATEGORIES)}.\n"
     )

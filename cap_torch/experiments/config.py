@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
@@ -90,7 +90,7 @@ class SmallConfig:
 class NewAffordanceConfig:
     """Section 6.6: new affordances learned on a categorization frozen after the large protocol."""
 
-    affordances: tuple[str, ...] = ft.NEW_AFFORDANCES
+    affordances: tuple[str, ...] = schema.NEW_AFFORDANCES
     """The affordances learned as new ones (never seen while the categorization is learned)."""
     sizes: tuple[int, ...] = (10, 20, 30, 50, 100, 200, 400)
     """Training-set sizes (frames with that affordance measured)."""
@@ -113,7 +113,7 @@ class NewAffordanceConfig:
     frozen DP encoder; learned pipeline only)."""
 
     def __post_init__(self) -> None:
-        _check_names("new_affordance.affordances", self.affordances, ft.AFFORDANCES)
+        _check_names("new_affordance.affordances", self.affordances, schema.AFFORDANCES)
         _need(len(self.sizes) > 0 and all(s >= 2 for s in self.sizes) and list(self.sizes) == sorted(set(self.sizes)),
               f"experiments.new_affordance.sizes={list(self.sizes)} must be increasing sizes >= 2")
         section = "experiments.new_affordance"
@@ -139,8 +139,8 @@ class UnbalancedConfig:
     """Fraction of the training frames, per category, that keep their category label."""
 
     def __post_init__(self) -> None:
-        _need(self.rare in ft.BASE_AFFORDANCES,
-              f"experiments.unbalanced.rare={self.rare!r} must be one of {list(ft.BASE_AFFORDANCES)}")
+        _need(self.rare in schema.BASE_AFFORDANCES,
+              f"experiments.unbalanced.rare={self.rare!r} must be one of {list(schema.BASE_AFFORDANCES)}")
         check_count("experiments.unbalanced", "rare_labels", self.rare_labels)
         _check_draw("unbalanced", self.per_category, self.label_fraction)
 
@@ -182,7 +182,7 @@ class ExperimentsConfig:
     """Classic algorithms run in every protocol."""
     learned: tuple[str, ...] = LEARNED
     """Learned models run in every protocol."""
-    base_affordances: tuple[str, ...] = ft.BASE_AFFORDANCES
+    base_affordances: tuple[str, ...] = schema.BASE_AFFORDANCES
     """Affordances of the large, small and unbalanced protocols."""
     new_affordance_base: str = "F3"
     """Classic categorization frozen for new affordances (section 6.6.2 freezes F3's); the learned
@@ -223,7 +223,7 @@ class ExperimentsConfig:
             _check_names("algorithms", self.algorithms, ALGORITHMS)
         if "learned" in self.pipelines:
             _check_names("learned", self.learned, LEARNED)
-        _check_names("base_affordances", self.base_affordances, ft.AFFORDANCES)
+        _check_names("base_affordances", self.base_affordances, schema.AFFORDANCES)
         _need(self.new_affordance_base in ALGORITHMS and self.new_affordance_base != "DP",
               f"experiments.new_affordance_base={self.new_affordance_base!r} must be a CA algorithm "
               f"({', '.join(a for a in ALGORITHMS if a != 'DP')})")

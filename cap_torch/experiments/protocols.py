@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import Frames, split_by_object
 from cap_torch.errors import CapError
 
@@ -102,7 +102,7 @@ def label_categories(frames: Frames, fraction: float, rng: np.random.Generator) 
     annotator would give).
     """
     label = np.where(frames.category >= 0, frames.category, frames.gt_category)
-    out = np.full(len(frames), ft.UNKNOWN_CATEGORY, dtype=np.int64)
+    out = np.full(len(frames), schema.UNKNOWN_CATEGORY, dtype=np.int64)
     for c in np.unique(frames.gt_category):
         idx = np.flatnonzero(frames.gt_category == c)
         keep = rng.permutation(idx)[: int(round(fraction * len(idx)))]
@@ -115,7 +115,7 @@ def relabel(frames: Frames, keep: np.ndarray, category: np.ndarray) -> Frames:
     keep = keep & frames.affordance_mask
     return replace(
         frames,
-        affordance=np.where(keep, frames.affordance, ft.UNKNOWN_AFFORDANCE).astype(np.float32),
+        affordance=np.where(keep, frames.affordance, schema.UNKNOWN_AFFORDANCE).astype(np.float32),
         affordance_mask=keep,
         category=category.astype(np.int64),
     )
@@ -218,7 +218,7 @@ def new_affordance_draws(pool: Frames, test: Frames, *, affordances, sizes, draw
     cols = columns(pool, affordances)
     keep = np.zeros_like(pool.affordance_mask)
     keep[:, cols] = True
-    only_new = relabel(pool, keep, np.full(len(pool), ft.UNKNOWN_CATEGORY))
+    only_new = relabel(pool, keep, np.full(len(pool), schema.UNKNOWN_CATEGORY))
     sets: dict[tuple[str, int, int], np.ndarray] = {}
     notes: list[str] = []
     for name, col in zip(affordances, cols):
@@ -240,4 +240,4 @@ def new_set(pool: Frames, *, affordances, per_category: int, seed: int) -> Frame
     part = pool.subset(idx)
     keep = np.zeros_like(part.affordance_mask)
     keep[:, cols] = True
-    return relabel(part, keep, np.full(len(part), ft.UNKNOWN_CATEGORY))
+    return relabel(part, keep, np.full(len(part), schema.UNKNOWN_CATEGORY))

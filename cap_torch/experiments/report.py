@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.atomic import write_text_atomic
 from cap_torch.experiments import plots
 from cap_torch.experiments.claims import claims, verdict
@@ -119,7 +119,7 @@ def references(res: Results, names, oracle_key: str = "oracle", protocols: bool 
 
 
 def _col(res: Results, name: str) -> int:
-    return list(ft.AFFORDANCES).index(name)
+    return list(schema.AFFORDANCES).index(name)
 
 
 def _error_sections(res: Results, figs: Path, category_names, base) -> list[str]:

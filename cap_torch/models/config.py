@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
 
@@ -50,9 +50,9 @@ class ModelConfig:
 
     learner: Literal["ca_full", "ca_chain", "dp"] = "ca_full"
     """``ca_full`` (eq. 22), ``ca_chain`` (eq. 18) or ``dp`` (eq. 9, no category)."""
-    affordances: tuple[str, ...] = ft.BASE_AFFORDANCES
+    affordances: tuple[str, ...] = schema.BASE_AFFORDANCES
     """Affordances the model predicts (K = their number); dataset columns are picked by name."""
-    categories: tuple[str, ...] = ft.CATEGORIES
+    categories: tuple[str, ...] = schema.CATEGORIES
     """Category slots (N = their number): slot i is the dataset category of that name. Frames with
     a given category are trained with eq. 57 (posterior fixed to the label, eq. 58), the others
     with eq. 28."""

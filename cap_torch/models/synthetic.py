@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.data import Frames
 
 # category -> (RGB colour, block width, block height) as fractions of the frame
@@ -28,7 +28,7 @@ _LOOK = {
 
 def object_affordances(category: str, variant: bool) -> np.ndarray:
     """Table 8: the six affordances of an object; ``variant`` picks the Yes/No entries."""
-    a = dict.fromkeys(ft.AFFORDANCES, 0.0)
+    a = dict.fromkeys(schema.AFFORDANCES, 0.0)
     if category == "ground":
         a["traversable"] = 1.0
         a["flammable"] = float(variant)  # carpet vs marble
@@ -47,7 +47,7 @@ def object_affordances(category: str, variant: bool) -> np.ndarray:
         a["flammable"] = float(variant)
     if category == "table":
         a["flammable"] = 1.0
-    return np.array([a[k] for k in ft.AFFORDANCES], dtype=np.float32)
+    return np.array([a[k] for k in schema.AFFORDANCES], dtype=np.float32)
 
 
 def render(category: str, variant: bool, rng: np.random.Generator, size: int, tint: np.ndarray) -> np.ndarray:
@@ -76,9 +76,9 @@ def synthetic_frames(
     image_size: int = 64,
     label_fraction: float = 0.5,
     variant_fraction: float = 0.3,
-    measured: tuple[str, ...] = ft.BASE_AFFORDANCES,
+    measured: tuple[str, ...] = schema.BASE_AFFORDANCES,
     seed: int = 0,
-    categories: tuple[str, ...] = ft.CATEGORIES,
+    categories: tuple[str, ...] = schema.CATEGORIES,
 ) -> Frames:
     """Frames of ``objects_per_category`` objects per category, ``frames_per_object`` views each.
 
@@ -98,7 +98,7 @@ def synthetic_frames(
                 rows.append((render(name, variant, rng, image_size, tint), c, obj, aff, labelled))
             obj += 1
     f = len(rows)
-    mask_row = np.array([a in measured for a in ft.AFFORDANCES])
+    mask_row = np.array([a in measured for a in schema.AFFORDANCES])
     gt = np.stack([r[3] for r in rows])
     mask = np.tile(mask_row, (f, 1))
     cat = np.array([r[1] for r in rows], dtype=np.int64)
@@ -106,13 +106,13 @@ def synthetic_frames(
         images=np.stack([r[0] for r in rows]),
         state=np.zeros((f, 6), np.float32),
         action=np.zeros((f, 2), np.float32),
-        affordance=np.where(mask, gt, ft.UNKNOWN_AFFORDANCE).astype(np.float32),
+        affordance=np.where(mask, gt, schema.UNKNOWN_AFFORDANCE).astype(np.float32),
         affordance_mask=mask,
-        category=np.where([r[4] for r in rows], cat, ft.UNKNOWN_CATEGORY).astype(np.int64),
+        category=np.where([r[4] for r in rows], cat, schema.UNKNOWN_CATEGORY).astype(np.int64),
         gt_affordance=gt,
         gt_category=cat,
         object_id=np.array([r[2] for r in rows], dtype=np.int64),
         episode=np.array([r[2] for r in rows], dtype=np.int64),
-        affordance_names=ft.AFFORDANCES,
+        affordance_names=schema.AFFORDANCES,
         category_names=tuple(categories),
     )

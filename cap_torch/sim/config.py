@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.config import check_range
 from cap_torch.errors import ConfigError
 
@@ -48,10 +48,10 @@ class SimConfig:
     image_size: int = 64
     """Side of the square camera image in pixels (16..128)."""
 
-    categories: tuple[str, ...] = ft.CATEGORIES
+    categories: tuple[str, ...] = schema.CATEGORIES
     """Categories to record, cycled episode by episode so each gets the same number."""
 
-    measured: tuple[str, ...] = ft.AFFORDANCES
+    measured: tuple[str, ...] = schema.AFFORDANCES
     """Affordances an episode may measure: the first three by physical experiments, the rest by probes."""
 
     measure_fraction: float = 1.0
@@ -128,9 +128,9 @@ class SimConfig:
         if not 16 <= self.image_size <= 128:
             raise ConfigError(f"sim.image_size={self.image_size!r} must lie in 16..128 pixels")
         if not self.categories:
-            raise ConfigError("sim.categories is empty; list at least one of " + str(list(ft.CATEGORIES)))
-        _check_names("categories", self.categories, ft.CATEGORIES)
-        _check_names("measured", self.measured, ft.AFFORDANCES)
+            raise ConfigError("sim.categories is empty; list at least one of " + str(list(schema.CATEGORIES)))
+        _check_names("categories", self.categories, schema.CATEGORIES)
+        _check_names("measured", self.measured, schema.AFFORDANCES)
         for name in (
             "measure_fraction",
             "strong_fraction",
@@ -176,8 +176,8 @@ def check_ranges(ranges: dict[str, Any]) -> dict[str, dict[str, tuple[float, flo
     """Validate ``ranges`` overrides: known categories and properties, 0 < low <= high."""
     out: dict[str, dict[str, tuple[float, float]]] = {}
     for cat, table in ranges.items():
-        if cat not in ft.CATEGORIES:
-            raise ConfigError(f"sim.ranges: unknown category {cat!r}; choose from {list(ft.CATEGORIES)}")
+        if cat not in schema.CATEGORIES:
+            raise ConfigError(f"sim.ranges: unknown category {cat!r}; choose from {list(schema.CATEGORIES)}")
         if not isinstance(table, dict):
             raise ConfigError(f"sim.ranges.{cat} must be a table like {{mass = [1.0, 4.0]}}, got {table!r}")
         out[cat] = {}

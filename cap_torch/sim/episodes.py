@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.gl import OffscreenRenderer
 from cap_torch.sim.objects import Instance, affordances, property_values, sample_instance
@@ -128,8 +128,8 @@ class _Camera:
 
 def choose_measured(rng: np.random.Generator, cfg: SimConfig) -> tuple[str, ...]:
     """Affordances this episode measures: each of ``cfg.measured`` with ``cfg.measure_fraction``."""
-    draws = rng.uniform(size=len(ft.AFFORDANCES))
-    return tuple(a for a, u in zip(ft.AFFORDANCES, draws) if a in cfg.measured and u < cfg.measure_fraction)
+    draws = rng.uniform(size=len(schema.AFFORDANCES))
+    return tuple(a for a, u in zip(schema.AFFORDANCES, draws) if a in cfg.measured and u < cfg.measure_fraction)
 
 
 def associate(
@@ -142,10 +142,10 @@ def associate(
     given, the object was in view. ``positions`` is (F, 2).
     """
     n = len(positions)
-    values = np.full((n, len(ft.AFFORDANCES)), ft.UNKNOWN_AFFORDANCE, dtype=np.float32)  # (F, K)
-    mask = np.zeros((n, len(ft.AFFORDANCES)), dtype=bool)  # (F, K)
+    values = np.full((n, len(schema.AFFORDANCES)), schema.UNKNOWN_AFFORDANCE, dtype=np.float32)  # (F, K)
+    mask = np.zeros((n, len(schema.AFFORDANCES)), dtype=bool)  # (F, K)
     for lab in labels:
-        k = ft.AFFORDANCES.index(lab.affordance)
+        k = schema.AFFORDANCES.index(lab.affordance)
         near = np.linalg.norm(positions - np.asarray(lab.spot), axis=1) <= radius  # (F,)
         near[lab.arrived :] = False
         if visible is not None:
@@ -216,15 +216,15 @@ def run_episode(
         labelled = bool(mask[i].any())
         frames.append(
             {
-                ft.IMAGE: img,
-                ft.STATE: cam.states[i],
-                ft.ACTION: np.asarray(cam.actions[i], dtype=np.float32),
-                ft.AFFORDANCE: values[i],
-                ft.AFFORDANCE_MASK: mask[i],
-                ft.CATEGORY: np.array([obj.category_index if (strong and labelled) else ft.UNKNOWN_CATEGORY], dtype=np.int64),
-                ft.GT_AFFORDANCE: truth,
-                ft.GT_CATEGORY: np.array([obj.category_index], dtype=np.int64),
-                ft.GT_OBJECT_ID: np.array([obj.object_id], dtype=np.int64),
+                schema.IMAGE: img,
+                schema.STATE: cam.states[i],
+                schema.ACTION: np.asarray(cam.actions[i], dtype=np.float32),
+                schema.AFFORDANCE: values[i],
+                schema.AFFORDANCE_MASK: mask[i],
+                schema.CATEGORY: np.array([obj.category_index if (strong and labelled) else schema.UNKNOWN_CATEGORY], dtype=np.int64),
+                schema.GT_AFFORDANCE: truth,
+                schema.GT_CATEGORY: np.array([obj.category_index], dtype=np.int64),
+                schema.GT_OBJECT_ID: np.array([obj.object_id], dtype=np.int64),
                 **props,
             }
         )

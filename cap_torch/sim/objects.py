@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.sim.config import SimConfig
 
 GRAVITY = 9.81
@@ -77,7 +77,7 @@ class Instance:
 
     @property
     def category_index(self) -> int:
-        return ft.CATEGORIES.index(self.category)
+        return schema.CATEGORIES.index(self.category)
 
 
 def affordances(obj: Instance, robot: Robot = ROBOT) -> np.ndarray:
@@ -94,7 +94,7 @@ def affordances(obj: Instance, robot: Robot = ROBOT) -> np.ndarray:
         "lockable": obj.lock,
         "flammable": obj.material in FLAMMABLE,
     }
-    return np.array([float(values[a]) for a in ft.AFFORDANCES], dtype=np.float32)
+    return np.array([float(values[a]) for a in schema.AFFORDANCES], dtype=np.float32)
 
 
 #: Default ranges of the sampled sizes and masses, per category: (low, high).

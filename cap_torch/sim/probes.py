@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.sim.gl import import_mujoco
 from cap_torch.sim.objects import ROBOT, Instance, Robot, affordances
 from cap_torch.sim.scene import CUP_HALF_HEIGHT, CUP_PARK, SURROUND, Scene
@@ -194,6 +194,6 @@ def place_cup(
 
 def probe(obj: Instance, affordance: str, rng: np.random.Generator, error: float) -> bool:
     """Outcome of a hand probe for a non-physical affordance: A(Y), flipped with prob. ``error``."""
-    k = ft.AFFORDANCES.index(affordance)
+    k = schema.AFFORDANCES.index(affordance)
     truth = bool(affordances(obj)[k])
     return truth != bool(rng.uniform() < error)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.config import MAX_SEED, to_dict
 from cap_torch.errors import CapError
@@ -78,14 +78,14 @@ class Counts:
         self.frames += len(ep.frames)
         self.strong_episodes += int(ep.strong)
         self.episodes_per_category[cat] = self.episodes_per_category.get(cat, 0) + 1
-        mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
-        values = np.stack([f[ft.AFFORDANCE] for f in ep.frames])  # (F, K)
+        mask = np.stack([f[schema.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
+        values = np.stack([f[schema.AFFORDANCE] for f in ep.frames])  # (F, K)
         labelled = int(mask.any(1).sum())
         self.labelled_frames += labelled
         self.labelled_per_category[cat] = self.labelled_per_category.get(cat, 0) + labelled
-        self.category_labelled_frames += sum(int(f[ft.CATEGORY][0] >= 0) for f in ep.frames)
+        self.category_labelled_frames += sum(int(f[schema.CATEGORY][0] >= 0) for f in ep.frames)
         tp = self.true_positive_episodes.setdefault(cat, {})
-        for k, a in enumerate(ft.AFFORDANCES):
+        for k, a in enumerate(schema.AFFORDANCES):
             m = mask[:, k]
             self.measured[a] = self.measured.get(a, 0) + int(m.sum())
             self.positive[a] = self.positive.get(a, 0) + int((values[m, k] == 1).sum())
@@ -328,8 +328,8 @@ def finish_recording(folder: Path, out: Path, cfg: SimConfig, seed: int, counts:
     info_path = folder / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     info["cap_torch"] = {
-        "affordances": list(ft.AFFORDANCES),
-        "categories": list(ft.CATEGORIES),
+        "affordances": list(schema.AFFORDANCES),
+        "categories": list(schema.CATEGORIES),
         "seed": int(seed),
         "config": to_dict(cfg),
         "counts": counts.to_json(),
@@ -351,18 +351,18 @@ def summary_lines(counts: Counts) -> list[str]:
         f"{counts.strong_episodes}/{counts.episodes} episodes strongly labelled)",
         f"label noise (outcome != true affordance): {counts.noise_rate:.2%}",
         "",
-        "| category | episodes | labelled frames | " + " | ".join(f"P({a}=1)" for a in ft.AFFORDANCES) + " |",
-        "|---" * (3 + len(ft.AFFORDANCES)) + "|",
+        "| category | episodes | labelled frames | " + " | ".join(f"P({a}=1)" for a in schema.AFFORDANCES) + " |",
+        "|---" * (3 + len(schema.AFFORDANCES)) + "|",
     ]
-    for c in ft.CATEGORIES:
+    for c in schema.CATEGORIES:
         n = counts.episodes_per_category.get(c, 0)
         if not n:
             continue
         tp = counts.true_positive_episodes.get(c, {})
-        probs = " | ".join(f"{tp.get(a, 0) / n:.3f}" for a in ft.AFFORDANCES)
+        probs = " | ".join(f"{tp.get(a, 0) / n:.3f}" for a in schema.AFFORDANCES)
         lines.append(f"| {c} | {n} | {counts.labelled_per_category.get(c, 0)} | {probs} |")
     lines += ["", "| affordance | frames with outcome | outcome = 1 | outcome != truth |", "|---|---|---|---|"]
-    for a in ft.AFFORDANCES:
+    for a in schema.AFFORDANCES:
         m = counts.measured.get(a, 0)
         lines.append(
             f"| {a} | {m} | {counts.positive.get(a, 0) / max(m, 1):.1%} | {counts.wrong.get(a, 0) / max(m, 1):.2%} |"
@@ -389,10 +389,10 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             f"Recorded with `python -m cap_torch.sim record {command}`; image size {cfg.image_size}, {cfg.fps} Hz.",
             "",
             *part,
-            f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(ft.AFFORDANCES)}.",
-            f"Categories (index order of `category`, `gt.category`): {', '.join(ft.CATEGORIES)}.",
-            f"`affordance` holds experiment outcomes, {ft.UNKNOWN_AFFORDANCE} where not measured; "
-            f"`category` is {ft.UNKNOWN_CATEGORY} where not given. `gt.*` features are the simulator's truth "
+            f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(schema.AFFORDANCES)}.",
+            f"Categories (index order of `category`, `gt.category`): {', '.join(schema.CATEGORIES)}.",
+            f"`affordance` holds experiment outcomes, {schema.UNKNOWN_AFFORDANCE} where not measured; "
+            f"`category` is {schema.UNKNOWN_CATEGORY} where not given. `gt.*` features are the simulator's truth "
             f"(evaluation only): `gt.affordance`, `gt.category`, `gt.object_id`, {feats}.",
             "`observation.state` is (x, y, theta, forward speed, lateral speed, yaw rate); `action` is (linear, angular) velocity.",
             "",

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch import schema as ft
+from cap_torch import schema
 
 TILE = 128
 _SHORT = {"traversable": "T", "movable": "M", "supportive": "S", "magnetic": "g", "lockable": "l", "flammable": "f"}
@@ -15,7 +15,7 @@ _SHORT = {"traversable": "T", "movable": "M", "supportive": "S", "magnetic": "g"
 
 def _caption(frames, i: int) -> tuple[str, str, bool]:
     """Two caption lines and whether an outcome disagrees with the truth."""
-    cat = ft.CATEGORIES[int(frames.gt_category[i])]
+    cat = schema.CATEGORIES[int(frames.gt_category[i])]
     given = "" if frames.category[i] < 0 else "*"
     head = f"ep{int(frames.episode[i])} {cat}{given}"
     parts, wrong = [], False
