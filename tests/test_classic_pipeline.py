@@ -3,10 +3,10 @@
 import json
 
 import pytest
+from synthetic_dataset import record_synthetic_dataset
 
 from cap_torch.classic import ALGORITHMS, ClassicCA, ClassicConfig
 from cap_torch.classic.__main__ import main
-from cap_torch.classic.synthetic import record_synthetic_dataset
 from cap_torch.errors import run_cli
 
 
