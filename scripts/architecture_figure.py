@@ -83,8 +83,8 @@ def draw(out: Path) -> Path:
     sim = box(ax, 2, 64, 25, 23, "cap_torch.sim",
               ["MuJoCo office world,", "affordance probes,", "episodes, recording", "",
                "python -m cap_torch.sim record"])
-    dataset = box(ax, 35, 66, 21, 19, "LeRobot dataset", ["datasets/NAME", "features of features.py",
-                                                          "written / read by data.py"],
+    dataset = box(ax, 35, 66, 21, 19, "LeRobot dataset", ["datasets/NAME", "features of schema.py",
+                                                          "written / read by data/"],
                   face=FILE, edge=FILE_EDGE)
     models = box(ax, 68, 64, 27, 23, "cap_torch.models",
                  ["encoder, mixture category head,", "affordance heads, fit, export", "",
@@ -123,11 +123,11 @@ def draw(out: Path) -> Path:
     # --- the shared core ---------------------------------------------------------------------
     ax.add_patch(FancyBboxPatch((2, 2), 156, 27, boxstyle="round,pad=0.2,rounding_size=1.5",
                                 facecolor="#f7f7f7", edgecolor=CORE_EDGE, linewidth=1.2, linestyle=(0, (5, 3))))
-    ax.text(4, 27.6, "shared core (cap_torch/*.py): every room imports from here; it imports no room",
+    ax.text(4, 27.6, "shared core (cap_torch/*.py, data/): every room imports from here; it imports no room",
             ha="left", va="top", fontsize=12.5, fontweight="bold")
     ax.text(156, 27.6, "exception: predict.py loads cap_torch.models lazily", ha="right", va="top",
             fontsize=11, style="italic", color=IMPORT)
-    row1 = [("features.py", "the dataset contract"), ("data.py", "Frames, writer, reader"),
+    row1 = [("schema.py", "the dataset schema"), ("data/", "Frames, writer, reader"),
             ("lerobot_shim.py", "bulk save_episode"), ("interface.py", "Factors, FittedModel"),
             ("inference.py", "eqs. 60-62, fuse_tracks"), ("metrics.py", "errors, ECE, AUROC")]
     row2 = [("rules.py", "rule-breaking variants"), ("utility.py", "category utility"),
