@@ -113,6 +113,28 @@ def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, caps
     assert started == [{(0, "classic"), (1, "classic")}]
 
 
+def test_experiments_on_dask_fill_the_same_cache_and_report(dataset, tmp_path, capsys):
+    """The classic units of two seeds computed by a local Dask cluster (two jobs) are those of one process."""
+    pytest.importorskip("distributed")
+    common = ["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--progress=false",
+              "--seeds=0,1", "--pipelines=classic", "--protocol", "small"]
+    reports, caches = [], []
+    for extra in (["--jobs=1"], ["--jobs=2", "--executor=dask"]):
+        out = tmp_path / extra[-1].strip("-").replace("=", "_")
+        assert run_cli(main, [*common, "--out", str(out), *extra]) == 0
+        said = capsys.readouterr().out
+        assert "(20 units computed, 0 from cache" in said, said
+        reports.append([x for x in (out / "report.md").read_text().splitlines() if "wall time" not in x])
+        entries = {}
+        for f in sorted((out / "cache").glob("*.json")):
+            d = json.loads(f.read_text())
+            d.pop("seconds", None)
+            entries[f.name] = d
+        caches.append(entries)
+    assert caches[0] and caches[0] == caches[1]
+    assert reports[0] == reports[1]
+
+
 def test_cached_results_are_json_with_the_metrics(quick_run):
     out, _, _ = quick_run
     docs = [json.loads(p.read_text()) for p in (out / "cache").glob("*.json")]

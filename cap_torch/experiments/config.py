@@ -17,6 +17,7 @@ from cap_torch import features as ft
 from cap_torch.classic.config import ALGORITHMS, ClassicConfig
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
+from cap_torch.executors import check_executor
 from cap_torch.experiments import registry
 from cap_torch.models.config import ModelConfig, TrainConfig
 
@@ -210,6 +211,10 @@ class ExperimentsConfig:
     jobs: int = 1
     """Worker processes that compute the units, one seed and one pipeline per job
     (:mod:`cap_torch.experiments.parallel`); 1 computes them in this process. The report is the same."""
+    executor: str = "local"
+    """Where the jobs run (:mod:`cap_torch.executors`): ``local`` spawned processes, or ``dask``: the
+    cluster of ``DASK_SCHEDULER_ADDRESS`` (``jobs`` is then ignored), else a local Dask cluster of
+    ``jobs`` workers. The cache and the report are the same."""
 
     def __post_init__(self) -> None:
         _need(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
@@ -218,6 +223,7 @@ class ExperimentsConfig:
         check_count("experiments", "max_test_frames", self.max_test_frames, low=0)
         check_count("experiments", "record_episodes", self.record_episodes, low=0)
         check_count("experiments", "jobs", self.jobs, 1, 64, "(worker processes)")
+        check_executor("experiments", self.executor)
         _check_names("pipelines", self.pipelines, registry.known())
         if "classic" in self.pipelines:
             _check_names("algorithms", self.algorithms, ALGORITHMS)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from cap_torch import process_pool
+from cap_torch import executors, process_pool
 from cap_torch.data import Frames
 from cap_torch.experiments.config import ExperimentsConfig
 
@@ -57,7 +57,8 @@ def jobs_of(cfg: ExperimentsConfig, needed: set[tuple[int, str]]) -> list[Experi
 
 def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: list[str],
                needed: set[tuple[int, str]], *, work: Work, count: Callable[[ExperimentsConfig, list[str]], int]) -> int:
-    """Run the (seed, pipeline) jobs in ``needed`` in ``cfg.jobs`` processes; returns the units computed.
+    """Run the (seed, pipeline) jobs in ``needed`` in ``cfg.jobs`` processes of ``cfg.executor``
+    (:mod:`cap_torch.executors`: local processes or a Dask cluster); returns the units computed.
 
     ``work(cfg, frames, out, protocols, on_unit) -> units computed`` is one job (a module-level
     function or a partial of one, so that a spawned process can unpickle it); ``count(cfg,
@@ -80,13 +81,15 @@ def fill_cache(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols: lis
     def describe(label: str | None, exitcode: int | None, pid: int) -> str:
         what = f"the experiments job {label}" if label is not None else "an experiments worker starting up"
         kept = f"{bar.n} finished unit(s) are in the cache" if bar.n else "no unit had finished"
-        return (f"{what} died with {process_pool.exit_reason(exitcode)} (process {pid}; a kill -9 or the out-of-memory "
-                f"killer); the other jobs were stopped, {kept}: run the same command again to compute the rest")
+        how = (f"died with {process_pool.exit_reason(exitcode)} (process {pid}; a kill -9 or the out-of-memory killer)"
+               if pid >= 0 else "lost its Dask worker more often than the scheduler retries a task")
+        return f"{what} {how}; the other jobs were stopped, {kept}: run the same command again to compute the rest"
 
     try:
         init = (frames, list(warnings.filters), work, str(out), protocols)
-        for _, n in process_pool.run_jobs(_job, [(job_label(j), j) for j in jobs], min(cfg.jobs, len(jobs)),
-                                              initializer=_init, initargs=init, on_message=on_unit, describe=describe):
+        for _, n in executors.run_jobs(_job, [(job_label(j), j) for j in jobs], min(cfg.jobs, len(jobs)),
+                                       executor=cfg.executor, initializer=_init, initargs=init, on_message=on_unit,
+                                       describe=describe):
             computed += n  # a job's error is raised in the loop, in the caller
     finally:
         bar.close()

@@ -2,7 +2,7 @@
 
 ``run(cfg, frames, out, protocols) -> Results`` goes through every seed and protocol; each unit
 (:mod:`.units`) comes from the cache (:mod:`.cache`) or is computed and stored there. With
-``cfg.jobs > 1`` a look-up pass finds the missing units, :func:`.parallel.fill_cache` computes
+``cfg.jobs > 1`` (or another ``cfg.executor``) a look-up pass finds the missing units, :func:`.parallel.fill_cache` computes
 them in worker processes (each running :func:`work`), and a second pass reads everything back.
 References that cost nothing (label noise, the true-category oracle, the utilities of the true
 categorization) are recomputed every time.
@@ -84,7 +84,7 @@ def run(cfg: ExperimentsConfig, frames: Frames, out: Path, protocols) -> Results
     # one BLAS thread in this process as in the workers: a BLAS that splits a product over
     # threads rounds differently, and a restart's tie can then go the other way
     with threadpool_limits(limits=1, user_api="blas"):
-        if cfg.jobs > 1:
+        if cfg.jobs > 1 or cfg.executor != "local":
             res = _run_parallel(cfg, frames, Path(out), protocols)
         else:
             res = run_pass(Session(cfg, frames, Cache(Path(out) / "cache")), protocols)
