@@ -1,0 +1,120 @@
+"""The generalization benchmark's recordings, variants and where its runs are kept."""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from cap_torch.data import load_frames
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+#: Recordings: folder, sim seed, episodes (None = the preset's), extra sim overrides.
+RECORDINGS = {
+    "default": ("datasets/default", 0, None, []),
+    "new": ("datasets/new_objects", 1, None, []),
+    "shifted": ("datasets/shifted", 3, 140, ["--camera_height=0.7", "--camera_pitch_deg=50,62", "--camera_noise_std=14"]),
+    "many": ("datasets/many_objects", 2, 1400, []),
+}
+#: Variants trained and scored on recordings of another recipe (the same seeds, so the same objects
+#: and episodes): folder suffix, sim overrides, and the recordings they apply to (``shifted`` sets
+#: its own camera, so a camera variant shares it).
+RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
+    # the camera pitched down to keep the approached object's foot in view to about 0.2 m
+    "pitch53": ("pitch53", ["--camera_pitch_deg=48,58"], ("default", "new", "many")),
+}
+#: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
+PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
+#: The default's length before it became 2,400 steps; the rows measured then carry it.
+SHORT = ["--fit.steps=1200"]
+#: Variants that are further members of an ensemble of ``baseline``: the same split, the fit seeded
+#: ``seed + offset`` (other initial weights, batches and augmentations), as train.py's ``members``.
+MEMBER_SEED = {"member1": 1000, "member2": 2000}
+#: Named changes to the [train] preset, the ablation's rows (overrides as on train.py's command line).
+#: Rows measured before the direct term and the value weights became the default carry PLAIN;
+#: rows measured before the default became 2,400 steps carry SHORT.
+VARIANTS: dict[str, list[str]] = {
+    "baseline": [],
+    **{name: [] for name in MEMBER_SEED},
+    "steps1200": SHORT,
+    "plain": [*SHORT, *PLAIN],
+    "no_balance": [*SHORT, "--fit.balance=0"],
+    "no_direct": [*SHORT, "--model.direct_weight=0"],
+    "direct3": [*SHORT, "--model.direct_weight=3"],
+    "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
+    "pitch53": [],
+    "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
+    "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
+    "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
+    "long": [*PLAIN, "--fit.steps=2400"],
+    "no_ema": [*SHORT, *PLAIN, "--fit.ema_decay=0"],
+    "hue_any": [*SHORT, *PLAIN, "--model.augment.hue=0.5"],
+    "hue_none": [*SHORT, *PLAIN, "--model.augment.hue=0"],
+    "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
+    "split80": [*SHORT, *PLAIN, "--split=0.8,0.1,0.1"],
+    "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
+}
+#: The learning curve's runs: ``--curve`` trains this variant (``--curve-variant``) on fewer or
+#: more objects; its 85-objects point is this variant's row. The curve measured at the previous
+#: 1,200 steps (``steps1200``) is drawn beside it.
+CURVE_VARIANT = "baseline"
+CURVE_VARIANTS = ("baseline", "steps1200")
+
+
+def curve_tag(variant: str, n: int) -> str:
+    """The cache folder of ``variant`` trained on ``n`` objects per category."""
+    return f"{variant}-curve{n}"
+
+
+def curve_of(tag: str) -> tuple[str, int] | None:
+    """``(variant, objects per category)`` of a curve run's tag, else None."""
+    variant, sep, n = tag.rpartition("-curve")
+    return (variant, int(n)) if sep and n.isdigit() else None
+#: What a variant's rows mean in the report.
+LABELS = {
+    "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`)",
+    "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
+    "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
+    "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
+    "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
+    "plain": "as `steps1200` without the direct term and the value weights (the plain CA-full CLL, the default before those)",
+    "no_balance": "as `steps1200` without the value weights (`fit.balance=0`)",
+    "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",
+    "direct3": "as `steps1200` with the direct term weighted 3",
+    "saturation15": "as `steps1200` with saturation changed by up to 15% instead of 50%",
+}
+#: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
+CACHE = ROOT / "docs" / "results" / "generalization_runs"
+MODELS = ROOT / "results" / "generalization"
+ENSEMBLE = CACHE / "ensemble.json"
+#: Training frames the exceptions are counted on (a fixed random subset per seed).
+EXCEPTION_FRAMES = 4096
+#: The frame- and object-level targets the main job aims at (CA-full on new objects).
+TARGETS = {"frame-average": 0.03, "frame-group": 0.08, "object-group": 0.03}
+
+
+def recording(name: str, preset: str = "default", variant: str = "") -> Path:
+    """The folder of recording ``name``, recorded first when missing (``variant``: in that
+    variant's recipe, :data:`RECIPES`, instead of the preset's)."""
+    folder, seed, episodes, extra = RECORDINGS[name]
+    if variant in RECIPES and name in RECIPES[variant][2]:
+        suffix, sim, _ = RECIPES[variant]
+        folder, extra = f"{folder}_{suffix}", [*extra, *sim]
+    root = ROOT / folder
+    while not (root / "meta" / "info.json").is_file() and (root.parent / f".{root.name}.chunks").is_dir():
+        time.sleep(10)  # another benchmark process is recording it
+    if not (root / "meta" / "info.json").is_file():
+        cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root), "--seed", str(seed),
+               "--workers", "2", "--quiet", *(["--episodes", str(episodes)] if episodes else []), *extra]
+        print("recording: " + " ".join(cmd[1:]), file=sys.stderr)
+        subprocess.run(cmd, check=True)
+    return root
+
+
+@functools.cache
+def labelled(root: Path):
+    """The labelled frames of a recording (read once per process: runs share them, none edits them)."""
+    frames = load_frames(root)
+    return frames.subset(frames.labelled)
