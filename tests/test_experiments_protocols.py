@@ -144,7 +144,7 @@ def test_new_affordance_learners_match_references(split):
     base, post, feats = _fake_base(d.pool)
     rows = np.flatnonzero(np.isin(P.rows(d.pool), P.rows(train)))
     y = train.affordance[:, ft.AFFORDANCES.index("flammable")]
-    chain = L.learn_new_affordance("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
+    chain = L.new_affordance_model("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
     q = post[rows]
     expected = np.clip((q * y[:, None]).sum(0) / q.sum(0), 0.05, 0.95)
     np.testing.assert_allclose(chain.chain, expected)
@@ -155,10 +155,10 @@ def test_new_affordance_learners_match_references(split):
     from sklearn.linear_model import LogisticRegression
 
     x = (feats[rows] - feats[rows].mean(0)) / (feats[rows].std(0) + 1e-6)
-    probe = L.learn_new_affordance("probe", base, train, "flammable", eps=0.05, l2=0.5)
+    probe = L.new_affordance_model("probe", base, train, "flammable", eps=0.05, l2=0.5)
     ref = LogisticRegression(C=2.0, tol=1e-10, max_iter=1000).fit(x, y)
     np.testing.assert_allclose(probe.coef[0, :-1], ref.coef_[0], atol=2e-3)
-    full = L.learn_new_affordance("ca_full", base, train, "flammable", eps=0.05, l2=0.5)
+    full = L.new_affordance_model("ca_full", base, train, "flammable", eps=0.05, l2=0.5)
     for c in range(3):
         ref = LogisticRegression(C=2.0, tol=1e-10, max_iter=1000).fit(x, y, sample_weight=q[:, c])
         np.testing.assert_allclose(full.coef[c, :-1], ref.coef_[0], atol=2e-3)
@@ -242,7 +242,7 @@ def test_ca_full_new_affordance_is_the_classic_library(split):
     x_train, x_test = fx.transform(train.images), fx.transform(test.images)
     lib = base.model.learn_new_affordance(x_train, y, eps=0.05)
     lp_ref, lg_ref = lib.factors(x_test)
-    full = L.learn_new_affordance("ca_full", base, train, "flammable", eps=0.05, l2=123.0)
+    full = L.new_affordance_model("ca_full", base, train, "flammable", eps=0.05, l2=123.0)
     lp, lg = full.factors(test)
     assert lg.shape == (len(test), base.model.cfg.n_categories, 1)
     np.testing.assert_allclose(lp, lp_ref, rtol=1e-10, atol=1e-10)
@@ -254,7 +254,7 @@ def test_ca_full_new_affordance_is_the_classic_library(split):
     assert need.any()
     np.testing.assert_allclose(full.coef, coef[:, 0], rtol=1e-10, atol=1e-10)
     # CA-chain: eqs. 67-68 by hand on the same posteriors
-    chain = L.learn_new_affordance("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
+    chain = L.new_affordance_model("ca_chain", base, train, "flammable", eps=0.05, l2=1.0)
     expected = np.clip((q * y[:, None]).sum(0) / q.sum(0), 0.05, 0.95)
     np.testing.assert_allclose(chain.chain, expected, rtol=1e-6)
     np.testing.assert_allclose(chain.chain, np.clip(p_hat[:, 0], 0.05, 0.95), rtol=1e-6)

@@ -177,7 +177,7 @@ class ExperimentsConfig:
     """Evaluate on at most this many test frames, balanced over categories (0: all)."""
     pipelines: tuple[str, ...] = ("classic", "learned")
     """Which pipelines run: the classic algorithms of table 4 and/or the learned models (or one
-    added with ``cap_torch.experiments.learners.register``)."""
+    added to ``cap_torch.experiments.registry.PIPELINES``)."""
     algorithms: tuple[str, ...] = ALGORITHMS
     """Classic algorithms run in every protocol."""
     learned: tuple[str, ...] = LEARNED

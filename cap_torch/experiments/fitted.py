@@ -128,7 +128,7 @@ class Fitted:
         return self.model.prior
 
     @property
-    def chain_prob(self) -> np.ndarray | None:
+    def chain_probability(self) -> np.ndarray | None:
         return self.model.chain_probability
 
     def _cached(self, what: str, frames: Frames, fn):
@@ -151,11 +151,6 @@ class Fitted:
     def appearance(self, frames: Frames) -> np.ndarray:
         """The appearance vectors ``(B, D)`` a new affordance's classifiers read."""
         return self._cached("appearance", frames, lambda fr: as_numpy(self.appearance_fn(fr)))
-
-    @property
-    def features_fn(self) -> Callable[[Frames], Any]:
-        """``appearance_fn`` under the name benchmarks/bench_experiments.py uses."""
-        return self.appearance_fn
 
 
 def as_numpy(x) -> np.ndarray:

@@ -23,18 +23,9 @@ from cap_torch.experiments.registry import PIPELINES
 
 PIPELINES.update(classic=ClassicPipeline(), learned=LearnedPipeline())
 
-#: The names the benchmarks and older callers use.
-learn_new_affordance = new_affordance_model
-_Features = ClassicFeatures
-
 __all__ = ["PIPELINES", "ClassicFeatures", "Fitted", "NewAffordanceModel", "Pipeline", "Spec", "chain_probability",
-           "classic_config", "fit", "learn_new_affordance", "model_config", "needs_c1", "new_affordance_model",
-           "register", "specs", "starts_from", "targets"]
-
-
-def register(name: str, pipe: Pipeline) -> None:
-    """Add (or replace) pipeline ``name``; ``ExperimentsConfig.pipelines`` may then name it."""
-    PIPELINES[name] = pipe
+           "classic_config", "fit", "model_config", "needs_c1", "new_affordance_model", "specs", "starts_from",
+           "targets"]
 
 
 def specs(cfg: ExperimentsConfig) -> list[Spec]:

@@ -1,7 +1,7 @@
 """The registry of learner pipelines: name -> :class:`~.fitted.Pipeline`.
 
-:mod:`.learners` registers the classic and the learned pipeline; ``learners.register`` adds
-another. It lives apart so that the settings can check ``pipelines`` against it.
+:mod:`.learners` registers the classic and the learned pipeline; another is added by setting
+``PIPELINES[name]``. It lives apart so that the settings can check ``pipelines`` against it.
 """
 
 from __future__ import annotations

@@ -242,12 +242,3 @@ def new_affordance_unit(s: Session, pipeline: str, large: P.Task, draws: P.NewAf
     return _cached(s, k, large.seed, pipeline, res,
                    lambda: U.new_affordance_unit(lambda *a: fit(s, *a), pipeline, large, draws, cfg))
 
-
-class Runner:
-    """``Runner(cfg, frames, out).run(protocols)``: :func:`run` for callers of the older name."""
-
-    def __init__(self, cfg: ExperimentsConfig, frames: Frames, out: Path) -> None:
-        self.cfg, self.frames, self.out = cfg, frames, Path(out)
-
-    def run(self, protocols) -> Results:
-        return run(self.cfg, self.frames, self.out, protocols)

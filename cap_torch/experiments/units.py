@@ -101,9 +101,9 @@ def utilities(fitted: L.Fitted, task: P.Task, new_set: Frames, new_names, eps: f
     out["eq86_test"] = utility.empirical_utility(prior=prior_k[0], dist=dist, confusion=conf)
     out["hard_test"] = utility.empirical_utility(labels=hard, values=gt.astype(int),
                                                  n_categories=fitted.factors(test)[0].shape[1])
-    if fitted.prior is not None and fitted.chain_prob is not None:
-        out["model"] = utility.model_utility(prior=fitted.prior, s=fitted.chain_prob)
-        out["model_gluck"] = utility.gluck_utility(prior=fitted.prior, s=fitted.chain_prob)
+    if fitted.prior is not None and fitted.chain_probability is not None:
+        out["model"] = utility.model_utility(prior=fitted.prior, s=fitted.chain_probability)
+        out["model_gluck"] = utility.gluck_utility(prior=fitted.prior, s=fitted.chain_probability)
     out["new_error"] = _chain_error_on_new(fitted, task, new_set, new_names, eps)
     return out
 
