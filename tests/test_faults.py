@@ -50,6 +50,7 @@ from cap_torch.models import JobConfig, ModelConfig, TrainConfig
 from cap_torch.models import checkpoint as ckpt
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.synthetic import synthetic_frames
+from cap_torch.models.weights import read_metadata
 from cap_torch.sim.config import SimConfig
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -364,7 +365,7 @@ def test_stale_work_folders_are_removed_and_a_moved_checkpoint_put_back(tmp_path
     (tmp_path / f".last.tmp-{os.getpid() + 0}").mkdir()  # ours: a live writer's, left alone here
     removed = ckpt.recover_folder(last)
     assert [p.name for p in removed] == [f".last.tmp-{dead}"]
-    assert ckpt.load_model(last) is not None  # the moved-aside folder is back
+    assert CAPModel.from_pretrained(last) is not None  # the moved-aside folder is back
     shutil.rmtree(tmp_path / f".last.tmp-{os.getpid()}")
     (tmp_path / f".last.old-{dead}").mkdir()
     ckpt.save_model(model, last)
@@ -472,7 +473,7 @@ def test_huge_config_is_refused_before_the_model_is_built(tmp_path):
     (folder / "config.json").write_text(json.dumps(meta))
     t0 = time.perf_counter()
     with pytest.raises(CapError, match="does not match its config.json.*other shape"):
-        ckpt.load_model(folder)
+        CAPModel.from_pretrained(folder)
     assert time.perf_counter() - t0 < 5
 
 
@@ -484,7 +485,7 @@ def test_safetensors_header_claiming_more_than_the_file_is_refused(tmp_path):
     data[:8] = (len(data) * 4).to_bytes(8, "little")
     weights.write_bytes(bytes(data))
     with pytest.raises(CapError, match="model.safetensors is corrupt or truncated"):
-        ckpt.load_model(folder)
+        CAPModel.from_pretrained(folder)
 
 
 def test_predict_on_a_damaged_checkpoint_is_one_line(tmp_path, capsys):
@@ -714,7 +715,7 @@ def test_fuzz_checkpoint_loaders(tmp_path):
         assert isinstance(state, dict)
 
     t0 = time.perf_counter()
-    a = _fuzz(folder, [("config.json", 1), ("model.safetensors", 1)], ckpt.load_model, check_model, seed=1)
+    a = _fuzz(folder, [("config.json", 1), ("model.safetensors", 1)], CAPModel.from_pretrained, check_model, seed=1)
     b = _fuzz(last, [("config.json", 1), ("model.safetensors", 1), ("best.safetensors", 1), ("training_state.pt", 1)],
               load_training, check_training, seed=2)
     seconds = time.perf_counter() - t0
@@ -958,9 +959,9 @@ def test_config_with_reordered_names_is_refused(tmp_path):
         edited["model"][key] = edited["model"][key][::-1]
         (folder / "config.json").write_text(json.dumps(edited))
         with pytest.raises(CapError, match=rf"config.json: model.{key}=.* but model.safetensors holds the weights of"):
-            ckpt.load_model(folder)
+            CAPModel.from_pretrained(folder)
     (folder / "config.json").write_text(json.dumps(meta))
-    assert isinstance(ckpt.load_model(folder), CAPModel)
+    assert isinstance(CAPModel.from_pretrained(folder), CAPModel)
 
 
 def _rewrite_weights(folder: Path, change) -> None:
@@ -969,7 +970,7 @@ def _rewrite_weights(folder: Path, change) -> None:
     file = folder / "model.safetensors"
     state = load_file(str(file))
     change(state)
-    save_file(state, str(file), metadata=ckpt.read_metadata(file))
+    save_file(state, str(file), metadata=read_metadata(file))
 
 
 @pytest.mark.parametrize("change, needle", [
@@ -984,7 +985,7 @@ def test_weights_that_are_not_finite_floats_are_refused(tmp_path, change, needle
     folder = CAPModel(TINY_MODEL).save_pretrained(tmp_path / "model")
     _rewrite_weights(folder, change)
     with pytest.raises(CapError) as err:
-        ckpt.load_model(folder)
+        CAPModel.from_pretrained(folder)
     assert needle in str(err.value) and "model.safetensors: tensor '" in str(err.value)
 
 
@@ -1264,7 +1265,7 @@ def test_checkpoint_writer_removes_planted_work_links_and_never_puts_one_in_plac
     (tmp_path / f".model.old-{dead}").symlink_to(notes_dir)
     CAPModel(TINY_MODEL).save_pretrained(folder)
     assert (notes_dir / "keep.txt").read_text() == "kept" and sorted(p.name for p in notes_dir.iterdir()) == ["keep.txt"]
-    assert not folder.is_symlink() and isinstance(ckpt.load_model(folder), CAPModel)
+    assert not folder.is_symlink() and isinstance(CAPModel.from_pretrained(folder), CAPModel)
     assert hidden_siblings(folder) == []
 
 

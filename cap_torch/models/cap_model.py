@@ -15,12 +15,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from cap_torch.atomic import brief
 from cap_torch.errors import CapError
-from cap_torch.models import likelihood
-from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads
+from cap_torch.models import checkpoint, likelihood, ood, weights
+from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads, grown_head
 from cap_torch.models.category_head import MixtureCategoryHead
 from cap_torch.models.config import ModelConfig
 from cap_torch.models.encoder import Encoder
+from cap_torch.models.new_affordance import clipped_rate, fit_logistic
 
 
 def to_pixels(images, image_size: int) -> torch.Tensor:
@@ -203,8 +205,6 @@ class CAPModel(nn.Module):
     def feature_score(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """Log density ``(B,)`` of the frames' pooled multi-scale encoder features under the
         Gaussians fitted to the training frames (:mod:`cap_torch.models.ood`); low = unfamiliar."""
-        from cap_torch.models import ood
-
         enc = self.encoders[0] if self.separate else self.encoder
         return self._batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
 
@@ -232,9 +232,6 @@ class CAPModel(nn.Module):
         logistic classifier on z instead (step 2 of section 6.6.4, eq. 43). The out-of-distribution
         flag gets the frames' mean stage features as the category's Gaussian. Returns the new
         category index."""
-        from cap_torch.models import ood
-        from cap_torch.models.new_affordance import clipped_rate, fit_logistic
-
         if not self.has_categories:
             raise CapError("a DP model has no categories to add to; use a ca_full or ca_chain model")
         if name in self.config.categories:
@@ -275,8 +272,6 @@ class CAPModel(nn.Module):
         weights of the categories that got a classifier (zero rows elsewhere). The new affordance
         has a head of its own (``config.grown_affordances``), so every other output is computed
         exactly as before. Returns the new affordance index."""
-        from cap_torch.models.affordance_heads import grown_head
-
         if not self.has_categories:
             raise CapError("a DP model has no categorisation to learn a new affordance on; use a ca_full or ca_chain model")
         if name in self.config.affordances:
@@ -302,16 +297,25 @@ class CAPModel(nn.Module):
 
     def save_pretrained(self, path: str | Path, *, extra: Mapping | None = None) -> Path:
         """Write ``config.json`` and ``model.safetensors`` into folder ``path``, atomically."""
-        from cap_torch.models.checkpoint import save_model
-
-        return save_model(self, path, extra=extra)
+        return checkpoint.save_model(self, path, extra=extra)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, *, map_location: str = "cpu") -> CAPModel:
-        """Load a folder written by :meth:`save_pretrained` (no pickles are read)."""
-        from cap_torch.models.checkpoint import load_model
+        """Load a folder written by :meth:`save_pretrained` (no pickles are read), in eval mode.
 
-        return load_model(path, map_location=map_location)
+        The weights file's header is checked against the shapes ``config.json`` implies before the
+        model is allocated, so a config claiming a huge model fails at once with one line.
+        """
+        path = Path(path)
+        cfg, _ = checkpoint.read_config(path)
+        file, source = path / checkpoint.WEIGHTS_FILE, path / checkpoint.CONFIG_FILE
+        weights.check_shapes(file, expected_shapes(cfg, source))
+        weights.check_names(file, cfg, source)
+        model = cls(cfg)
+        tensors = weights.load_tensors(file, map_location)
+        weights.check_values(file, tensors, model)
+        model.load_state_dict(tensors)
+        return model.to(map_location).eval()
 
     # -- the fitted-model interface (cap_torch.interface.FittedModel) ------------------------------
 
@@ -340,3 +344,26 @@ class CAPModel(nn.Module):
         with torch.no_grad():
             z0 = torch.zeros(1, self.config.embed_dim)  # the chain's logits do not depend on z
             return torch.sigmoid(self.factors_from_z(z0)[1])[0].cpu().numpy().astype(np.float64)  # (N, K), calibrated logits
+
+
+#: Settings that make the model build one module per unit, with the most a checkpoint may
+#: claim: past these a damaged or hostile config.json would take minutes just to be built.
+MAX_MODULE_COUNTS = {"blocks_per_stage": 64, "affordances": 64, "categories": 1024, "n_components": 1024}
+
+
+def expected_shapes(cfg: ModelConfig, source: str | Path = "the config") -> dict[str, tuple[int, ...]]:
+    """The state-dict shapes of a model built from ``cfg``, without allocating its tensors."""
+    for name, most in MAX_MODULE_COUNTS.items():
+        value = getattr(cfg, name)
+        count = value if isinstance(value, int) else len(value)
+        if count > most:
+            raise CapError(f"{source} claims model.{name} of {count}; at most {most} is plausible, so the file is damaged")
+    try:
+        with torch.device("meta"):
+            model = CAPModel(cfg)
+    except CapError:
+        raise
+    except (TypeError, ValueError, RuntimeError, OverflowError, MemoryError) as exc:
+        raise CapError(f"{source} describes a model that cannot be built ({brief(exc, 120)}); it is damaged or "
+                       "from another version") from None
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}

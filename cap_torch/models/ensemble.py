@@ -26,6 +26,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
+import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -34,8 +37,17 @@ import torch
 from torch import nn
 
 from cap_torch.atomic import brief
+from cap_torch.config import to_dict
 from cap_torch.errors import CapError
-from cap_torch.models.calibration import LIMIT
+from cap_torch.models.calibration import LIMIT, fit_affordance_fusion, fit_temperature, fit_track_correlation
+from cap_torch.models.cap_model import CAPModel
+from cap_torch.models.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    config_json,
+    save_model,
+    write_folder_atomic,
+)
 
 FORMAT = "cap_torch.CAPEnsemble"
 FORMAT_VERSION = 1
@@ -86,14 +98,17 @@ class CAPEnsemble(nn.Module):
 
     @property
     def affordances(self) -> tuple[str, ...]:
+        """The K affordances, in the order of the last axis of ``logits``."""
         return tuple(self.config.affordances)
 
     @property
     def n_categories(self) -> int:
+        """N, the width of ``log_post`` (1 for DP)."""
         return self.members[0].n_categories
 
     @property
     def prior(self) -> np.ndarray | None:
+        """P(C) ``(N,)`` as float64, the normalised geometric mean of the members' priors; None for DP."""
         if not self.has_categories:
             return None
         return torch.exp(self.category_head.log_prior()).detach().cpu().numpy().astype(np.float64)
@@ -140,8 +155,6 @@ class CAPEnsemble(nn.Module):
 
     def save_pretrained(self, path: str | Path, *, extra: Mapping | None = None) -> Path:
         """Write ``ensemble.json`` and a model folder per member into ``path``, atomically."""
-        from cap_torch.models.checkpoint import config_json, save_model, write_folder_atomic
-
         meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "members": [f"member{i}" for i in range(len(self.members))],
                 "category_temperature": float(self.category_temperature),
                 "affordance_temperature": self.affordance_temperature.tolist(),
@@ -166,8 +179,6 @@ class CAPEnsemble(nn.Module):
         to another run's model is refused), the config they share, temperatures finite and
         within the range calibration fits, one per affordance, and the frame correlation in [0, 1].
         """
-        from cap_torch.models.checkpoint import load_model
-
         path = Path(path)
         file = path / ENSEMBLE_FILE
         meta = _read_meta(file)
@@ -180,11 +191,9 @@ class CAPEnsemble(nn.Module):
         t_a = [_number(file, f"affordance_temperature[{i}]", v, *TEMPERATURE_RANGE) for i, v in enumerate(t_a)]
         rho = _number(file, "track_correlation", meta.get("track_correlation"), 0.0, 1.0)
         members = [_member_folder(path, n) for n in names]
-        ens = cls([load_model(m, map_location=map_location) for m in members])
+        ens = cls([CAPModel.from_pretrained(m, map_location=map_location) for m in members])
         stored = meta.get("model")
         if stored is not None:
-            from cap_torch.config import to_dict
-
             mine = to_dict(ens.config)
             if not isinstance(stored, dict) or stored != mine:
                 keys = sorted(k for k in mine if not isinstance(stored, dict) or stored.get(k) != mine[k]) or ["model"]
@@ -214,7 +223,7 @@ class CAPEnsemble(nn.Module):
 #: The most member folders a pool may name (a pool of a few fits is the use; past this the file
 #: is damaged or hostile, and loading it would take minutes and gigabytes).
 MAX_MEMBERS = 64
-#: The most affordances a model has (as :data:`cap_torch.models.checkpoint.MAX_MODULE_COUNTS`).
+#: The most affordances a model has (as :data:`cap_torch.models.cap_model.MAX_MODULE_COUNTS`).
 MAX_AFFORDANCES = 64
 #: ``ensemble.json`` holds the pool's numbers, names and settings: a few kilobytes.
 MAX_META_BYTES = 1 << 20
@@ -231,9 +240,6 @@ def _show(value) -> str:
 
 
 def _read_meta(file: Path) -> dict:
-    import os
-    import stat
-
     try:
         st = os.stat(file, follow_symlinks=False)
     except FileNotFoundError:
@@ -278,8 +284,6 @@ def _member_names(file: Path, names) -> list[str]:
 
 def _member_folder(path: Path, name: str) -> Path:
     """``path / name``, refused unless it and its files are the pool's own (no links)."""
-    from cap_torch.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
-
     folder = path / name
     if folder.is_symlink():
         raise CapError(f"{folder} is a link (to {folder.readlink()}); a pool's members are its own folders, "
@@ -292,8 +296,6 @@ def _member_folder(path: Path, name: str) -> Path:
 
 def _number(file: Path, key: str, value, low: float, high: float) -> float:
     """``value`` as a float in ``[low, high]``, else one line naming the file, key and value."""
-    import math
-
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
         raise CapError(f"{file}: {key} is missing or malformed ({_show(value)}): it must be a finite number in [{low:.4g}, {high:.4g}]; "
                        "the file is damaged, save the ensemble again")
@@ -305,17 +307,13 @@ def load_pretrained(path: str | Path, *, map_location: str = "cpu"):
     else a :class:`~cap_torch.models.CAPModel`."""
     if (Path(path) / ENSEMBLE_FILE).exists() or (Path(path) / ENSEMBLE_FILE).is_symlink():
         return CAPEnsemble.from_pretrained(path, map_location=map_location)
-    from cap_torch.models.checkpoint import load_model
-
-    return load_model(path, map_location=map_location)
+    return CAPModel.from_pretrained(path, map_location=map_location)
 
 
 @torch.no_grad()
 def calibrate(ensemble: CAPEnsemble, vdata, *, batch_size: int = 512) -> None:
     """Fit the pool's temperatures, frame correlation and affordance evidence fusion on validation frames ``vdata`` (a
     ``FrameTensors``), as ``fit.calibrate`` does for one model; nothing to fit without labels."""
-    from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation
-
     if vdata is None or not bool(vdata.mask.any()):
         return
     ensemble.affordance_correlation.fill_(1.0)
