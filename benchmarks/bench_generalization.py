@@ -200,7 +200,7 @@ def score(model, frames, batch_size: int) -> dict:
            "ece": figures["ece"], "n_frames": len(data), "n_objects": int(len(np.unique(data.track)))}
     if model.has_categories:
         out["log_p_z"] = model.log_p_z(data.images, batch_size=batch_size).numpy().tolist()
-    out["feature_score"] = model.feature_score(data.images, batch_size=batch_size).numpy().tolist()
+    out["feature_score"] = model.feature_log_density(data.images, batch_size=batch_size).numpy().tolist()
     return out
 
 
@@ -437,7 +437,7 @@ def split_ensemble(variants, learners, seeds, preset: str) -> dict:
                 row = {k: new[k] for k in keys if k in new}
                 row["test/error/group"] = score_model(pool, frame_tensors(test, pool.config), batch_size=512)["error/group"]
                 row["shifted/error/group"] = score_model(pool, frame_tensors(sets["shifted"], pool.config), batch_size=512)["error/group"]
-                margin = {n: pool.feature_score(f.images, batch_size=512).numpy() for n, f in sets.items()}
+                margin = {n: pool.ood_margin(f.images, batch_size=512).numpy() for n, f in sets.items()}
                 row["ood"] = metrics.auroc(-margin["shifted"], -margin["new"])
                 row["track_correlation"] = float(pool.track_correlation)
                 per_seed[s][m] = row

@@ -7,8 +7,13 @@ At test time a CA model, learned or classic, reduces to two factors of its input
 - ``log_post``: log p(c | x), ``(B, N)``;
 - ``logits``: logit p(a^k = 1 | c, x), ``(B, N, K)``; DP is the one-category case ``N = 1``.
 
-Code that drives several learners (``cap_torch.experiments``) talks to them only through these
-protocols; :mod:`cap_torch.inference` and :mod:`cap_torch.metrics` take the two factors.
+:class:`~cap_torch.models.CAPModel`, :class:`~cap_torch.models.CAPEnsemble` and
+:class:`~cap_torch.classic.ClassicCA` implement :class:`FittedModel`; a new affordance learned on a
+frozen categorization (``NewAffordanceHead``, the classic ``NewAffordance``) is a :class:`Factors`.
+The code that drives several learners (``cap_torch.experiments``' runner and units, through
+``experiments.fitted.Fitted``) sees them only through these protocols; each pipeline's own module
+knows its model's class. :mod:`cap_torch.inference` and :mod:`cap_torch.metrics` take the two
+factors.
 """
 
 from __future__ import annotations

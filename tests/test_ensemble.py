@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from cap_torch.errors import CapError
+from cap_torch.interface import FittedModel
 from cap_torch.models import CAPEnsemble, CAPModel, ModelConfig, load_pretrained
 from cap_torch.models.export import export_onnx, onnx_session
 
@@ -62,6 +63,29 @@ def test_a_pool_of_copies_predicts_what_the_member_predicts():
     torch.testing.assert_close(ens.log_p_z(x), m.log_p_z(x))
 
 
+def test_chain_probability_is_the_members_chain_logits_averaged_over_the_pools_temperature():
+    chain = ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=0, embed_dim=6, learner="ca_chain")
+    ms = members(3, chain)
+    with torch.no_grad():
+        for seed, m in enumerate(ms):  # chain constants of their own, far from the initial ones
+            m.heads.logit.copy_(torch.randn(m.heads.logit.shape, generator=torch.Generator().manual_seed(seed)) * 2)
+    ens = CAPEnsemble(ms).eval()
+    t = torch.linspace(0.5, 2.0, chain.n_affordances)
+    with torch.no_grad():
+        ens.affordance_temperature.copy_(t)
+    # by hand, in float64: each member's P(a | c) back to its logit, averaged, over T_k
+    logit = np.mean([np.log(m.chain_probability / (1 - m.chain_probability)) for m in ms], axis=0) / t.double().numpy()
+    want = 1 / (1 + np.exp(-logit))  # (N, K)
+    assert ens.chain_probability.shape == (chain.n_categories, chain.n_affordances)
+    assert ens.chain_probability.dtype == np.float64
+    np.testing.assert_allclose(ens.chain_probability, want, rtol=1e-5, atol=1e-6)
+    assert np.ptp(want) > 0.5  # the members' constants differ, so averaging is tested
+    # the same numbers the pooled factors of any frame carry (the chain does not look at it)
+    np.testing.assert_allclose(torch.sigmoid(ens.factors(frames(2))[1]).double().numpy(), np.stack([want] * 2), rtol=1e-5, atol=1e-6)
+    assert CAPEnsemble(members(2)).chain_probability is None  # CA-full
+    assert isinstance(ens, FittedModel)  # the whole fitted-model interface, as a single model's
+
+
 def test_members_of_other_settings_are_refused():
     a = members(1)[0]
     b = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=0, embed_dim=7))
@@ -80,7 +104,7 @@ def test_out_of_distribution_is_the_mean_margin_to_each_members_threshold():
             m.ood_threshold.fill_(float(s.median()))  # no feature density: the log p(z) flag
     ens = CAPEnsemble(ms)
     margin = torch.stack([s - float(s.median()) for s in scores]).mean(0)
-    torch.testing.assert_close(ens.feature_score(x), margin)
+    torch.testing.assert_close(ens.ood_margin(x), margin)
     assert torch.equal(ens.out_of_distribution(x), margin < 0)
     assert 0 < int(ens.out_of_distribution(x).sum()) < len(x)
 

@@ -42,6 +42,12 @@ def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
     assert float(hp[0, 1, 5, 7]) == pytest.approx(abs(float(x0[0, 1, 5, 7] - x0[0, 1, 4:7, 6:9].mean())), rel=1e-5)
     torch.testing.assert_close(feats[:, :3], hp.mean(dim=(2, 3)))
     ood.fit_feature_density(model, frames.images, quantile=0.01)
+    density = model.feature_log_density(frames.images)  # (B,)
+    torch.testing.assert_close(density, ood.gaussian_score(ood.stage_features(model.encoder, torch.from_numpy(
+        frames.images).permute(0, 3, 1, 2).float() / 255), model.ood_feature_mean, model.ood_feature_chol))
+    threshold = float(model.ood_feature_threshold)
+    assert threshold == pytest.approx(float(torch.quantile(density.double(), 0.01)), rel=1e-4, abs=1e-4)
+    torch.testing.assert_close(model.ood_margin(frames.images), density - threshold)  # the fitted flag's margin
     assert model.out_of_distribution(frames.images).float().mean() <= 0.05  # ~1% of training frames
     noisy = np.clip(frames.images.astype(int) + np.random.default_rng(1).normal(0, 60, frames.images.shape), 0, 255).astype(np.uint8)
     assert model.out_of_distribution(noisy).float().mean() > 0.5  # an untrained tiny encoder already sees the noise

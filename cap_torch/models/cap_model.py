@@ -202,9 +202,11 @@ class CAPModel(nn.Module):
             raise CapError("a DP model has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
         return self._batched(images, lambda p: self.category_head.log_p_z(self.embed_pixels(p)), batch_size)
 
-    def feature_score(self, images, *, batch_size: int = 512) -> torch.Tensor:
-        """Log density ``(B,)`` of the frames' pooled multi-scale encoder features under the
-        Gaussians fitted to the training frames (:mod:`cap_torch.models.ood`); low = unfamiliar."""
+    def feature_log_density(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """Log density ``(B,)``, up to its constant, of the frames' pooled multi-scale encoder
+        features under the closest of the Gaussians fitted to the training frames
+        (:func:`cap_torch.models.ood.gaussian_score`); low = unfamiliar. :meth:`ood_margin` is it
+        minus its threshold."""
         enc = self.encoders[0] if self.separate else self.encoder
         return self._batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
 
@@ -212,7 +214,7 @@ class CAPModel(nn.Module):
         """``(B,)``: the out-of-distribution score minus its threshold calibrated on the training
         frames; the feature density once fitted, else log p(z). Below 0 = unfamiliar."""
         if torch.isfinite(self.ood_feature_threshold):
-            return self.feature_score(images, batch_size=batch_size) - self.ood_feature_threshold.cpu()
+            return self.feature_log_density(images, batch_size=batch_size) - self.ood_feature_threshold.cpu()
         return self.log_p_z(images, batch_size=batch_size) - self.ood_threshold.cpu()
 
     def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:

@@ -68,8 +68,9 @@ class _PooledPrior(nn.Module):
 
 class CAPEnsemble(nn.Module):
     """A log-linear pool of fitted :class:`~cap_torch.models.CAPModel` members of one learner,
-    with the inference interface of a single model (``factors``, ``log_p_z``,
-    ``out_of_distribution``, ``track_correlation``, ``save_pretrained``)."""
+    with the inference interface of a single model (``factors``, ``log_p_z``, ``ood_margin``,
+    ``out_of_distribution``, ``track_correlation``, ``save_pretrained``) and the fitted-model
+    interface (:class:`cap_torch.interface.FittedModel`)."""
 
     def __init__(self, members: Sequence[nn.Module]) -> None:
         super().__init__()
@@ -113,6 +114,18 @@ class CAPEnsemble(nn.Module):
             return None
         return torch.exp(self.category_head.log_prior()).detach().cpu().numpy().astype(np.float64)
 
+    @property
+    def chain_probability(self) -> np.ndarray | None:
+        """P(a^k = 1 | c) ``(N, K)`` as float64 for CA-chain (eq. 18), pooled as the frames' logits
+        are (the members' calibrated logits averaged, over the pool's temperature); None otherwise."""
+        if self.config.learner != "ca_chain":
+            return None
+        with torch.no_grad():
+            z0 = torch.zeros(1, self.config.embed_dim)  # the chain's logits do not depend on z
+            parts = [m.factors_from_z(z0) for m in self.members]
+            _, logits = self.pool(torch.stack([p[0] for p in parts]), torch.stack([p[1] for p in parts]))
+            return torch.sigmoid(logits)[0].cpu().numpy().astype(np.float64)  # (N, K)
+
     # -- tensors in, tensors out --------------------------------------------------------------
 
     def pool(self, log_posts: torch.Tensor, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,14 +155,14 @@ class CAPEnsemble(nn.Module):
             raise CapError("a DP ensemble has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
         return torch.stack([m.log_p_z(images, batch_size=batch_size) for m in self.members]).mean(0)
 
-    def feature_score(self, images, *, batch_size: int = 512) -> torch.Tensor:
+    def ood_margin(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """The mean over members of their :meth:`CAPModel.ood_margin` (score minus threshold),
         ``(B,)``; below 0 = unfamiliar."""
         return torch.stack([m.ood_margin(images, batch_size=batch_size) for m in self.members]).mean(0)
 
     def out_of_distribution(self, images, *, batch_size: int = 512) -> torch.Tensor:
-        """``(B,)`` bool: frames whose mean margin (:meth:`feature_score`) is below 0."""
-        return self.feature_score(images, batch_size=batch_size) < 0
+        """``(B,)`` bool: frames whose mean margin (:meth:`ood_margin`) is below 0."""
+        return self.ood_margin(images, batch_size=batch_size) < 0
 
     # -- folders ------------------------------------------------------------------------------
 
