@@ -37,6 +37,7 @@ import numpy as np
 
 from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
+from cap_torch.datasets import record_if_missing
 from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
 from cap_torch.model_card import write_card
@@ -58,8 +59,6 @@ def ensure_dataset(cfg: JobConfig, preset: str, record_missing: bool) -> Path:
     """The dataset folder, recorded first (as ``python -m cap_torch.experiments`` does) when it
     is missing and ``record_missing``; otherwise a missing one is an error giving the command."""
     from cap_torch.data import check_dataset_root, record_command
-    from cap_torch.experiments.__main__ import ensure_dataset as record_if_missing
-    from cap_torch.experiments.config import ExperimentsConfig
     from cap_torch.sim.config import SimConfig
 
     root = Path(cfg.dataset)
@@ -68,7 +67,7 @@ def ensure_dataset(cfg: JobConfig, preset: str, record_missing: bool) -> Path:
             raise CapError(f"no dataset at {root}; record it with `{record_command(root, preset)}`, "
                            "or rerun this command with --record-missing (`make dataset` records the default one)")
         episodes = load_config(SimConfig, "sim", preset).episodes
-        record_if_missing(ExperimentsConfig(dataset=root, record_episodes=episodes), preset)
+        record_if_missing(root, preset, episodes)
     return check_dataset_root(root)
 
 

@@ -10,12 +10,11 @@ under ``DIR/cache``; a second run only recomputes what changed.
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from cap_torch.config import from_dict, load_preset, parse_overrides, to_dict
+from cap_torch.datasets import record_if_missing
 from cap_torch.errors import CapError, run_cli
 from cap_torch.experiments.config import PROTOCOLS, ExperimentsConfig
 
@@ -43,20 +42,6 @@ def build_config(preset: str, overrides: Sequence[str], quick: bool, dataset: st
     return cfg
 
 
-def ensure_dataset(cfg: ExperimentsConfig, preset: str) -> Path:
-    """The dataset folder; recorded first when missing and ``record_episodes`` is set."""
-    root = Path(cfg.dataset)
-    if root.exists() or cfg.record_episodes <= 0:
-        return root
-    cmd = [sys.executable, "-m", "cap_torch.sim", "record", "--config", preset, "--out", str(root),
-           "--episodes", str(cfg.record_episodes), "--seed", "0"]
-    print(f"no dataset at {root}; recording one: {' '.join(cmd[1:])}", file=sys.stderr)
-    done = subprocess.run(cmd)
-    if done.returncode != 0 or not root.exists():
-        raise CapError(f"recording the dataset at {root} failed (exit {done.returncode}); run the command above by hand")
-    return root
-
-
 def _merge(base: dict, extra: dict) -> dict:
     out = dict(base)
     for k, v in extra.items():
@@ -82,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     from cap_torch.experiments.report import write_report
     from cap_torch.experiments.runner import run as run_protocols
 
-    root = ensure_dataset(cfg, args.config)
+    root = record_if_missing(cfg.dataset, args.config, cfg.record_episodes)
     frames = load_frames(root)
     results = run_protocols(cfg, frames, Path(args.out), protocols)
     path = write_report(results, Path(args.out), frames.category_names, str(root))
