@@ -11,7 +11,8 @@ import pytest
 
 from cap_torch.errors import CapError
 from cap_torch.nav.config import load_nav_config
-from cap_torch.nav.world import T, check_goal, make_world
+from cap_torch.nav.terrain import T
+from cap_torch.nav.world import check_goal, make_world
 
 
 def _cli(*args, timeout=120):

@@ -19,7 +19,8 @@ import numpy as np
 from cap_torch.nav.config import NavConfig
 from cap_torch.nav.loop import RunResult, demonstrate, run_world
 from cap_torch.nav.preferability import ColourBayes, learn_from_demo
-from cap_torch.nav.world import T, World, make_world
+from cap_torch.nav.terrain import T, World
+from cap_torch.nav.world import make_world
 
 DETOUR_LIMIT = 1.3  # a baseline path longer than this times the straight line counts as a detour
 TRAVERSE_TARGET = 0.8  # learner success where the baseline fails or detours

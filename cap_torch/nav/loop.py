@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cap_torch.errors import CapError
 from cap_torch.nav.camera import Camera, backproject
 from cap_torch.nav.config import NavConfig
 from cap_torch.nav.controller import pursue
@@ -24,8 +25,9 @@ from cap_torch.nav.features import patch_features
 from cap_torch.nav.planner import inflate, learner_costs, plan
 from cap_torch.nav.preferability import ColourBayes, FeatureMap, colour_bins
 from cap_torch.nav.robot import Robot, StopDetector
+from cap_torch.nav.terrain import World
 from cap_torch.nav.traversability import NONTRAV, TRAV, TraversabilityLearner
-from cap_torch.nav.world import World, check_goal, load_model
+from cap_torch.nav.world import check_goal, mujoco_model
 
 LABEL_DROVE, LABEL_STOPPED = 1, -1
 RECOVER_STEPS = 20  # loop steps of backing off after a hit
@@ -63,7 +65,7 @@ class Navigator:
         self.world, self.cfg, self.method, self.pref = world, cfg, method, pref
         self.goal = tuple(goal) if goal is not None else world.goal
         check_goal(world, self.goal)
-        self.model = load_model(world, cfg)
+        self.model = mujoco_model(world, cfg)
         self.data = mj.MjData(self.model)
         mj.mj_forward(self.model, self.data)
         self.robot = Robot(self.model, self.data, world, cfg)
@@ -254,22 +256,29 @@ class Navigator:
                 pending = []
             if progress is not None:
                 progress(self)
-        traj = np.array(traj)
+        self.camera.close()
+        return self.result(reason, np.array(traj), straight, wall0)
+
+    def result(self, reason: str, traj: np.ndarray, straight: float, wall0: float) -> RunResult:
+        """The run's outcome and final maps, from its ``(T, 3)`` trajectory (``wall0``: when it began)."""
         length = float(np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1).sum())
         ny, nx = self.world.shape
-        pref = None
-        if self.pref_table is not None:
-            pref = np.full((ny, nx), np.nan)
-            seen = self.fmap.seen
-            pref[seen] = self.pref_table[colour_bins(self.fmap.rgb[seen], cfg.preference.bins)]
-        self.camera.close()
         return RunResult(
             success=reason == "goal", reason=reason, time=self.t, path_length=length, collisions=self.collisions,
             trajectory=traj, straight=straight, cost=self.cost if self.cost is not None else self.cost_map(),
-            pref=pref, trav=self.learner.cell_map.reshape(ny, nx).copy(),
+            pref=self.preferability_map(), trav=self.learner.cell_map.reshape(ny, nx).copy(),
             stage_ms={k: float(np.median(v)) for k, v in self.times.items() if v}, steps=self.step_i,
             wall=time.perf_counter() - wall0, frames=self.frames,
         )
+
+    def preferability_map(self) -> np.ndarray | None:
+        """``(ny, nx)`` eq. 3's preferability of every cell seen so far, NaN elsewhere; None without a model."""
+        if self.pref_table is None:
+            return None
+        pref = np.full(self.world.shape, np.nan)
+        seen = self.fmap.seen
+        pref[seen] = self.pref_table[colour_bins(self.fmap.rgb[seen], self.cfg.preference.bins)]
+        return pref
 
 
 def frame_record(rgb, depth, pose, cmd, steps: list) -> dict:
@@ -291,8 +300,6 @@ def run_world(world: World, cfg: NavConfig, method: str = "learned", pref: Colou
 
 def demonstrate(world: World, cfg: NavConfig) -> list[RunResult]:
     """A teacher's drive along each of the world's routes (one episode per route), recorded."""
-    from cap_torch.errors import CapError
-
     if not world.route:
         raise CapError(f"layout {world.cfg.layout!r} has no route to demonstrate; use mulch_demo or trail_demo")
     out = []

@@ -12,7 +12,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import to_dict
 from cap_torch.nav import experiments as E
 from cap_torch.nav.config import NavConfig
-from cap_torch.nav.world import TERRAINS, World
+from cap_torch.nav.terrain import TERRAINS, World
 
 
 def _save(fig, path: Path) -> str:

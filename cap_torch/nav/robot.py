@@ -4,7 +4,7 @@ MuJoCo integrates the chassis (x, y, yaw) and its contacts with the rigid obstac
 are a quasi-static model on top: each wheel's motor pushes towards its commanded rim speed with
 a force limited to ``wheel_force``, the ground passes on at most ``traction * weight / 2`` of it
 (beyond that the wheel spins), a side force holds the tyres against sliding, and vegetation
-under the footprint resists with its drag (:data:`cap_torch.nav.world.DRAG`). The signals a
+under the footprint resists with its drag (:data:`cap_torch.nav.terrain.DRAG`). The signals a
 LAGR robot has come out of this: bumper force from the contacts, motor current from the motor
 force, wheel slip from commanded versus ground speed.
 """
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cap_torch.nav.config import NavConfig
-from cap_torch.nav.world import DRAG, World
+from cap_torch.nav.terrain import DRAG, World
 
 G = 9.81
 

@@ -1,13 +1,8 @@
 """Outdoor terrain worlds: a field of 0.1 m ground cells, seeded layouts, and their MJCF.
 
-A world is a terrain-type grid (``terrain[iy, ix]``; cell ``(ix, iy)`` covers
-``[ix c, (ix+1) c) x [iy c, (iy+1) c)``) plus the geoms that give the tall types their height.
-Types differ in appearance (ground texture and geom colour), height and drivability:
-
-* flat, drivable: short grass, bare ground, mulch road and muddy trail (the last two preferred);
-* tall but drivable: tall grass, visual-only geoms the robot pushes through against a drag;
-* tall and not drivable: dense tall grass (visual only, drag beyond the motors' force) and
-  bushes, trees and piles (rigid geoms that stop the robot at the bumper).
+A world is a terrain-type grid (:mod:`cap_torch.nav.terrain`: the types, their drag and
+drivability, and :class:`~cap_torch.nav.terrain.World`) plus the geoms that give the tall types
+their height.
 
 The ``grass`` layout (figure 4) lays a band of tall grass with dense clumps across the field
 between two bush walls, and a first, thin strip of tall grass soon after the start; in about
@@ -27,74 +22,12 @@ import numpy as np
 
 from cap_torch.errors import CapError
 from cap_torch.nav.config import NavConfig, WorldConfig
+from cap_torch.nav.robot import robot_mjcf
+from cap_torch.nav.terrain import DRIVABLE, TERRAINS, T, World
 
-
-@dataclass(frozen=True)
-class Terrain:
-    """One terrain type."""
-
-    name: str
-    rgb: tuple[float, float, float]  # mean colour
-    grain: float  # texture contrast (std of per-texel brightness)
-    height: float  # height of its geoms, m (0: flat ground)
-    drag: float  # resistance to driving through, N (0 for flat ground and rigid types)
-    rigid: bool  # stops the robot at the bumper
-    drivable: bool  # truth, for evaluation only
-    preferred: bool  # truth, for evaluation only
-
-
-TERRAINS = (
-    Terrain("short_grass", (0.33, 0.50, 0.20), 0.14, 0.0, 0.0, False, True, False),
-    Terrain("bare", (0.60, 0.50, 0.38), 0.07, 0.0, 0.0, False, True, False),
-    Terrain("mulch", (0.55, 0.28, 0.13), 0.22, 0.0, 0.0, False, True, True),
-    Terrain("mud", (0.30, 0.22, 0.16), 0.05, 0.0, 10.0, False, True, True),
-    Terrain("tall_grass", (0.62, 0.66, 0.30), 0.22, 0.8, 110.0, False, True, False),
-    Terrain("dense_grass", (0.30, 0.40, 0.13), 0.12, 0.95, 900.0, False, False, False),
-    Terrain("bush", (0.13, 0.30, 0.11), 0.15, 1.1, 0.0, True, False, False),
-    Terrain("tree", (0.36, 0.25, 0.15), 0.10, 3.0, 0.0, True, False, False),
-    Terrain("pile", (0.47, 0.42, 0.37), 0.20, 0.7, 0.0, True, False, False),
-)
-T = {t.name: i for i, t in enumerate(TERRAINS)}
-DRAG = np.array([t.drag for t in TERRAINS], dtype=np.float64)
-DRIVABLE = np.array([t.drivable for t in TERRAINS])
-PREFERRED = np.array([t.preferred for t in TERRAINS])
-TALL = np.array([t.height > 0 for t in TERRAINS])
 ROAD_WIDTH = 1.6  # m, mulch road
 GAP_SHARE, GAP_WIDTH = 0.5, 2.0  # grass worlds with a way round the band (a long one), and its width, m
 TRAIL_WIDTH = 1.2  # m, muddy trail
-
-
-@dataclass
-class World:
-    """A seeded field: terrain grid, start, goal and the centreline of its road or trail."""
-
-    cfg: WorldConfig
-    seed: int
-    terrain: np.ndarray  # (ny, nx) int8 terrain index
-    start: tuple[float, float, float]  # x, y, heading
-    goal: tuple[float, float]
-    route: list[np.ndarray] = field(default_factory=list)  # (P, 2) centrelines a demonstration drives
-    geoms: list[tuple] = field(default_factory=list)  # (kind, type index, x, y, sx, sy, h, rgb)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.terrain.shape
-
-    def cell_of(self, xy: np.ndarray) -> np.ndarray:
-        """(..., 2) metres -> (..., 2) int (ix, iy), unclipped."""
-        return np.floor(np.asarray(xy) / self.cfg.cell).astype(np.int64)
-
-    def inside(self, ij: np.ndarray) -> np.ndarray:
-        ny, nx = self.shape
-        return (ij[..., 0] >= 0) & (ij[..., 0] < nx) & (ij[..., 1] >= 0) & (ij[..., 1] < ny)
-
-    def type_at(self, xy) -> np.ndarray:
-        """Terrain index at points (..., 2); off the field counts as a pile (a wall)."""
-        ij = self.cell_of(xy)
-        ok = self.inside(ij)
-        ny, nx = self.shape
-        t = self.terrain[np.clip(ij[..., 1], 0, ny - 1), np.clip(ij[..., 0], 0, nx - 1)]
-        return np.where(ok, t, T["pile"])
 
 
 def _disk(grid: np.ndarray, cx: float, cy: float, r: float, value: int, c: float, where=None) -> None:
@@ -174,73 +107,124 @@ def make_world(cfg: WorldConfig, seed: int) -> World:
     _base(rng, grid, c, sx, sy)
     start = (sx / 2, 2.0, np.pi / 2)
     goal = (sx / 2, sy - 2.0)
-    route: list[np.ndarray] = []
-    clear = [(start[0], start[1], 2.5), (goal[0], goal[1], 1.5)]
-    ys = np.linspace(-1.0, sy + 1.0, 200)
-    lay = cfg.layout
-    if lay in ("open", "walled"):
-        _scatter(rng, grid, c, int(sx * sy / 30), ["pile", "bush", "tree"], clear, (0, 0, sx, sy))
-        if lay == "walled":  # a row of piles across the whole field: no way to the goal
-            grid[int(0.5 * ny) : int(0.5 * ny) + 6, :] = T["pile"]
-    elif lay == "grass":
-        y0, y1 = sy * rng.uniform(0.33, 0.38), sy * rng.uniform(0.62, 0.68)
-        grid[int(y0 / c) : int(y1 / c), :] = T["tall_grass"]
-        for _ in range(rng.integers(2, 4)):  # dense clumps inside the grass
-            _ellipse(grid, rng.uniform(0.15, 0.85) * sx, rng.uniform(y0 + 0.8, y1 - 0.8), rng.uniform(0.7, 1.3),
-                     rng.uniform(0.5, 0.9), T["dense_grass"], c, where=[T["tall_grass"]])
-        grid[:, : int(0.6 / c)] = T["bush"]
-        grid[:, -int(0.6 / c) :] = T["bush"]
-        _scatter(rng, grid, c, int(sx * sy / 60), ["pile", "bush", "tree"], clear, (1.0, 3.5, sx - 1.0, y0 - 0.5))
-        _scatter(rng, grid, c, int(sx * sy / 60), ["pile", "bush", "tree"], clear, (1.0, y1 + 0.5, sx - 1.0, sy))
-        if rng.random() < GAP_SHARE:  # a gap in the grass at one side and the goal just behind the band
-            x0 = 0.5 if rng.random() < 0.5 else sx - 0.5 - GAP_WIDTH  # on the 0.5 m vegetation blocks
-            # the gap and its approaches are kept clear of obstacles, so the way round is really open
-            grid[int((y0 - 1.5) / c) : int((y1 + 1.5) / c), int(x0 / c) : int((x0 + GAP_WIDTH) / c)] = T["short_grass"]
-            goal = (sx / 2, y1 + 2.5)
-            _disk(grid, goal[0], goal[1], 1.2, T["short_grass"], c)
-        # a first strip of tall grass across the way soon after the start (figure 4's rows 1-2: the
-        # robot meets grass before the band), wide enough that the way round it is long
-        _ellipse(grid, sx / 2 + rng.uniform(-1.0, 1.0), start[1] + rng.uniform(2.6, 3.2), rng.uniform(4.5, 5.5),
-                 rng.uniform(0.5, 0.7), T["tall_grass"], c, where=[T["short_grass"], T["bare"]])
-    elif lay == "mulch":
-        side = rng.choice([-1.0, 1.0])
-        amp = rng.uniform(3.6, 4.4)
-        xs = sx / 2 + side * amp * np.sin(np.pi * np.clip((ys - start[1]) / (goal[1] - start[1]), 0, 1))
-        route.append(np.stack([xs, ys], 1))
-        _band(grid, route[0], ROAD_WIDTH, T["mulch"], c)
-        on_road = [(x, y, ROAD_WIDTH / 2 + 0.8) for x, y in route[0][::4]]
-        _scatter(rng, grid, c, int(sx * sy / 45), ["pile", "bush"], clear + on_road, (1.0, 3.5, sx - 1.0, sy - 3.5))
-    elif lay == "mulch_demo":
-        x0, x1 = rng.uniform(0.25, 0.4) * sx, rng.uniform(0.6, 0.75) * sx
-        xs = x0 + (x1 - x0) * (0.5 - 0.5 * np.cos(np.pi * np.clip(ys / sy, 0, 1)))
-        route.append(np.stack([xs, ys], 1)[(ys > 1.5) & (ys < sy - 1.5)])
-        _band(grid, route[0], ROAD_WIDTH, T["mulch"], c)
-        for _ in range(3):
-            _ellipse(grid, rng.uniform(0.1, 0.9) * sx, rng.uniform(0.2, 0.8) * sy, 1.5, 1.0, T["tall_grass"], c,
-                     where=[T["short_grass"], T["bare"]])
-        start = (float(route[0][0, 0]), float(route[0][0, 1]), np.pi / 2)
-        goal = (float(route[0][-1, 0]), float(route[0][-1, 1]))
-    elif lay == "trail":
-        amp, period = rng.uniform(2.2, 3.0), rng.uniform(10.0, 13.0)
-        xs = sx / 2 + amp * np.sin(2 * np.pi * (ys - start[1]) / period)
-        route.append(np.stack([xs, ys], 1))
-        for _ in range(int(sx * sy / 80)):
-            _ellipse(grid, rng.uniform(0, sx), rng.uniform(4, sy - 4), rng.uniform(0.6, 1.5), rng.uniform(0.6, 1.5),
-                     T["tall_grass"], c, where=[T["short_grass"], T["bare"]])
-        _band(grid, route[0], TRAIL_WIDTH + 1.2, T["short_grass"], c)  # the trail runs through open ground
-        _band(grid, route[0], TRAIL_WIDTH, T["mud"], c)
-        goal = (float(np.interp(goal[1], ys, xs)), goal[1])
-    elif lay == "trail_demo":
-        for k, x in enumerate((0.3 * sx, 0.7 * sx)):
-            yy = np.linspace(3.0 + 3 * k, 9.0 + 3 * k, 40)
-            seg = np.stack([x + 0.8 * np.sin((yy - yy[0]) / 2.0), yy], 1)
-            route.append(seg)
-            _band(grid, seg, TRAIL_WIDTH, T["mud"], c)
-        start = (float(route[0][0, 0]), float(route[0][0, 1]), np.pi / 2)
-        goal = (float(route[0][-1, 0]), float(route[0][-1, 1]))
-    world = World(cfg, seed, grid, start, goal, route)
+    f = _Field(rng, grid, c, sx, sy, start, goal)
+    _LAYOUTS[cfg.layout](f)
+    world = World(cfg, seed, grid, f.start, f.goal, f.route)
     world.geoms = _geoms(rng, world)
     return world
+
+
+@dataclass
+class _Field:
+    """A layout being drawn: the shared generator, the grid it paints, and what it may move."""
+
+    rng: np.random.Generator
+    grid: np.ndarray  # (ny, nx) int8, painted in place
+    c: float  # cell size, m
+    sx: float
+    sy: float
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    route: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.clear = [(self.start[0], self.start[1], 2.5), (self.goal[0], self.goal[1], 1.5)]  # kept free of obstacles
+        self.ys = np.linspace(-1.0, self.sy + 1.0, 200)  # where a road or trail's centreline is sampled
+
+    def scatter(self, n: int, kinds, keep_clear, box) -> None:
+        _scatter(self.rng, self.grid, self.c, n, kinds, keep_clear, box)
+
+    def ellipse(self, cx, cy, rx, ry, value, where=None) -> None:
+        _ellipse(self.grid, cx, cy, rx, ry, value, self.c, where=where)
+
+    def route_ends(self) -> None:
+        """Start and goal at the two ends of the first route (the demonstrations)."""
+        self.start = (float(self.route[0][0, 0]), float(self.route[0][0, 1]), np.pi / 2)
+        self.goal = (float(self.route[0][-1, 0]), float(self.route[0][-1, 1]))
+
+
+def _open(f: _Field) -> None:
+    f.scatter(int(f.sx * f.sy / 30), ["pile", "bush", "tree"], f.clear, (0, 0, f.sx, f.sy))
+
+
+def _walled(f: _Field) -> None:
+    """``open`` with a row of piles across the whole field: no way to the goal."""
+    _open(f)
+    ny = f.grid.shape[0]
+    f.grid[int(0.5 * ny) : int(0.5 * ny) + 6, :] = T["pile"]
+
+
+def _grass(f: _Field) -> None:
+    rng, grid, c, sx, sy = f.rng, f.grid, f.c, f.sx, f.sy
+    y0, y1 = sy * rng.uniform(0.33, 0.38), sy * rng.uniform(0.62, 0.68)
+    grid[int(y0 / c) : int(y1 / c), :] = T["tall_grass"]
+    for _ in range(rng.integers(2, 4)):  # dense clumps inside the grass
+        f.ellipse(rng.uniform(0.15, 0.85) * sx, rng.uniform(y0 + 0.8, y1 - 0.8), rng.uniform(0.7, 1.3),
+                  rng.uniform(0.5, 0.9), T["dense_grass"], where=[T["tall_grass"]])
+    grid[:, : int(0.6 / c)] = T["bush"]
+    grid[:, -int(0.6 / c) :] = T["bush"]
+    f.scatter(int(sx * sy / 60), ["pile", "bush", "tree"], f.clear, (1.0, 3.5, sx - 1.0, y0 - 0.5))
+    f.scatter(int(sx * sy / 60), ["pile", "bush", "tree"], f.clear, (1.0, y1 + 0.5, sx - 1.0, sy))
+    if rng.random() < GAP_SHARE:  # a gap in the grass at one side and the goal just behind the band
+        x0 = 0.5 if rng.random() < 0.5 else sx - 0.5 - GAP_WIDTH  # on the 0.5 m vegetation blocks
+        # the gap and its approaches are kept clear of obstacles, so the way round is really open
+        grid[int((y0 - 1.5) / c) : int((y1 + 1.5) / c), int(x0 / c) : int((x0 + GAP_WIDTH) / c)] = T["short_grass"]
+        f.goal = (sx / 2, y1 + 2.5)
+        _disk(grid, f.goal[0], f.goal[1], 1.2, T["short_grass"], c)
+    # a first strip of tall grass across the way soon after the start (figure 4's rows 1-2: the
+    # robot meets grass before the band), wide enough that the way round it is long
+    f.ellipse(sx / 2 + rng.uniform(-1.0, 1.0), f.start[1] + rng.uniform(2.6, 3.2), rng.uniform(4.5, 5.5),
+              rng.uniform(0.5, 0.7), T["tall_grass"], where=[T["short_grass"], T["bare"]])
+
+
+def _mulch(f: _Field) -> None:
+    rng, sx, sy, ys = f.rng, f.sx, f.sy, f.ys
+    side = rng.choice([-1.0, 1.0])
+    amp = rng.uniform(3.6, 4.4)
+    xs = sx / 2 + side * amp * np.sin(np.pi * np.clip((ys - f.start[1]) / (f.goal[1] - f.start[1]), 0, 1))
+    f.route.append(np.stack([xs, ys], 1))
+    _band(f.grid, f.route[0], ROAD_WIDTH, T["mulch"], f.c)
+    on_road = [(x, y, ROAD_WIDTH / 2 + 0.8) for x, y in f.route[0][::4]]
+    f.scatter(int(sx * sy / 45), ["pile", "bush"], f.clear + on_road, (1.0, 3.5, sx - 1.0, sy - 3.5))
+
+
+def _mulch_demo(f: _Field) -> None:
+    rng, sx, sy, ys = f.rng, f.sx, f.sy, f.ys
+    x0, x1 = rng.uniform(0.25, 0.4) * sx, rng.uniform(0.6, 0.75) * sx
+    xs = x0 + (x1 - x0) * (0.5 - 0.5 * np.cos(np.pi * np.clip(ys / sy, 0, 1)))
+    f.route.append(np.stack([xs, ys], 1)[(ys > 1.5) & (ys < sy - 1.5)])
+    _band(f.grid, f.route[0], ROAD_WIDTH, T["mulch"], f.c)
+    for _ in range(3):
+        f.ellipse(rng.uniform(0.1, 0.9) * sx, rng.uniform(0.2, 0.8) * sy, 1.5, 1.0, T["tall_grass"],
+                  where=[T["short_grass"], T["bare"]])
+    f.route_ends()
+
+
+def _trail(f: _Field) -> None:
+    rng, sx, sy, ys = f.rng, f.sx, f.sy, f.ys
+    amp, period = rng.uniform(2.2, 3.0), rng.uniform(10.0, 13.0)
+    xs = sx / 2 + amp * np.sin(2 * np.pi * (ys - f.start[1]) / period)
+    f.route.append(np.stack([xs, ys], 1))
+    for _ in range(int(sx * sy / 80)):
+        f.ellipse(rng.uniform(0, sx), rng.uniform(4, sy - 4), rng.uniform(0.6, 1.5), rng.uniform(0.6, 1.5),
+                  T["tall_grass"], where=[T["short_grass"], T["bare"]])
+    _band(f.grid, f.route[0], TRAIL_WIDTH + 1.2, T["short_grass"], f.c)  # the trail runs through open ground
+    _band(f.grid, f.route[0], TRAIL_WIDTH, T["mud"], f.c)
+    f.goal = (float(np.interp(f.goal[1], ys, xs)), f.goal[1])
+
+
+def _trail_demo(f: _Field) -> None:
+    for k, x in enumerate((0.3 * f.sx, 0.7 * f.sx)):
+        yy = np.linspace(3.0 + 3 * k, 9.0 + 3 * k, 40)
+        seg = np.stack([x + 0.8 * np.sin((yy - yy[0]) / 2.0), yy], 1)
+        f.route.append(seg)
+        _band(f.grid, seg, TRAIL_WIDTH, T["mud"], f.c)
+    f.route_ends()
+
+
+#: ``WorldConfig.layout`` -> the function that draws it onto a field of short grass and bare ground.
+_LAYOUTS = {"open": _open, "walled": _walled, "grass": _grass, "mulch": _mulch, "mulch_demo": _mulch_demo,
+            "trail": _trail, "trail_demo": _trail_demo}
 
 
 def check_goal(world: World, goal: tuple[float, float]) -> None:
@@ -290,8 +274,6 @@ def ground_texture(world: World, rng: np.random.Generator | None = None) -> np.n
 
 def world_mjcf(world: World, cfg: NavConfig) -> str:
     """MJCF of the field and the robot (bodies named ``robot``; camera ``eye``)."""
-    from cap_torch.nav.robot import robot_mjcf
-
     w = world.cfg
     sx, sy = w.size_x, w.size_y
     ny, nx = world.shape
@@ -325,7 +307,7 @@ def world_mjcf(world: World, cfg: NavConfig) -> str:
 </mujoco>"""
 
 
-def load_model(world: World, cfg: NavConfig):
+def mujoco_model(world: World, cfg: NavConfig):
     """Compiled MjModel with the ground texture written in."""
     from cap_torch.sim.gl import import_mujoco
 
