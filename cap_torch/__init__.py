@@ -12,20 +12,24 @@ also ``CAPModel`` / ``CAPEnsemble`` (one fit, a pool of fits), ``ClassicCA`` (th
 ``Factors`` / ``FittedModel`` (:mod:`cap_torch.interface`). They are imported on first use,
 so ``import cap_torch`` (and the simulator) does not load PyTorch.
 
-Subpackages and modules:
+Subpackages (all but ``models`` have a command line, ``python -m cap_torch.<name>``):
 
 - ``cap_torch.sim``: MuJoCo office world, the robot's affordance probes, LeRobot dataset recording.
-- ``cap_torch.models``: CNN encoder, mixture category head, affordance heads, CA likelihoods.
+- ``cap_torch.nav``: chapter III's outdoor navigation (terrain worlds, online traversability, A*).
+- ``cap_torch.models``: CNN encoder, mixture category head, affordance heads, CA likelihoods, training.
 - ``cap_torch.classic``: the reference pipeline (histogram features, Gaussian mixtures, IRLS).
-- ``cap_torch.interface``: the typed interface every fitted model offers.
-- ``cap_torch.inference``: eqs. 60-62 shared by the learned and the classic models.
-- ``cap_torch.metrics`` / ``cap_torch.utility``: evaluation and category utility.
 - ``cap_torch.experiments``: the protocols that regenerate the report.
+- ``cap_torch.extend``: a new affordance or category for a trained model folder.
+
+Shared modules: ``features`` and ``data`` (the dataset contract, its writer and reader),
+``datasets`` (recording a missing dataset), ``interface`` (what every fitted model offers),
+``inference`` (eqs. 60-62), ``metrics`` / ``utility`` / ``rules`` (evaluation, category utility,
+rule-breaking objects), ``prediction`` (``predict``; ``python -m cap_torch.predict`` is its
+command line), ``model_card``, ``config``, ``errors``, ``atomic``, ``locks``, ``process_pool`` and
+``lerobot_shim``.
 """
 
 import importlib
-import sys
-import types
 
 __version__ = "0.1.0"
 
@@ -39,6 +43,7 @@ _EXPORTS = {
     "Frames": "cap_torch.data",
     "load_frames": "cap_torch.data",
     "load_pretrained": "cap_torch.models.ensemble",
+    "predict": "cap_torch.prediction",
 }
 
 __all__ = ["CAPEnsemble", "CAPModel", "ClassicCA", "Factors", "FittedModel", "Frames", "load_frames", "load_pretrained", "predict"]
@@ -50,23 +55,3 @@ def __getattr__(name: str):
     value = getattr(importlib.import_module(_EXPORTS[name]), name)
     globals()[name] = value
     return value
-
-
-def predict(model, inputs, **kwargs):
-    """Affordances of ``inputs`` (images, paths or a folder) under ``model``: see
-    :func:`cap_torch.predict.predict`, which this calls."""
-    from cap_torch.predict import predict as run
-
-    return run(model, inputs, **kwargs)
-
-
-class _Package(types.ModuleType):
-    # importing the submodule cap_torch.predict would rebind the package's ``predict`` to the
-    # module; the function stays, and the module is still sys.modules["cap_torch.predict"]
-    def __setattr__(self, name, value):
-        if name == "predict" and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

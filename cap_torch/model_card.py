@@ -83,7 +83,7 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
 
     from cap_torch.models.scoring import training_rule
     from cap_torch.models.training import frame_tensors
-    from cap_torch.predict import predict
+    from cap_torch.prediction import predict
     from cap_torch.rules import breaks, variants
 
     cfg = model.config

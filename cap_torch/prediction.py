@@ -1,4 +1,5 @@
-"""Affordance prediction from a trained checkpoint.
+"""Affordance prediction from a trained checkpoint: ``predict``, ``predict_tracks`` and the command
+line of ``python -m cap_torch.predict`` (:func:`main`).
 
     python -m cap_torch.predict runs/default/model frame.png other.png
     python -m cap_torch.predict runs/default/model datasets/default --limit 5 --measured movable=1
@@ -24,7 +25,7 @@ import numpy as np
 import torch
 
 from cap_torch import inference
-from cap_torch.errors import CapError, run_cli
+from cap_torch.errors import CapError
 
 
 @dataclass
@@ -310,6 +311,3 @@ def main(argv: Sequence[str] | None = None) -> None:
     else:
         print(format_table(pred) + ("\n" + format_suggestions(pred, ranked, args.objective) if ranked is not None else ""))
 
-
-if __name__ == "__main__":
-    raise SystemExit(run_cli(main))

@@ -489,7 +489,7 @@ def test_safetensors_header_claiming_more_than_the_file_is_refused(tmp_path):
 
 
 def test_predict_on_a_damaged_checkpoint_is_one_line(tmp_path, capsys):
-    from cap_torch.predict import main as predict_main
+    from cap_torch.prediction import main as predict_main
 
     folder = tmp_path / "model"
     CAPModel(TINY_MODEL).save_pretrained(folder)
@@ -990,8 +990,8 @@ def test_weights_that_are_not_finite_floats_are_refused(tmp_path, change, needle
 
 
 def test_prediction_from_non_finite_weights_is_an_error_and_json_has_no_nan(tmp_path, capsys):
-    from cap_torch.predict import main as predict_main
-    from cap_torch.predict import predict
+    from cap_torch.prediction import main as predict_main
+    from cap_torch.prediction import predict
 
     model = CAPModel(TINY_MODEL).eval()
     images = np.zeros((2, 16, 16, 3), np.uint8)
@@ -1218,7 +1218,7 @@ def test_long_name_and_out_dir_that_is_a_file_are_one_line(tiny_dataset, tmp_pat
 
 
 def test_predict_resize_hint_works_for_datasets(tiny_dataset, tmp_path, capsys):
-    from cap_torch.predict import main as predict_main
+    from cap_torch.prediction import main as predict_main
 
     folder = CAPModel(dataclasses.replace(TINY_MODEL, image_size=8)).save_pretrained(tmp_path / "model8")
     rc = run_cli(predict_main, [str(folder), str(tiny_dataset), "--limit", "2"])

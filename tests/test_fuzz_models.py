@@ -27,7 +27,7 @@ from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.ensemble import CAPEnsemble
 from cap_torch.models.synthetic import synthetic_frames
 from cap_torch.models.training import frame_tensors
-from cap_torch.predict import predict
+from cap_torch.prediction import predict
 
 IMAGES = np.random.default_rng(0).integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
 
@@ -72,7 +72,7 @@ def test_fuzz_pool_folders(pool):
 def test_predict_cli_on_a_pool_that_lies_is_one_line(pool, capsys, tmp_path, key, value, needle):
     import cv2
 
-    from cap_torch.predict import main as predict_main
+    from cap_torch.prediction import main as predict_main
 
     meta = json.loads((pool / "ensemble.json").read_text())
     meta[key] = value

@@ -11,7 +11,7 @@ from cap_torch import inference
 from cap_torch.errors import run_cli
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
-from cap_torch.predict import main, predict
+from cap_torch.prediction import main, predict
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from cap_torch import inference as I
 from cap_torch.errors import CapError, run_cli
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
-from cap_torch.predict import main
+from cap_torch.prediction import main
 
 
 def brute_gain(post, p1, observed, mask, k, objective, include_self=True):

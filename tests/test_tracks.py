@@ -129,7 +129,7 @@ def test_track_correlation_is_chosen_by_held_out_nll():
 def test_predict_per_episode_fuses_each_episode(tmp_path):
     from cap_torch.models import CAPModel, ModelConfig
     from cap_torch.models.synthetic import synthetic_frames
-    from cap_torch.predict import predict_tracks
+    from cap_torch.prediction import predict_tracks
 
     torch.manual_seed(0)
     model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=0, embed_dim=3)).eval()

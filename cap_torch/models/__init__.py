@@ -1,6 +1,6 @@
 """Learned category-affordance models (chapters IV-V) on a CNN encoder.
 
-Public API (used by ``train.py``, ``cap_torch.predict`` and ``cap_torch.experiments``):
+Public API (used by ``train.py``, ``cap_torch.prediction`` and ``cap_torch.experiments``):
 
 - :class:`ModelConfig`, :class:`TrainConfig`, :class:`JobConfig`: settings (``cap_torch.models.config``).
   ``ModelConfig.learner`` is ``"ca_full"`` (eq. 22), ``"ca_chain"`` (eq. 18) or ``"dp"`` (eq. 9);
