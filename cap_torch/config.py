@@ -119,89 +119,124 @@ def _is_dataclass_type(tp: Any) -> bool:
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Convert ``value`` (a TOML value or a command-line string) to annotation ``tp``."""
     origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in args:
-                return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, key)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{key}: cannot be {value!r}")
+        return _to_union(value, typing.get_args(tp), key)
     if origin is typing.Literal:
-        for choice in args:
-            if value == choice or (isinstance(value, str) and str(choice) == value):
-                return choice
-        raise ConfigError(f"{key}={value!r} is not one of {list(args)}")
+        return _to_literal(value, typing.get_args(tp), key)
     if origin in (tuple, list):
-        if isinstance(value, str):
-            value = [v for v in (s.strip() for s in value.split(",")) if v] if value.strip() else []
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}={value!r}: expected a list (comma-separated on the command line)")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ConfigError(f"{key}={value!r}: expected {len(args)} values")
-            items = [_coerce(v, a, key) for v, a in zip(value, args)]
-        else:
-            item_tp = args[0] if args else Any
-            items = [_coerce(v, item_tp, key) for v in value]
-        return tuple(items) if origin is tuple else items
+        return _to_sequence(value, origin, typing.get_args(tp), key)
     if origin in (dict, Mapping) or tp is dict:
-        if isinstance(value, str):
-            try:
-                value = json.loads(value)
-            except json.JSONDecodeError:
-                raise ConfigError(f"{key}={value!r}: expected a JSON object") from None
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key}={value!r}: expected a table")
-        return dict(value)
+        return _to_table(value, key)
     if tp is Any:
         return value
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
-            return True
-        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
-            return False
-        raise ConfigError(f"{key}={value!r}: expected true or false")
-    if tp is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"{key}={value!r}: expected an integer")
-        if isinstance(value, int):
-            number = value
-        else:
-            try:
-                number = int(str(value))
-            except ValueError:
-                raise ConfigError(f"{key}={value!r}: expected an integer") from None
-        if _is_seed(key) and not 0 <= number <= MAX_SEED:
-            raise ConfigError(f"{key}={number}: a seed must lie in 0..{MAX_SEED}")
-        return number
-    if tp is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"{key}={value!r}: expected a number")
-        try:
-            number = float(value)
-        except (TypeError, ValueError, OverflowError):
-            raise ConfigError(f"{key}={value!r}: expected a number") from None
-        if not math.isfinite(number):
-            raise ConfigError(f"{key}={value!r}: expected a finite number (nan and inf are not settings)")
-        return number
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}={value!r}: expected a string")
-        return value
-    if tp is Path:
-        if not isinstance(value, (str, Path)):
-            raise ConfigError(f"{key}={value!r}: expected a path")
-        return Path(value)
+    for scalar, convert in _SCALARS:
+        if tp is scalar:
+            return convert(value, key)
     raise ConfigError(f"{key}: unsupported config type {tp!r}")
+
+
+def _to_union(value: Any, args: tuple, key: str) -> Any:
+    """The first member of ``args`` that takes ``value`` (``none``/``null`` for an optional one)."""
+    if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+        if type(None) in args:
+            return None
+    errors = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return _coerce(value, arg, key)
+        except ConfigError as exc:
+            errors.append(str(exc))
+    raise ConfigError(errors[0] if errors else f"{key}: cannot be {value!r}")
+
+
+def _to_literal(value: Any, choices: tuple, key: str) -> Any:
+    for choice in choices:
+        if value == choice or (isinstance(value, str) and str(choice) == value):
+            return choice
+    raise ConfigError(f"{key}={value!r} is not one of {list(choices)}")
+
+
+def _to_sequence(value: Any, origin: type, args: tuple, key: str) -> tuple | list:
+    """A list or tuple (comma-separated on the command line), each item converted."""
+    if isinstance(value, str):
+        value = [v for v in (s.strip() for s in value.split(",")) if v] if value.strip() else []
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{key}={value!r}: expected a list (comma-separated on the command line)")
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(value) != len(args):
+            raise ConfigError(f"{key}={value!r}: expected {len(args)} values")
+        items = [_coerce(v, a, key) for v, a in zip(value, args)]
+    else:
+        item_tp = args[0] if args else Any
+        items = [_coerce(v, item_tp, key) for v in value]
+    return tuple(items) if origin is tuple else items
+
+
+def _to_table(value: Any, key: str) -> dict:
+    if isinstance(value, str):
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            raise ConfigError(f"{key}={value!r}: expected a JSON object") from None
+    if not isinstance(value, dict):
+        raise ConfigError(f"{key}={value!r}: expected a table")
+    return dict(value)
+
+
+def _to_bool(value: Any, key: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+        return True
+    if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+        return False
+    raise ConfigError(f"{key}={value!r}: expected true or false")
+
+
+def _to_int(value: Any, key: str) -> int:
+    """An integer; a seed (``seed``, ``seeds``, ``*_seed``) must also lie in 0..MAX_SEED."""
+    if isinstance(value, bool):
+        raise ConfigError(f"{key}={value!r}: expected an integer")
+    if isinstance(value, int):
+        number = value
+    else:
+        try:
+            number = int(str(value))
+        except ValueError:
+            raise ConfigError(f"{key}={value!r}: expected an integer") from None
+    if _is_seed(key) and not 0 <= number <= MAX_SEED:
+        raise ConfigError(f"{key}={number}: a seed must lie in 0..{MAX_SEED}")
+    return number
+
+
+def _to_float(value: Any, key: str) -> float:
+    if isinstance(value, bool):
+        raise ConfigError(f"{key}={value!r}: expected a number")
+    try:
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(f"{key}={value!r}: expected a number") from None
+    if not math.isfinite(number):
+        raise ConfigError(f"{key}={value!r}: expected a finite number (nan and inf are not settings)")
+    return number
+
+
+def _to_str(value: Any, key: str) -> str:
+    if not isinstance(value, str):
+        raise ConfigError(f"{key}={value!r}: expected a string")
+    return value
+
+
+def _to_path(value: Any, key: str) -> Path:
+    if not isinstance(value, (str, Path)):
+        raise ConfigError(f"{key}={value!r}: expected a path")
+    return Path(value)
+
+
+#: The scalar annotations a config field may have, and their converters.
+_SCALARS = ((bool, _to_bool), (int, _to_int), (float, _to_float), (str, _to_str), (Path, _to_path))
 
 
 def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
