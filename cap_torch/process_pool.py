@@ -19,6 +19,7 @@ import multiprocessing as mp
 import pickle
 import signal
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from multiprocessing import connection as mp_connection
 
 from cap_torch.errors import CapError
@@ -105,73 +106,100 @@ def run_jobs(target: Callable, jobs: Sequence[tuple[str, object]], processes: in
     for a worker that died before it was given a job). Closing the iterator early kills the
     workers.
     """
-    todo = list(jobs)
-    ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
-    workers: list[list] = []  # [process, connection, label held or None]
-
-    def died(w) -> WorkerDied:
-        proc, _, label = w
-        proc.join(timeout=5)
-        if describe is not None:
-            text = describe(label, proc.exitcode, proc.pid)
-        else:
-            what = f"the job {label}" if label is not None else "a worker process starting up"
-            text = f"{what} died with {exit_reason(proc.exitcode)} (process {proc.pid})"
-        return WorkerDied(text, label, proc.exitcode)
-
-    def assign(w) -> None:
-        if not todo:
-            return
-        label, job = todo.pop(0)
-        w[2] = label
-        try:
-            w[1].send(job)
-        except (BrokenPipeError, EOFError, ConnectionResetError):
-            raise died(w) from None
-
+    pool = _Pool(list(jobs), describe)
     try:
-        for _ in range(min(processes, len(todo))):
+        pool.start(target, initializer, initargs, min(processes, len(pool.todo)))
+        yield from pool.results(on_message)
+        pool.finish()
+    finally:
+        pool.kill()  # an error, a kill or a consumer that stopped early: stop the others at once
+
+
+@dataclass
+class _Worker:
+    proc: mp.process.BaseProcess
+    conn: mp_connection.Connection
+    label: str | None = None  # the job it holds
+
+
+@dataclass
+class _Pool:
+    """The workers of one :func:`run_jobs` call and the jobs not handed out yet."""
+
+    todo: list[tuple[str, object]]
+    describe: Callable[[str | None, int | None, int], str] | None
+    workers: list[_Worker] = field(default_factory=list)
+
+    def start(self, target: Callable, initializer: Callable | None, initargs: tuple, n: int) -> None:
+        """Spawn ``n`` workers, send each the start-up data, then a first job."""
+        ctx = mp.get_context("spawn")  # no fork of a process that holds OpenMP or GL state
+        for _ in range(n):
             parent, child = ctx.Pipe(duplex=True)
             proc = ctx.Process(target=_worker, args=(child, target, initializer), daemon=True)
             proc.start()
             child.close()
-            workers.append([proc, parent, None])
-        for w in workers:
+            self.workers.append(_Worker(proc, parent))
+        for w in self.workers:
             try:
-                w[1].send(initargs)
+                w.conn.send(initargs)
             except (BrokenPipeError, EOFError, ConnectionResetError):
-                raise died(w) from None
-        for w in workers:
-            assign(w)
-        while any(w[2] is not None for w in workers):
-            busy = [w for w in workers if w[2] is not None]
-            ready = set(mp_connection.wait([w[1] for w in busy] + [w[0].sentinel for w in busy], timeout=1.0))
+                raise self.died(w) from None
+        for w in self.workers:
+            self.assign(w)
+
+    def died(self, w: _Worker) -> WorkerDied:
+        w.proc.join(timeout=5)
+        if self.describe is not None:
+            text = self.describe(w.label, w.proc.exitcode, w.proc.pid)
+        else:
+            what = f"the job {w.label}" if w.label is not None else "a worker process starting up"
+            text = f"{what} died with {exit_reason(w.proc.exitcode)} (process {w.proc.pid})"
+        return WorkerDied(text, w.label, w.proc.exitcode)
+
+    def assign(self, w: _Worker) -> None:
+        """Hand ``w`` the next job, if any is left."""
+        if not self.todo:
+            return
+        w.label, job = self.todo.pop(0)
+        try:
+            w.conn.send(job)
+        except (BrokenPipeError, EOFError, ConnectionResetError):
+            raise self.died(w) from None
+
+    def results(self, on_message: Callable[[str, object], None] | None) -> Iterator[tuple[str, object]]:
+        """Wait on the busy workers' pipes and sentinels together until every job is done."""
+        while any(w.label is not None for w in self.workers):
+            busy = [w for w in self.workers if w.label is not None]
+            ready = set(mp_connection.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=1.0))
             for w in busy:
-                proc, conn, label = w
-                if conn in ready or conn.poll():
+                if w.conn in ready or w.conn.poll():
                     try:
-                        kind, payload = conn.recv()
+                        kind, payload = w.conn.recv()
                     except (EOFError, OSError):
-                        raise died(w) from None
+                        raise self.died(w) from None
                     if kind == "message":
                         if on_message is not None:
-                            on_message(label, payload)
+                            on_message(w.label, payload)
                         continue
-                    w[2] = None
+                    label, w.label = w.label, None
                     if kind == "error":
                         raise payload
                     yield label, payload
-                    assign(w)
-                elif proc.sentinel in ready:
-                    raise died(w)
-        for w in workers:
+                    self.assign(w)
+                elif w.proc.sentinel in ready:
+                    raise self.died(w)
+
+    def finish(self) -> None:
+        """Tell every worker to exit, so it releases what it holds, and wait for it."""
+        for w in self.workers:
             with contextlib.suppress(OSError):
-                w[1].send(None)  # the workers exit on their own and release what they hold
-        for w in workers:
-            w[0].join(timeout=30)
-    finally:
-        for proc, conn, _ in workers:  # an error, a kill or a consumer that stopped early: stop the others at once
-            if proc.is_alive():
-                proc.kill()
-            proc.join()
-            conn.close()
+                w.conn.send(None)
+        for w in self.workers:
+            w.proc.join(timeout=30)
+
+    def kill(self) -> None:
+        for w in self.workers:
+            if w.proc.is_alive():
+                w.proc.kill()
+            w.proc.join()
+            w.conn.close()
