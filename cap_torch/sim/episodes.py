@@ -172,13 +172,29 @@ def run_episode(
     world = World(scene, fps=cfg.fps)
     cam = _Camera(world, renderer, rng, cfg.camera_noise_std, timing)
     timing.scene += time.perf_counter() - t0
-    fps = float(cfg.fps)
     measured = choose_measured(rng, cfg)
     strong = bool(rng.uniform() < cfg.strong_fraction)
     heading = float(rng.normal(0.0, math.radians(cfg.push_angle_std_deg)))
+    _approach(world, cam, scene.spot, heading, rng, cfg)
+    labels = _experiment(world, cam, obj, scene.spot, heading, measured, rng, cfg)
+    cam.phase = 0.0  # the experiments took their own frames
+    timing.physics += world.physics_seconds
 
-    # approach: start behind the spot, turn towards it, drive to it, turn to the push heading
-    sx, sy = scene.spot
+    visible = np.asarray(cam.visible)  # (F,)
+    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius, visible >= cfg.min_visible_fraction)
+    truth = affordances(obj)
+    frames = _frame_records(cam, obj, values, mask, truth, strong)
+    timing.frames += len(frames)
+    return Episode(
+        index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, visible=visible, timing=timing
+    )
+
+
+def _approach(world: World, cam: _Camera, spot: tuple[float, float], heading: float, rng: np.random.Generator,
+              cfg: SimConfig) -> None:
+    """Start behind the spot, turn towards it, drive to it, look around, turn to the push heading."""
+    fps = float(cfg.fps)
+    sx, sy = spot
     r = float(rng.uniform(*cfg.start_distance))
     bearing = float(rng.uniform(-MAX_BEARING, MAX_BEARING))
     x0, y0 = sx - r * math.cos(bearing), sy + r * math.sin(bearing)
@@ -191,6 +207,10 @@ def run_episode(
     cam.turn_to(heading + look, cfg.turn_rate, fps)  # look around before experimenting
     cam.turn_to(heading, cfg.turn_rate, fps)
 
+
+def _experiment(world: World, cam: _Camera, obj: Instance, spot: tuple[float, float], heading: float,
+                measured: tuple[str, ...], rng: np.random.Generator, cfg: SimConfig) -> list[Label]:
+    """The measured affordances' outcomes: the drive, the cup, then the probes, in that order."""
     labels: list[Label] = []
     if "traversable" in measured or "movable" in measured:
         res = drive(world, heading=heading, hook=cam)
@@ -203,13 +223,13 @@ def run_episode(
         labels.append(Label("supportive", cup.supportive, cup.spot, len(cam.images)))
     for a in measured:
         if a not in PHYSICAL:
-            labels.append(Label(a, probe(obj, a, rng, cfg.probe_error), scene.spot, len(cam.images)))
-    cam.phase = 0.0  # the experiments took their own frames
-    timing.physics += world.physics_seconds
+            labels.append(Label(a, probe(obj, a, rng, cfg.probe_error), spot, len(cam.images)))
+    return labels
 
-    visible = np.asarray(cam.visible)  # (F,)
-    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius, visible >= cfg.min_visible_fraction)
-    truth = affordances(obj)
+
+def _frame_records(cam: _Camera, obj: Instance, values: np.ndarray, mask: np.ndarray, truth: np.ndarray,
+                   strong: bool) -> list[dict]:
+    """One dataset row per frame; the category label only on labelled frames of strong episodes."""
     props = property_values(obj)
     frames = []
     for i, img in enumerate(cam.images):
@@ -228,7 +248,4 @@ def run_episode(
                 **props,
             }
         )
-    timing.frames += len(frames)
-    return Episode(
-        index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, visible=visible, timing=timing
-    )
+    return frames

@@ -175,65 +175,95 @@ def sample_instance(
     cfg = cfg or SimConfig()
     r = {**DEFAULT_RANGES[category], **cfg.ranges.get(category, {})}
     width, depth, height, mass = (_uniform(rng, r[k]) for k in ("width", "depth", "height", "mass"))
-    anchoring, material, friction = "free", "wood", 0.6
-    casters = lock = False
-    slope = 0.0
-    top = height
     variant = int(rng.integers(0, 3))
-    family = category
-    if category == "box":
-        material = str(rng.choice(["cardboard", "cardboard", "wood", "plastic"]))
-        friction = 0.5
-        if rng.uniform() >= cfg.movable_box_fraction:
-            anchoring = "bolted"
-    elif category == "cabinet":
-        material, anchoring, lock, friction = "metal", "heavy", True, 0.6
-    elif category == "chair":
-        material = str(rng.choice(["fabric", "plastic", "wood"]))
-        top = 0.42 + 0.06 * rng.uniform()  # the seat; the backrest is no surface
-        slope = float(rng.uniform(2.0, 8.0))  # seats tilt back
-        if rng.uniform() < cfg.movable_chair_fraction:
-            casters, friction = True, 0.03
-        else:
-            anchoring, friction = "heavy", 0.7
-            mass = float(rng.uniform(35.0, 60.0))
-    elif category == "door":
-        anchoring, friction = "latched", 0.6
-        if rng.uniform() < cfg.elevator_door_fraction:
-            material, family = "metal", "door_elevator"
-        else:
-            material, lock, family = "wood", True, "door_office"
-    elif category == "shelf":
-        material, anchoring = "metal", "heavy"
-        top = height  # the top board; the lower boards sit under it
-    elif category == "table":
-        material, anchoring = "wood", "heavy"
-    elif category == "ground":
-        anchoring = "bolted"  # part of the floor
-        if rng.uniform() < cfg.carpet_fraction:
-            material, family = "carpet", "ground_carpet"
-        else:
-            material, family = "marble", "ground_marble"
-        top = height
-    else:
+    draw = _CATEGORY_PROPERTIES.get(category)
+    if draw is None:
         raise ValueError(f"unknown category {category!r}")
+    p = _Properties(mass=mass, top=height, family=category)
+    draw(rng, cfg, p)
     return Instance(
         object_id=object_id,
         category=category,
         width=width,
         depth=depth,
         height=height,
-        mass=mass,
-        anchoring=anchoring,
-        material=material,
-        friction=friction,
-        top_height=float(top),
-        top_slope_deg=slope,
-        casters=casters,
-        lock=lock,
-        color=pick_colour(rng, family),
+        mass=p.mass,
+        anchoring=p.anchoring,
+        material=p.material,
+        friction=p.friction,
+        top_height=float(p.top),
+        top_slope_deg=p.slope,
+        casters=p.casters,
+        lock=p.lock,
+        color=pick_colour(rng, p.family),
         variant=variant,
     )
+
+
+@dataclass
+class _Properties:
+    """An instance's properties past its size, as its category's draw sets them."""
+
+    mass: float
+    top: float  # height of the surface a cup stands on
+    family: str  # the colour family (:func:`pick_colour`)
+    anchoring: str = "free"
+    material: str = "wood"
+    friction: float = 0.6
+    casters: bool = False
+    lock: bool = False
+    slope: float = 0.0  # deg, tilt of the top
+
+
+def _box(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.material = str(rng.choice(["cardboard", "cardboard", "wood", "plastic"]))
+    p.friction = 0.5
+    if rng.uniform() >= cfg.movable_box_fraction:
+        p.anchoring = "bolted"
+
+
+def _cabinet(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.material, p.anchoring, p.lock, p.friction = "metal", "heavy", True, 0.6
+
+
+def _chair(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.material = str(rng.choice(["fabric", "plastic", "wood"]))
+    p.top = 0.42 + 0.06 * rng.uniform()  # the seat; the backrest is no surface
+    p.slope = float(rng.uniform(2.0, 8.0))  # seats tilt back
+    if rng.uniform() < cfg.movable_chair_fraction:
+        p.casters, p.friction = True, 0.03
+    else:
+        p.anchoring, p.friction = "heavy", 0.7
+        p.mass = float(rng.uniform(35.0, 60.0))
+
+
+def _door(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.anchoring, p.friction = "latched", 0.6
+    if rng.uniform() < cfg.elevator_door_fraction:
+        p.material, p.family = "metal", "door_elevator"
+    else:
+        p.material, p.lock, p.family = "wood", True, "door_office"
+
+
+def _shelf(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.material, p.anchoring = "metal", "heavy"  # the top board is the top; the lower boards sit under it
+
+
+def _table(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.material, p.anchoring = "wood", "heavy"
+
+
+def _ground(rng: np.random.Generator, cfg: SimConfig, p: _Properties) -> None:
+    p.anchoring = "bolted"  # part of the floor
+    if rng.uniform() < cfg.carpet_fraction:
+        p.material, p.family = "carpet", "ground_carpet"
+    else:
+        p.material, p.family = "marble", "ground_marble"
+
+
+#: category -> the draw of its anchoring, material, friction, top and exceptions (eq. 4), in order.
+_CATEGORY_PROPERTIES = {"box": _box, "cabinet": _cabinet, "chair": _chair, "door": _door, "shelf": _shelf,
+                        "table": _table, "ground": _ground}
 
 
 #: Names of the entries of ``gt.physical`` (metres, kg, degrees; casters and lock as 0/1).

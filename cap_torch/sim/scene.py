@@ -262,6 +262,15 @@ def build_scene(
     else:
         _BUILDERS[obj.category](body, obj, rng)
     free = obj.anchoring in ("free", "heavy")
+    room = _room(obj, rng, cfg, cx, x_spot, wall, clutter)
+    view = _View.draw(rng, cfg)
+    assets = _assets(obj, rng, floor_rgb, int(rng.integers(0, 2)))
+    xml = _mjcf(obj, cfg, robot, timestep, view, assets, room.lines, body.lines, cx, free)
+    return Scene(xml=xml, spot=(x_spot, 0.0), center=(cx, 0.0, 0.0), object_body="target", free=free)
+
+
+def _room(obj: Instance, rng, cfg: SimConfig, cx: float, x_spot: float, wall, clutter: bool) -> _Xml:
+    """The back wall (none behind a door, whose wall is its own), the side walls and the clutter."""
     room = _Xml()
     back = 0.0 if obj.category == "door" else cx + obj.depth / 2 + float(rng.uniform(0.6, 2.5))
     if obj.category != "door":
@@ -271,36 +280,58 @@ def build_scene(
         room.geom("box", (6.0, 0.05, 1.4), (back - 6.0, sy * side, 1.4), _shade(wall, 0.92))
     if clutter and cfg.clutter_max:
         _clutter(room, rng, int(rng.integers(0, cfg.clutter_max + 1)), obj, x_spot)
-    pitch = math.radians(float(rng.uniform(*cfg.camera_pitch_deg)))
-    fovy = float(rng.uniform(52, 62))
-    amb = float(rng.uniform(0.2, 0.45))
-    head = float(rng.uniform(0.15, 0.4))
-    ldir = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), -1.0])
-    tint = np.clip(1 + rng.normal(0, 0.06, 3), 0.8, 1.1) * float(rng.uniform(0.35, 0.75))
+    return room
+
+
+@dataclass(frozen=True)
+class _View:
+    """The episode's camera and lights."""
+
+    pitch: float  # rad, camera pitch down
+    fovy: float  # deg
+    ambient: float
+    headlight: float
+    light_dir: np.ndarray  # (3,)
+    light_rgb: np.ndarray  # (3,)
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, cfg: SimConfig) -> _View:
+        pitch = math.radians(float(rng.uniform(*cfg.camera_pitch_deg)))
+        fovy = float(rng.uniform(52, 62))
+        amb = float(rng.uniform(0.2, 0.45))
+        head = float(rng.uniform(0.15, 0.4))
+        ldir = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), -1.0])
+        tint = np.clip(1 + rng.normal(0, 0.06, 3), 0.8, 1.1) * float(rng.uniform(0.35, 0.75))
+        return cls(pitch, fovy, amb, head, ldir, tint)
+
+
+def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View, assets: str, room: list[str],
+          body: list[str], cx: float, free: bool) -> str:
+    """The scene's MJCF text from its drawn parts (no draws here)."""
     size = cfg.image_size
     joint = "<freejoint/>" if free else ""
     chassis_h = 0.49
     # MuJoCo scales znear by the model's extent (~49 with a 14 m floor), which would clip
     # everything within a metre of the camera: pin the extent to 1 so znear is 0.02 m. The
     # camera sits over the chassis' front edge so the chassis stays out of the view.
-    xml = f"""<mujoco model="office">
+    return f"""<mujoco model="office">
 <compiler angle="radian" balanceinertia="true"/>
 <statistic extent="1" center="0 0 1"/>
 <option timestep="{timestep}" integrator="implicitfast"/>
 <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/>
-<headlight ambient="{_f(amb, amb, amb)}" diffuse="{_f(head, head, head)}" specular="0.05 0.05 0.05"/><map znear="0.02"/></visual>
-{_assets(obj, rng, floor_rgb, int(rng.integers(0, 2)))}
+<headlight ambient="{_f(v.ambient, v.ambient, v.ambient)}" diffuse="{_f(v.headlight, v.headlight, v.headlight)}" specular="0.05 0.05 0.05"/><map znear="0.02"/></visual>
+{assets}
 <worldbody>
-<light directional="true" castshadow="false" pos="0 0 4" dir="{_f(*ldir)}" diffuse="{_f(*tint)}" specular="0.1 0.1 0.1"/>
+<light directional="true" castshadow="false" pos="0 0 4" dir="{_f(*v.light_dir)}" diffuse="{_f(*v.light_rgb)}" specular="0.1 0.1 0.1"/>
 <geom name="floor" type="plane" size="14 14 {FLOOR_GRID}" material="floor" contype="{_FLOOR}" conaffinity="{_OBJECT | _CUP}" friction="0.01 0.005 0.0001"/>
-{"".join(room.lines)}
+{"".join(room)}
 <body name="target" pos="{_f(cx, 0, 0)}">{joint}{_inertial(obj)}
-{"".join(body.lines)}
+{"".join(body)}
 </body>
 <body name="robot" pos="0 0 0">
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
 <geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="0.2 0.2 0.22 1"/>
-<camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(pitch), 0, math.cos(pitch))}" fovy="{fovy:.4g}"/>
+<camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
 </body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
 <geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="0.95 0.95 0.95 1" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
@@ -312,4 +343,4 @@ def build_scene(
 <position name="yaw" joint="rz" kp="3000" kv="400"/>
 </actuator>
 </mujoco>"""
-    return Scene(xml=xml, spot=(x_spot, 0.0), center=(cx, 0.0, 0.0), object_body="target", free=free)
+
