@@ -43,9 +43,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> None:
     args, rest = _parser().parse_known_args(argv)
     if args.command == "record":
+        from cap_torch.sim.card import summary_lines
         from cap_torch.sim.config import SimConfig
         from cap_torch.sim.merge import Shard
-        from cap_torch.sim.record import record, summary_lines
+        from cap_torch.sim.record import record
 
         shard = Shard.parse(args.shard) if args.shard is not None else None
 
@@ -74,8 +75,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     elif args.command == "merge":
         if rest:
             raise CapError(f"merge takes no config overrides (the shards carry their recipe), got {rest}")
+        from cap_torch.sim.card import summary_lines
         from cap_torch.sim.merge import merge_shards
-        from cap_torch.sim.record import summary_lines
 
         counts = merge_shards(args.out, args.shards, overwrite=args.overwrite)
         print(f"wrote {args.out} from {len(args.shards)} shards in {counts.timing['merging']:.1f} s")

@@ -34,8 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error
+from cap_torch import features as ft
+from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error, write_text_atomic
+from cap_torch.config import to_dict
 from cap_torch.errors import CapError
+from cap_torch.sim.card import Counts, dataset_card
+from cap_torch.sim.config import SimConfig
 
 #: The command every message about a missing or unfinished shard points to.
 RECORD = "python -m cap_torch.sim record"
@@ -158,7 +162,7 @@ class _Part:
     shard: Shard
     seed: int
     config: dict
-    counts: object  # Counts
+    counts: Counts
 
 
 def _recording_now(path: Path) -> int | None:
@@ -226,8 +230,6 @@ def _read_part(path: Path) -> _Part:
             f"shard {path} holds {info.get('total_episodes')} episodes but part {shard} of "
             f"{own['config']['episodes']} is {_span(expected)} ({len(expected)}); record the shard again with --overwrite"
         )
-    from cap_torch.sim.record import Counts
-
     try:
         counts = Counts.from_json(own["counts"])
     except (TypeError, ValueError, AttributeError):
@@ -284,15 +286,13 @@ def _check_out(out: Path, paths: Sequence[Path], overwrite: bool) -> None:
 
 def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bool = False):
     """Join the shard datasets ``shards`` (any order) into one dataset at ``out``, equal to a
-    one-process recording of their recipe and seed; returns its :class:`~cap_torch.sim.record.
-    Counts` (``timing`` sums the shards' stages, plus ``merging``)."""
+    one-process recording of their recipe and seed; returns its :class:`~cap_torch.sim.card.Counts`
+    (``timing`` sums the shards' stages, plus ``merging``)."""
     import time
 
     from cap_torch.config import from_dict
     from cap_torch.data import recover_swap
     from cap_torch.locks import exclusive
-    from cap_torch.sim.config import SimConfig
-    from cap_torch.sim.record import Counts, finish_recording
 
     out, paths = Path(out), [Path(s) for s in shards]
     if not paths:
@@ -331,3 +331,35 @@ def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bo
             remove_tree(work)
     counts.timing["merging"] = time.perf_counter() - t0
     return counts
+
+
+def finish_recording(folder: Path, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool,
+                     aggregated: bool, shard: Shard | None = None) -> None:
+    """Give the finished dataset in the hidden ``folder`` cap_torch's metadata and card, then
+    rename it to ``out``.
+
+    ``aggregated``: ``folder`` was made by lerobot's ``aggregate_datasets`` (of chunks or of
+    shards), whose statistics are recomputed as one uninterrupted recording writes them
+    (:func:`cap_torch.data.exact_stats`, :func:`~cap_torch.sim.merge.renumber_episode_stats`).
+    """
+    from lerobot.datasets.utils import write_stats
+
+    from cap_torch.data import exact_stats, move_into_place
+
+    if aggregated:
+        write_stats(exact_stats(folder), folder)
+        renumber_episode_stats(folder)
+    info_path = folder / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["cap_torch"] = {
+        "affordances": list(ft.AFFORDANCES),
+        "categories": list(ft.CATEGORIES),
+        "seed": int(seed),
+        "config": to_dict(cfg),
+        "counts": counts.to_json(),
+    }
+    if shard is not None:
+        info["cap_torch"]["shard"] = shard.to_json(cfg.episodes)
+    write_text_atomic(info_path, json.dumps(info, indent=2))
+    write_text_atomic(folder / "README.md", dataset_card(out.name, cfg, seed, counts, shard))
+    move_into_place(folder, out, overwrite=overwrite)

@@ -27,19 +27,18 @@ import shutil
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cap_torch import features as ft
 from cap_torch.atomic import WriteFailed, os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.config import MAX_SEED, to_dict
 from cap_torch.errors import CapError
 from cap_torch.locks import exclusive
+from cap_torch.sim.card import Counts
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Timing, run_episode
-from cap_torch.sim.merge import Shard, aggregate, renumber_episode_stats
+from cap_torch.sim.merge import Shard, aggregate, finish_recording
 from cap_torch.sim.objects import PROPERTY_FEATURES
 from cap_torch.sim.workers import EpisodeStream
 
@@ -53,69 +52,6 @@ def _renderer(size: int):
 
         _RENDERER = OffscreenRenderer(size, size)
     return _RENDERER
-
-
-@dataclass
-class Counts:
-    """Counts behind the dataset card; chunks add up."""
-
-    episodes: int = 0
-    frames: int = 0
-    labelled_frames: int = 0
-    category_labelled_frames: int = 0
-    strong_episodes: int = 0
-    episodes_per_category: dict[str, int] = field(default_factory=dict)
-    labelled_per_category: dict[str, int] = field(default_factory=dict)
-    measured: dict[str, int] = field(default_factory=dict)  # frames with an outcome, per affordance
-    positive: dict[str, int] = field(default_factory=dict)  # of those, outcome 1
-    wrong: dict[str, int] = field(default_factory=dict)  # of those, outcome != A(Y)
-    true_positive_episodes: dict[str, dict[str, int]] = field(default_factory=dict)  # [category][aff]
-    timing: dict[str, float] = field(default_factory=dict)  # seconds per stage
-
-    def add_episode(self, ep) -> None:
-        cat = ep.instance.category
-        self.episodes += 1
-        self.frames += len(ep.frames)
-        self.strong_episodes += int(ep.strong)
-        self.episodes_per_category[cat] = self.episodes_per_category.get(cat, 0) + 1
-        mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
-        values = np.stack([f[ft.AFFORDANCE] for f in ep.frames])  # (F, K)
-        labelled = int(mask.any(1).sum())
-        self.labelled_frames += labelled
-        self.labelled_per_category[cat] = self.labelled_per_category.get(cat, 0) + labelled
-        self.category_labelled_frames += sum(int(f[ft.CATEGORY][0] >= 0) for f in ep.frames)
-        tp = self.true_positive_episodes.setdefault(cat, {})
-        for k, a in enumerate(ft.AFFORDANCES):
-            m = mask[:, k]
-            self.measured[a] = self.measured.get(a, 0) + int(m.sum())
-            self.positive[a] = self.positive.get(a, 0) + int((values[m, k] == 1).sum())
-            self.wrong[a] = self.wrong.get(a, 0) + int((values[m, k] != ep.truth[k]).sum())
-            tp[a] = tp.get(a, 0) + int(ep.truth[k])
-
-    def merge(self, other: Counts) -> None:
-        for name in ("episodes", "frames", "labelled_frames", "category_labelled_frames", "strong_episodes"):
-            setattr(self, name, getattr(self, name) + getattr(other, name))
-        for name in ("episodes_per_category", "labelled_per_category", "measured", "positive", "wrong", "timing"):
-            mine = getattr(self, name)
-            for k, v in getattr(other, name).items():
-                mine[k] = mine.get(k, 0) + v
-        for c, d in other.true_positive_episodes.items():
-            mine = self.true_positive_episodes.setdefault(c, {})
-            for a, v in d.items():
-                mine[a] = mine.get(a, 0) + v
-
-    @property
-    def noise_rate(self) -> float:
-        """Share of recorded outcomes that differ from the true affordance."""
-        n = sum(self.measured.values())
-        return sum(self.wrong.values()) / n if n else 0.0
-
-    def to_json(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-    @classmethod
-    def from_json(cls, d: dict) -> Counts:
-        return cls(**d)
 
 
 def _chunk_root(work: Path, chunk: int) -> Path:
@@ -307,122 +243,6 @@ def _merge(work: Path, n_chunks: int, out: Path, cfg: SimConfig, seed: int, coun
         aggregate(roots, [f"cap_torch/chunk_{c:05d}" for c in range(n_chunks)], f"cap_torch/{out.name}", merging,
                   work / "datasets_cache")
     finish_recording(merging, out, cfg, seed, counts, overwrite=overwrite, aggregated=n_chunks > 1, shard=shard)
-
-
-def finish_recording(folder: Path, out: Path, cfg: SimConfig, seed: int, counts: Counts, *, overwrite: bool,
-                     aggregated: bool, shard: Shard | None = None) -> None:
-    """Give the finished dataset in the hidden ``folder`` cap_torch's metadata and card, then
-    rename it to ``out``.
-
-    ``aggregated``: ``folder`` was made by lerobot's ``aggregate_datasets`` (of chunks or of
-    shards), whose statistics are recomputed as one uninterrupted recording writes them
-    (:func:`cap_torch.data.exact_stats`, :func:`~cap_torch.sim.merge.renumber_episode_stats`).
-    """
-    from lerobot.datasets.utils import write_stats
-
-    from cap_torch.data import exact_stats, move_into_place
-
-    if aggregated:
-        write_stats(exact_stats(folder), folder)
-        renumber_episode_stats(folder)
-    info_path = folder / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    info["cap_torch"] = {
-        "affordances": list(ft.AFFORDANCES),
-        "categories": list(ft.CATEGORIES),
-        "seed": int(seed),
-        "config": to_dict(cfg),
-        "counts": counts.to_json(),
-    }
-    if shard is not None:
-        info["cap_torch"]["shard"] = shard.to_json(cfg.episodes)
-    _write_json_atomic(info_path, info)
-    write_text_atomic(folder / "README.md", dataset_card(out.name, cfg, seed, counts, shard))
-    move_into_place(folder, out, overwrite=overwrite)
-
-
-def summary_lines(counts: Counts) -> list[str]:
-    """Counts per category and affordance, label noise and category-label share, as text rows."""
-    lines = [
-        f"episodes {counts.episodes}, frames {counts.frames}, labelled frames {counts.labelled_frames} "
-        f"({counts.labelled_frames / max(counts.frames, 1):.1%})",
-        f"category labels on {counts.category_labelled_frames} frames "
-        f"({counts.category_labelled_frames / max(counts.labelled_frames, 1):.1%} of labelled frames; "
-        f"{counts.strong_episodes}/{counts.episodes} episodes strongly labelled)",
-        f"label noise (outcome != true affordance): {counts.noise_rate:.2%}",
-        "",
-        "| category | episodes | labelled frames | " + " | ".join(f"P({a}=1)" for a in ft.AFFORDANCES) + " |",
-        "|---" * (3 + len(ft.AFFORDANCES)) + "|",
-    ]
-    for c in ft.CATEGORIES:
-        n = counts.episodes_per_category.get(c, 0)
-        if not n:
-            continue
-        tp = counts.true_positive_episodes.get(c, {})
-        probs = " | ".join(f"{tp.get(a, 0) / n:.3f}" for a in ft.AFFORDANCES)
-        lines.append(f"| {c} | {n} | {counts.labelled_per_category.get(c, 0)} | {probs} |")
-    lines += ["", "| affordance | frames with outcome | outcome = 1 | outcome != truth |", "|---|---|---|---|"]
-    for a in ft.AFFORDANCES:
-        m = counts.measured.get(a, 0)
-        lines.append(
-            f"| {a} | {m} | {counts.positive.get(a, 0) / max(m, 1):.1%} | {counts.wrong.get(a, 0) / max(m, 1):.2%} |"
-        )
-    return lines
-
-
-def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Shard | None = None) -> str:
-    feats = ", ".join(f"`gt.{k}`" for k in PROPERTY_FEATURES)
-    part = []
-    if shard is not None:
-        r = shard.episodes(cfg.episodes)
-        part = [
-            f"This is part {shard} of the recipe: episodes {r.start}..{r.stop - 1} of {cfg.episodes}. "
-            "`python -m cap_torch.sim merge OUT SHARD...` joins the parts into the recipe's dataset.",
-            "",
-        ]
-    command = f"--seed {seed}" + ("" if shard is None else f" --shard {shard}")
-    return "\n".join(
-        [
-            f"# cap_torch/{name}",
-            "",
-            "Office-robot affordance experiments recorded by `cap_torch.sim` (MuJoCo physics).",
-            f"Recorded with `python -m cap_torch.sim record {command}`; image size {cfg.image_size}, {cfg.fps} Hz.",
-            "",
-            *part,
-            f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(ft.AFFORDANCES)}.",
-            f"Categories (index order of `category`, `gt.category`): {', '.join(ft.CATEGORIES)}.",
-            f"`affordance` holds experiment outcomes, {ft.UNKNOWN_AFFORDANCE} where not measured; "
-            f"`category` is {ft.UNKNOWN_CATEGORY} where not given. `gt.*` features are the simulator's truth "
-            f"(evaluation only): `gt.affordance`, `gt.category`, `gt.object_id`, {feats}.",
-            "`observation.state` is (x, y, theta, forward speed, lateral speed, yaw rate); `action` is (linear, angular) velocity.",
-            "",
-            "## Contents",
-            "",
-            *summary_lines(counts),
-            "",
-            *validator_notes(cfg, counts),
-            "",
-        ]
-    )
-
-
-def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
-    """What a dataset-quality validator for policy learning will warn about, and why it is expected."""
-    per_episode = counts.frames / max(counts.episodes, 1)
-    return [
-        "## What dataset-quality validators will warn about",
-        "",
-        "The episodes are scripted experiments for learning affordances and categories from images, not "
-        "demonstrations for imitation; three warnings are expected:",
-        "",
-        f"- constant actions: `action` is the scripted velocity command (straight drives at {cfg.speed} m/s, "
-        f"point turns at {cfg.turn_rate} rad/s, standing still), so most frames repeat the previous frame's action;",
-        f"- short episodes: {per_episode:.0f} frames per episode on average at {cfg.fps} Hz, shorter than the "
-        "action chunks of some policies (ACT's default chunk_size is 100);",
-        "- near-duplicate episodes: episodes of one category follow the same script and differ in the object "
-        "instance, start pose, camera pitch and pixel noise; split by object (`cap_torch.data.split_by_object`), "
-        "never by frame or episode.",
-    ]
 
 
 def _write_json_atomic(path: Path, obj) -> None:

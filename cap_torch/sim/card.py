@@ -1,0 +1,166 @@
+"""What a recording says about itself: its counts, and the dataset card (``README.md``) made of them.
+
+:class:`Counts` adds up episode by episode and chunk by chunk (shards too); ``meta/info.json``
+keeps them, and :func:`dataset_card` turns them into the card's tables.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from cap_torch import features as ft
+from cap_torch.sim.config import SimConfig
+from cap_torch.sim.objects import PROPERTY_FEATURES
+
+if TYPE_CHECKING:
+    from cap_torch.sim.merge import Shard
+
+
+@dataclass
+class Counts:
+    """Counts behind the dataset card; chunks add up."""
+
+    episodes: int = 0
+    frames: int = 0
+    labelled_frames: int = 0
+    category_labelled_frames: int = 0
+    strong_episodes: int = 0
+    episodes_per_category: dict[str, int] = field(default_factory=dict)
+    labelled_per_category: dict[str, int] = field(default_factory=dict)
+    measured: dict[str, int] = field(default_factory=dict)  # frames with an outcome, per affordance
+    positive: dict[str, int] = field(default_factory=dict)  # of those, outcome 1
+    wrong: dict[str, int] = field(default_factory=dict)  # of those, outcome != A(Y)
+    true_positive_episodes: dict[str, dict[str, int]] = field(default_factory=dict)  # [category][aff]
+    timing: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+    def add_episode(self, ep) -> None:
+        cat = ep.instance.category
+        self.episodes += 1
+        self.frames += len(ep.frames)
+        self.strong_episodes += int(ep.strong)
+        self.episodes_per_category[cat] = self.episodes_per_category.get(cat, 0) + 1
+        mask = np.stack([f[ft.AFFORDANCE_MASK] for f in ep.frames])  # (F, K)
+        values = np.stack([f[ft.AFFORDANCE] for f in ep.frames])  # (F, K)
+        labelled = int(mask.any(1).sum())
+        self.labelled_frames += labelled
+        self.labelled_per_category[cat] = self.labelled_per_category.get(cat, 0) + labelled
+        self.category_labelled_frames += sum(int(f[ft.CATEGORY][0] >= 0) for f in ep.frames)
+        tp = self.true_positive_episodes.setdefault(cat, {})
+        for k, a in enumerate(ft.AFFORDANCES):
+            m = mask[:, k]
+            self.measured[a] = self.measured.get(a, 0) + int(m.sum())
+            self.positive[a] = self.positive.get(a, 0) + int((values[m, k] == 1).sum())
+            self.wrong[a] = self.wrong.get(a, 0) + int((values[m, k] != ep.truth[k]).sum())
+            tp[a] = tp.get(a, 0) + int(ep.truth[k])
+
+    def merge(self, other: Counts) -> None:
+        for name in ("episodes", "frames", "labelled_frames", "category_labelled_frames", "strong_episodes"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        for name in ("episodes_per_category", "labelled_per_category", "measured", "positive", "wrong", "timing"):
+            mine = getattr(self, name)
+            for k, v in getattr(other, name).items():
+                mine[k] = mine.get(k, 0) + v
+        for c, d in other.true_positive_episodes.items():
+            mine = self.true_positive_episodes.setdefault(c, {})
+            for a, v in d.items():
+                mine[a] = mine.get(a, 0) + v
+
+    @property
+    def noise_rate(self) -> float:
+        """Share of recorded outcomes that differ from the true affordance."""
+        n = sum(self.measured.values())
+        return sum(self.wrong.values()) / n if n else 0.0
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Counts:
+        return cls(**d)
+
+
+def summary_lines(counts: Counts) -> list[str]:
+    """Counts per category and affordance, label noise and category-label share, as text rows."""
+    lines = [
+        f"episodes {counts.episodes}, frames {counts.frames}, labelled frames {counts.labelled_frames} "
+        f"({counts.labelled_frames / max(counts.frames, 1):.1%})",
+        f"category labels on {counts.category_labelled_frames} frames "
+        f"({counts.category_labelled_frames / max(counts.labelled_frames, 1):.1%} of labelled frames; "
+        f"{counts.strong_episodes}/{counts.episodes} episodes strongly labelled)",
+        f"label noise (outcome != true affordance): {counts.noise_rate:.2%}",
+        "",
+        "| category | episodes | labelled frames | " + " | ".join(f"P({a}=1)" for a in ft.AFFORDANCES) + " |",
+        "|---" * (3 + len(ft.AFFORDANCES)) + "|",
+    ]
+    for c in ft.CATEGORIES:
+        n = counts.episodes_per_category.get(c, 0)
+        if not n:
+            continue
+        tp = counts.true_positive_episodes.get(c, {})
+        probs = " | ".join(f"{tp.get(a, 0) / n:.3f}" for a in ft.AFFORDANCES)
+        lines.append(f"| {c} | {n} | {counts.labelled_per_category.get(c, 0)} | {probs} |")
+    lines += ["", "| affordance | frames with outcome | outcome = 1 | outcome != truth |", "|---|---|---|---|"]
+    for a in ft.AFFORDANCES:
+        m = counts.measured.get(a, 0)
+        lines.append(
+            f"| {a} | {m} | {counts.positive.get(a, 0) / max(m, 1):.1%} | {counts.wrong.get(a, 0) / max(m, 1):.2%} |"
+        )
+    return lines
+
+
+def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Shard | None = None) -> str:
+    feats = ", ".join(f"`gt.{k}`" for k in PROPERTY_FEATURES)
+    part = []
+    if shard is not None:
+        r = shard.episodes(cfg.episodes)
+        part = [
+            f"This is part {shard} of the recipe: episodes {r.start}..{r.stop - 1} of {cfg.episodes}. "
+            "`python -m cap_torch.sim merge OUT SHARD...` joins the parts into the recipe's dataset.",
+            "",
+        ]
+    command = f"--seed {seed}" + ("" if shard is None else f" --shard {shard}")
+    return "\n".join(
+        [
+            f"# cap_torch/{name}",
+            "",
+            "Office-robot affordance experiments recorded by `cap_torch.sim` (MuJoCo physics).",
+            f"Recorded with `python -m cap_torch.sim record {command}`; image size {cfg.image_size}, {cfg.fps} Hz.",
+            "",
+            *part,
+            f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(ft.AFFORDANCES)}.",
+            f"Categories (index order of `category`, `gt.category`): {', '.join(ft.CATEGORIES)}.",
+            f"`affordance` holds experiment outcomes, {ft.UNKNOWN_AFFORDANCE} where not measured; "
+            f"`category` is {ft.UNKNOWN_CATEGORY} where not given. `gt.*` features are the simulator's truth "
+            f"(evaluation only): `gt.affordance`, `gt.category`, `gt.object_id`, {feats}.",
+            "`observation.state` is (x, y, theta, forward speed, lateral speed, yaw rate); `action` is (linear, angular) velocity.",
+            "",
+            "## Contents",
+            "",
+            *summary_lines(counts),
+            "",
+            *validator_notes(cfg, counts),
+            "",
+        ]
+    )
+
+
+def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
+    """What a dataset-quality validator for policy learning will warn about, and why it is expected."""
+    per_episode = counts.frames / max(counts.episodes, 1)
+    return [
+        "## What dataset-quality validators will warn about",
+        "",
+        "The episodes are scripted experiments for learning affordances and categories from images, not "
+        "demonstrations for imitation; three warnings are expected:",
+        "",
+        f"- constant actions: `action` is the scripted velocity command (straight drives at {cfg.speed} m/s, "
+        f"point turns at {cfg.turn_rate} rad/s, standing still), so most frames repeat the previous frame's action;",
+        f"- short episodes: {per_episode:.0f} frames per episode on average at {cfg.fps} Hz, shorter than the "
+        "action chunks of some policies (ACT's default chunk_size is 100);",
+        "- near-duplicate episodes: episodes of one category follow the same script and differ in the object "
+        "instance, start pose, camera pitch and pixel noise; split by object (`cap_torch.data.split_by_object`), "
+        "never by frame or episode.",
+    ]
