@@ -96,51 +96,69 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
     variant = variants(rule, cat, truth, known, cfg.categories, cfg.affordances)
     pred = predict(model, frames.images[idx])
     has_cats = pred.out_of_distribution is not None
-    k = len(cfg.affordances)
-    width, height = figure_inches(len(idx), k, has_cats)
+    width, height = figure_inches(len(idx), len(cfg.affordances), has_cats)
     tile_h = height / max(1, -(-len(idx) // COLUMNS))
     fig = Figure(figsize=(width, height), dpi=DPI, facecolor="white")
-    aw, cw = max(len(a) for a in cfg.affordances), max(len(c) for c in cfg.categories)
     for i, f in enumerate(idx):
         row, col = divmod(i, COLUMNS)
-        x0, top = col * TILE_W + 0.15, height - row * tile_h - PAD_IN  # inches from the bottom left
-
-        def text(line: int, s: str, color: str = INK, bold: bool = False, x0: float = x0, top: float = top) -> None:
-            y = top - LINE_IN * line - (FRAME_IN + PAD_IN if line >= 2 else 0)  # lines 2.. are below the frame
-            fig.text(x0 / width, y / height, s, family="monospace", fontsize=8.5, color=color,
-                     weight="bold" if bold else "normal", va="top")
-
+        tile = _Tile(fig, width, height, col * TILE_W + 0.15, height - row * tile_h - PAD_IN)
         name = cfg.categories[cat[i]] if cat[i] >= 0 else "(no category of the model)"
-        text(0, f"{name}, object {int(frames.object_id[f])}", bold=True)
+        tile.text(0, f"{name}, object {int(frames.object_id[f])}", bold=True)
         odd = variant[i].split(": ", 1)[1] if ": " in variant[i] else None
-        text(1, f"breaks its rule: {odd}" if odd else "follows its category's rule", FLAG if odd else GREY)
-        ax = fig.add_axes((x0 / width, (top - 2 * LINE_IN - FRAME_IN - PAD_IN / 2) / height, FRAME_IN / width, FRAME_IN / height))
-        ax.imshow(frames.images[f], interpolation="nearest")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        text(2, f"{'':{aw}}  true  p(a|x)", GREY)
-        for j, a in enumerate(cfg.affordances):
-            p = float(pred.probability[i, j])
-            wrong = bool(known[i, j] and (p > 0.5) != truth[i, j])
-            value = int(truth[i, j]) if known[i, j] else "?"
-            text(3 + j, f"{a:{aw}}  {value:>4}  {p:6.2f}" + ("  wrong" if wrong else ""), WRONG if wrong else INK)
-        if not has_cats:
-            continue
-        post = pred.category_posterior[i]
-        entries = list(np.argsort(-post, kind="stable")[:TOP])
-        if cat[i] >= 0 and cat[i] not in entries:
-            entries[-1] = cat[i]  # the true category is always named
-        text(3 + k, "p(c|x)", GREY)
-        rank = int((post > post[cat[i]]).sum()) + 1 if cat[i] >= 0 else 0
-        for m, c in enumerate(entries):
-            true = c == cat[i]
-            mark = ("  <- true" + (f", rank {rank}" if rank > TOP else "")) if true else ""
-            text(4 + k + m, f"  {cfg.categories[c]:{cw}}  {post[c]:.2f}{mark}", bold=bool(true))
-        ood = bool(pred.out_of_distribution[i])
-        text(4 + k + TOP, f"out of distribution: {'yes' if ood else 'no'}", FLAG if ood else GREY, bold=ood)
+        tile.text(1, f"breaks its rule: {odd}" if odd else "follows its category's rule", FLAG if odd else GREY)
+        tile.image(frames.images[f])
+        _affordance_lines(tile, cfg.affordances, pred.probability[i], truth[i], known[i])
+        if has_cats:
+            _category_lines(tile, cfg.categories, pred.category_posterior[i], int(cat[i]), len(cfg.affordances),
+                            bool(pred.out_of_distribution[i]))
     buf = io.BytesIO()
     FigureCanvasAgg(fig).print_png(buf)
     return write_bytes_atomic(path, buf.getvalue())
+
+
+class _Tile:
+    """One frame's tile of the picture: its top left corner, in inches from the bottom left."""
+
+    def __init__(self, fig, width: float, height: float, x0: float, top: float) -> None:
+        self.fig, self.width, self.height, self.x0, self.top = fig, width, height, x0, top
+
+    def text(self, line: int, s: str, color: str = INK, bold: bool = False) -> None:
+        y = self.top - LINE_IN * line - (FRAME_IN + PAD_IN if line >= 2 else 0)  # lines 2.. are below the frame
+        self.fig.text(self.x0 / self.width, y / self.height, s, family="monospace", fontsize=8.5, color=color,
+                      weight="bold" if bold else "normal", va="top")
+
+    def image(self, frame: np.ndarray) -> None:
+        w, h = self.width, self.height
+        ax = self.fig.add_axes((self.x0 / w, (self.top - 2 * LINE_IN - FRAME_IN - PAD_IN / 2) / h, FRAME_IN / w, FRAME_IN / h))
+        ax.imshow(frame, interpolation="nearest")
+        ax.set_xticks([])
+        ax.set_yticks([])
+
+
+def _affordance_lines(tile: _Tile, affordances, probability: np.ndarray, truth: np.ndarray, known: np.ndarray) -> None:
+    """Lines 2 .. 2 + K: each affordance's true value and p(a = 1 | x) (eq. 60), red where wrong."""
+    aw = max(len(a) for a in affordances)
+    tile.text(2, f"{'':{aw}}  true  p(a|x)", GREY)
+    for j, a in enumerate(affordances):
+        p = float(probability[j])
+        wrong = bool(known[j] and (p > 0.5) != truth[j])
+        value = int(truth[j]) if known[j] else "?"
+        tile.text(3 + j, f"{a:{aw}}  {value:>4}  {p:6.2f}" + ("  wrong" if wrong else ""), WRONG if wrong else INK)
+
+
+def _category_lines(tile: _Tile, categories, post: np.ndarray, cat: int, k: int, ood: bool) -> None:
+    """Below the affordances: the top of p(c | x) with the true category named, then the flag."""
+    cw = max(len(c) for c in categories)
+    entries = list(np.argsort(-post, kind="stable")[:TOP])
+    if cat >= 0 and cat not in entries:
+        entries[-1] = cat  # the true category is always named
+    tile.text(3 + k, "p(c|x)", GREY)
+    rank = int((post > post[cat]).sum()) + 1 if cat >= 0 else 0
+    for m, c in enumerate(entries):
+        true = c == cat
+        mark = ("  <- true" + (f", rank {rank}" if rank > TOP else "")) if true else ""
+        tile.text(4 + k + m, f"  {categories[c]:{cw}}  {post[c]:.2f}{mark}", bold=bool(true))
+    tile.text(4 + k + TOP, f"out of distribution: {'yes' if ood else 'no'}", FLAG if ood else GREY, bold=ood)
 
 
 def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_frames: Mapping, table: str,
