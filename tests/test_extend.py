@@ -209,7 +209,7 @@ def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, 
 def test_a_failure_while_writing_leaves_nothing(runs, tmp_path, capsys, monkeypatch):
     import json
 
-    import cap_torch.extend as ext
+    import cap_torch.extend.folder as ext
 
     def refuse(*args, **kwargs):
         raise CapError("the ONNX export of the extended model differs from PyTorch by 1 (> 1e-05); nothing was written")

@@ -29,7 +29,6 @@ import argparse
 import copy
 import json
 import math
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,17 +38,14 @@ import torch
 
 from cap_torch import inference
 from cap_torch.errors import CapError
-from cap_torch.extend.card import card_section, first_card, percent
-from cap_torch.model_card import FIGURE
+from cap_torch.extend.card import percent
+from cap_torch.extend.folder import write
 
 #: Train / validation / test fractions of the dataset's objects.
 SPLIT = (0.6, 0.2, 0.2)
 #: Eq. 68's clip; a category whose estimate is within it of 0 or 1 gets no classifier (6.6.4).
 EPS = 0.05
 KINDS = ("ca_chain", "ca_full")
-#: Keys of a folder's metadata that the model itself writes (the rest is carried over).
-_OWN_KEYS = ("format", "format_version", "cap_torch_version", "model", "members", "category_temperature",
-             "affordance_temperature", "track_correlation", "affordance_prior", "affordance_correlation")
 
 
 @dataclass
@@ -249,35 +245,13 @@ def grow_category(source: Source, frames, name: str, *, seed: int = 0) -> tuple[
             grown.append(member.eval())
         candidates[kind] = pooled_like(source, grown)
 
-    def figures(mdl, part):
-        if not len(part):
-            return {"frames": 0, "error": math.nan, "nll": math.nan, "recognised": math.nan}
-        lp, lg = mdl.factors(part.images)
-        py, pm = _model_affordances(part, mdl)
-        p = np.clip(inference.marginal(lp, lg).numpy(), 1e-6, 1 - 1e-6)  # eq. 60
-        err = ((p > 0.5) != (py > 0.5))[pm]
-        nll = -(py * np.log(p) + (1 - py) * np.log(1 - p))[pm]
-        return {"frames": int(len(part)), "error": float(err.mean()) if err.size else math.nan,
-                "nll": float(nll.mean()) if nll.size else math.nan,
-                "recognised": float((lp.argmax(1).numpy() == mdl.config.n_categories - 1).mean())}
-
-    val_fig = {kind: figures(c, val) for kind, c in candidates.items()}
+    val_fig = {kind: _category_figures(c, val) for kind, c in candidates.items()}
     for f in val_fig.values():
         if not math.isfinite(f["error"]):
             f["frames"] = 0  # no outcome to choose on
     chosen = _choose(val_fig)
-    test_fig = {kind: figures(c, test) for kind, c in candidates.items()}
-    others = frames.subset(np.flatnonzero((frames.category >= 0) & (frames.category != list(frames.category_names).index(name))))
-    kept = {}
-    if len(others):  # frames of the old categories: still recognised as before?
-        known = [list(model.config.categories).index(frames.category_names[c]) if frames.category_names[c] in model.config.categories
-                 else -1 for c in others.category]
-        known = np.asarray(known)
-        if (known >= 0).any():
-            before = model.factors(others.images)[0].argmax(1).numpy()
-            after = candidates[chosen].factors(others.images)[0].argmax(1).numpy()
-            kept = {"frames": int((known >= 0).sum()), "before": float((before == known)[known >= 0].mean()),
-                    "after": float((after == known)[known >= 0].mean())}
+    test_fig = {kind: _category_figures(c, test) for kind, c in candidates.items()}
+    kept = _old_categories_kept(model, candidates[chosen], frames, name)
     ood = {}
     if len(test):
         ood = {"before": float(model.out_of_distribution(test.images).float().mean()),
@@ -292,6 +266,37 @@ def grow_category(source: Source, frames, name: str, *, seed: int = 0) -> tuple[
     return candidates[chosen], record
 
 
+def _category_figures(model, part) -> dict:
+    """Error and log loss of p(a | x) (eq. 60) on the frames ``part`` of the new category, and the
+    share of them whose most likely category is the new one (the last)."""
+    if not len(part):
+        return {"frames": 0, "error": math.nan, "nll": math.nan, "recognised": math.nan}
+    lp, lg = model.factors(part.images)
+    py, pm = _model_affordances(part, model)
+    p = np.clip(inference.marginal(lp, lg).numpy(), 1e-6, 1 - 1e-6)  # eq. 60
+    err = ((p > 0.5) != (py > 0.5))[pm]
+    nll = -(py * np.log(p) + (1 - py) * np.log(1 - p))[pm]
+    return {"frames": int(len(part)), "error": float(err.mean()) if err.size else math.nan,
+            "nll": float(nll.mean()) if nll.size else math.nan,
+            "recognised": float((lp.argmax(1).numpy() == model.config.n_categories - 1).mean())}
+
+
+def _old_categories_kept(before_model, after_model, frames, name: str) -> dict:
+    """Of the labelled frames of the model's old categories, the share recognised before and after
+    category ``name`` was added (empty when ``frames`` has none)."""
+    others = frames.subset(np.flatnonzero((frames.category >= 0) & (frames.category != list(frames.category_names).index(name))))
+    if not len(others):
+        return {}
+    old = list(before_model.config.categories)
+    known = np.asarray([old.index(frames.category_names[c]) if frames.category_names[c] in old else -1 for c in others.category])
+    if not (known >= 0).any():
+        return {}
+    before = before_model.factors(others.images)[0].argmax(1).numpy()
+    after = after_model.factors(others.images)[0].argmax(1).numpy()
+    return {"frames": int((known >= 0).sum()), "before": float((before == known)[known >= 0].mean()),
+            "after": float((after == known)[known >= 0].mean())}
+
+
 def p_of_new(model) -> dict[str, float]:
     """P(a^k = 1 | c) of the last category for the affordances whose head there is a constant
     (the same logit at two different z; the members' mean for a pool)."""
@@ -302,75 +307,6 @@ def p_of_new(model) -> dict[str, float]:
     const = torch.stack([a == b for a, b in at]).all(0)
     p = torch.stack([torch.sigmoid(a) for a, _ in at]).mean(0)
     return {a: round(float(p[j]), 4) for j, a in enumerate(model.config.affordances) if const[j]}
-
-
-# -- the folder ---------------------------------------------------------------------------------
-
-def check_export(model, path: Path, images: np.ndarray, *, atol: float = 1e-5) -> float:
-    """Largest difference between onnxruntime's and PyTorch's factors on ``images`` (frames of
-    the dataset and as many random ones); raises :class:`CapError` above ``atol``.
-
-    Logits are compared relative to 1 + |logit|. log p(c | x) is a difference of log-densities
-    divided by the category temperature T; float32 keeps about 1e-7 of their size, so its
-    difference is taken relative to (1 + max(|log p(z)|, |log p(c | x)|)) / min(T, 1). A category
-    fitted to a few frames is narrow (log-densities in the hundreds away from it) and a pool's
-    fitted T can be small, both of which the export's own check, relative to 1 + |log p(z)| on
-    random frames, would take for a wrong graph.
-    """
-    from cap_torch.models.export import onnx_session
-
-    rng = np.random.default_rng(0)
-    images = np.concatenate([images, rng.integers(0, 256, images.shape, dtype=np.uint8)])
-    lp_o, lg_o = onnx_session(path).run(None, {"images": images})
-    lp_t, lg_t = (t.numpy().astype(np.float64) for t in model.factors(images))
-    t_c = min(float(model.category_temperature), 1.0)
-    scale = (1.0 + np.maximum(np.abs(model.log_p_z(images).numpy().astype(np.float64))[:, None], np.abs(lp_t))) / t_c
-    diff = max(float((np.abs(lp_o - lp_t) / scale).max()), float((np.abs(lg_o - lg_t) / (1.0 + np.abs(lg_t))).max()))
-    if not diff <= atol:
-        raise CapError(f"the ONNX export of the extended model differs from PyTorch by {diff:.3g} (> {atol}); nothing was written")
-    return diff
-
-
-def _finite(obj):
-    """``obj`` with every non-finite float as None, so the folder's JSON is strict JSON."""
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
-def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: int, images: np.ndarray) -> Path:
-    """Write ``model`` with its card to ``out``, atomically, and its ONNX export when the source
-    had one, checked by :func:`check_export` on ``images``."""
-    from cap_torch.data import dataset_identity
-    from cap_torch.models.checkpoint import write_folder_atomic
-    from cap_torch.models.export import export_onnx
-
-    extensions = list(source.meta.get("extensions", [])) + [{**record, "dataset": str(dataset), "seed": seed,
-                                                             "source": str(source.path)}]
-    extra = {k: v for k, v in source.meta.items() if k not in _OWN_KEYS}
-    extra["extensions"] = extensions
-    old_card = source.path / "README.md"
-    card = old_card.read_text() if old_card.is_file() and not old_card.is_symlink() else first_card(source.model)
-    card = card.rstrip("\n") + "\n\n" + card_section(record, len(extensions), source.path, dataset, dataset_identity(dataset), seed)
-
-    figure = source.path / FIGURE  # the card's picture (train.py's predictions), a plain file only
-
-    def fill(tmp: Path) -> None:
-        model.save_pretrained(tmp, extra=_finite(extra))
-        (tmp / "README.md").write_text(card)
-        if figure.is_file() and not figure.is_symlink():
-            shutil.copyfile(figure, tmp / FIGURE)
-        if (source.path / "model.onnx").is_file():
-            export_onnx(model, tmp / "model.onnx", check=False)
-            check_export(model, tmp / "model.onnx", images)  # a failure writes nothing
-
-    return write_folder_atomic(out, fill, then="nothing was written; free some space and run the command again")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
