@@ -125,7 +125,7 @@ def draw(out: Path) -> Path:
                                 facecolor="#f7f7f7", edgecolor=CORE_EDGE, linewidth=1.2, linestyle=(0, (5, 3))))
     ax.text(4, 27.6, "shared core (cap_torch/*.py): every room imports from here; it imports no room",
             ha="left", va="top", fontsize=12.5, fontweight="bold")
-    ax.text(156, 27.6, "exception: predict.py loads cap_torch.models lazily", ha="right", va="top",
+    ax.text(156, 27.6, "exception: prediction.py loads cap_torch.models lazily", ha="right", va="top",
             fontsize=11, style="italic", color=IMPORT)
     row1 = [("features.py", "the dataset contract"), ("data.py", "Frames, writer, reader"),
             ("lerobot_shim.py", "bulk save_episode"), ("interface.py", "Factors, FittedModel"),
