@@ -88,7 +88,7 @@ def split_ensemble(variants, learners, seeds, preset: str) -> dict:
                 row = {k: new[k] for k in keys if k in new}
                 row["test/error/group"] = score_model(pool, frame_tensors(test, pool.config), batch_size=512)["error/group"]
                 row["shifted/error/group"] = score_model(pool, frame_tensors(sets["shifted"], pool.config), batch_size=512)["error/group"]
-                margin = {n: pool.feature_score(f.images, batch_size=512).numpy() for n, f in sets.items()}
+                margin = {n: pool.ood_margin(f.images, batch_size=512).numpy() for n, f in sets.items()}
                 row["ood"] = metrics.auroc(-margin["shifted"], -margin["new"])
                 row["track_correlation"] = float(pool.track_correlation)
                 per_seed[s][m] = row

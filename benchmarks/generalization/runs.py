@@ -41,7 +41,7 @@ def score(model, frames, batch_size: int) -> dict:
            "ece": figures["ece"], "n_frames": len(data), "n_objects": int(len(np.unique(data.track)))}
     if model.has_categories:
         out["log_p_z"] = model.log_p_z(data.images, batch_size=batch_size).numpy().tolist()
-    out["feature_score"] = model.feature_score(data.images, batch_size=batch_size).numpy().tolist()
+    out["feature_score"] = model.feature_log_density(data.images, batch_size=batch_size).numpy().tolist()
     return out
 
 

@@ -1,0 +1,313 @@
+"""Affordance prediction from a trained checkpoint: ``predict``, ``predict_tracks`` and the command
+line of ``python -m cap_torch.predict`` (:func:`main`).
+
+    python -m cap_torch.predict runs/default/model frame.png other.png
+    python -m cap_torch.predict runs/default/model datasets/default --limit 5 --measured movable=1
+    python -m cap_torch.predict runs/default/model datasets/new_objects --per-episode --limit 10
+    python -m cap_torch.predict runs/default/model frame.png --suggest --cost supportive=5 --budget 4
+
+Prints, per frame, p(a^k = 1 | x) for each affordance (eq. 60; with ``--measured`` the
+prediction given those outcomes, eq. 61), the jointly most likely affordance set (eq. 62) and
+the category posterior; with ``--suggest``, which unmeasured affordance to measure next. Inputs may be image files, LeRobot dataset folders, or (from Python)
+uint8 arrays and :class:`cap_torch.data.Frames`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cap_torch import inference
+from cap_torch.errors import CapError
+
+
+@dataclass
+class Prediction:
+    """Predictions for B frames (NumPy arrays)."""
+
+    names: list[str]  # (B,) where each frame came from
+    affordances: tuple[str, ...]
+    categories: tuple[str, ...]
+    probability: np.ndarray  # (B, K) p(a^k = 1 | x) (eq. 60) or given the measured ones (eq. 61)
+    joint: np.ndarray  # (B, K) bool, the most likely set (eq. 62)
+    joint_probability: np.ndarray  # (B,)
+    category_posterior: np.ndarray  # (B, N); (B, 1) ones for DP
+    out_of_distribution: np.ndarray | None  # (B,) bool, None for DP
+    factors: tuple | None = None  # (log_post (B, N), logits (B, N, K)) the prediction came from (--suggest)
+
+    def records(self) -> list[dict]:
+        out = []
+        for i, name in enumerate(self.names):
+            rec = {
+                "input": name,
+                "affordance_probability": {a: round(float(p), 6) for a, p in zip(self.affordances, self.probability[i])},
+                "joint": {a: bool(v) for a, v in zip(self.affordances, self.joint[i])},
+                "joint_probability": round(float(self.joint_probability[i]), 6),
+            }
+            if len(self.categories) > 1:
+                rec["category_posterior"] = {c: round(float(p), 6) for c, p in zip(self.categories, self.category_posterior[i])}
+            if self.out_of_distribution is not None:
+                rec["out_of_distribution"] = bool(self.out_of_distribution[i])
+            out.append(rec)
+        return out
+
+
+def read_image(path: str | Path, size: int, *, resize: bool = False) -> np.ndarray:
+    """An image file as uint8 RGB ``(size, size, 3)``; refuses other sizes unless ``resize``."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise CapError(f"cannot read an image from {path} (missing, or not a PNG/JPEG/...)")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.shape[:2] != (size, size):
+        if not resize:
+            raise CapError(f"{path} is {img.shape[1]}x{img.shape[0]} but the model takes {size}x{size}; pass --resize to rescale it")
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def fit_size(images: np.ndarray, size: int, *, resize: bool, source) -> np.ndarray:
+    """A dataset's frames ``(B, H, W, 3)`` at the model's ``size``: as they are, rescaled with
+    ``resize`` (as :func:`read_image` rescales a file), else an error saying so."""
+    import cv2
+
+    if images.shape[1:3] == (size, size):
+        return images
+    if not resize:
+        raise CapError(f"{source} holds {images.shape[2]}x{images.shape[1]} frames but the model takes {size}x{size}; "
+                       "pass --resize to rescale them")
+    return np.stack([cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) for img in images]) if len(images) else \
+        np.zeros((0, size, size, 3), np.uint8)
+
+
+def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
+    """Frames ``(B, size, size, 3)`` uint8 and a name per frame from arrays, Frames, files or dataset folders."""
+    from cap_torch.data import Frames, load_frames
+
+    if isinstance(inputs, (np.ndarray, torch.Tensor)):
+        arr = np.asarray(inputs)
+        arr = arr[None] if arr.ndim == 3 else arr
+        return arr, [f"[{i}]" for i in range(len(arr))]
+    if isinstance(inputs, Frames):
+        return inputs.images, [f"frame {i}" for i in range(len(inputs))]
+    images, names = [], []
+    for item in [inputs] if isinstance(inputs, (str, Path)) else inputs:
+        p = Path(item)
+        if p.is_dir():
+            frames = load_frames(p)
+            n = len(frames) if not limit else min(limit, len(frames))
+            images.extend(fit_size(frames.images[:n], size, resize=resize, source=p))
+            names.extend(f"{p}#{i}" for i in range(n))
+        else:
+            images.append(read_image(p, size, resize=resize))
+            names.append(str(p))
+    if not images:
+        raise CapError("no input frames; pass image files or a dataset folder")
+    return np.stack(images), names
+
+
+def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: bool = False, limit: int = 0) -> Prediction:
+    """Run ``model`` (a :class:`CAPModel` or anything with ``factors`` and ``config``) on ``inputs``."""
+    cfg = model.config
+    images, names = load_inputs(inputs, cfg.image_size, resize=resize, limit=limit)
+    log_post, logits = model.factors(images)
+    k = logits.shape[-1]
+    if measured:
+        unknown = [a for a in measured if a not in cfg.affordances]
+        if unknown:
+            raise CapError(f"--measured names {unknown} are not affordances of this model ({list(cfg.affordances)})")
+        obs = torch.zeros(len(images), k, dtype=torch.float64)
+        mask = torch.zeros(len(images), k, dtype=torch.bool)
+        for a, v in measured.items():
+            j = cfg.affordances.index(a)
+            obs[:, j], mask[:, j] = float(v), True
+        prob = inference.conditional(log_post, logits, obs, mask)  # eq. 61
+        post = inference.category_posterior(log_post, logits, obs, mask)
+    else:
+        prob = inference.marginal(log_post, logits)  # eq. 60
+        post = log_post.exp()
+    joint, lp = inference.joint_map(log_post, logits)  # eq. 62, raises past MAX_JOINT_K
+    ood = model.out_of_distribution(images).numpy() if getattr(model, "has_categories", False) else None
+    cats = tuple(cfg.categories) if getattr(model, "has_categories", False) else ("-",)
+    return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood,
+                              factors=(log_post, logits)))
+
+
+def _finite(pred: Prediction) -> Prediction:
+    """``pred``, unless a probability is NaN or infinite (non-finite weights or temperatures):
+    then an error, since such a prediction says nothing and its ``out_of_distribution`` is false."""
+    n = len(pred.names)
+    for what, arr in (("p(affordance)", pred.probability), ("the joint set's probability", pred.joint_probability),
+                      ("the category posterior", pred.category_posterior)):
+        a = np.asarray(arr, dtype=np.float64).reshape(n, -1)
+        rows = np.flatnonzero(~np.isfinite(a).all(1))
+        if len(rows):
+            i = int(rows[0])
+            raise CapError(f"the model gave {what} = {a[i][~np.isfinite(a[i])][0]} for {pred.names[i]}: its weights or "
+                           "temperatures are not finite; restore the model folder or train again")
+    return pred
+
+
+def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Prediction:
+    """One prediction per object track: the frames of each episode of the dataset folders (or
+    :class:`cap_torch.data.Frames`) in ``inputs`` fused by :func:`cap_torch.inference.fuse_tracks`
+    with the model's calibrated frame correlation and affordance evidence, then eqs. 60 and 62. ``limit`` keeps at most
+    that many episodes per folder. Only frames that carry a label are used, as in training's
+    splits, when the folder has any: those are the frames that show the episode's object.
+    ``resize`` rescales frames of another size to the model's."""
+    from cap_torch.data import Frames, load_frames
+
+    cfg = model.config
+    parts = []
+    for item in [inputs] if isinstance(inputs, (str, Path, Frames)) else inputs:
+        frames = item if isinstance(item, Frames) else load_frames(Path(item))
+        if frames.labelled.any():
+            frames = frames.subset(frames.labelled)
+        episodes = np.unique(frames.episode)[: limit or None]
+        frames = frames.subset(np.isin(frames.episode, episodes))
+        parts.append((str(item) if not isinstance(item, Frames) else "frames", frames))
+    if not parts or not any(len(f) for _, f in parts):
+        raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
+    log_posts, logits_all, tracks, names = [], [], [], []
+    for i, (source, frames) in enumerate(parts):
+        lp, lg = model.factors(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
+        log_posts.append(lp)
+        logits_all.append(lg)
+        tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
+    from cap_torch.models.calibration import fusion
+
+    has_cats = getattr(model, "has_categories", False)
+    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks), **fusion(model))
+    counts = torch.unique(torch.cat(tracks), return_counts=True)[1]
+    for tid, n in zip(ids.tolist(), counts.tolist()):
+        names.append(f"{parts[tid >> 32][0]} episode {tid & 0xFFFFFFFF} ({n} frames)")
+    prob = inference.marginal(log_post, logits)  # eq. 60 on the fused factors
+    joint, lpj = inference.joint_map(log_post, logits)  # eq. 62
+    cats = tuple(cfg.categories) if has_cats else ("-",)
+    return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(),
+                              log_post.exp().numpy(), None, factors=(log_post, logits)))
+
+
+def format_table(pred: Prediction, top: int = 3) -> str:
+    """A readable block per frame."""
+    lines = []
+    for rec in pred.records():
+        lines.append(rec["input"])
+        probs = "  ".join(f"{a}={p:.3f}" for a, p in rec["affordance_probability"].items())
+        lines.append(f"  p(affordance): {probs}")
+        chosen = [a for a, v in rec["joint"].items() if v]
+        lines.append(f"  joint set:     {{{', '.join(chosen)}}}  (p={rec['joint_probability']:.3f})")
+        if "category_posterior" in rec:
+            best = sorted(rec["category_posterior"].items(), key=lambda kv: -kv[1])[:top]
+            lines.append("  category:      " + "  ".join(f"{c}={p:.3f}" for c, p in best))
+        if rec.get("out_of_distribution"):
+            lines.append("  warning:       unlike the training frames (low log p(z)); treat with care")
+    return "\n".join(lines)
+
+
+def suggest(pred: Prediction, *, measured: dict[str, float] | None = None, cost: dict[str, float] | None = None,
+            budget: float = math.inf, objective: str = "error") -> list[list[dict]]:
+    """The next experiments for each frame (or track) of ``pred``, best first
+    (:func:`cap_torch.inference.rank_experiments` on the factors the prediction came from, given
+    ``measured``): affordance, expected reduction of the summed error (or entropy) over the
+    unmeasured affordances and the part of it on the others (eq. 61), cost (default 1; ``cost``
+    maps names to others) and gain per cost."""
+    if pred.factors is None:
+        raise CapError("this prediction carries no factors to rank experiments with; run predict() or predict_tracks()")
+    names = list(pred.affordances)
+    unknown = [a for a in {**(measured or {}), **(cost or {})} if a not in names]
+    if unknown:
+        raise CapError(f"{unknown} are not affordances of this model ({names})")
+    c = torch.tensor([float((cost or {}).get(a, 1.0)) for a in names], dtype=torch.float64)
+    obs = torch.tensor([float((measured or {}).get(a, 0.0)) for a in names], dtype=torch.float64)
+    mask = torch.tensor([a in (measured or {}) for a in names])
+    log_post, logits = pred.factors
+    out = []
+    for i in range(len(pred.names)):
+        ranked = inference.rank_experiments(log_post[i], logits[i], obs, mask, cost=c, budget=budget, objective=objective)
+        out.append([{"affordance": names[e.affordance], "expected_gain": round(e.gain, 6), "informs": round(e.informs, 6), "cost": e.cost,
+                     "gain_per_cost": round(e.gain_per_cost, 6)} for e in ranked])
+    return out
+
+
+def format_suggestions(pred: Prediction, ranked: list[list[dict]], objective: str) -> str:
+    """One line per frame: the ranked next experiments."""
+    lines = [f"next experiment (expected reduction of {objective} over the unmeasured affordances, one step ahead; gain/cost):"]
+    for name, exps in zip(pred.names, ranked):
+        body = "  >  ".join(f"{e['affordance']} ({e['expected_gain']:.3g}/{e['cost']:g})" for e in exps) or "none within the budget"
+        lines.append(f"  {name}: {body}")
+    return "\n".join(lines)
+
+
+def _parse_cost(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            v = float(value) if sep else math.nan
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v > 0):
+            raise CapError(f"--cost {item!r}: write NAME=COST with a positive number")
+        out[name] = v
+    return out
+
+
+def _parse_measured(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or value not in ("0", "1"):
+            raise CapError(f"--measured {item!r}: write NAME=0 or NAME=1")
+        out[name] = float(value)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    from cap_torch.models import load_pretrained
+
+    ap = argparse.ArgumentParser(prog="python -m cap_torch.predict", description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors, or an ensemble's ensemble.json + members), e.g. runs/default/model")
+    ap.add_argument("inputs", nargs="+", help="image files or LeRobot dataset folders")
+    ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
+    ap.add_argument("--resize", action="store_true", help="rescale images (files or dataset frames) of another size to the model's")
+    ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")
+    ap.add_argument("--json", action="store_true", help="print JSON records instead of a table")
+    ap.add_argument("--per-episode", action="store_true",
+                    help="dataset folders: one prediction per episode, its frames fused (--limit counts episodes)")
+    ap.add_argument("--suggest", action="store_true",
+                    help="rank the unmeasured affordances by the expected reduction of error over them (eq. 61)")
+    ap.add_argument("--cost", action="append", default=[], metavar="NAME=COST", help="with --suggest: an experiment's cost (default 1; repeatable)")
+    ap.add_argument("--budget", type=float, default=math.inf, help="with --suggest: leave out experiments that cost more")
+    ap.add_argument("--objective", choices=inference.OBJECTIVES, default="error", help="with --suggest: what the experiment should reduce")
+    args = ap.parse_args(argv)
+    if (args.cost or args.budget != math.inf or args.objective != "error") and not args.suggest:
+        raise CapError("--cost, --budget and --objective only apply with --suggest")
+    if args.limit < 0:
+        raise CapError(f"--limit={args.limit} must be 0 (every frame) or a positive count")
+    model = load_pretrained(args.checkpoint)  # one model or an ensemble folder
+    if args.per_episode:
+        if args.measured:
+            raise CapError("--measured is not supported with --per-episode; predict the frames one by one to condition on it")
+        pred = predict_tracks(model, args.inputs, limit=args.limit, resize=args.resize)
+    else:
+        pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
+    ranked = suggest(pred, measured=_parse_measured(args.measured), cost=_parse_cost(args.cost), budget=args.budget,
+                     objective=args.objective) if args.suggest else None
+    recs = pred.records()
+    if ranked is not None:
+        for rec, exps in zip(recs, ranked):
+            rec["suggest"] = exps
+    if args.json:
+        print(json.dumps(recs, indent=2, allow_nan=False))  # JSON has no NaN
+    else:
+        print(format_table(pred) + ("\n" + format_suggestions(pred, ranked, args.objective) if ranked is not None else ""))
+
