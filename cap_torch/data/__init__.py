@@ -5,9 +5,12 @@
 - :mod:`~cap_torch.data.writer`: :class:`DatasetWriter`, the feature specs it writes
   (:func:`lerobot_features`), the default dataset card, and the final rename
   (:func:`move_into_place`, :func:`recover_swap`);
-- :mod:`~cap_torch.data.reader`: :func:`load_frames` and the checks it makes first
-  (:func:`check_dataset_root`, every file, column and label: :func:`label_problem`), PNG decoding,
+- :mod:`~cap_torch.data.root`: the cheap first check of a folder (:func:`check_dataset_root`),
   :func:`read_json`, :func:`record_command`;
+- :mod:`~cap_torch.data.reader`: :func:`load_frames` and the checks it makes first (every file,
+  column and label: :func:`label_problem`), PNG decoding;
+- :mod:`~cap_torch.data.mapped`: images larger than memory, decoded once into a file and read
+  on indexing (:class:`MappedImages`, ``load_frames(mapped=True)``);
 - :mod:`~cap_torch.data.stats`: the image statistics and :func:`exact_stats`;
 - :mod:`~cap_torch.data.identity`: :func:`dataset_identity`;
 - :mod:`~cap_torch.data.offline`: lerobot kept off the Hub, :func:`datasets_cache`.
@@ -15,14 +18,17 @@
 
 from cap_torch.data.frames import Frames, split_by_object
 from cap_torch.data.identity import dataset_identity
+from cap_torch.data.mapped import MappedImages
 from cap_torch.data.offline import datasets_cache
-from cap_torch.data.reader import check_dataset_root, label_problem, load_frames, read_json, record_command
+from cap_torch.data.reader import label_problem, load_frames
+from cap_torch.data.root import check_dataset_root, read_json, record_command
 from cap_torch.data.stats import _image_stats, exact_stats  # noqa: F401  (_image_stats: tests/test_sim_record.py)
 from cap_torch.data.writer import DatasetWriter, lerobot_features, move_into_place, recover_swap
 
 __all__ = [
     "DatasetWriter",
     "Frames",
+    "MappedImages",
     "check_dataset_root",
     "dataset_identity",
     "datasets_cache",

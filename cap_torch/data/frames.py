@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from cap_torch import schema
+from cap_torch.data.mapped import MappedImages
 from cap_torch.errors import CapError
 
 
@@ -20,7 +21,7 @@ class Frames:
     train on; ``gt_*`` fields are the simulator's truth and are for evaluation only.
     """
 
-    images: np.ndarray  # (F, H, W, 3) uint8
+    images: np.ndarray | MappedImages  # (F, H, W, 3) uint8, in memory or read from a file on indexing
     state: np.ndarray  # (F, 6) float32
     action: np.ndarray  # (F, 2) float32
     affordance: np.ndarray  # (F, K) float32, UNKNOWN_AFFORDANCE where not measured
@@ -58,13 +59,16 @@ class Frames:
         return self.affordance_mask.any(1) | (self.category >= 0)
 
     def subset(self, idx) -> Frames:
-        """The frames selected by an index array or boolean mask (copies)."""
+        """The frames selected by an index array or boolean mask (copies; mapped images stay
+        on disk, :meth:`MappedImages.take`)."""
         idx = np.asarray(idx)
         arrays = {
             f.name: getattr(self, f.name)[idx]
             for f in fields(self)
             if isinstance(getattr(self, f.name), np.ndarray)
         }
+        if isinstance(self.images, MappedImages):
+            arrays["images"] = self.images.take(idx)
         props = {k: v[idx] for k, v in self.properties.items()}
         return replace(self, **arrays, properties=props)
 

@@ -6,7 +6,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from cap_torch.data.reader import _regular_files, check_dataset_root, record_command
+from cap_torch.data.root import _regular_files, check_dataset_root, record_command
 
 
 def dataset_identity(root: str | Path) -> dict[str, object]:

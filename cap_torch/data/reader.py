@@ -22,103 +22,11 @@ import numpy as np
 from cap_torch import schema
 from cap_torch.atomic import brief
 from cap_torch.data.frames import Frames
+from cap_torch.data.identity import dataset_identity
+from cap_torch.data.mapped import BLOCK, MAPPED_ABOVE, decode_into_file, images_file, open_images
 from cap_torch.data.offline import _quiet_datasets, datasets_cache
+from cap_torch.data.root import _regular_files, check_dataset_root, record_command
 from cap_torch.errors import CapError
-
-#: The files a finalized LeRobot v3 dataset must have before lerobot is allowed to open it.
-_REQUIRED_FILES = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
-_REQUIRED_DIRS = ("data", "meta/episodes")
-
-
-#: Hidden work folders a recording of ``root`` leaves while it runs, with what they hold.
-_WORK_FOLDERS = (
-    (".{}.chunks", "an unfinished recording; finish it with the same command plus --resume"),
-    (".{}.merging", "an unfinished merge; rerun the recording with --resume"),
-    (".{}.partial", "an unfinished recording"),
-)
-
-
-def _unfinished(root: Path) -> str:
-    for pattern, what in _WORK_FOLDERS:
-        work = root.with_name(pattern.format(root.name))
-        if work.exists():
-            return f" ({what}: {work})"
-    return ""
-
-
-def record_command(root: str | Path, preset: str = "default") -> str:
-    """The command that records a dataset at ``root`` with preset ``preset``'s ``[sim]`` table."""
-    return f"python -m cap_torch.sim record --config {preset} --out {root}"
-
-
-def read_json(path: Path, fix: str) -> dict:
-    """A JSON object from ``path``; a missing, unreadable or damaged file is one :class:`CapError`."""
-    try:
-        data = json.loads(path.read_bytes())
-    except OSError as exc:
-        raise CapError(f"cannot read {path}: {exc.strerror or brief(exc)}; {fix}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
-        raise CapError(f"{path} is not valid JSON ({brief(exc, 80)}); {fix}") from None
-    if not isinstance(data, dict):
-        raise CapError(f"{path} must hold a JSON object, got {type(data).__name__}; {fix}")
-    return data
-
-
-def _info_problem(info: dict) -> str | None:
-    """What makes ``meta/info.json`` unusable, or ``None``."""
-    version = info.get("codebase_version")
-    if not isinstance(version, str) or not version.startswith("v3"):
-        return f"codebase_version={version!r} (cap_torch reads LeRobot v3 datasets)"
-    fps = info.get("fps")
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6:
-        return f"fps={fps!r} is not a positive number"
-    for key in ("total_frames", "total_episodes"):
-        v = info.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            return f"{key}={v!r} is not a count"
-    feats = info.get("features")
-    if not isinstance(feats, dict):
-        return "it has no 'features' table"
-    for key, spec in feats.items():
-        if not isinstance(spec, dict) or not isinstance(spec.get("dtype"), str):
-            return f"feature {key!r} has no dtype"
-        shape = spec.get("shape")
-        if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= 4096 for d in shape):
-            return f"feature {key!r} has shape {shape!r}"
-        names = spec.get("names")
-        if names is not None and not (isinstance(names, (list, dict))):
-            return f"feature {key!r} has names {names!r}"
-    return None
-
-
-def check_dataset_root(root: str | Path) -> Path:
-    """Raise a :class:`CapError` unless ``root`` holds a complete cap_torch dataset."""
-    root = Path(root)
-    if not root.is_dir():
-        raise CapError(
-            f"no dataset at {root}{_unfinished(root)}; record one with `{record_command(root)}` "
-            "(or `make dataset`)"
-        )
-    missing = [p for p in _REQUIRED_FILES if not (root / p).is_file()]
-    missing += [p for p in _REQUIRED_DIRS if not (root / p).is_dir()]
-    if missing:
-        raise CapError(
-            f"dataset at {root} is incomplete (missing {', '.join(missing)}); it was not finalized. "
-            "Record it again with `python -m cap_torch.sim record --overwrite ...`"
-        )
-    again = f"record the dataset again with `{record_command(root)} --overwrite`"
-    info = read_json(root / "meta" / "info.json", again)
-    problem = _info_problem(info)
-    if problem:
-        raise CapError(f"{root / 'meta' / 'info.json'} is damaged: {problem}; {again}")
-    read_json(root / "meta" / "stats.json", again)
-    absent = [k for k in schema.REQUIRED_FEATURES if k not in info["features"]]
-    if absent:
-        raise CapError(
-            f"dataset at {root} has no feature(s) {absent}; it was not recorded by cap_torch.sim "
-            "(or by an older version); record it again with `python -m cap_torch.sim record`"
-        )
-    return root
 
 
 def _read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
@@ -157,20 +65,31 @@ def _column(table, key: str, spec: Mapping, n: int, where: str) -> np.ndarray:
     return values.reshape(n, *shape)
 
 
-def load_frames(root: str | Path, repo_id: str | None = None) -> Frames:
+def load_frames(root: str | Path, repo_id: str | None = None, *, mapped: bool | None = None) -> Frames:
     """Read every frame of the dataset at ``root`` with ``LeRobotDataset``, offline, into
     :class:`Frames`.
 
     The files are checked first (:func:`_check_files`), so a damaged one ends in a
     :class:`CapError` that names it; whatever lerobot still refuses ends in one that names
     ``root``. ``repo_id`` is the id lerobot is given (``cap_torch/<folder name>`` by default).
+    ``mapped``: the images decoded once into a file and read from it on indexing
+    (:mod:`cap_torch.data.mapped`) instead of held in memory; None (the default) maps them when
+    they would take more than :data:`~cap_torch.data.mapped.MAPPED_ABOVE` bytes. The frames are
+    the same either way.
     """
     root = check_dataset_root(root)
     info = json.loads((root / "meta" / "info.json").read_bytes())
     feats = info["features"]
     keys = _check_files(root, info)
-    cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats)
-    n = len(images)
+    shape = tuple(feats[schema.IMAGE]["shape"])
+    n = int(info["total_frames"])
+    if mapped is None:
+        mapped = n * int(np.prod(shape)) > MAPPED_ABOVE
+    target = images_file(dataset_identity(root)["sha256"], n, shape) if mapped else None
+    cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats,
+                                      images_to=None if target is None or target.is_file() else target)
+    if target is not None:
+        images = open_images(target, n, shape)
     props = {
         k[len("gt.") :]: cols[k]
         for k in cols
@@ -268,18 +187,11 @@ def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categori
     return None
 
 
-def _regular_files(paths: Sequence[Path], fix: str) -> list[Path]:
-    """``paths``, refused unless each is a regular file (after links): a FIFO or a device such
-    as /dev/zero would block a reader, or feed a hash for ever."""
-    for p in paths:
-        if not p.is_file():
-            raise CapError(f"{p} is not a regular file (a FIFO, a device, or a link to one); {fix}")
-    return list(paths)
-
-
-def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping, *,
+                       images_to: Path | None = None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
     """The columns ``keys`` of the dataset at ``root`` as ``LeRobotDataset`` reads them: the
-    numeric ones as ``(F, *shape)`` arrays of their dtype, the images decoded to (F, H, W, 3) uint8.
+    numeric ones as ``(F, *shape)`` arrays of their dtype, the images decoded to (F, H, W, 3) uint8
+    (or, with ``images_to``, decoded block by block into that file, and None returned).
 
     lerobot copies the parquet files into the ``datasets`` cache; that copy goes to a temporary
     folder, removed afterwards, so loading leaves nothing in the home folder.
@@ -302,13 +214,25 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
             n = len(hf)
             table = hf.with_format("numpy", columns=numeric)[:]
             cols = {k: np.asarray(table[k]).astype(feats[k]["dtype"]).reshape(n, *feats[k]["shape"]) for k in numeric}
-            raw = hf.select_columns([schema.IMAGE]).cast_column(schema.IMAGE, datasets.Image(decode=False)).with_format(None)[:][schema.IMAGE]
-            pngs = [item["bytes"] if isinstance(item, dict) else None for item in raw]
+            raw = hf.select_columns([schema.IMAGE]).cast_column(schema.IMAGE, datasets.Image(decode=False)).with_format(None)
+            shape = tuple(feats[schema.IMAGE]["shape"])
+            if images_to is not None:
+                blocks = ((i, _decode_pngs(_png_bytes(raw[i : i + BLOCK][schema.IMAGE]), shape, where, first=i))
+                          for i in range(0, n, BLOCK))
+                decode_into_file(images_to, n, shape, blocks)
+                return cols, None
+            pngs = _png_bytes(raw[:][schema.IMAGE])
+    except CapError:
+        raise
     except Exception as exc:  # noqa: BLE001 - lerobot raises many types for a dataset it cannot open
         raise CapError(f"lerobot could not open the dataset at {root}: {brief(exc, 200)}") from None
     finally:
         datasets.logging.set_verbosity(verbosity)
-    return cols, _decode_pngs(pngs, tuple(feats[schema.IMAGE]["shape"]), where)
+    return cols, _decode_pngs(pngs, shape, where)
+
+
+def _png_bytes(items) -> list[bytes | None]:
+    return [item["bytes"] if isinstance(item, dict) else None for item in items]
 
 
 def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
@@ -337,8 +261,9 @@ def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
     return _decode_pngs(_embedded_images(column, where).to_pylist(), shape, where)
 
 
-def _decode_pngs(pngs: Sequence[bytes | None], shape: tuple[int, ...], where: str) -> np.ndarray:
-    """Decode one PNG per frame into (F, H, W, 3) uint8; each must have ``shape``."""
+def _decode_pngs(pngs: Sequence[bytes | None], shape: tuple[int, ...], where: str, first: int = 0) -> np.ndarray:
+    """Decode one PNG per frame into (F, H, W, 3) uint8; each must have ``shape`` (errors count
+    frames from ``first``)."""
     import io
 
     from PIL import Image, UnidentifiedImageError
@@ -346,13 +271,13 @@ def _decode_pngs(pngs: Sequence[bytes | None], shape: tuple[int, ...], where: st
     out = None  # allocated once the first image has shown the shape is true
     for i, data in enumerate(pngs):
         if data is None:
-            raise CapError(f"{where}: frame {i} has no embedded image (recorded by another tool?)")
+            raise CapError(f"{where}: frame {first + i} has no embedded image (recorded by another tool?)")
         try:
             img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-            raise CapError(f"{where}: the image of frame {i} is damaged ({brief(exc)})") from None
+            raise CapError(f"{where}: the image of frame {first + i} is damaged ({brief(exc)})") from None
         if img.shape != shape:
-            raise CapError(f"{where}: the image of frame {i} is {img.shape}, meta/info.json says {list(shape)}")
+            raise CapError(f"{where}: the image of frame {first + i} is {img.shape}, meta/info.json says {list(shape)}")
         if out is None:
             out = np.empty((len(pngs), *shape), dtype=np.uint8)
         out[i] = img

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from cap_torch import schema
-from cap_torch.data.reader import _column, _decode_images, _read_parquet, check_dataset_root, record_command
+from cap_torch.data.reader import _column, _decode_images, _read_parquet
+from cap_torch.data.root import check_dataset_root, record_command
 
 
 def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
