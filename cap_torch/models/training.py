@@ -1,5 +1,12 @@
 """The reusable training loop: :func:`fit`, one :func:`update`, :func:`evaluate`.
 
+:func:`fit` is a few named steps: :func:`training_data` (the frames as checked tensors),
+:func:`start` (the seeded model, AdamW, the weight average and a resumed state), per step
+:func:`train_step` (learning rate, batch, :func:`update`) and :func:`evaluate_and_save` (the
+evaluation and checkpoint cadence), and :func:`finish` (the selected weights, calibrated).
+The frames live in :mod:`cap_torch.models.frames`, the state a resume restores in
+:mod:`cap_torch.models.run_state`.
+
 Batches are a deterministic function of ``(seed, step)`` (epoch permutations and augmentation
 draws come from generators seeded per epoch and per step), so a run resumed from
 ``checkpoints/last`` continues exactly where an uninterrupted one would be.
@@ -10,11 +17,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import enum
-import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,102 +30,18 @@ from tqdm.auto import tqdm
 from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
-from cap_torch.models import checkpoint as ckpt
 from cap_torch.models import likelihood, ood
 from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation, fusion
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
 from cap_torch.models.encoder import augment
+from cap_torch.models.frames import FrameTensors, frame_tensors
+from cap_torch.models.run_state import RunState, make_ema, restore, save_state, selected_model
 from cap_torch.models.tensorboard import log_evaluation
-
-#: TrainConfig keys that may differ between a run and its resumption.
-_RESUME_FREE = ("device", "num_threads", "eval_batch_size")
 
 
 class NonFiniteLoss(CapError):
     """The training loss became NaN or infinite (raised by :func:`update` before the step)."""
-
-
-@dataclass
-class FrameTensors:
-    """What the model needs from :class:`cap_torch.data.Frames`, columns in model order."""
-
-    images: torch.Tensor  # (F, H, W, 3) uint8
-    affordance: torch.Tensor  # (F, K) float, observed outcomes
-    mask: torch.Tensor  # (F, K) bool
-    category: torch.Tensor  # (F,) long, model category index or -1
-    gt_affordance: torch.Tensor  # (F, K) float
-    gt_mask: torch.Tensor  # (F, K) bool, where the truth is known
-    gt_category: torch.Tensor  # (F,) long, -1 where the true category is not a model slot
-    track: torch.Tensor  # (F,) long, the episode: the frames of one object's track
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def subset(self, idx: torch.Tensor) -> FrameTensors:
-        """The frames at indices ``idx``."""
-        return FrameTensors(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
-
-
-def _category_map(names, model_names) -> np.ndarray:
-    """Dataset category index -> model slot (-1 when the model has no slot of that name)."""
-    return np.array([model_names.index(n) if n in model_names else -1 for n in names] + [-1], dtype=np.int64)
-
-
-def _check_labels(frames, cols, aff, mask, gt) -> None:
-    """Labels in their domains, one line naming the column and the value otherwise: measured
-    outcomes 0 or 1, categories -1 (not given) .. N-1, true outcomes finite."""
-    names = list(frames.affordance_names)
-    bad = mask & (aff != 0) & (aff != 1)
-    if bad.any():
-        i, k = np.argwhere(bad)[0]
-        raise CapError(f"dataset column 'affordance' ({names[cols[k]]!r}) holds {float(aff[i, k])!r} at frame {i}, but a "
-                       "measured outcome is 0 or 1; record it again")
-    if not np.isfinite(gt).all():
-        i, k = np.argwhere(~np.isfinite(gt))[0]
-        raise CapError(f"dataset column 'gt.affordance' ({names[cols[k]]!r}) holds {float(gt[i, k])!r} at frame {i}; "
-                       "true outcomes are finite (0 or 1); record it again")
-    n = len(frames.category_names)
-    for key, values in (("category", frames.category), ("gt.category", frames.gt_category)):
-        c = np.asarray(values, dtype=np.int64)
-        out = (c < -1) | (c >= n)
-        if out.any():
-            i = int(np.flatnonzero(out)[0])
-            raise CapError(f"dataset column {key!r} holds {int(c[i])} at frame {i}, outside -1..{n - 1} ({n} categories); "
-                           "record it again")
-
-
-def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
-    """Pick the model's affordance columns and category slots out of ``frames``, checked."""
-    imgs = np.asarray(frames.images)
-    if imgs.ndim != 4 or imgs.shape[1:] != (cfg.image_size, cfg.image_size, 3) or imgs.dtype != np.uint8:
-        raise CapError(
-            f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
-            f"({cfg.image_size}, {cfg.image_size}, 3); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
-            "or record the dataset at that size"
-        )
-    names = list(frames.affordance_names)
-    missing = [a for a in cfg.affordances if a not in names]
-    if missing:
-        raise CapError(f"dataset has no affordance(s) {missing} (it has {names}); set --model.affordances to a subset of those")
-    cols = [names.index(a) for a in cfg.affordances]
-    cmap = _category_map(list(frames.category_names), list(cfg.categories))
-    aff = np.asarray(frames.affordance, dtype=np.float32)[:, cols]
-    mask = np.asarray(frames.affordance_mask, dtype=bool)[:, cols]
-    gt = np.asarray(frames.gt_affordance, dtype=np.float32)[:, cols]
-    if not np.isfinite(np.where(mask, aff, 0)).all():
-        raise CapError("dataset has NaN or infinite observed affordance values; record it again")
-    _check_labels(frames, cols, aff, mask, gt)
-    return FrameTensors(
-        images=torch.from_numpy(np.ascontiguousarray(imgs)),
-        affordance=torch.from_numpy(np.where(mask, aff, 0.0).astype(np.float32)),
-        mask=torch.from_numpy(mask),
-        category=torch.from_numpy(cmap[np.asarray(frames.category, dtype=np.int64)]),
-        gt_affordance=torch.from_numpy(np.clip(gt, 0, 1)),
-        gt_mask=torch.from_numpy(np.isfinite(gt) & (gt >= 0)),
-        gt_category=torch.from_numpy(cmap[np.asarray(frames.gt_category, dtype=np.int64)]),
-        track=torch.from_numpy(np.asarray(frames.episode, dtype=np.int64)),
-    )
 
 
 def select_device(name: str) -> torch.device:
@@ -229,71 +151,6 @@ class SelectBy(enum.StrEnum):
         return -record["step"]
 
 
-@dataclass
-class RunState:
-    """Everything of a run that a resume must restore besides the weights and the optimizer."""
-
-    step: int = 0
-    history: list = field(default_factory=list)
-    best_score: float = math.inf
-    best_state: dict | None = None
-    elapsed: float = 0.0
-
-    def as_training_state(self, optimizer, ema) -> dict:
-        state = {"step": self.step, "optimizer": optimizer.state_dict(), "history": self.history,
-                 "best_score": self.best_score, "elapsed": self.elapsed}
-        if ema is not None:
-            state["ema"] = ema.state_dict()
-        return state
-
-
-def _resume_mismatch(meta: dict, model_cfg: ModelConfig, train_cfg: TrainConfig, identity: Mapping | None) -> str | None:
-    want = {"model": to_dict(model_cfg), "fit": {k: v for k, v in to_dict(train_cfg).items() if k not in _RESUME_FREE},
-            "identity": json.loads(json.dumps(dict(identity or {}), default=str))}
-    have = {"model": meta.get("model", {}), "fit": {k: v for k, v in meta.get("fit", {}).items() if k not in _RESUME_FREE},
-            "identity": meta.get("identity", {})}
-    diffs = []
-    for section in want:
-        for key in sorted(set(want[section]) | set(have[section])):
-            if want[section].get(key) != have[section].get(key):
-                diffs.append(f"{section}.{key}: checkpoint has {have[section].get(key)!r}, this run {want[section].get(key)!r}")
-    return "; ".join(diffs) or None
-
-
-def make_ema(model: CAPModel, decay: float):
-    """An exponential moving average of the weights (and BatchNorm statistics), or ``None``."""
-    if decay <= 0:
-        return None
-    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
-
-
-def restore(last: Path | None, model: CAPModel, optimizer, ema, model_cfg: ModelConfig, train_cfg: TrainConfig, *,
-            identity: Mapping | None, device) -> RunState:
-    """The state of ``last`` (a ``checkpoints/last`` folder) loaded into ``model``, ``optimizer``
-    and ``ema``, or a fresh state when there is none. A checkpoint of another run is refused."""
-    if last is None or not (last / ckpt.CONFIG_FILE).exists():
-        return RunState(best_state=copy.deepcopy(_selected(model, ema).state_dict()))
-    _, meta = ckpt.read_config(last)
-    why = _resume_mismatch(meta, model_cfg, train_cfg, identity)
-    if why:
-        raise CapError(f"checkpoint {last} was written by another config or data ({why}); pass --resume=false with a new --name, or restore the settings")
-    best_state, state, _ = ckpt.load_checkpoint(last, model, map_location=str(device))
-    optimizer.load_state_dict(state["optimizer"])
-    if ema is not None:
-        if "ema" not in state:
-            raise CapError(f"checkpoint {last} holds no weight average although fit.ema_decay > 0; start a new run (--resume=false)")
-        ema.load_state_dict(state["ema"])
-    return RunState(step=int(state["step"]), history=list(state["history"]), best_score=float(state["best_score"]),
-                    best_state=best_state, elapsed=float(state.get("elapsed", 0.0)))
-
-
-def _selected(model: CAPModel, ema) -> CAPModel:
-    """The model that is evaluated, selected and saved: the weight average when there is one."""
-    return model if ema is None else ema.module
-
-
 def evaluate_and_select(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, run: RunState,
                         select_by: SelectBy, running: dict[str, list[float]], elapsed: float, eval_batch_size: int):
     """One history record at ``run.step``: mean loss terms since the last one, training and
@@ -337,10 +194,136 @@ def calibrate(model: CAPModel, data: FrameTensors, vdata: FrameTensors | None, m
         fit_affordance_fusion(model, vdata, batch_size=train_cfg.eval_batch_size)
 
 
-def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState, extra: Mapping) -> None:
-    """Write ``checkpoints/last`` (atomically: a kill leaves the previous one)."""
-    if last is not None:
-        ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
+@dataclass
+class TrainingData:
+    """The tensors of one fit: what it trains on and what it is measured on."""
+
+    data: FrameTensors  # the training frames
+    used: torch.Tensor  # (U,) long: the training frames with a label, which the batches draw from
+    tdata: FrameTensors  # the frames the training error is measured on
+    vdata: FrameTensors | None  # the validation frames
+    value_weight: torch.Tensor | None  # (N, K, 2) fit.balance's weights (likelihood.balance_weights)
+
+
+def training_data(train, val, model_cfg: ModelConfig, train_cfg: TrainConfig, device) -> TrainingData:
+    """``train`` and ``val`` (:class:`~cap_torch.data.Frames`) as checked tensors, the labelled
+    frames the batches draw from, the training-error subset and the value weights."""
+    data = frame_tensors(train, model_cfg)
+    used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
+    if len(used) < 2:
+        raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
+    vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
+    tdata = data
+    if 0 < train_cfg.train_eval_frames < len(used):
+        pick = torch.randperm(len(used), generator=torch.Generator().manual_seed(train_cfg.seed))[: train_cfg.train_eval_frames]
+        tdata = data.subset(used[pick.sort().values])
+    value_weight = None
+    if train_cfg.balance > 0 and model_cfg.learner != "dp":  # a rate within a category: DP has none
+        value_weight = likelihood.balance_weights(data.affordance, data.mask, data.category, model_cfg.n_categories,
+                                                  train_cfg.balance).to(device)  # (N, K, 2)
+    return TrainingData(data, used, tdata, vdata, value_weight)
+
+
+@dataclass
+class Training:
+    """A fit under way: the model, its optimizer and weight average, the run state and its checkpoint."""
+
+    model: CAPModel
+    optimizer: torch.optim.Optimizer
+    ema: torch.nn.Module | None  # torch.optim.swa_utils.AveragedModel
+    run: RunState
+    last: Path | None  # checkpoints/last, written every checkpoint_every steps
+    extra: dict  # what checkpoints/last stores beside the state: the settings and the run's identity
+    t0: float = 0.0  # time.perf_counter() at step 0 (earlier by the time spent before a resume)
+
+
+def start(model_cfg: ModelConfig, train_cfg: TrainConfig, last: Path | None, *, resume: bool, identity: Mapping | None,
+          device) -> Training:
+    """The model seeded by ``fit.seed``, AdamW, the weight average, and the state of ``last``
+    when ``resume`` and there is one (:func:`~cap_torch.models.run_state.restore`)."""
+    torch.manual_seed(train_cfg.seed)
+    model = CAPModel(model_cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    ema = make_ema(model, train_cfg.ema_decay)
+    run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
+    extra = {"fit": to_dict(train_cfg), "identity": dict(identity or {})}
+    return Training(model, optimizer, ema, run, last, extra, t0=time.perf_counter() - run.elapsed)
+
+
+def train_step(t: Training, frames: TrainingData, model_cfg: ModelConfig, train_cfg: TrainConfig, device) -> dict[str, float]:
+    """Step ``t.run.step``: its learning rate, its batch, one :func:`update` and the weight
+    average; returns the loss terms. A non-finite loss stops the run in one line."""
+    for group in t.optimizer.param_groups:
+        group["lr"] = learning_rate(t.run.step, train_cfg)
+    idx = frames.used[batch_indices(t.run.step, len(frames.used), train_cfg.batch_size, train_cfg.seed)]
+    batch = make_batch(frames.data, idx, model_cfg, t.run.step, train_cfg.seed, device)
+    try:
+        terms = update(t.model, batch, t.optimizer, train_cfg, value_weight=frames.value_weight)
+    except NonFiniteLoss as exc:
+        check_finite(t.model, t.run.step, t.last)  # names the weights when they went first
+        kept = f"; the last good checkpoint is kept in {t.last}" if t.last is not None and t.last.exists() else ""
+        raise CapError(f"training diverged at step {t.run.step + 1}: {exc} (lower --fit.lr){kept}") from None
+    if t.ema is not None:
+        t.ema.update_parameters(t.model)
+    t.run.step += 1
+    return terms
+
+
+class Progress:
+    """What a fit shows while it runs: a progress bar, TensorBoard scalars (the loss terms every
+    10 steps, the figures of every evaluation) and the loss terms since the last evaluation."""
+
+    def __init__(self, model_cfg: ModelConfig, train_cfg: TrainConfig, step: int, *, log_dir, show: bool) -> None:
+        self.model_cfg, self.running = model_cfg, {}
+        self.writer = None
+        if log_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(log_dir), purge_step=step or None)
+        self.bar = tqdm(total=train_cfg.steps, initial=step, disable=not show, desc=model_cfg.learner, unit="step", leave=False)
+
+    def stepped(self, terms: dict[str, float], step: int, lr: float) -> None:
+        self.bar.update(1)
+        for k, v in terms.items():
+            self.running.setdefault(k, []).append(v)
+        if self.writer is not None and step % 10 == 0:
+            for k, v in terms.items():
+                self.writer.add_scalar(f"train/{k}", v, step)
+            self.writer.add_scalar("train/lr", lr, step)
+
+    def evaluated(self, record: dict, ev, step: int) -> None:
+        self.running = {}
+        self.bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
+        if self.writer is not None:
+            log_evaluation(self.writer, record, ev, step, self.model_cfg)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def evaluate_and_save(t: Training, frames: TrainingData, shown: Progress, select_by: SelectBy, train_cfg: TrainConfig) -> None:
+    """The cadence after a step: evaluate and select every ``eval_every`` steps, write
+    ``checkpoints/last`` every ``checkpoint_every`` steps, both at the last step; weights that
+    went non-finite are never evaluated or saved."""
+    at_end = t.run.step == train_cfg.steps
+    if t.run.step % train_cfg.eval_every == 0 or at_end:
+        check_finite(t.model, t.run.step, t.last)
+        record, ev = evaluate_and_select(selected_model(t.model, t.ema), frames.tdata, frames.vdata, t.run, select_by,
+                                         shown.running, time.perf_counter() - t.t0, train_cfg.eval_batch_size)
+        shown.evaluated(record, ev, t.run.step)
+    if t.run.step % train_cfg.checkpoint_every == 0 or at_end:
+        check_finite(t.model, t.run.step, t.last)
+        t.run.elapsed = time.perf_counter() - t.t0
+        save_state(t.last, t.model, t.optimizer, t.ema, t.run, t.extra)
+
+
+def finish(t: Training, frames: TrainingData, model_cfg: ModelConfig, train_cfg: TrainConfig) -> tuple[CAPModel, list[dict]]:
+    """The selected weights back in the model, calibrated (:func:`calibrate`), in eval mode."""
+    t.model.load_state_dict(t.run.best_state)
+    calibrate(t.model, frames.data, frames.vdata, model_cfg, train_cfg)
+    return t.model.eval(), t.run.history
 
 
 def fit(
@@ -370,75 +353,13 @@ def fit(
     device = select_device(train_cfg.device)
     if model_cfg.image_size == 0:
         model_cfg = dataclasses.replace(model_cfg, image_size=int(np.asarray(train.images).shape[1]))
-    data = frame_tensors(train, model_cfg)
-    used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
-    if len(used) < 2:
-        raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
-    vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
-    select_by = SelectBy(train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train")
-    tdata = data  # the frames the training error is measured on
-    if 0 < train_cfg.train_eval_frames < len(used):
-        pick = torch.randperm(len(used), generator=torch.Generator().manual_seed(train_cfg.seed))[: train_cfg.train_eval_frames]
-        tdata = data.subset(used[pick.sort().values])
-
-    value_weight = None
-    if train_cfg.balance > 0 and model_cfg.learner != "dp":  # a rate within a category: DP has none
-        value_weight = likelihood.balance_weights(data.affordance, data.mask, data.category, model_cfg.n_categories,
-                                                  train_cfg.balance).to(device)  # (N, K, 2)
-
-    torch.manual_seed(train_cfg.seed)
-    model = CAPModel(model_cfg).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-    ema = make_ema(model, train_cfg.ema_decay)
+    frames = training_data(train, val, model_cfg, train_cfg, device)
+    select_by = SelectBy(train_cfg.select_by if frames.vdata is not None or train_cfg.select_by != "val" else "train")
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
-    run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
-    extra = {"fit": to_dict(train_cfg), "identity": dict(identity or {})}
-
-    writer = None
-    if log_dir is not None:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(log_dir), purge_step=run.step or None)
-    t0 = time.perf_counter() - run.elapsed
-    running: dict[str, list[float]] = {}
-    bar = tqdm(total=train_cfg.steps, initial=run.step, disable=not progress, desc=model_cfg.learner, unit="step", leave=False)
-    while run.step < train_cfg.steps:
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(run.step, train_cfg)
-        idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
-        batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
-        try:
-            terms = update(model, batch, optimizer, train_cfg, value_weight=value_weight)
-        except NonFiniteLoss as exc:
-            check_finite(model, run.step, last)  # names the weights when they went first
-            kept = f"; the last good checkpoint is kept in {last}" if last is not None and last.exists() else ""
-            raise CapError(f"training diverged at step {run.step + 1}: {exc} (lower --fit.lr){kept}") from None
-        if ema is not None:
-            ema.update_parameters(model)
-        run.step += 1
-        bar.update(1)
-        for k, v in terms.items():
-            running.setdefault(k, []).append(v)
-        if writer is not None and run.step % 10 == 0:
-            for k, v in terms.items():
-                writer.add_scalar(f"train/{k}", v, run.step)
-            writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], run.step)
-        at_end = run.step == train_cfg.steps
-        if run.step % train_cfg.eval_every == 0 or at_end:
-            check_finite(model, run.step, last)
-            record, ev = evaluate_and_select(_selected(model, ema), tdata, vdata, run, select_by, running,
-                                             time.perf_counter() - t0, train_cfg.eval_batch_size)
-            running = {}
-            bar.set_postfix({"loss": f"{record.get('train/loss', float('nan')):.3f}", "val": f"{record.get('val/error/average', float('nan')):.3f}"})
-            if writer is not None:
-                log_evaluation(writer, record, ev, run.step, model_cfg)
-        if run.step % train_cfg.checkpoint_every == 0 or at_end:
-            check_finite(model, run.step, last)
-            run.elapsed = time.perf_counter() - t0
-            save_state(last, model, optimizer, ema, run, extra)
-    bar.close()
-    if writer is not None:
-        writer.close()
-    model.load_state_dict(run.best_state)
-    calibrate(model, data, vdata, model_cfg, train_cfg)
-    return model.eval(), run.history
+    t = start(model_cfg, train_cfg, last, resume=resume, identity=identity, device=device)
+    shown = Progress(model_cfg, train_cfg, t.run.step, log_dir=log_dir, show=progress)
+    while t.run.step < train_cfg.steps:
+        shown.stepped(train_step(t, frames, model_cfg, train_cfg, device), t.run.step, t.optimizer.param_groups[0]["lr"])
+        evaluate_and_save(t, frames, shown, select_by, train_cfg)
+    shown.close()
+    return finish(t, frames, model_cfg, train_cfg)

@@ -1,0 +1,96 @@
+"""The tensors a fit trains on: :class:`FrameTensors`, picked out of a dataset's
+:class:`~cap_torch.data.Frames` in the model's column and category order by :func:`frame_tensors`,
+with every label checked against its domain."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cap_torch.errors import CapError
+from cap_torch.models.config import ModelConfig
+
+
+@dataclass
+class FrameTensors:
+    """What the model needs from :class:`cap_torch.data.Frames`, columns in model order."""
+
+    images: torch.Tensor  # (F, H, W, 3) uint8
+    affordance: torch.Tensor  # (F, K) float, observed outcomes
+    mask: torch.Tensor  # (F, K) bool
+    category: torch.Tensor  # (F,) long, model category index or -1
+    gt_affordance: torch.Tensor  # (F, K) float
+    gt_mask: torch.Tensor  # (F, K) bool, where the truth is known
+    gt_category: torch.Tensor  # (F,) long, -1 where the true category is not a model slot
+    track: torch.Tensor  # (F,) long, the episode: the frames of one object's track
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def subset(self, idx: torch.Tensor) -> FrameTensors:
+        """The frames at indices ``idx``."""
+        return FrameTensors(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+
+
+def _category_map(names, model_names) -> np.ndarray:
+    """Dataset category index -> model slot (-1 when the model has no slot of that name)."""
+    return np.array([model_names.index(n) if n in model_names else -1 for n in names] + [-1], dtype=np.int64)
+
+
+def _check_labels(frames, cols, aff, mask, gt) -> None:
+    """Labels in their domains, one line naming the column and the value otherwise: measured
+    outcomes 0 or 1, categories -1 (not given) .. N-1, true outcomes finite."""
+    names = list(frames.affordance_names)
+    bad = mask & (aff != 0) & (aff != 1)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise CapError(f"dataset column 'affordance' ({names[cols[k]]!r}) holds {float(aff[i, k])!r} at frame {i}, but a "
+                       "measured outcome is 0 or 1; record it again")
+    if not np.isfinite(gt).all():
+        i, k = np.argwhere(~np.isfinite(gt))[0]
+        raise CapError(f"dataset column 'gt.affordance' ({names[cols[k]]!r}) holds {float(gt[i, k])!r} at frame {i}; "
+                       "true outcomes are finite (0 or 1); record it again")
+    n = len(frames.category_names)
+    for key, values in (("category", frames.category), ("gt.category", frames.gt_category)):
+        c = np.asarray(values, dtype=np.int64)
+        out = (c < -1) | (c >= n)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            raise CapError(f"dataset column {key!r} holds {int(c[i])} at frame {i}, outside -1..{n - 1} ({n} categories); "
+                           "record it again")
+
+
+def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
+    """Pick the model's affordance columns and category slots out of ``frames``, checked."""
+    imgs = np.asarray(frames.images)
+    if imgs.ndim != 4 or imgs.shape[1:] != (cfg.image_size, cfg.image_size, 3) or imgs.dtype != np.uint8:
+        raise CapError(
+            f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
+            f"({cfg.image_size}, {cfg.image_size}, 3); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
+            "or record the dataset at that size"
+        )
+    names = list(frames.affordance_names)
+    missing = [a for a in cfg.affordances if a not in names]
+    if missing:
+        raise CapError(f"dataset has no affordance(s) {missing} (it has {names}); set --model.affordances to a subset of those")
+    cols = [names.index(a) for a in cfg.affordances]
+    cmap = _category_map(list(frames.category_names), list(cfg.categories))
+    aff = np.asarray(frames.affordance, dtype=np.float32)[:, cols]
+    mask = np.asarray(frames.affordance_mask, dtype=bool)[:, cols]
+    gt = np.asarray(frames.gt_affordance, dtype=np.float32)[:, cols]
+    if not np.isfinite(np.where(mask, aff, 0)).all():
+        raise CapError("dataset has NaN or infinite observed affordance values; record it again")
+    _check_labels(frames, cols, aff, mask, gt)
+    return FrameTensors(
+        images=torch.from_numpy(np.ascontiguousarray(imgs)),
+        affordance=torch.from_numpy(np.where(mask, aff, 0.0).astype(np.float32)),
+        mask=torch.from_numpy(mask),
+        category=torch.from_numpy(cmap[np.asarray(frames.category, dtype=np.int64)]),
+        gt_affordance=torch.from_numpy(np.clip(gt, 0, 1)),
+        gt_mask=torch.from_numpy(np.isfinite(gt) & (gt >= 0)),
+        gt_category=torch.from_numpy(cmap[np.asarray(frames.gt_category, dtype=np.int64)]),
+        track=torch.from_numpy(np.asarray(frames.episode, dtype=np.int64)),
+    )
