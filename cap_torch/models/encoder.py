@@ -55,30 +55,53 @@ def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator
     All randomness comes from ``generator`` (a CPU generator), so a run is reproducible and a
     resumed run draws the same changes as an uninterrupted one.
     """
+    return apply_augment(pixels, cfg, augment_draws(pixels.shape[0], cfg, generator))
+
+
+def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """The random numbers :func:`augment` draws for a batch of ``b`` frames, in its order, one
+    ``(b,)`` row per change: frame i's changes are row i of each, so the frames of a share of a
+    batch (``{k: v[lo:hi]}``) are changed as they are in the whole batch."""
+    draws = {}
+    if cfg.flip:
+        draws["flip"] = torch.rand(b, generator=generator) < 0.5  # (B,)
+    if cfg.shift > 0:
+        draws["dy"] = torch.randint(0, 2 * cfg.shift + 1, (b,), generator=generator)
+        draws["dx"] = torch.randint(0, 2 * cfg.shift + 1, (b,), generator=generator)
+    if cfg.hue > 0:
+        draws["hue"] = 2 * torch.rand(b, generator=generator) - 1  # (B,) in [-1, 1)
+    if cfg.saturation > 0:
+        draws["saturation"] = 2 * torch.rand(b, generator=generator) - 1
+    if cfg.brightness > 0 or cfg.contrast > 0:
+        draws["brightness"] = 2 * torch.rand(b, generator=generator) - 1
+        draws["contrast"] = 2 * torch.rand(b, generator=generator) - 1
+    return draws
+
+
+def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1]."""
     b, _, h, w = pixels.shape
     dev = pixels.device
     out = pixels
     if cfg.flip:
-        flip = torch.rand(b, generator=generator) < 0.5  # (B,)
-        out = torch.where(flip.to(dev)[:, None, None, None], out.flip(-1), out)
+        out = torch.where(draws["flip"].to(dev)[:, None, None, None], out.flip(-1), out)
     if cfg.shift > 0:
         s = cfg.shift
         padded = nn.functional.pad(out, (s, s, s, s), mode="replicate")  # (B, 3, H+2s, W+2s)
-        dy = torch.randint(0, 2 * s + 1, (b,), generator=generator).to(dev)
-        dx = torch.randint(0, 2 * s + 1, (b,), generator=generator).to(dev)
+        dy, dx = draws["dy"].to(dev), draws["dx"].to(dev)
         rows = (dy[:, None] + torch.arange(h, device=dev)[None]).view(b, 1, h, 1).expand(b, 3, h, w + 2 * s)
         cols = (dx[:, None] + torch.arange(w, device=dev)[None]).view(b, 1, 1, w).expand(b, 3, h, w)
         out = padded.gather(2, rows).gather(3, cols)  # (B, 3, H, W)
     if cfg.hue > 0:
-        angle = cfg.hue * 2 * math.pi * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        angle = cfg.hue * 2 * math.pi * draws["hue"]  # (B,)
         out = torch.einsum("bij,bjhw->bihw", hue_rotation(angle).to(dev), out)  # (B, 3, H, W)
     if cfg.saturation > 0:
-        amount = 1 + cfg.saturation * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        amount = 1 + cfg.saturation * draws["saturation"]  # (B,)
         grey = (out * LUMA.to(dev).view(1, 3, 1, 1)).sum(1, keepdim=True)  # (B, 1, H, W)
         out = grey + (out - grey) * amount.to(dev).view(b, 1, 1, 1)  # (B, 3, H, W)
     if cfg.brightness > 0 or cfg.contrast > 0:
-        gain = 1 + cfg.brightness * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
-        con = 1 + cfg.contrast * (2 * torch.rand(b, generator=generator) - 1)  # (B,)
+        gain = 1 + cfg.brightness * draws["brightness"]  # (B,)
+        con = 1 + cfg.contrast * draws["contrast"]  # (B,)
         mean = out.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
         out = (out - mean) * con.to(dev).view(b, 1, 1, 1) + mean
         out = out * gain.to(dev).view(b, 1, 1, 1)
