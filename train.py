@@ -15,6 +15,12 @@ model/ holds the pool (read it with ``cap_torch.models.load_pretrained``). One p
 the first's PID), and a checkpoint resumes only the same run: same settings, same dataset
 content, same split (:func:`run_identity`). A missing dataset is recorded first with
 ``--record-missing`` (the preset's ``[sim]`` table); without it the error gives the command.
+
+Under ``torchrun --nproc_per_node N train.py ...`` or ``accelerate launch --num_processes N
+train.py ...`` every fit is data-parallel over the N processes, one fit after another
+(``fit.batch_size`` frames per step in all, a multiple of N; ``jobs`` is 1): rank 0 holds the
+run folder, writes every file and prints, the others train with it
+(:mod:`cap_torch.models.distributed`).
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import math
 import shlex
@@ -41,6 +49,8 @@ from cap_torch.errors import CapError, run_cli
 from cap_torch.locks import exclusive
 from cap_torch.model_card import write_card
 from cap_torch.models import JobConfig
+from cap_torch.models.distributed import World, check_batch, launched
+from cap_torch.models.distributed import current as current_world
 from cap_torch.models.learners import FitWorkerDied, train_learners
 from cap_torch.models.training import frame_tensors
 from cap_torch.models.training import score as score_frames
@@ -189,30 +199,63 @@ def check_run_folder(cfg: JobConfig) -> Path:
     return cfg.out_dir / cfg.name
 
 
+def one_fit_at_a_time(cfg: JobConfig, world: World) -> JobConfig:
+    """Under a distributed launch every fit is data-parallel over the world, so the fits run
+    one after another (``jobs`` = 1, said once) and the batch must split over the ranks."""
+    if world.size == 1:
+        return cfg
+    check_batch(cfg.fit.batch_size, world)
+    if cfg.jobs > 1:
+        if world.is_main:
+            print(f"note: jobs={cfg.jobs} is set to 1: under this launch of {world.size} processes each fit is trained "
+                  "by all of them, one fit after another", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, jobs=1)
+    return cfg
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     # 1. config
     cfg, args = parse(argv)
     run_dir = check_run_folder(cfg)
-    ensure_dataset(cfg, args.config, args.record_missing)
-    with exclusive(run_dir, "train.py run", "wait for it to finish or choose another --name"):
+    with launched(cfg.fit.device) as world, contextlib.ExitStack() as held:
+        cfg = one_fit_at_a_time(cfg, world)
+        if world.size > 1 and args.record_missing and not Path(cfg.dataset).exists():
+            from cap_torch.data import record_command
+
+            raise CapError(f"--record-missing records in one process, not under a distributed launch; record the dataset "
+                           f"first with `{record_command(Path(cfg.dataset), args.config)}`, then launch the training")
+        ensure_dataset(cfg, args.config, args.record_missing)
+
+        def hold() -> None:  # rank 0 holds the run folder for the world
+            held.enter_context(exclusive(run_dir, "train.py run", "wait for it to finish or choose another --name"))
+
+        world.first(hold)
         try:
             run(cfg, run_dir)
         except FitWorkerDied as exc:
             raise CapError(f"{exc}: `{rerun_command(argv)}`") from None
 
 
-def run(cfg: JobConfig, run_dir: Path) -> None:
-    """Steps 2-4, with ``run_dir`` held by this process."""
+def check_new_or_resumed(cfg: JobConfig, run_dir: Path) -> None:
     if run_dir.exists() and not cfg.resume and any(run_dir.iterdir()):
         raise CapError(f"{run_dir} already holds a run; pass --resume=true to continue it or choose another --name")
+
+
+def run(cfg: JobConfig, run_dir: Path) -> None:
+    """Steps 2-4, with ``run_dir`` held by this process (by rank 0 under a distributed launch,
+    which alone writes and prints; every rank trains)."""
+    world = current_world()
+    world.first(lambda: check_new_or_resumed(cfg, run_dir))
     # 2. data
     identity = run_identity(cfg)
     train, val, test = load_splits(cfg)
     if len(test) == 0:
-        print("warning: the test split is empty; scoring on the validation split", file=sys.stderr)
+        if world.is_main:
+            print("warning: the test split is empty; scoring on the validation split", file=sys.stderr)
         test = val
-    print(f"dataset {cfg.dataset}: {len(train)} train / {len(val)} val / {len(test)} test frames")
-    # 3. every learner on the same split
+    if world.is_main:
+        print(f"dataset {cfg.dataset}: {len(train)} train / {len(val)} val / {len(test)} test frames")
+    # 3. every learner on the same split (under a distributed launch, results come to rank 0 only)
     results: dict[str, dict] = {}
     for r in train_learners(cfg, train, val, run_dir, identity):
         frames_seen = len(r.seconds) * cfg.fit.steps * min(cfg.fit.batch_size, len(train))
@@ -231,6 +274,8 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
         fits = f"{len(r.seconds)} fits pooled, " if len(r.seconds) > 1 else ""
         print(f"{r.learner}: trained in {seconds:.1f}s ({fits}{fps or 0:.0f} frames/s), "
               f"test average error {100 * results[r.learner]['test']['error/average']:.1f}%")
+    if not world.is_main:
+        return
     results = {learner: results[learner] for learner in cfg.learners}  # workers finish in any order
     # 4. report
     table = markdown_table(results, cfg.model.affordances)

@@ -52,6 +52,16 @@ def to_pixels(images, image_size: int) -> torch.Tensor:
     return x
 
 
+def loss_frames(config: ModelConfig, affordance_mask: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
+    """``(2,)`` float: how many frames of a batch with these labels (``affordance_mask (B, K)``,
+    ``category (B,)``) :meth:`CAPModel.forward` averages the objective and the direct term over,
+    at least 1 each: the frames with an observed affordance and, for CA-full and CA-chain, those
+    with a category (eq. 57)."""
+    observed = affordance_mask.bool().any(1)  # (B,)
+    used = observed | (category >= 0) if config.learner != "dp" else observed  # (B,)
+    return torch.stack([used.sum(), observed.sum()]).clamp_min(1).float()
+
+
 def _fusion_defaults(module, state_dict, prefix, *args) -> None:
     """Checkpoints written before the affordance evidence fusion load with averaged logits."""
     for name in ("affordance_prior", "affordance_correlation"):
@@ -133,7 +143,10 @@ class CAPModel(nn.Module):
         ``affordance_mask (B, K)`` and optionally ``category (B,)``.
 
         Frames with a category are trained with eq. 57, the others with eq. 28; DP has no category.
-        ``value_weight (N, K, 2)`` weighs the affordance terms (``fit.balance``).
+        ``value_weight (N, K, 2)`` weighs the affordance terms (``fit.balance``). A rank's share of
+        a data-parallel batch also holds ``loss_frames (2,)``, the whole batch's
+        :func:`loss_frames` over the number of ranks, which the objective's and the direct term's
+        frame sums are divided by in place of the share's own counts.
         """
         pixels = batch["pixels"]
         targets, mask = batch["affordance"], batch["affordance_mask"].bool()
@@ -142,6 +155,7 @@ class CAPModel(nn.Module):
         z = self.embed_pixels(pixels)
         log_post, logits = self.factors_from_z(z)
         log_p_x = self.category_head.log_p_z(z) if self.has_categories else None
+        counts = batch.get("loss_frames")  # (2,) or None
         loss, terms = likelihood.ca_objective(
             log_post=log_post,
             logits=logits,
@@ -151,12 +165,13 @@ class CAPModel(nn.Module):
             fixed_labels=self.has_categories,
             log_p_x=log_p_x,
             value_weight=value_weight,
+            n_frames=None if counts is None else counts[0],
         )
         if self.direct_heads is not None:
             # the objective the dp learner trains on (eq. 9: one category, log p(c | x) = 0), on the same z
             direct_logits = self.direct_heads(z)  # (B, 1, K)
             direct, _ = likelihood.ca_objective(log_post=direct_logits.new_zeros(z.shape[0], 1), logits=direct_logits,
-                                                targets=targets, mask=mask)
+                                                targets=targets, mask=mask, n_frames=None if counts is None else counts[1])
             loss = loss + self.config.direct_weight * direct
             terms["direct_nll"] = direct.detach()
         info = {"loss": loss.detach(), **terms}

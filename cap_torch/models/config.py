@@ -129,12 +129,19 @@ class ModelConfig:
 
 @dataclass
 class TrainConfig:
-    """The training loop of :func:`cap_torch.models.fit`."""
+    """The training loop of :func:`cap_torch.models.fit`.
+
+    Under a distributed launch of N processes (``torchrun``, ``accelerate launch``) one fit is
+    trained data-parallel by all of them (:mod:`cap_torch.models.distributed`). Every setting
+    keeps its meaning: ``batch_size`` is the effective batch of the whole launch, so ``lr`` and
+    its schedule, which go with the effective batch, need no change for another N.
+    """
 
     steps: int = 600
     """Optimizer updates in total."""
     batch_size: int = 64
-    """Frames per update."""
+    """Frames per update: under a distributed launch of N processes, of all of them together
+    (each process takes a share of ``batch_size / N``; a multiple of N)."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to ``lr * min_lr_ratio``)."""
     min_lr_ratio: float = 0.05
@@ -167,9 +174,11 @@ class TrainConfig:
     seed: int = 0
     """Seeds initialisation, batch order and augmentation."""
     device: str = "auto"
-    """``auto`` (a GPU when one exists, else CPU), ``cpu`` or ``cuda``."""
+    """``auto`` (a GPU when one exists, else CPU), ``cpu``, ``cuda`` or ``cuda:N``. Under a
+    distributed launch with several processes per machine, ``cuda`` (and ``auto`` with a GPU)
+    is ``cuda:LOCAL_RANK``."""
     num_threads: int = 0
-    """CPU threads for torch (0 keeps torch's default)."""
+    """CPU threads for torch (0 keeps torch's default), per process under a distributed launch."""
     eval_batch_size: int = 512
     """Frames per forward pass at evaluation."""
     train_eval_frames: int = 0

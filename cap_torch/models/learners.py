@@ -10,6 +10,11 @@ single-threaded fits side by side finish sooner than two-threaded ones in a row,
 small convolutions gain little from a second thread, and on two cores two at a time beat four
 at once (``benchmarks/bench_learners.py``).
 
+Under a distributed launch (``torchrun``, ``accelerate launch``) every fit is data-parallel over
+all processes (:mod:`cap_torch.models.distributed`), so the fits run one after another and
+``jobs`` must be 1; rank 0 writes the folders and pools the members, and the results come to it
+alone.
+
 Folders of a learner with one fit: ``<learner dir>/{checkpoints, model}``. With M > 1 members,
 member m fits in ``<learner dir>/members/member<m>/{checkpoints, model}`` and
 ``<learner dir>/model`` holds their pool (:class:`~cap_torch.models.ensemble.CAPEnsemble`,
@@ -30,6 +35,7 @@ from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models.checkpoint import recover_folder
 from cap_torch.models.config import JobConfig, ModelConfig
+from cap_torch.models.distributed import current as current_world
 from cap_torch.models.ensemble import CAPEnsemble, load_pretrained
 from cap_torch.models.ensemble import calibrate as calibrate_pool
 from cap_torch.models.export import export_onnx
@@ -63,12 +69,15 @@ def member_dir(run_dir: Path, cfg: JobConfig, learner: str, member: int) -> Path
 
 def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, identity: dict, *, member: int = 0, progress: bool = True):
     """Fit one learner's fit ``member`` (resuming when possible), save its selected model with its
-    ONNX export; returns ``(model, history, seconds, model_dir)``."""
+    ONNX export; returns ``(model, history, seconds, model_dir)``. Under a distributed launch
+    every rank trains and rank 0 alone writes."""
     model_cfg: ModelConfig = dataclasses.replace(cfg.model, learner=learner)
     fit_cfg = dataclasses.replace(cfg.fit, seed=cfg.fit.seed + MEMBER_SEED_STRIDE * member)
     out = member_dir(run_dir, cfg, learner, member)
+    main = current_world().is_main
     for folder in (out / "checkpoints" / "last", out / "model"):
-        recover_folder(folder)  # what a writer killed mid-swap left
+        if main:
+            recover_folder(folder)  # what a writer killed mid-swap left
     t0 = time.perf_counter()
     model, history = fit(
         train, val, model_cfg, fit_cfg,
@@ -81,6 +90,8 @@ def train_learner(cfg: JobConfig, learner: str, train, val, run_dir: Path, ident
     seconds = time.perf_counter() - t0
     if history and "time" in history[-1]:
         seconds = history[-1]["time"]  # the fit's own clock: it runs on across a resume
+    if not main:
+        return model, history, seconds, out / "model"
     best = next((h for h in reversed(history) if h.get("best")), history[-1] if history else {})
     model.save_pretrained(out / "model", extra={"fit": to_dict(fit_cfg), "dataset": str(cfg.dataset), "identity": identity,
                                                 "selected_step": best.get("step")})
@@ -142,6 +153,10 @@ def _train_in_worker(unit: tuple[str, int]) -> tuple[str, int, list, float, Path
 def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator[tuple[str, int, list, float, Path]]:
     """``(learner, member, history, seconds, model_dir)`` of every fit, in the order they finish."""
     units = [(learner, m) for learner in cfg.learners for m in range(cfg.n_members(learner))]
+    world = current_world()
+    if world.size > 1 and cfg.jobs > 1:
+        raise CapError(f"jobs={cfg.jobs} worker processes do not combine with a distributed launch of {world.size} processes, "
+                       "which trains each fit with all of them; pass --jobs=1")
     if cfg.jobs == 1 or len(units) == 1:
         for learner, m in units:
             _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, member=m)
@@ -206,9 +221,13 @@ def train_learners(cfg: JobConfig, train, val, run_dir: Path, identity: dict) ->
     (every learner's members) in ``min(jobs, fits)`` worker processes. An error in one worker
     is raised here, as it would be in-process, and stops the others at once (what they wrote is
     kept: a rerun resumes from their last checkpoints); a worker that dies raises
-    :class:`FitWorkerDied` naming the fit and the signal."""
+    :class:`FitWorkerDied` naming the fit and the signal. Under a distributed launch only rank 0
+    gets results (the other ranks train every fit with it and get none)."""
     done: dict[str, dict[int, tuple[list, float, Path]]] = {}
+    main = current_world().is_main
     for learner, m, history, seconds, model_dir in _fits(cfg, train, val, run_dir, identity):
+        if not main:
+            continue
         done.setdefault(learner, {})[m] = (history, seconds, model_dir)
         if len(done[learner]) < cfg.n_members(learner):
             continue

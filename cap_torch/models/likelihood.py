@@ -12,6 +12,9 @@ import torch
 
 from cap_torch import inference
 
+#: The terms of :func:`ca_objective` that are sums over a batch's frames (the others are means).
+SUMMED_TERMS = ("cll_weak", "cll_strong", "n_weak", "n_strong")
+
 
 def affordance_log_lik(*, logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
                        value_weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -115,6 +118,7 @@ def ca_objective(
     fixed_labels: bool = False,
     log_p_x: torch.Tensor | None = None,
     value_weight: torch.Tensor | None = None,
+    n_frames: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative mean objective over contributing frames, and its terms.
 
@@ -123,7 +127,10 @@ def ca_objective(
     label. ``log_p_x (B,)``, the log p(x) of eq. 29, is averaged over the same frames and
     reported, not trained on (the CLL plus it is the LL of eq. 27 / eq. 56). ``value_weight
     (N, K, 2)`` weighs the affordance terms (:func:`affordance_log_lik`). A batch with nothing
-    to learn gives loss 0.
+    to learn gives loss 0. ``n_frames`` (a scalar) replaces the count of contributing frames the
+    objective and ``log_p_x`` are divided by: a share of a larger batch passes that batch's count
+    over the number of shares, so the shares' mean loss is the whole batch's (a mean over the
+    contributing frames of each share would weigh the frames of a share with fewer more).
 
     Returns ``(loss, terms)`` with ``terms`` holding (detached) ``cll_weak`` and ``cll_strong``
     (sums over their frames), ``n_weak``, ``n_strong``, ``log_p_x`` (mean) and ``nll`` ``(K,)``.
@@ -143,7 +150,7 @@ def ca_objective(
     weak = has_aff & ~strong
     used = weak | strong  # (B,)
     zero = torch.zeros((), dtype=per.dtype, device=per.device)
-    n_used = used.sum().clamp_min(1)
+    n_used = used.sum().clamp_min(1) if n_frames is None else n_frames.to(per.dtype)
     objective = torch.where(used, per, zero).sum() / n_used
     terms = {
         "cll_weak": torch.where(weak, per, zero).sum().detach(),

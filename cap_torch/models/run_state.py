@@ -1,21 +1,25 @@
 """What a resumable fit keeps besides its weights (:class:`RunState`), and its checkpoint:
-:func:`restore` loads ``checkpoints/last`` (refusing one of another run) and :func:`save_state`
-writes it atomically."""
+:func:`restore` loads ``checkpoints/last`` (refusing one of another run; with several ranks,
+:func:`restore_everywhere`) and :func:`save_state` writes it atomically."""
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint as ckpt
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
+from cap_torch.models.distributed import World
 
 #: TrainConfig keys that may differ between a run and its resumption.
 _RESUME_FREE = ("device", "num_threads", "eval_batch_size")
@@ -90,3 +94,36 @@ def save_state(last: Path | None, model: CAPModel, optimizer, ema, run: RunState
     """Write ``checkpoints/last`` (atomically: a kill leaves the previous one)."""
     if last is not None:
         ckpt.save_checkpoint(last, model, best_state=run.best_state, training_state=run.as_training_state(optimizer, ema), extra=extra)
+
+
+def _on_cpu(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_on_cpu(v) for v in obj)
+    return obj
+
+
+def restore_everywhere(last: Path | None, model: CAPModel, optimizer, ema, model_cfg: ModelConfig, train_cfg: TrainConfig,
+                       identity: Mapping | None, device, world: World) -> RunState:
+    """:func:`~cap_torch.models.run_state.restore` on rank 0, and its weights, optimizer and
+    weight average sent to the other ranks (which need no copy of the checkpoint); they get the
+    step and clock of the run state, without its best weights (rank 0 alone selects)."""
+    if world.size == 1:
+        return restore(last, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
+
+    def on_main():
+        run = restore(last, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "ema": None if ema is None else ema.state_dict()}
+        return run, _on_cpu(state), dataclasses.replace(run, best_state=None)
+
+    run, state, light = world.first(on_main)
+    if world.is_main:
+        return run
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    if ema is not None:
+        ema.load_state_dict(state["ema"])
+    return light

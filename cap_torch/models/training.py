@@ -30,26 +30,19 @@ from tqdm.auto import tqdm
 from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
-from cap_torch.models import likelihood, ood
+from cap_torch.models import distributed, likelihood, ood
+from cap_torch.models.batches import batch_indices, make_batch, make_shard
 from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation, fusion
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
-from cap_torch.models.encoder import augment
+from cap_torch.models.distributed import World, select_device
 from cap_torch.models.frames import FrameTensors, frame_tensors
-from cap_torch.models.run_state import RunState, make_ema, restore, save_state, selected_model
+from cap_torch.models.run_state import RunState, make_ema, restore_everywhere, save_state, selected_model
 from cap_torch.models.tensorboard import log_evaluation
 
 
 class NonFiniteLoss(CapError):
     """The training loss became NaN or infinite (raised by :func:`update` before the step)."""
-
-
-def select_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise CapError(f"device={name!r} but no GPU is visible; pass --fit.device=cpu")
-    return torch.device(name)
 
 
 def learning_rate(step: int, cfg: TrainConfig) -> float:
@@ -60,30 +53,14 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
 
 
-def batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
-    """Frame indices of batch ``step``: a fresh permutation per epoch, seeded by ``(seed, epoch)``."""
-    b = min(batch_size, n)
-    per_epoch = n // b
-    epoch, j = divmod(step, per_epoch)
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
-    return perm[j * b : (j + 1) * b]
-
-
-def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: int, seed: int, device) -> dict[str, torch.Tensor]:
-    """The augmented batch for ``step`` (augmentation drawn from a generator seeded per step)."""
-    g = torch.Generator().manual_seed(seed * 7_919 + step + 1)
-    pixels = data.images[idx].to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W)
-    return {
-        "pixels": augment(pixels, cfg.augment, g),
-        "affordance": data.affordance[idx].to(device),
-        "affordance_mask": data.mask[idx].to(device),
-        "category": data.category[idx].to(device),
-    }
-
-
 def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *,
            value_weight: torch.Tensor | None = None) -> dict[str, float]:
-    """One optimizer step on ``batch``; returns every loss term as a float."""
+    """One optimizer step on ``batch``; returns every loss term as a float.
+
+    ``model`` may be a :class:`~cap_torch.models.distributed.DataParallel`, which averages the
+    gradients over the ranks: a loss term added here must then be a mean over the batch's frames
+    (equal shares make the ranks' mean the whole batch's), of the weights, or divided by the
+    whole batch's counts as the objective is (``batch["loss_frames"]``)."""
     model.train()
     loss, info = model(batch, value_weight=value_weight)
     if not torch.isfinite(loss):
@@ -205,13 +182,15 @@ class TrainingData:
     value_weight: torch.Tensor | None  # (N, K, 2) fit.balance's weights (likelihood.balance_weights)
 
 
-def training_data(train, val, model_cfg: ModelConfig, train_cfg: TrainConfig, device) -> TrainingData:
+def training_data(train, val, model_cfg: ModelConfig, train_cfg: TrainConfig, device, world: World) -> TrainingData:
     """``train`` and ``val`` (:class:`~cap_torch.data.Frames`) as checked tensors, the labelled
     frames the batches draw from, the training-error subset and the value weights."""
     data = frame_tensors(train, model_cfg)
     used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
     if len(used) < 2:
         raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
+    if len(used) < train_cfg.batch_size:  # batch_indices takes them all
+        distributed.check_batch(len(used), world, frames=len(used))
     vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
     tdata = data
     if 0 < train_cfg.train_eval_frames < len(used):
@@ -234,31 +213,42 @@ class Training:
     run: RunState
     last: Path | None  # checkpoints/last, written every checkpoint_every steps
     extra: dict  # what checkpoints/last stores beside the state: the settings and the run's identity
+    world: World  # the processes training this fit together
+    stepped: torch.nn.Module  # what update() steps: the model, or the model in DataParallel
     t0: float = 0.0  # time.perf_counter() at step 0 (earlier by the time spent before a resume)
 
 
 def start(model_cfg: ModelConfig, train_cfg: TrainConfig, last: Path | None, *, resume: bool, identity: Mapping | None,
-          device) -> Training:
+          device, world: World) -> Training:
     """The model seeded by ``fit.seed``, AdamW, the weight average, and the state of ``last``
-    when ``resume`` and there is one (:func:`~cap_torch.models.run_state.restore`)."""
+    when ``resume`` and there is one (:func:`~cap_torch.models.run_state.restore_everywhere`).
+    With several ranks the BatchNorm statistics are the whole batch's and rank 0 reads ``last``
+    for all."""
     torch.manual_seed(train_cfg.seed)
     model = CAPModel(model_cfg).to(device)
+    if world.size > 1:
+        distributed.sync_batchnorm(model, device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     ema = make_ema(model, train_cfg.ema_decay)
-    run = restore(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity=identity, device=device)
+    run = restore_everywhere(last if resume else None, model, optimizer, ema, model_cfg, train_cfg, identity, device, world)
     extra = {"fit": to_dict(train_cfg), "identity": dict(identity or {})}
-    return Training(model, optimizer, ema, run, last, extra, t0=time.perf_counter() - run.elapsed)
+    stepped = distributed.data_parallel(model, device, world)
+    return Training(model, optimizer, ema, run, last, extra, world, stepped, t0=time.perf_counter() - run.elapsed)
 
 
 def train_step(t: Training, frames: TrainingData, model_cfg: ModelConfig, train_cfg: TrainConfig, device) -> dict[str, float]:
-    """Step ``t.run.step``: its learning rate, its batch, one :func:`update` and the weight
-    average; returns the loss terms. A non-finite loss stops the run in one line."""
+    """Step ``t.run.step``: its learning rate, its batch (this rank's share of it), one
+    :func:`update` and the weight average; returns the whole batch's loss terms. A non-finite
+    loss stops the run in one line."""
     for group in t.optimizer.param_groups:
         group["lr"] = learning_rate(t.run.step, train_cfg)
     idx = frames.used[batch_indices(t.run.step, len(frames.used), train_cfg.batch_size, train_cfg.seed)]
-    batch = make_batch(frames.data, idx, model_cfg, t.run.step, train_cfg.seed, device)
+    if t.world.size == 1:
+        batch = make_batch(frames.data, idx, model_cfg, t.run.step, train_cfg.seed, device)
+    else:
+        batch = make_shard(frames.data, idx, model_cfg, t.run.step, train_cfg.seed, device, t.world)
     try:
-        terms = update(t.model, batch, t.optimizer, train_cfg, value_weight=frames.value_weight)
+        terms = update(t.stepped, batch, t.optimizer, train_cfg, value_weight=frames.value_weight)
     except NonFiniteLoss as exc:
         check_finite(t.model, t.run.step, t.last)  # names the weights when they went first
         kept = f"; the last good checkpoint is kept in {t.last}" if t.last is not None and t.last.exists() else ""
@@ -266,15 +256,15 @@ def train_step(t: Training, frames: TrainingData, model_cfg: ModelConfig, train_
     if t.ema is not None:
         t.ema.update_parameters(t.model)
     t.run.step += 1
-    return terms
+    return distributed.reduce_terms(terms, batch["affordance_mask"], t.world)  # the whole batch's
 
 
 class Progress:
     """What a fit shows while it runs: a progress bar, TensorBoard scalars (the loss terms every
     10 steps, the figures of every evaluation) and the loss terms since the last evaluation."""
 
-    def __init__(self, model_cfg: ModelConfig, train_cfg: TrainConfig, step: int, *, log_dir, show: bool) -> None:
-        self.model_cfg, self.running = model_cfg, {}
+    def __init__(self, model_cfg: ModelConfig, train_cfg: TrainConfig, step: int, *, log_dir, show: bool, keep: bool = True) -> None:
+        self.model_cfg, self.running, self.keep = model_cfg, {}, keep  # keep: the loss terms go into the history
         self.writer = None
         if log_dir is not None:
             from torch.utils.tensorboard import SummaryWriter
@@ -285,7 +275,8 @@ class Progress:
     def stepped(self, terms: dict[str, float], step: int, lr: float) -> None:
         self.bar.update(1)
         for k, v in terms.items():
-            self.running.setdefault(k, []).append(v)
+            if self.keep:
+                self.running.setdefault(k, []).append(v)
         if self.writer is not None and step % 10 == 0:
             for k, v in terms.items():
                 self.writer.add_scalar(f"train/{k}", v, step)
@@ -306,23 +297,31 @@ class Progress:
 def evaluate_and_save(t: Training, frames: TrainingData, shown: Progress, select_by: SelectBy, train_cfg: TrainConfig) -> None:
     """The cadence after a step: evaluate and select every ``eval_every`` steps, write
     ``checkpoints/last`` every ``checkpoint_every`` steps, both at the last step; weights that
-    went non-finite are never evaluated or saved."""
+    went non-finite are never evaluated or saved. Rank 0 alone evaluates and writes; the other
+    ranks wait for it in the next step's collectives."""
     at_end = t.run.step == train_cfg.steps
     if t.run.step % train_cfg.eval_every == 0 or at_end:
         check_finite(t.model, t.run.step, t.last)
-        record, ev = evaluate_and_select(selected_model(t.model, t.ema), frames.tdata, frames.vdata, t.run, select_by,
-                                         shown.running, time.perf_counter() - t.t0, train_cfg.eval_batch_size)
-        shown.evaluated(record, ev, t.run.step)
+        if t.world.is_main:
+            record, ev = evaluate_and_select(selected_model(t.model, t.ema), frames.tdata, frames.vdata, t.run, select_by,
+                                             shown.running, time.perf_counter() - t.t0, train_cfg.eval_batch_size)
+            shown.evaluated(record, ev, t.run.step)
     if t.run.step % train_cfg.checkpoint_every == 0 or at_end:
         check_finite(t.model, t.run.step, t.last)
         t.run.elapsed = time.perf_counter() - t.t0
-        save_state(t.last, t.model, t.optimizer, t.ema, t.run, t.extra)
+        if t.world.is_main:
+            save_state(t.last, t.model, t.optimizer, t.ema, t.run, t.extra)
 
 
 def finish(t: Training, frames: TrainingData, model_cfg: ModelConfig, train_cfg: TrainConfig) -> tuple[CAPModel, list[dict]]:
-    """The selected weights back in the model, calibrated (:func:`calibrate`), in eval mode."""
-    t.model.load_state_dict(t.run.best_state)
-    calibrate(t.model, frames.data, frames.vdata, model_cfg, train_cfg)
+    """The selected weights back in the model, calibrated (:func:`calibrate`), in eval mode,
+    with plain BatchNorm again. Ranks other than 0 return their last weights, uncalibrated, and
+    no history: rank 0's model is the fit's."""
+    if t.world.size > 1:
+        distributed.plain_batchnorm(t.model)
+    if t.world.is_main:
+        t.model.load_state_dict(t.run.best_state)
+        calibrate(t.model, frames.data, frames.vdata, model_cfg, train_cfg)
     return t.model.eval(), t.run.history
 
 
@@ -347,17 +346,26 @@ def fit(
     Returns the selected model in eval mode and the history: one dict per evaluation with the
     step, the elapsed seconds, the mean training loss terms since the last evaluation, and
     ``train/...`` and ``val/...`` errors.
+
+    In a ``torch.distributed`` process group of several ranks (``torchrun``, ``accelerate
+    launch``: :mod:`cap_torch.models.distributed`) the fit is data-parallel: ``fit.batch_size``
+    frames per step over all ranks, each rank training on its share; rank 0 alone reads and
+    writes ``checkpoint_dir`` and ``log_dir``, evaluates and shows progress, and its returned
+    model is the fit's (the others return their last weights and no history).
     """
+    world = distributed.current()
+    distributed.check_batch(train_cfg.batch_size, world)
     if train_cfg.num_threads:
         torch.set_num_threads(train_cfg.num_threads)
-    device = select_device(train_cfg.device)
+    device = select_device(train_cfg.device, world)
     if model_cfg.image_size == 0:
         model_cfg = dataclasses.replace(model_cfg, image_size=int(np.asarray(train.images).shape[1]))
-    frames = training_data(train, val, model_cfg, train_cfg, device)
+    frames = training_data(train, val, model_cfg, train_cfg, device, world)
     select_by = SelectBy(train_cfg.select_by if frames.vdata is not None or train_cfg.select_by != "val" else "train")
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
-    t = start(model_cfg, train_cfg, last, resume=resume, identity=identity, device=device)
-    shown = Progress(model_cfg, train_cfg, t.run.step, log_dir=log_dir, show=progress)
+    t = start(model_cfg, train_cfg, last, resume=resume, identity=identity, device=device, world=world)
+    shown = Progress(model_cfg, train_cfg, t.run.step, log_dir=log_dir if world.is_main else None,
+                     show=progress and world.is_main, keep=world.is_main)
     while t.run.step < train_cfg.steps:
         shown.stepped(train_step(t, frames, model_cfg, train_cfg, device), t.run.step, t.optimizer.param_groups[0]["lr"])
         evaluate_and_save(t, frames, shown, select_by, train_cfg)
