@@ -31,7 +31,7 @@ def _augment_generator(seed: int, step: int) -> torch.Generator:
 def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: int, seed: int, device) -> dict[str, torch.Tensor]:
     """The augmented batch for ``step`` (augmentation drawn from a generator seeded per step)."""
     g = _augment_generator(seed, step)
-    pixels = data.images[idx].to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W)
+    pixels = torch.as_tensor(data.images[idx]).to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W)
     return {
         "pixels": augment(pixels, cfg.augment, g),
         "affordance": data.affordance[idx].to(device),
@@ -48,7 +48,7 @@ def make_shard(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     draws = augment_draws(len(idx), cfg.augment, _augment_generator(seed, step))
     share = world.share(len(idx))
     mine = idx[share]
-    pixels = data.images[mine].to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B / N, 3, H, W)
+    pixels = torch.as_tensor(data.images[mine]).to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B / N, 3, H, W)
     return {
         "pixels": apply_augment(pixels, cfg.augment, {k: v[share] for k, v in draws.items()}),
         "affordance": data.affordance[mine].to(device),

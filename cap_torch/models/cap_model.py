@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from cap_torch.atomic import brief
+from cap_torch.data.mapped import MappedImages
 from cap_torch.errors import CapError
 from cap_torch.models import checkpoint, likelihood, ood, weights
 from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads, grown_head
@@ -183,7 +184,7 @@ class CAPModel(nn.Module):
 
     def _batched(self, images, fn, batch_size: int):
         size = self.config.image_size
-        if not isinstance(images, (np.ndarray, torch.Tensor)):
+        if not isinstance(images, (np.ndarray, torch.Tensor, MappedImages)):
             images = np.asarray(images)
         if images.ndim == 3 and images.dtype in (np.uint8, torch.uint8):
             images = images[None]  # one frame (H, W, 3)

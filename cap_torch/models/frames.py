@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cap_torch.data.mapped import MappedImages
 from cap_torch.errors import CapError
 from cap_torch.models.config import ModelConfig
 
@@ -18,7 +19,7 @@ from cap_torch.models.config import ModelConfig
 class FrameTensors:
     """What the model needs from :class:`cap_torch.data.Frames`, columns in model order."""
 
-    images: torch.Tensor  # (F, H, W, 3) uint8
+    images: torch.Tensor | MappedImages  # (F, H, W, 3) uint8 (mapped: read on indexing, as NumPy)
     affordance: torch.Tensor  # (F, K) float, observed outcomes
     mask: torch.Tensor  # (F, K) bool
     category: torch.Tensor  # (F,) long, model category index or -1
@@ -32,7 +33,9 @@ class FrameTensors:
 
     def subset(self, idx: torch.Tensor) -> FrameTensors:
         """The frames at indices ``idx``."""
-        return FrameTensors(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
+        out = {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "images"}
+        images = self.images.take(idx.numpy()) if isinstance(self.images, MappedImages) else self.images[idx]
+        return FrameTensors(images=images, **out)
 
 
 def _category_map(names, model_names) -> np.ndarray:
@@ -65,7 +68,7 @@ def _check_labels(frames, cols, aff, mask, gt) -> None:
 
 def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     """Pick the model's affordance columns and category slots out of ``frames``, checked."""
-    imgs = np.asarray(frames.images)
+    imgs = frames.images if isinstance(frames.images, MappedImages) else np.asarray(frames.images)
     if imgs.ndim != 4 or imgs.shape[1:] != (cfg.image_size, cfg.image_size, 3) or imgs.dtype != np.uint8:
         raise CapError(
             f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
@@ -85,7 +88,7 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
         raise CapError("dataset has NaN or infinite observed affordance values; record it again")
     _check_labels(frames, cols, aff, mask, gt)
     return FrameTensors(
-        images=torch.from_numpy(np.ascontiguousarray(imgs)),
+        images=imgs if isinstance(imgs, MappedImages) else torch.from_numpy(np.ascontiguousarray(imgs)),
         affordance=torch.from_numpy(np.where(mask, aff, 0.0).astype(np.float32)),
         mask=torch.from_numpy(mask),
         category=torch.from_numpy(cmap[np.asarray(frames.category, dtype=np.int64)]),

@@ -359,7 +359,7 @@ def fit(
         torch.set_num_threads(train_cfg.num_threads)
     device = select_device(train_cfg.device, world)
     if model_cfg.image_size == 0:
-        model_cfg = dataclasses.replace(model_cfg, image_size=int(np.asarray(train.images).shape[1]))
+        model_cfg = dataclasses.replace(model_cfg, image_size=int(train.images.shape[1]))
     frames = training_data(train, val, model_cfg, train_cfg, device, world)
     select_by = SelectBy(train_cfg.select_by if frames.vdata is not None or train_cfg.select_by != "val" else "train")
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None
