@@ -154,7 +154,7 @@ def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
         "## What dataset-quality validators will warn about",
         "",
         "The episodes are scripted experiments for learning affordances and categories from images, not "
-        "demonstrations for imitation; three warnings are expected:",
+        "demonstrations for imitation; these warnings are expected:",
         "",
         f"- constant actions: `action` is the scripted velocity command (straight drives at {cfg.speed} m/s, "
         f"point turns at {cfg.turn_rate} rad/s, standing still), so most frames repeat the previous frame's action;",
@@ -162,5 +162,11 @@ def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
         "action chunks of some policies (ACT's default chunk_size is 100);",
         "- near-duplicate episodes: episodes of one category follow the same script and differ in the object "
         "instance, start pose, camera pitch and pixel noise; split by object (`cap_torch.data.split_by_object`), "
-        "never by frame or episode.",
+        "never by frame or episode;",
+        "- extreme values of `observation.state[4]`, the lateral speed: the wheeled base does not move sideways, so "
+        "it is 0 on almost every frame and the standard deviation is tiny; the few frames where a push or a contact "
+        "makes the base slide lie more than 10 standard deviations out (a real reading, not a glitch);",
+        "- abnormally short episodes: an episode's length is its approach (the robot starts "
+        f"{cfg.start_distance[0]:g}-{cfg.start_distance[1]:g} m from the experiment spot) plus its experiments, so an approach from a near start, or an object whose probes end early, makes an "
+        "episode about three standard deviations shorter than the mean; nothing is missing from it.",
     ]
