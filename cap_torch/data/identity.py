@@ -1,4 +1,5 @@
-"""What makes a dataset this dataset: :func:`dataset_identity`, the fingerprint a run is resumed on."""
+"""What makes a dataset this dataset: :func:`dataset_identity`, the fingerprint that resuming a run
+checks (``train.run_identity``) and an extended model's card names."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Importing this module sets ``HF_HUB_OFFLINE`` and ``HF_DATASETS_OFFLINE`` unless they are set
 already; :func:`datasets_cache` sends the copy ``datasets`` makes of a dataset to a folder that is
-removed afterwards.
+removed afterwards, and :func:`_quiet_datasets` turns its progress bars off.
 """
 
 from __future__ import annotations
