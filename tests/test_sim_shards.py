@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+import cap_torch.sim.merge as merge
 import cap_torch.sim.record as rec
 from cap_torch.config import load_config
 from cap_torch.data import datasets_cache, load_frames
@@ -288,7 +289,7 @@ def test_a_failed_merge_leaves_nothing(recorded, tmp_path, monkeypatch):
     def disk_full(root):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(rec, "renumber_episode_stats", disk_full)  # after lerobot has written everything
+    monkeypatch.setattr(merge, "renumber_episode_stats", disk_full)  # after lerobot has written everything
     with pytest.raises(CapError, match=r"the disk is full .*nothing at .* was changed; free some space and merge again"):
         merge_shards(tmp_path / "ds", shards)
     assert not any(tmp_path.iterdir())
