@@ -132,21 +132,29 @@ def _check_files(root: Path, info: dict) -> list[str]:
     if not paths:
         raise CapError(f"dataset at {root} has no parquet files under data/; {again}")
     keys = [k for k, spec in feats.items() if spec["dtype"] != "video"]
-    tables = [_read_parquet(p, again) for p in paths]
-    for p, t in zip(paths, tables):
+    numeric = [k for k in keys if feats[k]["dtype"] != "image"]
+    where = f"dataset at {root}"
+    parts, first = [], None
+    n = 0
+    for p in paths:  # one file at a time: the images of a large dataset never sit in memory together
+        t = _read_parquet(p, again)
         lost = [k for k in keys if k not in t.column_names]
         if lost:
             raise CapError(f"{p} has no column(s) {lost} although meta/info.json lists them; {again}")
-    try:
-        table = pa.concat_tables([t.select(keys) for t in tables], promote_options="none")
-    except (pa.ArrowException, ValueError) as exc:
-        raise CapError(f"the parquet files under {root / 'data'} do not share one schema ({brief(exc, 120)}); {again}") from None
-    n = table.num_rows
+        t = t.select(keys)
+        if first is None:
+            first = t.schema
+        elif not t.schema.equals(first):
+            raise CapError(f"the parquet files under {root / 'data'} do not share one schema ({p.name} differs from "
+                           f"{paths[0].name}); {again}")
+        if schema.IMAGE in keys:
+            _embedded_images(t.column(schema.IMAGE), where, first=n)
+        parts.append(t.select(numeric))
+        n += t.num_rows
     if n != info["total_frames"]:
         raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
-    where = f"dataset at {root}"
-    cols = {k: _column(table, k, feats[k], n, where) for k in keys if feats[k]["dtype"] != "image"}
-    _embedded_images(table.column(schema.IMAGE), where)
+    table = pa.concat_tables(parts)
+    cols = {k: _column(table, k, feats[k], n, where) for k in numeric}
     names = _names(feats[schema.AFFORDANCE], schema.AFFORDANCES, where)
     categories = _names(feats[schema.CATEGORY], schema.CATEGORIES, where)
     for key in (schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.GT_AFFORDANCE):
@@ -242,8 +250,9 @@ def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
     return names
 
 
-def _embedded_images(column, where: str):
-    """The ``bytes`` field of a parquet column of PNG structs (``{bytes, path}``), every frame's present."""
+def _embedded_images(column, where: str, first: int = 0):
+    """The ``bytes`` field of a parquet column of PNG structs (``{bytes, path}``), every frame's
+    present (errors count frames from ``first``)."""
     import pyarrow as pa
 
     col = column.combine_chunks()
@@ -252,7 +261,7 @@ def _embedded_images(column, where: str):
     data = col.field("bytes")
     if data.null_count or col.null_count:
         i = int(np.flatnonzero(np.asarray(data.is_null().to_numpy(zero_copy_only=False)) | np.asarray(col.is_null().to_numpy(zero_copy_only=False)))[0])
-        raise CapError(f"{where}: frame {i} has no embedded image (recorded by another tool?)")
+        raise CapError(f"{where}: frame {first + i} has no embedded image (recorded by another tool?)")
     return data
 
 
