@@ -16,8 +16,8 @@ the first's PID), and a checkpoint resumes only the same run: same settings, sam
 content, same split (:func:`run_identity`). A missing dataset is recorded first with
 ``--record-missing`` (the preset's ``[sim]`` table); without it the error gives the command.
 
-Under ``torchrun --nproc_per_node N train.py ...`` or ``accelerate launch --num_processes N
-train.py ...`` every fit is data-parallel over the N processes, one fit after another
+Under ``torchrun --nproc_per_node N train.py ...`` or ``accelerate launch --multi_gpu
+--num_processes N train.py ...`` every fit is data-parallel over the N processes, one after another
 (``fit.batch_size`` frames per step in all, a multiple of N; ``jobs`` is 1): rank 0 holds the
 run folder, writes every file and prints, the others train with it
 (:mod:`cap_torch.models.distributed`).
@@ -237,6 +237,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 def check_new_or_resumed(cfg: JobConfig, run_dir: Path) -> None:
+    """Refuse to start a new run (``--resume=false``) in a folder that holds one."""
     if run_dir.exists() and not cfg.resume and any(run_dir.iterdir()):
         raise CapError(f"{run_dir} already holds a run; pass --resume=true to continue it or choose another --name")
 
@@ -248,6 +249,7 @@ def run(cfg: JobConfig, run_dir: Path) -> None:
     world.first(lambda: check_new_or_resumed(cfg, run_dir))
     # 2. data
     identity = run_identity(cfg)
+    world.agree(identity["dataset_sha256"], f"dataset at {cfg.dataset} (sha256)")
     train, val, test = load_splits(cfg)
     if len(test) == 0:
         if world.is_main:

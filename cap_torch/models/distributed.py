@@ -1,7 +1,8 @@
 """Data-parallel training of one fit over the processes of a distributed launch.
 
-``torchrun --nproc_per_node N train.py ...`` and ``accelerate launch --num_processes N train.py ...``
-start N processes and give each ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and
+``torchrun --nproc_per_node N train.py ...`` and ``accelerate launch --multi_gpu --num_processes N
+train.py ...`` (``--multi_gpu`` on CPUs too: without it accelerate starts one process when no GPU
+is visible) start N processes and give each ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and
 ``MASTER_PORT``; :func:`launched` joins them in a ``torch.distributed`` process group (gloo for
 CPU fits, NCCL for CUDA ones). :func:`cap_torch.models.training.fit` trains data-parallel
 whenever a group of more than one process is initialised, and its result is the one process's
@@ -63,6 +64,17 @@ class World:
         """Wait until every rank is here."""
         if self.size > 1:
             dist.barrier()
+
+    def agree(self, value, what: str) -> None:
+        """Refuse, on every rank, ranks that hold different ``value``s (``what`` says of what)."""
+        if self.size == 1:
+            return
+        values: list = [None] * self.size
+        dist.all_gather_object(values, value)
+        other = next((r for r, v in enumerate(values) if v != values[0]), None)
+        if other is not None:
+            raise CapError(f"rank {other} has another {what} than rank 0 ({values[other]!r}, not {values[0]!r}); "
+                           "give every machine of the launch the same copy")
 
     def first(self, fn: Callable[[], T]) -> T:
         """``fn()`` run on rank 0 alone and its (picklable) result on every rank; a
