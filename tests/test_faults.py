@@ -801,6 +801,33 @@ def test_kill_9_during_training_then_resume_is_identical(tiny_dataset, tmp_path,
         assert hidden_siblings(tmp_path / "killed" / "smoke" / sub) == []
 
 
+def _torchrun_train(*args):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    return subprocess.Popen([str(torchrun), "--standalone", "--nproc_per_node", "2", str(ROOT / "train.py"), *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+@pytest.mark.faults_slow
+@pytest.mark.parametrize("delay", [8.0, 14.0])
+def test_kill_9_of_a_torchrun_job_then_resume_is_identical(tiny_dataset, tmp_path, delay):
+    args = ["--config", "smoke", "--learners=ca_full", "--fit.checkpoint_every=2", "--fit.num_threads=1", f"--dataset={tiny_dataset}"]
+    ref = _torchrun_train(*args, f"--out_dir={tmp_path / 'ref'}")
+    assert ref.wait(timeout=600) == 0, ref.stderr.read()
+    p = _torchrun_train(*args, f"--out_dir={tmp_path / 'killed'}")
+    time.sleep(delay)
+    os.killpg(p.pid, signal.SIGKILL)  # the launcher and both of its processes
+    p.wait()
+    again = _torchrun_train(*args, f"--out_dir={tmp_path / 'killed'}")
+    assert again.wait(timeout=600) == 0, again.stderr.read()
+    a = json.loads((tmp_path / "ref" / "smoke" / "eval.json").read_text())["results"]["ca_full"]["test"]
+    b = json.loads((tmp_path / "killed" / "smoke" / "eval.json").read_text())["results"]["ca_full"]["test"]
+    assert a == b
+    assert (tmp_path / "killed" / "smoke" / "model" / "model.safetensors").read_bytes() == \
+        (tmp_path / "ref" / "smoke" / "model" / "model.safetensors").read_bytes()
+    for sub in ("model", "checkpoints/last"):
+        assert hidden_siblings(tmp_path / "killed" / "smoke" / sub) == []
+
+
 @pytest.mark.faults_slow
 def test_two_train_runs_with_one_name_at_once(tiny_dataset, tmp_path):
     args = ["--config", "smoke", "--learners=ca_full", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}"]
