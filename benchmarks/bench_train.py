@@ -2,6 +2,7 @@
 (200 per category, from the training objects), half of them with category labels.
 
     .venv/bin/python benchmarks/bench_train.py [--dataset DIR] [--config default] [--key=value ...]
+    .venv/bin/python benchmarks/bench_train.py --processes 1 2 [--timed-steps 30] [--threads 2]
 
 Without ``--dataset`` the frames are synthetic (cap_torch.models.synthetic, 64x64). With it, the
 labelled frames of ``DIR`` are split by object as ``train.py`` splits them; the 1,400 training
@@ -9,6 +10,11 @@ frames are drawn from the training objects (frames with the most measured afford
 and validation uses every labelled frame of the validation objects. Prints the median step time
 (one ``update`` with its batch), the training throughput of the whole run, the validation errors
 of the selected model and the wall time at which its step was reached.
+
+``--processes 1 2`` instead times the training steps of one fit (batch, augmentation, update,
+weight average; no evaluation) trained data-parallel by 1 and by 2 processes under ``torchrun``,
+with the same effective batch and ``--threads`` CPU threads in all (1 process x 2 threads
+against 2 processes x 1 thread), in turn, twice each, and prints the median frames/s side by side.
 """
 
 from __future__ import annotations
@@ -19,8 +25,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import re  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -108,13 +118,62 @@ def matmul_bound(threads: int, n: int = 1024) -> float:
     return 2 * n**3 / s
 
 
+def timed_steps(train, val, model_cfg, fit_cfg, steps: int) -> None:
+    """In each process of a launch: ``steps`` training steps of one fit after 3 untimed ones,
+    between barriers; rank 0 prints the frames/s of the whole launch."""
+    from cap_torch.models.distributed import launched
+
+    with launched("cpu") as world:
+        frames = training.training_data(train, val, model_cfg, fit_cfg, "cpu", world)
+        t = training.start(model_cfg, fit_cfg, None, resume=False, identity=None, device=torch.device("cpu"), world=world)
+        for _ in range(3):
+            training.train_step(t, frames, model_cfg, fit_cfg, "cpu")
+        world.barrier()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            training.train_step(t, frames, model_cfg, fit_cfg, "cpu")
+        world.barrier()
+        if world.is_main:
+            print(f"timed: {steps * fit_cfg.batch_size / (time.perf_counter() - t0):.1f} frames/s")
+
+
+def compare_processes(args, overrides: list[str]) -> None:
+    """Frames/s of one fit's training steps in each of ``args.processes`` processes (torchrun),
+    ``args.threads`` threads in all, twice each in turn (ABAB), medians side by side."""
+    torchrun = Path(sys.executable).with_name("torchrun")
+    fps: dict[int, list[float]] = {p: [] for p in args.processes}
+    for _ in range(2):
+        for p in args.processes:
+            threads = max(1, args.threads // p)
+            cmd = [str(torchrun), "--standalone", "--nproc_per_node", str(p), __file__, "--config", args.config,
+                   "--timed-steps", str(args.timed_steps), "--threads", str(threads), "--worker", *overrides,
+                   *(["--dataset", args.dataset] if args.dataset else [])]
+            out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+            found = re.search(r"timed: ([0-9.]+) frames/s", out.stdout)
+            if out.returncode or not found:
+                raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+            fps[p].append(float(found.group(1)))
+    print(f"{args.timed_steps} training steps of one fit, effective batch as configured, {args.threads} CPU threads in all; "
+          f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    base = statistics.median(fps[args.processes[0]])
+    for p, runs in fps.items():
+        threads = max(1, args.threads // p)
+        print(f"  {p} process(es) x {threads} thread(s): {statistics.median(runs):.0f} frames/s "
+              f"({statistics.median(runs) / base:.2f}x; runs: {', '.join(f'{x:.0f}' for x in runs)})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", default=None)
     ap.add_argument("--config", default="default")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--compare", action="store_true", help="also time other batch sizes and memory formats side by side")
+    ap.add_argument("--processes", type=int, nargs="+", help="time one fit's steps data-parallel over each number of processes")
+    ap.add_argument("--timed-steps", type=int, default=30, help="steps timed per run with --processes")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one process of a --processes run
     args, overrides = ap.parse_known_args()
+    if args.processes:
+        return compare_processes(args, overrides)
     cfg = load_config(JobConfig, "train", args.config, overrides)
     torch.set_num_threads(args.threads)
     model_cfg = dataclasses.replace(cfg.model, learner="ca_full")
@@ -133,6 +192,8 @@ def main() -> None:
     if model_cfg.image_size == 0:
         model_cfg = dataclasses.replace(model_cfg, image_size=int(train.images.shape[1]))
     fit_cfg = dataclasses.replace(cfg.fit, num_threads=args.threads, device="cpu")
+    if args.worker:
+        return timed_steps(train, val, model_cfg, fit_cfg, args.timed_steps)
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"data: {source}; {len(train)} training frames ({int((train.category >= 0).sum())} with category labels), "
           f"{len(val)} validation frames; torch threads: {args.threads}; load average before: {load}")
