@@ -273,7 +273,8 @@ def test_a_launch_without_a_rendezvous_address_is_one_line(monkeypatch):
 
 @pytest.mark.slow
 def test_train_py_under_torchrun_writes_one_run_from_rank_0(tmp_path):
-    from cap_torch.classic.synthetic import record_synthetic_dataset
+    from synthetic_dataset import record_synthetic_dataset
+
     from cap_torch.models import load_pretrained
 
     ds = record_synthetic_dataset(tmp_path / "ds", objects_per_category=2, frames_per_object=4, size=16)
