@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from cap_torch import features as ft
 from cap_torch.data import DatasetWriter
@@ -56,6 +57,25 @@ def train_main():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod.main
+
+
+SERIAL = ("--config", "smoke", "--fit.num_threads=1", "--jobs=1")
+
+
+@pytest.fixture(scope="session")
+def serial_run(tiny_dataset, tmp_path_factory):
+    """The smoke preset's three learners trained one after another, with one thread, in this
+    process: the reference the worker-process and the pooled runs are compared with (only read)."""
+    spec = importlib.util.spec_from_file_location("train_script_serial", ROOT / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path_factory.mktemp("serial")
+    threads = torch.get_num_threads()
+    try:
+        assert run_cli(mod.main, [*SERIAL, f"--dataset={tiny_dataset}", f"--out_dir={out}"]) == 0
+    finally:
+        torch.set_num_threads(threads)  # fit.num_threads=1 set it for the whole process
+    return out / "smoke"
 
 
 @pytest.fixture
@@ -121,13 +141,12 @@ def test_bad_overrides_and_changed_config_keep_the_run(tiny_dataset, tmp_path, r
     assert (tmp_path / "smoke" / "model" / "model.safetensors").read_bytes() == weights
 
 
-def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_dataset, tmp_path):
+def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_dataset, tmp_path, serial_run, run_inproc):
     # each learner's fit is seeded by fit.seed alone; one thread in either case, so the same sums
     args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--fit.num_threads=1"]
-    serial = run_train(*args, f"--out_dir={tmp_path / 'serial'}", "--jobs=1")
-    parallel = run_train(*args, f"--out_dir={tmp_path / 'parallel'}", "--jobs=2")
-    assert serial.returncode == 0 and parallel.returncode == 0, serial.stderr + parallel.stderr
-    a = json.loads((tmp_path / "serial" / "smoke" / "eval.json").read_text())["results"]
+    parallel = run_inproc(*args, f"--out_dir={tmp_path / 'parallel'}", "--jobs=2")  # the fits in spawned workers
+    assert parallel.returncode == 0, parallel.stderr
+    a = json.loads((serial_run / "eval.json").read_text())["results"]
     b = json.loads((tmp_path / "parallel" / "smoke" / "eval.json").read_text())["results"]
     assert list(b) == ["ca_full", "ca_chain", "dp"]  # the config's order, whichever worker finished first
     for learner in a:
@@ -135,7 +154,7 @@ def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_datase
         assert [h.get("val/error/average") for h in b[learner]["history"]] == [h.get("val/error/average") for h in a[learner]["history"]]
     for sub in ("model", "ca_chain/model", "dp/model"):
         assert (tmp_path / "parallel" / "smoke" / sub / "model.safetensors").read_bytes() == \
-            (tmp_path / "serial" / "smoke" / sub / "model.safetensors").read_bytes()
+            (serial_run / sub / "model.safetensors").read_bytes()
     assert list((tmp_path / "parallel" / "smoke" / "tb" / "dp").glob("events.out.tfevents.*"))
 
 
@@ -151,20 +170,20 @@ def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_
     assert "error: training diverged at step" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp_path):
+def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp_path, serial_run, run_inproc, capsys):
     from cap_torch.models import CAPEnsemble, load_pretrained
     from cap_torch.models.ensemble import calibrate
     from cap_torch.models.training import frame_tensors, score
 
     args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--learners=ca_full,dp", "--fit.num_threads=1"]
-    single = run_train(*args, f"--out_dir={tmp_path / 'single'}", "--jobs=1")
-    pooled = run_train(*args, f"--out_dir={tmp_path / 'pooled'}", "--jobs=2", "--members.ca_full=2")
-    assert single.returncode == 0 and pooled.returncode == 0, single.stderr + pooled.stderr
+    pooled = run_inproc(*args, f"--out_dir={tmp_path / 'pooled'}", "--jobs=2", "--members.ca_full=2")
+    assert pooled.returncode == 0, pooled.stderr
     run = tmp_path / "pooled" / "smoke"
     assert (run / "model" / "ensemble.json").is_file() and (run / "model" / "model.onnx").is_file()
-    # member 0 is the single fit (seed fit.seed); member 1 is seeded fit.seed + 1000
+    # member 0 is the single fit (seed fit.seed; the same whichever other learners train); member 1
+    # is seeded fit.seed + 1000
     assert (run / "members" / "member0" / "model" / "model.safetensors").read_bytes() == \
-        (tmp_path / "single" / "smoke" / "model" / "model.safetensors").read_bytes()
+        (serial_run / "model" / "model.safetensors").read_bytes()
     assert json.loads((run / "members" / "member1" / "model" / "config.json").read_text())["fit"]["seed"] == 1000
     assert list((run / "tb" / "ca_full-member1").glob("events.out.tfevents.*"))
     results = json.loads((run / "eval.json").read_text())["results"]
@@ -182,9 +201,11 @@ def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp
     again = score(ens, frame_tensors(test, ens.config))
     assert again == pytest.approx(results["ca_full"]["test"], nan_ok=True)
     assert isinstance(load_pretrained(run / "model"), CAPEnsemble)
-    pred = subprocess.run([sys.executable, "-m", "cap_torch.predict", str(run / "model"), str(tiny_dataset), "--per-episode", "--limit", "2"],
-                          capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert pred.returncode == 0 and pred.stdout.count("episode") == 2, pred.stderr
+    from cap_torch.predict import main as predict
+
+    rc = run_cli(predict, [str(run / "model"), str(tiny_dataset), "--per-episode", "--limit", "2"])
+    pred = capsys.readouterr()
+    assert rc == 0 and pred.out.count("episode") == 2, pred.err
 
 
 @pytest.mark.parametrize("value, message", [
