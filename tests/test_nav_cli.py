@@ -81,6 +81,7 @@ def test_world_without_a_path_is_a_reported_failure_not_a_hang():
 def test_seeded_worlds_are_the_same_in_every_interpreter():
     code = ("from cap_torch.nav.config import WorldConfig; from cap_torch.nav.world import make_world; "
             "w = make_world(WorldConfig(layout='grass'), 3); print(int(w.terrain.astype(int).sum()), w.goal)")
-    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                           env={**os.environ, "PYTHONHASHSEED": h}).stdout for h in ("1", "2")}
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONHASHSEED": h}) for h in ("1", "2")]  # both at once
+    outs = {p.communicate(timeout=60)[0] for p in procs}
     assert len(outs) == 1 and outs.pop().strip()

@@ -165,14 +165,18 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_cli_bad_input_prints_one_line(recorded, tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
     out0, _, frames0 = recorded
-    for args, fragment in [
+    cases = [
         (("record", "--out", str(out0), "--episodes", "1"), "already exists"),
         (("record", "--out", str(tmp_path / "x"), "--categories=box,sofa"), "'sofa'"),
-        (("record", "--out", str(tmp_path / "x"), "--ranges={\"box\": {\"mass\": [3, 1]}}"), "impossible"),
+        (("record", "--out", str(tmp_path / "y"), "--ranges={\"box\": {\"mass\": [3, 1]}}"), "impossible"),
         (("show", str(tmp_path / "missing")), "no dataset"),
-    ]:
-        res = _cli(*args)
+    ]
+    with ThreadPoolExecutor(max_workers=2) as pool:  # mostly interpreter start-up: two at a time
+        done = list(pool.map(lambda case: _cli(*case[0]), cases))
+    for (args, fragment), res in zip(cases, done):
         assert res.returncode == 2, (args, res.stderr)
         lines = res.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:") and fragment in lines[0], res.stderr
