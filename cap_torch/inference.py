@@ -122,7 +122,7 @@ def joint_map(log_post, logits, batch_size: int = 512) -> tuple[torch.Tensor, to
 
 
 def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float = 0.0, affordance_prior=None,
-                affordance_correlation: float = 1.0):
+                affordance_correlation: float = 1.0, attention=None):
     """One prediction per object track from the frames that show it (beyond the frame-by-frame
     prediction of section 5.6).
 
@@ -158,6 +158,12 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     sees the cue moves the object's prediction by its own confidence. ``affordance_correlation``
     ``rho_a = 1`` is the weighted average above, exactly (the default).
 
+    ``attention (B, K)`` or ``(B,)``, unnormalised log-weights of the frames (a model's bag
+    attention, :mod:`cap_torch.models.bags`), makes some frames count more than others in the
+    affordance fusion: within each track they become reliabilities
+    ``r_tk = n softmax_t(attention)_tk`` (n the track's frames, so they average 1), and every
+    ``q_tc`` above is ``q_tc r_tk``, in the sums and in ``n_c``. Equal scores are today's fusion.
+
     ``log_post (B, N)``, ``logits (B, N, K)``, ``track (B,)`` integer ids, ``log_prior (N,)``
     (default uniform). Returns ``(tracks (G,), log_post (G, N), logits (G, N, K))`` with the
     tracks in ascending id order.
@@ -176,19 +182,62 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     evidence = torch.zeros(g, n, dtype=log_post.dtype).index_add_(0, inverse, log_post - lp)  # (G, N)
     fused_post = torch.log_softmax(lp + w[:, None] * evidence, dim=1)  # (G, N)
     q = log_post.exp() + 1e-12  # (B, N)
+    if attention is not None:
+        return _fuse_attended(logits, q, inverse, counts, fused_post, ids, attention, affordance_prior, affordance_correlation)
     if affordance_prior is None or affordance_correlation == 1.0:
         num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
         den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
         return ids, fused_post, num / den.unsqueeze(-1)
+    prior = _affordance_prior(affordance_prior, affordance_correlation, logits)
+    evidence = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * (logits - prior))  # (G, N, K)
+    n_c = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
+    w_c = 1.0 / (1.0 + affordance_correlation * (n_c - 1.0))  # (G, N)
+    return ids, fused_post, prior + w_c.unsqueeze(-1) * evidence
+
+
+def _affordance_prior(affordance_prior, affordance_correlation: float, logits: torch.Tensor) -> torch.Tensor:
+    """``affordance_prior`` as an ``(N, K)`` tensor of the logits' dtype, checked with its correlation."""
     if not 0.0 <= affordance_correlation <= 1.0:
         raise CapError(f"affordance_correlation={affordance_correlation!r} must be in [0, 1]")
     prior = torch.as_tensor(affordance_prior, dtype=logits.dtype)
     if prior.shape != logits.shape[1:]:
         raise CapError(f"affordance_prior must be (N, K) = {tuple(logits.shape[1:])}, got {tuple(prior.shape)}")
-    evidence = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * (logits - prior))  # (G, N, K)
-    n_c = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
-    w_c = 1.0 / (1.0 + affordance_correlation * (n_c - 1.0))  # (G, N)
-    return ids, fused_post, prior + w_c.unsqueeze(-1) * evidence
+    return prior
+
+
+def track_reliability(attention, inverse: torch.Tensor, counts: torch.Tensor, k: int, dtype) -> torch.Tensor:
+    """``r (B, K)``: each frame's ``attention`` (``(B, K)`` or ``(B,)`` log-weights) softmaxed
+    over its track (``inverse (B,)`` the track's row, ``counts (G,)`` its frames) and scaled by
+    the track's frame count, so a track's reliabilities average 1 (equal scores give exactly 1)."""
+    s = torch.as_tensor(attention, dtype=dtype)
+    b = inverse.shape[0]
+    if s.ndim == 1:
+        s = s.unsqueeze(1)
+    if s.ndim != 2 or s.shape[0] != b or s.shape[1] not in (1, k):
+        raise CapError(f"attention must be (B,) or (B, K) = ({b}, {k}), got {tuple(s.shape)}")
+    if not bool(torch.isfinite(s).all()):
+        raise CapError("attention holds NaN or infinite scores; check the model's weights")
+    s = s.expand(b, k)
+    top = torch.full((len(counts), k), float("-inf"), dtype=dtype).scatter_reduce(0, inverse[:, None].expand(b, k), s, "amax")
+    e = (s - top[inverse]).exp()  # (B, K), 1 at each track's largest score
+    total = torch.zeros(len(counts), k, dtype=dtype).index_add_(0, inverse, e)  # (G, K)
+    return e * counts.to(dtype)[inverse, None] / total[inverse]  # (B, K)
+
+
+def _fuse_attended(logits, q, inverse, counts, fused_post, ids, attention, affordance_prior, affordance_correlation):
+    """:func:`fuse_tracks`'s affordance fusion with each frame's ``q_tc`` times its reliability
+    ``r_tk`` (:func:`track_reliability`)."""
+    g, (n, k) = len(ids), logits.shape[1:]
+    r = track_reliability(attention, inverse, counts, k, logits.dtype)  # (B, K)
+    qr = q.unsqueeze(-1) * r.unsqueeze(1)  # (B, N, K)
+    n_c = torch.zeros(g, n, k, dtype=logits.dtype).index_add_(0, inverse, qr)  # (G, N, K)
+    if affordance_prior is None or affordance_correlation == 1.0:
+        num = torch.zeros(g, n, k, dtype=logits.dtype).index_add_(0, inverse, qr * logits)  # (G, N, K)
+        return ids, fused_post, num / n_c
+    prior = _affordance_prior(affordance_prior, affordance_correlation, logits)
+    evidence = torch.zeros(g, n, k, dtype=logits.dtype).index_add_(0, inverse, qr * (logits - prior))  # (G, N, K)
+    w_c = 1.0 / (1.0 + affordance_correlation * (n_c - 1.0))  # (G, N, K)
+    return ids, fused_post, prior + w_c * evidence
 
 
 #: What :func:`expected_gain` can reduce: the expected 0-1 error of eq. 60/61's decision, or

@@ -348,12 +348,12 @@ def track_truth(track, truth, mask=None, true_category=None):
 
 
 def evaluate_tracks(log_post, logits, track, truth, mask=None, true_category=None, *, log_prior=None, correlation: float = 0.0,
-                    affordance_prior=None, affordance_correlation: float = 1.0,
+                    affordance_prior=None, affordance_correlation: float = 1.0, attention=None,
                     n_categories: int | None = None, match_categories: bool = False) -> Evaluation:
     """:func:`evaluate` at the object level: the frames of each track fused by
     :func:`cap_torch.inference.fuse_tracks`, one prediction and one truth per track."""
     ids, fused_post, fused_logits = inference.fuse_tracks(log_post, logits, track, log_prior=log_prior, correlation=correlation,
                                                           affordance_prior=affordance_prior,
-                                                          affordance_correlation=affordance_correlation)
+                                                          affordance_correlation=affordance_correlation, attention=attention)
     _, t, m, cat = track_truth(track, truth, mask, true_category)
     return evaluate(fused_post, fused_logits, t, m, true_category=cat, n_categories=n_categories, match_categories=match_categories)
