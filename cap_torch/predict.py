@@ -175,16 +175,20 @@ def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Pr
         parts.append((str(item) if not isinstance(item, Frames) else "frames", frames))
     if not parts or not any(len(f) for _, f in parts):
         raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
-    log_posts, logits_all, tracks, names = [], [], [], []
+    from cap_torch.models.calibration import fusion, track_attention
+
+    log_posts, logits_all, tracks, names, attention = [], [], [], [], []
     for i, (source, frames) in enumerate(parts):
-        lp, lg = model.factors(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
+        images = fit_size(frames.images, cfg.image_size, resize=resize, source=source)
+        lp, lg = model.factors(images)
         log_posts.append(lp)
         logits_all.append(lg)
+        attention.append(track_attention(model, images))  # None without bag attention
         tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
-    from cap_torch.models.calibration import fusion
-
+    att = None if attention[0] is None else torch.cat(attention)
     has_cats = getattr(model, "has_categories", False)
-    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks), **fusion(model))
+    ids, log_post, logits = inference.fuse_tracks(torch.cat(log_posts), torch.cat(logits_all), torch.cat(tracks),
+                                                  **fusion(model, attention=att))
     counts = torch.unique(torch.cat(tracks), return_counts=True)[1]
     for tid, n in zip(ids.tolist(), counts.tolist()):
         names.append(f"{parts[tid >> 32][0]} episode {tid & 0xFFFFFFFF} ({n} frames)")

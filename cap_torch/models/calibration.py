@@ -79,16 +79,25 @@ def fit_temperature(model, data, *, batch_size: int = 512) -> tuple[float, torch
 CORRELATIONS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
 
-def fusion(model, *, correlation: float | None = None, affordance_correlation: float | None = None) -> dict:
+def fusion(model, *, correlation: float | None = None, affordance_correlation: float | None = None, attention=None) -> dict:
     """The keyword arguments of :func:`cap_torch.inference.fuse_tracks` that ``model`` (a
     :class:`~cap_torch.models.CAPModel` or a pool) was calibrated with: its category prior, frame
     correlation and, where fitted, its affordance prior and affordance correlation. ``correlation``
-    / ``affordance_correlation`` replace the model's own values (for fitting them)."""
+    / ``affordance_correlation`` replace the model's own values (for fitting them). ``attention``
+    (:func:`track_attention` of the frames to be fused) is passed on when it is not ``None``."""
     log_prior = model.category_head.log_prior().detach().cpu() if model.has_categories else None
     prior = getattr(model, "affordance_prior", None)
     rho_a = float(getattr(model, "affordance_correlation", 1.0)) if affordance_correlation is None else affordance_correlation
     return {"log_prior": log_prior, "correlation": float(model.track_correlation) if correlation is None else correlation,
-            "affordance_prior": None if prior is None else prior.detach().cpu(), "affordance_correlation": rho_a}
+            "affordance_prior": None if prior is None else prior.detach().cpu(), "affordance_correlation": rho_a,
+            **({} if attention is None else {"attention": attention})}
+
+
+def track_attention(model, images, *, batch_size: int = 512):
+    """The bag attention's scores ``(B, K)`` of ``model`` on ``images`` (the per-frame weights of
+    :func:`cap_torch.inference.fuse_tracks`), or ``None`` for a model (or pool) trained without bags."""
+    fn = getattr(model, "track_attention", None)
+    return None if fn is None else fn(images, batch_size=batch_size)
 
 
 def track_nll(log_post, logits, track, targets, mask, **fusion) -> float:
@@ -115,7 +124,8 @@ def fit_track_correlation(model, data, *, batch_size: int = 512) -> float:
     """Choose ``model.track_correlation`` among :data:`CORRELATIONS` by the held-out track NLL
     (:func:`track_nll`) of ``data`` (a ``FrameTensors``); ties keep the smaller correlation."""
     log_post, logits = model.factors(data.images, batch_size=batch_size)
-    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, correlation=r))
+    att = track_attention(model, data.images, batch_size=batch_size)
+    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, correlation=r, attention=att))
                     for r in CORRELATIONS])
     model.track_correlation.fill_(best)
     return best
@@ -143,7 +153,9 @@ def fit_affordance_fusion(model, data, *, batch_size: int = 512) -> float:
     log_post, logits = model.factors(data.images, batch_size=batch_size)
     rate = affordance_rates(log_post, logits).clamp(RATE_EPS, 1 - RATE_EPS)
     model.affordance_prior.copy_(torch.logit(rate).to(model.affordance_prior))
-    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask, **fusion(model, affordance_correlation=r))
+    att = track_attention(model, data.images, batch_size=batch_size)
+    best = _choose([track_nll(log_post, logits, data.track, data.affordance, data.mask,
+                              **fusion(model, affordance_correlation=r, attention=att))
                     for r in CORRELATIONS], ties_keep_larger=True)
     model.affordance_correlation.fill_(best)
     return best

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from cap_torch.errors import CapError
-from cap_torch.models import likelihood
+from cap_torch.models import bags, likelihood
 from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads
 from cap_torch.models.category_head import MixtureCategoryHead
 from cap_torch.models.config import ModelConfig
@@ -56,6 +56,10 @@ def _fusion_defaults(module, state_dict, prefix, *args) -> None:
     """Checkpoints written before the affordance evidence fusion load with averaged logits."""
     for name in ("affordance_prior", "affordance_correlation"):
         state_dict.setdefault(prefix + name, getattr(module, name).clone().fill_(1.0 if name == "affordance_correlation" else 0.0))
+
+
+#: Width L of the gated attention's hidden layer (:class:`cap_torch.models.bags.GatedAttention`).
+BAG_HIDDEN = 16
 
 
 class CAPModel(nn.Module):
@@ -101,6 +105,9 @@ class CAPModel(nn.Module):
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))
+        # the bag term's attention (config.bag_weight), built last so that a model without it
+        # draws every other initial weight exactly as before
+        self.bag_attention = bags.GatedAttention(d, k - c.grown_affordances, BAG_HIDDEN) if c.bag_weight > 0 else None
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -123,6 +130,12 @@ class CAPModel(nn.Module):
             log_post = torch.log_softmax(self.category_head.log_joint(z) / self.category_temperature, dim=1)  # (B, N) eq. 49
             return log_post, logits
         return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
+
+    def attention_from_z(self, z: torch.Tensor) -> torch.Tensor:
+        """The bag attention's scores ``(B, K)`` on ``z (B, D)``; 0 for affordances grown after training."""
+        scores = self.bag_attention(z)  # (B, K - grown)
+        extra = self.config.n_affordances - scores.shape[1]
+        return torch.cat([scores, scores.new_zeros(scores.shape[0], extra)], 1) if extra else scores
 
     def factors_from_pixels(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
@@ -159,6 +172,13 @@ class CAPModel(nn.Module):
                                                 targets=targets, mask=mask)
             loss = loss + self.config.direct_weight * direct
             terms["direct_nll"] = direct.detach()
+        if self.bag_attention is not None and "bag_frames" in batch:
+            # the frames come track by track (fit.bag_frames): each track's outcome from its attended frames
+            bag, bag_terms = bags.bag_nll(log_post=log_post, logits=logits, scores=self.attention_from_z(z), targets=targets,
+                                          mask=mask, bag_frames=int(batch["bag_frames"]), category=batch.get("category"),
+                                          value_weight=value_weight)
+            loss = loss + self.config.bag_weight * bag
+            terms.update(bag_terms)
         info = {"loss": loss.detach(), **terms}
         return loss, info
 
@@ -189,6 +209,14 @@ class CAPModel(nn.Module):
         """``(log_post (B, N), logits (B, N, K))`` for uint8 ``(B, H, W, 3)`` or float
         ``(B, 3, H, W)`` frames, in eval mode without gradients. DP gives ``log_post = 0 (B, 1)``."""
         return self._batched(images, self.factors_from_pixels, batch_size)
+
+    def track_attention(self, images, *, batch_size: int = 512) -> torch.Tensor | None:
+        """The bag attention's scores ``(B, K)`` (unnormalised log-weights of each frame within its
+        track, :func:`cap_torch.inference.fuse_tracks`), or ``None`` for a model trained without
+        bags. Affordances grown after training get 0: their frames count alike."""
+        if self.bag_attention is None:
+            return None
+        return self._batched(images, lambda p: self.attention_from_z(self.embed_pixels(p)), batch_size)
 
     def embed(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """z ``(B, D)`` (``(B, K * D)`` for DP with separate encoders)."""

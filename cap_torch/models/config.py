@@ -84,6 +84,12 @@ class ModelConfig:
     out of distribution."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Training-time image augmentation."""
+    bag_weight: float = 0.0
+    """Weight of the bag term added to the training objective (:mod:`cap_torch.models.bags`): the
+    frames of one track are a bag, its log-odds an attention-weighted pool of the frames', scored
+    on the object's outcome, so the few frames that show an exception's cue carry the track. The
+    learned attention then weighs a track's frames when they are fused
+    (:func:`cap_torch.inference.fuse_tracks`). Needs ``fit.bag_frames``; 0 = off (no attention)."""
     grown_affordances: int = 0
     """How many of the last ``affordances`` were added to the trained model on its frozen
     categorisation (``python -m cap_torch.extend``). Each has a head of its own, so the others'
@@ -110,6 +116,10 @@ class ModelConfig:
         check_count("model", "blocks_per_stage", self.blocks_per_stage, low=0)
         check_count("model", "embed_dim", self.embed_dim)
         check_range("model", "direct_weight", self.direct_weight, 0, 10, "(0 = no auxiliary direct term)")
+        check_range("model", "bag_weight", self.bag_weight, 0, 10, "(0 = no bag term)")
+        if self.bag_weight and self.learner == "dp" and self.dp_mode == "separate":
+            raise ConfigError(f"model.bag_weight={self.bag_weight!r} needs one shared encoder, but dp_mode='separate' has one "
+                              "per affordance; pass --model.dp_mode=shared or --model.bag_weight=0")
         check_count("model", "n_components", self.n_components)
         check_positive("model", "reg_covar", self.reg_covar)
         check_range("model", "ood_quantile", self.ood_quantile, 0, 1, open_high=True)
@@ -151,6 +161,10 @@ class TrainConfig:
     equal in total), on logits shifted so the fitted probabilities keep their meaning: a bolted
     box's frames pull on the encoder as much as all free boxes' together. DP, without
     categories, is trained unweighted."""
+    bag_frames: int = 0
+    """Frames per track in a batch: each batch is ``batch_size / bag_frames`` tracks and this many
+    of each track's frames (:func:`cap_torch.models.bags.bag_indices`), the bags of
+    ``model.bag_weight``; 0 = frames drawn one by one, regardless of their track."""
     ema_decay: float = 0.0
     """Evaluate, select and save an exponential moving average of the weights with this decay
     per step (e.g. 0.99; 0 = the raw weights)."""
@@ -184,6 +198,10 @@ class TrainConfig:
         for name in ("weight_decay", "grad_clip"):
             check_positive("fit", name, getattr(self, name), allow_zero=True)
         check_positive("fit", "lr", self.lr)
+        check_count("fit", "bag_frames", self.bag_frames, low=0)
+        if self.bag_frames and (self.bag_frames < 2 or self.batch_size % self.bag_frames):
+            raise ConfigError(f"fit.bag_frames={self.bag_frames!r} must be 0 or at least 2 and divide fit.batch_size="
+                              f"{self.batch_size} (a batch is whole bags)")
         check_range("fit", "balance", self.balance, 0, 1, "(0 = unweighted, 1 = rare values weighed up fully)")
         check_range("fit", "ema_decay", self.ema_decay, 0, 1, open_high=True)
         check_range("fit", "min_lr_ratio", self.min_lr_ratio, 0, 1)

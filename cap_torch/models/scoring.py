@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from cap_torch import inference, rules
-from cap_torch.models.calibration import fusion
+from cap_torch.models.calibration import fusion, track_attention
 
 
 def rule_breakdown(model, data, rule: np.ndarray, *, distance=None, batch_size: int = 512, affordance_correlation: float | None = None) -> dict:
@@ -19,8 +19,9 @@ def rule_breakdown(model, data, rule: np.ndarray, *, distance=None, batch_size: 
     whose fused set is wrong, and ``"exception_error"``, the share of rule-breaking pairs wrong."""
     log_post, logits = model.factors(data.images, batch_size=batch_size)
     frame_pred = inference.joint_map(log_post, logits)[0].numpy() > 0.5  # (F, K) eq. 62
+    att = track_attention(model, data.images, batch_size=batch_size)  # None without bag attention
     ids, fused_post, fused_logits = inference.fuse_tracks(log_post, logits, data.track,
-                                                          **fusion(model, affordance_correlation=affordance_correlation))
+                                                          **fusion(model, affordance_correlation=affordance_correlation, attention=att))
     fused_pred = inference.joint_map(fused_post, fused_logits)[0].numpy() > 0.5  # (G, K)
     cats, truth, known = data.gt_category.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy()
     names = rules.variants(rule, cats, truth, known, model.config.categories, model.config.affordances)

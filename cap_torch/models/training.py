@@ -24,8 +24,8 @@ from tqdm.auto import tqdm
 from cap_torch import metrics
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
+from cap_torch.models import bags, calibration, likelihood, ood
 from cap_torch.models import checkpoint as ckpt
-from cap_torch.models import likelihood, ood
 from cap_torch.models.calibration import fit_affordance_fusion, fit_temperature, fit_track_correlation, fusion
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.config import ModelConfig, TrainConfig
@@ -147,6 +147,14 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor
     return perm[j * b : (j + 1) * b]
 
 
+def training_indices(step: int, used: torch.Tensor, groups: list[torch.Tensor] | None, cfg: TrainConfig) -> torch.Tensor:
+    """Frame indices of batch ``step``: ``cfg.batch_size`` of the frames ``used`` (:func:`batch_indices`),
+    or with ``fit.bag_frames`` whole bags from the tracks ``groups`` (:func:`cap_torch.models.bags.bag_indices`)."""
+    if not cfg.bag_frames:
+        return used[batch_indices(step, len(used), cfg.batch_size, cfg.seed)]
+    return bags.bag_indices(step, groups, bag_frames=cfg.bag_frames, batch_size=cfg.batch_size, seed=cfg.seed)
+
+
 def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: int, seed: int, device) -> dict[str, torch.Tensor]:
     """The augmented batch for ``step`` (augmentation drawn from a generator seeded per step)."""
     g = torch.Generator().manual_seed(seed * 7_919 + step + 1)
@@ -205,7 +213,8 @@ def score(model: CAPModel, data: FrameTensors, *, batch_size: int = 512) -> dict
     truth, known = data.gt_affordance.numpy(), data.gt_mask.numpy()
     kw = dict(true_category=data.gt_category.numpy() if model.has_categories else None, n_categories=model.config.n_categories)
     out = metrics.evaluate(log_post, logits, truth, known, **kw).as_dict(names)
-    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, **fusion(model), **kw)
+    att = calibration.track_attention(model, data.images, batch_size=batch_size)  # None without bag attention
+    obj = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), truth, known, **fusion(model, attention=att), **kw)
     out.update({f"object/{k}": v for k, v in obj.as_dict(names).items()})
     from cap_torch import inference
 
@@ -374,6 +383,10 @@ def fit(
     used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
     if len(used) < 2:
         raise CapError(f"the training set has {len(used)} labelled frame(s); at least 2 are needed")
+    if model_cfg.bag_weight > 0 and not train_cfg.bag_frames:
+        raise CapError(f"model.bag_weight={model_cfg.bag_weight!r} trains on bags of a track's frames; pass --fit.bag_frames=8 "
+                       "(or another divisor of fit.batch_size), or --model.bag_weight=0")
+    groups = bags.track_groups(data.track, used) if train_cfg.bag_frames else None  # the training tracks' frames
     vdata = frame_tensors(val, model_cfg) if val is not None and len(val) else None
     select_by = SelectBy(train_cfg.select_by if vdata is not None or train_cfg.select_by != "val" else "train")
     tdata = data  # the frames the training error is measured on
@@ -405,8 +418,10 @@ def fit(
     while run.step < train_cfg.steps:
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(run.step, train_cfg)
-        idx = used[batch_indices(run.step, len(used), train_cfg.batch_size, train_cfg.seed)]
+        idx = training_indices(run.step, used, groups, train_cfg)
         batch = make_batch(data, idx, model_cfg, run.step, train_cfg.seed, device)
+        if train_cfg.bag_frames:
+            batch["bag_frames"] = torch.tensor(train_cfg.bag_frames)
         try:
             terms = update(model, batch, optimizer, train_cfg, value_weight=value_weight)
         except NonFiniteLoss as exc:
