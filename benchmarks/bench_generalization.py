@@ -114,6 +114,8 @@ VARIANTS: dict[str, list[str]] = {
     "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
     "split80": [*SHORT, *PLAIN, "--split=0.8,0.1,0.1"],
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
+    # a track's frames as a bag (cap_torch.models.bags): 8 tracks x 8 of their ~29 labelled frames per batch
+    "mil": ["--fit.bag_frames=8", "--model.bag_weight=1"],
 }
 #: The learning curve's runs: ``--curve`` trains this variant (``--curve-variant``) on fewer or
 #: more objects; its 85-objects point is this variant's row. The curve measured at the previous
@@ -143,6 +145,7 @@ LABELS = {
     "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",
     "direct3": "as `steps1200` with the direct term weighted 3",
     "saturation15": "as `steps1200` with saturation changed by up to 15% instead of 50%",
+    "mil": "as `baseline` with each batch made of 8 tracks x 8 of their frames and a bag term (weight 1): a track's log-odds an attention-weighted pool of its frames', scored on the object's outcome; the learned attention weighs the frames when a track is fused",
 }
 #: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
