@@ -246,3 +246,19 @@ def test_fuse_tracks_refuses_bad_attention_in_one_line():
         inference.fuse_tracks(log_post, logits, torch.zeros(4), attention=torch.zeros(4, 2))
     with pytest.raises(CapError, match="NaN or infinite"):
         inference.fuse_tracks(log_post, logits, torch.zeros(4), attention=torch.tensor([0.0, math.nan, 0.0, 0.0]))
+
+
+def test_a_grown_affordance_counts_its_frames_alike_and_reloads(tmp_path):
+    cfg = ModelConfig(image_size=16, channels=(4, 8), embed_dim=4, blocks_per_stage=0, bag_weight=1.0)
+    torch.manual_seed(1)
+    m = CAPModel(cfg).eval()
+    imgs = np.random.default_rng(1).integers(0, 255, (4, 16, 16, 3), dtype=np.uint8)
+    before = m.track_attention(imgs)
+    n = m.config.n_categories
+    m.add_affordance("grown", bias=torch.zeros(n), weight=torch.zeros(n, cfg.embed_dim))
+    after = m.track_attention(imgs)
+    assert after.shape == (4, cfg.n_affordances + 1)
+    torch.testing.assert_close(after[:, :-1], before)
+    assert torch.equal(after[:, -1], torch.zeros(4))
+    m.save_pretrained(tmp_path / "g")
+    torch.testing.assert_close(CAPModel.from_pretrained(tmp_path / "g").track_attention(imgs), after)
