@@ -114,7 +114,8 @@ VARIANTS: dict[str, list[str]] = {
     "batch128": [*PLAIN, "--fit.batch_size=128", "--fit.steps=600"],
     "split80": [*SHORT, *PLAIN, "--split=0.8,0.1,0.1"],
     "embed32": [*SHORT, *PLAIN, "--model.embed_dim=32"],
-    # a track's frames as a bag (cap_torch.models.bags): 8 tracks x 8 of their ~29 labelled frames per batch
+    # a track's frames as a bag (cap_torch.models.bags): 8 tracks x 8 of their ~31 labelled frames per batch;
+    # seed 0 on new objects: object group 7.9% against baseline's 5.9%, frame group 11.7% against 7.7%
     "mil": ["--fit.bag_frames=8", "--model.bag_weight=1"],
 }
 #: The learning curve's runs: ``--curve`` trains this variant (``--curve-variant``) on fewer or
