@@ -84,6 +84,10 @@ LABELS = {
     "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",
     "direct3": "as `steps1200` with the direct term weighted 3",
     "saturation15": "as `steps1200` with saturation changed by up to 15% instead of 50%",
+    "mil": "as `baseline` trained on tracks as bags (attention-based multiple-instance learning: each batch 8 tracks x 8 "
+           "frames, a bag term of weight 1 on the attention-pooled log-odds, the attention also weighing a track's frames "
+           "when fused); worse on every figure (the learned attention came out nearly flat, and 8 objects per batch feed "
+           "BatchNorm), so its options are not in the models: commit cbbf0ee measures it again with `--variants mil`",
 }
 #: Each run's figures (JSON, versioned beside the page) and its calibrated model (not versioned).
 CACHE = ROOT / "docs" / "results" / "generalization_runs"
