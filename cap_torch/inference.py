@@ -176,10 +176,17 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     evidence = torch.zeros(g, n, dtype=log_post.dtype).index_add_(0, inverse, log_post - lp)  # (G, N)
     fused_post = torch.log_softmax(lp + w[:, None] * evidence, dim=1)  # (G, N)
     q = log_post.exp() + 1e-12  # (B, N)
+    return ids, fused_post, _fuse_logits(logits, q, inverse, g, affordance_prior, affordance_correlation)
+
+
+def _fuse_logits(logits, q, inverse, g: int, affordance_prior, affordance_correlation: float) -> torch.Tensor:
+    """The fused affordance logits ``(G, N, K)`` of :func:`fuse_tracks`: the p(c | x_t)-weighted
+    average, or the tempered evidence beside ``affordance_prior``."""
+    n = q.shape[1]
     if affordance_prior is None or affordance_correlation == 1.0:
         num = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * logits)  # (G, N, K)
         den = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
-        return ids, fused_post, num / den.unsqueeze(-1)
+        return num / den.unsqueeze(-1)
     if not 0.0 <= affordance_correlation <= 1.0:
         raise CapError(f"affordance_correlation={affordance_correlation!r} must be in [0, 1]")
     prior = torch.as_tensor(affordance_prior, dtype=logits.dtype)
@@ -188,7 +195,7 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     evidence = torch.zeros(g, *logits.shape[1:], dtype=logits.dtype).index_add_(0, inverse, q.unsqueeze(-1) * (logits - prior))  # (G, N, K)
     n_c = torch.zeros(g, n, dtype=logits.dtype).index_add_(0, inverse, q)  # (G, N)
     w_c = 1.0 / (1.0 + affordance_correlation * (n_c - 1.0))  # (G, N)
-    return ids, fused_post, prior + w_c.unsqueeze(-1) * evidence
+    return prior + w_c.unsqueeze(-1) * evidence
 
 
 #: What :func:`expected_gain` can reduce: the expected 0-1 error of eq. 60/61's decision, or
