@@ -76,6 +76,21 @@ def test_second_run_comes_from_the_cache(quick_run, capsys):
     assert "(10 units computed, 4 from cache" in said, said
 
 
+def _report_lines(out) -> list[str]:
+    """``out/report.md`` without its wall time, the one line that may differ between runs."""
+    return [x for x in (out / "report.md").read_text().splitlines() if "wall time" not in x]
+
+
+def _cache_entries(out) -> dict[str, dict]:
+    """Every cache entry under ``out/cache`` without its timing."""
+    entries = {}
+    for f in sorted((out / "cache").glob("*.json")):
+        d = json.loads(f.read_text())
+        d.pop("seconds", None)
+        entries[f.name] = d
+    return entries
+
+
 def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, capsys, monkeypatch):
     """--jobs=2 splits the work by (seed, pipeline) over spawned processes; the cache entries and
     the report are those of one process."""
@@ -86,14 +101,8 @@ def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, caps
         out = tmp_path / f"jobs{jobs}"
         assert run_cli(main, [*common, "--out", str(out), f"--jobs={jobs}"]) == 0
         assert "(32 units computed, 0 from cache" in capsys.readouterr().out  # by the workers when jobs=2
-        lines = (out / "report.md").read_text().splitlines()
-        reports.append([x for x in lines if "wall time" not in x])  # the one line that may differ
-        entries = {}
-        for f in sorted((out / "cache").glob("*.json")):
-            d = json.loads(f.read_text())
-            d.pop("seconds", None)
-            entries[f.name] = d
-        caches.append(entries)
+        reports.append(_report_lines(out))
+        caches.append(_cache_entries(out))
     assert len(caches[0]) == 2 * (10 + 4) + 2 * 2  # seeds x (small units + new-affordance grids)
     assert caches[0].keys() == caches[1].keys()
     for name in caches[0]:
@@ -124,13 +133,8 @@ def test_experiments_on_dask_fill_the_same_cache_and_report(dataset, tmp_path, c
         assert run_cli(main, [*common, "--out", str(out), *extra]) == 0
         said = capsys.readouterr().out
         assert "(20 units computed, 0 from cache" in said, said
-        reports.append([x for x in (out / "report.md").read_text().splitlines() if "wall time" not in x])
-        entries = {}
-        for f in sorted((out / "cache").glob("*.json")):
-            d = json.loads(f.read_text())
-            d.pop("seconds", None)
-            entries[f.name] = d
-        caches.append(entries)
+        reports.append(_report_lines(out))
+        caches.append(_cache_entries(out))
     assert caches[0] and caches[0] == caches[1]
     assert reports[0] == reports[1]
 
