@@ -804,24 +804,42 @@ def test_kill_9_during_training_then_resume_is_identical(tiny_dataset, tmp_path,
 def _torchrun_train(*args):
     torchrun = Path(sys.executable).with_name("torchrun")
     return subprocess.Popen([str(torchrun), "--standalone", "--nproc_per_node", "2", str(ROOT / "train.py"), *args], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _checkpoint_step(last: Path) -> int:
+    try:
+        return int(torch.load(last / ckpt.STATE_FILE, weights_only=True)["step"])
+    except Exception:  # not written yet, or being swapped in
+        return 0
 
 
 @pytest.mark.faults_slow
-@pytest.mark.parametrize("delay", [8.0, 14.0])
-def test_kill_9_of_a_torchrun_job_then_resume_is_identical(tiny_dataset, tmp_path, delay):
-    args = ["--config", "smoke", "--learners=ca_full", "--fit.checkpoint_every=2", "--fit.num_threads=1", f"--dataset={tiny_dataset}"]
+@pytest.mark.parametrize("kill_after", [2, 60])
+def test_kill_9_of_a_torchrun_job_then_resume_is_identical(tiny_dataset, tmp_path, kill_after):
+    steps = 200
+    args = ["--config", "smoke", "--learners=ca_full", f"--fit.steps={steps}", "--fit.checkpoint_every=2", "--fit.num_threads=1",
+            f"--dataset={tiny_dataset}"]
     ref = _torchrun_train(*args, f"--out_dir={tmp_path / 'ref'}")
     assert ref.wait(timeout=600) == 0, ref.stderr.read()
     p = _torchrun_train(*args, f"--out_dir={tmp_path / 'killed'}")
-    time.sleep(delay)
-    os.killpg(p.pid, signal.SIGKILL)  # the launcher and both of its processes
-    p.wait()
+    last = tmp_path / "killed" / "smoke" / "checkpoints" / "last"
+    deadline = time.time() + 300
+    while _checkpoint_step(last) < kill_after and p.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    import psutil
+
+    job = [psutil.Process(p.pid), *psutil.Process(p.pid).children(recursive=True)]
+    for proc in job:  # the launcher and both of its processes (each in its own session), as a scheduler kills a job
+        proc.send_signal(signal.SIGKILL)
+    psutil.wait_procs(job, timeout=60)
+    assert kill_after <= _checkpoint_step(last) < steps
     again = _torchrun_train(*args, f"--out_dir={tmp_path / 'killed'}")
     assert again.wait(timeout=600) == 0, again.stderr.read()
-    a = json.loads((tmp_path / "ref" / "smoke" / "eval.json").read_text())["results"]["ca_full"]["test"]
-    b = json.loads((tmp_path / "killed" / "smoke" / "eval.json").read_text())["results"]["ca_full"]["test"]
-    assert a == b
+    a = json.loads((tmp_path / "ref" / "smoke" / "eval.json").read_text())["results"]["ca_full"]
+    b = json.loads((tmp_path / "killed" / "smoke" / "eval.json").read_text())["results"]["ca_full"]
+    assert a["test"] == b["test"]
+    assert [h["val/error/average"] for h in a["history"]] == [h["val/error/average"] for h in b["history"]]
     assert (tmp_path / "killed" / "smoke" / "model" / "model.safetensors").read_bytes() == \
         (tmp_path / "ref" / "smoke" / "model" / "model.safetensors").read_bytes()
     for sub in ("model", "checkpoints/last"):

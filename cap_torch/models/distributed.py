@@ -10,10 +10,15 @@ up to the order of floating-point sums:
 
 - step s trains on the batch one process would draw (``training.batch_indices``); rank r takes
   its contiguous share of ``B / N`` frames, changed by the augmentation drawn for the whole batch;
-- :class:`DataParallel` (``DistributedDataParallel``) averages the gradients over the ranks. The
-  objective's frame sums are divided by the whole batch's count of contributing frames over N
+- :class:`DataParallel` (``DistributedDataParallel``) averages the gradients over the ranks,
+  which ``training.update`` steps as it steps a model. The objective's and the direct term's
+  frame sums are divided by the whole batch's counts of contributing frames over N
   (``cap_model.loss_frames``), so the average is the whole batch's mean although shares hold
-  different numbers of labelled frames;
+  different numbers of labelled frames (a mean over each share's own would not be); the value
+  weights of ``fit.balance`` are per frame; gradient clipping and weight decay act on the
+  averaged gradient and the same weights on every rank. A loss term added to ``update`` must be
+  a mean over the batch's frames (equal shares make the ranks' mean the whole batch's), a term
+  of the weights, or divided by the whole batch's counts likewise;
 - BatchNorm statistics are the whole batch's (:func:`sync_batchnorm`): ``SyncBatchNorm`` on
   CUDA, :class:`GlobalBatchNorm2d` elsewhere (gloo has no ``SyncBatchNorm``);
 - rank 0 alone reads and writes files (checkpoints, TensorBoard logs, models, reports), evaluates

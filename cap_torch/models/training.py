@@ -55,12 +55,7 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
 
 def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *,
            value_weight: torch.Tensor | None = None) -> dict[str, float]:
-    """One optimizer step on ``batch``; returns every loss term as a float.
-
-    ``model`` may be a :class:`~cap_torch.models.distributed.DataParallel`, which averages the
-    gradients over the ranks: a loss term added here must then be a mean over the batch's frames
-    (equal shares make the ranks' mean the whole batch's), of the weights, or divided by the
-    whole batch's counts as the objective is (``batch["loss_frames"]``)."""
+    """One optimizer step on ``batch``; returns every loss term as a float."""
     model.train()
     loss, info = model(batch, value_weight=value_weight)
     if not torch.isfinite(loss):
@@ -274,8 +269,8 @@ class Progress:
 
     def stepped(self, terms: dict[str, float], step: int, lr: float) -> None:
         self.bar.update(1)
-        for k, v in terms.items():
-            if self.keep:
+        if self.keep:
+            for k, v in terms.items():
                 self.running.setdefault(k, []).append(v)
         if self.writer is not None and step % 10 == 0:
             for k, v in terms.items():
