@@ -10,7 +10,7 @@ import pytest
 import torch
 from synthetic_dataset import record_synthetic_dataset
 
-from cap_torch.data import Frames, MappedImages, load_frames, split_by_object
+from cap_torch.data import Frames, MappedImages, load_frames, reader, split_by_object
 from cap_torch.data import mapped as M
 from cap_torch.errors import CapError
 from cap_torch.models import ModelConfig, TrainConfig, fit
@@ -44,7 +44,7 @@ def _same_frames(a: Frames, b: Frames) -> None:
             assert x == y, f.name
 
 
-def test_mapped_frames_are_the_in_memory_frames(dataset, cache):
+def test_mapped_frames_are_the_in_memory_frames(dataset, cache, monkeypatch):
     memory = load_frames(dataset, mapped=False)
     mapped = load_frames(dataset, mapped=True)
     assert isinstance(mapped.images, MappedImages) and isinstance(mapped.images.base, np.memmap)
@@ -52,10 +52,14 @@ def test_mapped_frames_are_the_in_memory_frames(dataset, cache):
     _same_frames(memory, mapped)
     files = list(cache.iterdir())
     assert len(files) == 1 and files[0].stat().st_size == memory.images.nbytes
-    # a second load reads the file it wrote (no second decode)
+    # a second load reads the file it wrote: no image is decoded again
     stamp = files[0].stat().st_mtime_ns
+    decoded = []
+    real = reader._decode_pngs
+    monkeypatch.setattr(reader, "_decode_pngs", lambda *a, **k: decoded.append(1) or real(*a, **k))
     _same_frames(memory, load_frames(dataset, mapped=True))
     assert files[0].stat().st_mtime_ns == stamp
+    assert decoded == []
     # small sets stay in memory by default
     assert isinstance(load_frames(dataset).images, np.ndarray)
 

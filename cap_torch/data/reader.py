@@ -86,8 +86,9 @@ def load_frames(root: str | Path, repo_id: str | None = None, *, mapped: bool | 
     if mapped is None:
         mapped = n * int(np.prod(shape)) > MAPPED_ABOVE
     target = images_file(dataset_identity(root)["sha256"], n, shape) if mapped else None
-    cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats,
-                                      images_to=None if target is None or target.is_file() else target)
+    # mapped: decode into the file once; once it is there, lerobot reads the other columns only
+    into = "memory" if target is None else "skip" if target.is_file() else target
+    cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats, images=into)
     if target is not None:
         images = open_images(target, n, shape)
     props = {
@@ -196,10 +197,11 @@ def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categori
 
 
 def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping, *,
-                       images_to: Path | None = None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+                       images: str | Path = "memory") -> tuple[dict[str, np.ndarray], np.ndarray | None]:
     """The columns ``keys`` of the dataset at ``root`` as ``LeRobotDataset`` reads them: the
-    numeric ones as ``(F, *shape)`` arrays of their dtype, the images decoded to (F, H, W, 3) uint8
-    (or, with ``images_to``, decoded block by block into that file, and None returned).
+    numeric ones as ``(F, *shape)`` arrays of their dtype, and the images: ``"memory"`` decoded
+    to (F, H, W, 3) uint8; a path: decoded block by block into that file; ``"skip"``: not read
+    (None is returned for them in both of those cases).
 
     lerobot copies the parquet files into the ``datasets`` cache; that copy goes to a temporary
     folder, removed afterwards, so loading leaves nothing in the home folder.
@@ -222,12 +224,14 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
             n = len(hf)
             table = hf.with_format("numpy", columns=numeric)[:]
             cols = {k: np.asarray(table[k]).astype(feats[k]["dtype"]).reshape(n, *feats[k]["shape"]) for k in numeric}
+            if images == "skip":
+                return cols, None
             raw = hf.select_columns([schema.IMAGE]).cast_column(schema.IMAGE, datasets.Image(decode=False)).with_format(None)
             shape = tuple(feats[schema.IMAGE]["shape"])
-            if images_to is not None:
+            if images != "memory":
                 blocks = ((i, _decode_pngs(_png_bytes(raw[i : i + BLOCK][schema.IMAGE]), shape, where, first=i))
                           for i in range(0, n, BLOCK))
-                decode_into_file(images_to, n, shape, blocks)
+                decode_into_file(Path(images), n, shape, blocks)
                 return cols, None
             pngs = _png_bytes(raw[:][schema.IMAGE])
     except CapError:
