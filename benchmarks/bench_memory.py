@@ -33,8 +33,6 @@ def _status(key: str) -> int:
 
 def measure(root: str, mapped: bool, steps: int) -> dict:
     """One case in this process: load, split, train, evaluate; the peak memory while doing it."""
-    import numpy as np  # noqa: F401
-
     from cap_torch.config import load_config
     from cap_torch.data import load_frames, split_by_object
     from cap_torch.models import JobConfig, fit

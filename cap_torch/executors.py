@@ -33,7 +33,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 
 from cap_torch import process_pool
-from cap_torch.errors import CapError
+from cap_torch.errors import CapError, ConfigError
 
 #: The executors :func:`run_jobs` knows.
 EXECUTORS = ("local", "dask")
@@ -44,8 +44,6 @@ _ready: set[str] = set()
 
 def check_executor(section: str, value: str) -> None:
     """A :class:`~cap_torch.errors.ConfigError` naming ``section.executor`` unless ``value`` is known."""
-    from cap_torch.errors import ConfigError
-
     if value not in EXECUTORS:
         raise ConfigError(f"{section}.executor={value!r} is not an executor; choose {' or '.join(EXECUTORS)}")
 
