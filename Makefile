@@ -3,7 +3,7 @@ PY := .venv/bin/python
 DATASET ?= datasets/default
 CONFIG ?= default
 
-.PHONY: setup train test dataset lint bench clean
+.PHONY: setup train test test-slow dataset lint bench clean
 
 setup:
 	@bash scripts/setup.sh
@@ -18,6 +18,10 @@ train: dataset
 
 test: setup
 	$(PY) -m pytest -q
+
+# the end-to-end cases marked slow (CI runs them after `make test`)
+test-slow: setup
+	$(PY) -m pytest -q -m slow
 
 lint: setup
 	$(PY) -m ruff check .

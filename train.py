@@ -6,7 +6,8 @@
 
 Steps: 1. read the config; 2. load the dataset and split it by object; 3. for every learner,
 train (resuming from runs/NAME/.../checkpoints/last when present; ``jobs`` fits at once in
-worker processes; a learner named in ``members`` is a pool of that many fits), keep the
+worker processes, or on a Dask cluster with ``--executor=dask``; a learner named in ``members``
+is a pool of that many fits), keep the
 selected model and score it on the test split; 4. write eval.json / eval.md and print the
 comparison.
 Outputs: runs/NAME/{model (safetensors + model.onnx, card README.md + predictions.png), checkpoints/last, tb/, eval.json, eval.md}; baselines under
@@ -204,11 +205,11 @@ def one_fit_at_a_time(cfg: JobConfig, world: World) -> JobConfig:
     if world.size == 1:
         return cfg
     check_batch(cfg.fit.batch_size, world)
-    if cfg.jobs > 1:
+    if cfg.jobs > 1 or cfg.executor != "local":
         if world.is_main:
-            print(f"note: jobs={cfg.jobs} is set to 1: under this launch of {world.size} processes each fit is trained "
-                  "by all of them, one fit after another", file=sys.stderr)
-        cfg = dataclasses.replace(cfg, jobs=1)
+            print(f"note: jobs={cfg.jobs}, executor={cfg.executor} is set to jobs=1, executor=local: under this launch of "
+                  f"{world.size} processes each fit is trained by all of them, one fit after another", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, jobs=1, executor="local")
     return cfg
 
 

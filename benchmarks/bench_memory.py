@@ -74,6 +74,25 @@ def build_copies(base: Path, copies: int) -> Path:
     return out
 
 
+def cases(base: Path, copies: int, steps: int) -> list[tuple[str, str, dict]]:
+    """The base in memory, the base mapped and ``copies`` copies mapped, each in a fresh process,
+    printed as they end; ``(recording, reader, figures)`` rows."""
+    big = build_copies(base, copies)
+    rows = []
+    for root, mapped in ((base, False), (base, True), (big, True)):
+        out = subprocess.run([sys.executable, __file__, "--steps", str(steps), "--case", str(root), str(int(mapped))],
+                             check=True, capture_output=True, text=True).stdout
+        r = json.loads(out.strip().splitlines()[-1])
+        rows.append((root.name, "mapped" if mapped else "in memory", r))
+        print(f"{root.name} ({r['frames']:,} labelled frames, {'mapped' if mapped else 'in memory'}): peak owned "
+              f"{r['peak_anon_mib']:.0f} MiB, peak resident {r['peak_rss_mib']:.0f} MiB, load {r['load_s']:.0f} s, "
+              f"total {r['total_s']:.0f} s", flush=True)
+    small, large = rows[1][2], rows[2][2]
+    print(f"mapped, {large['frames'] / small['frames']:.1f}x the frames: peak owned memory x"
+          f"{large['peak_anon_mib'] / small['peak_anon_mib']:.2f}")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default=str(ROOT / "datasets" / "default"))
@@ -84,20 +103,7 @@ def main() -> None:
     if args.case:
         print(json.dumps(measure(args.case[0], args.case[1] == "1", args.steps)))
         return
-    base = Path(args.base)
-    big = build_copies(base, args.copies)
-    rows = []
-    for root, mapped in ((base, False), (base, True), (big, True)):
-        out = subprocess.run([sys.executable, __file__, "--steps", str(args.steps), "--case", str(root), str(int(mapped))],
-                             check=True, capture_output=True, text=True).stdout
-        r = json.loads(out.strip().splitlines()[-1])
-        rows.append((root.name, "mapped" if mapped else "in memory", r))
-        print(f"{root.name} ({r['frames']:,} labelled frames, {'mapped' if mapped else 'in memory'}): peak owned "
-              f"{r['peak_anon_mib']:.0f} MiB, peak resident {r['peak_rss_mib']:.0f} MiB, load {r['load_s']:.0f} s, "
-              f"total {r['total_s']:.0f} s", flush=True)
-    small, large = rows[1][2], rows[2][2]
-    print(f"mapped, {large['frames'] / small['frames']:.1f}x the frames: peak owned memory x"
-          f"{large['peak_anon_mib'] / small['peak_anon_mib']:.2f}")
+    cases(Path(args.base), args.copies, args.steps)
 
 
 if __name__ == "__main__":

@@ -170,7 +170,8 @@ def sharded(recipe: list[str], shards: int, seed: int) -> dict[str, float]:
     return out
 
 
-def shard_report(args) -> None:
+def shard_report(args) -> dict[str, float]:
+    """Print the medians of ``args.repeats`` sharded recordings against one process; return them."""
     recipe = ["--config", "default", f"--episodes={args.episodes}", f"--image_size={args.image_size}"]
     print(f"bench_sim --shards {args.shards}: {args.episodes} episodes, {args.image_size}x{args.image_size}, "
           f"{args.repeats} repeats, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
@@ -190,6 +191,7 @@ def shard_report(args) -> None:
     print(f"ratio 1 process / {args.shards} shards: wall {parts['']:.2f}x recording, {ratio['']:.2f}x with the merge; "
           f"a core each {parts['_own']:.2f}x recording, {ratio['_own']:.2f}x with the merge "
           f"(load average now {os.getloadavg()[0]:.1f})")
+    return {k: _median(runs, k) for k in runs[0]}
 
 
 def _median(runs: list[dict], key: str) -> float:
@@ -206,7 +208,8 @@ def main() -> None:
     p.add_argument("--shards", type=int, default=0, help="only time 1 process against this many shards plus merge")
     args = p.parse_args()
     if args.shards:
-        return shard_report(args)
+        shard_report(args)
+        return
     import cap_torch.data  # noqa: F401  (lerobot's import, a few seconds, stays out of the timings)
 
     cfg = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}", f"--episodes={args.episodes}"])

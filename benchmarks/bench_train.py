@@ -137,9 +137,10 @@ def timed_steps(train, val, model_cfg, fit_cfg, steps: int) -> None:
             print(f"timed: {steps * fit_cfg.batch_size / (time.perf_counter() - t0):.1f} frames/s")
 
 
-def compare_processes(args, overrides: list[str]) -> None:
+def compare_processes(args, overrides: list[str]) -> dict[int, float]:
     """Frames/s of one fit's training steps in each of ``args.processes`` processes (torchrun),
-    ``args.threads`` threads in all, twice each in turn (ABAB), medians side by side."""
+    ``args.threads`` threads in all, twice each in turn (ABAB), medians side by side (also
+    returned, by number of processes)."""
     torchrun = Path(sys.executable).with_name("torchrun")
     fps: dict[int, list[float]] = {p: [] for p in args.processes}
     for _ in range(2):
@@ -160,6 +161,7 @@ def compare_processes(args, overrides: list[str]) -> None:
         threads = max(1, args.threads // p)
         print(f"  {p} process(es) x {threads} thread(s): {statistics.median(runs):.0f} frames/s "
               f"({statistics.median(runs) / base:.2f}x; runs: {', '.join(f'{x:.0f}' for x in runs)})")
+    return {p: statistics.median(runs) for p, runs in fps.items()}
 
 
 def main() -> None:
@@ -173,7 +175,8 @@ def main() -> None:
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one process of a --processes run
     args, overrides = ap.parse_known_args()
     if args.processes:
-        return compare_processes(args, overrides)
+        compare_processes(args, overrides)
+        return
     cfg = load_config(JobConfig, "train", args.config, overrides)
     torch.set_num_threads(args.threads)
     model_cfg = dataclasses.replace(cfg.model, learner="ca_full")

@@ -45,7 +45,8 @@ _ready: set[str] = set()
 def check_executor(section: str, value: str) -> None:
     """A :class:`~cap_torch.errors.ConfigError` naming ``section.executor`` unless ``value`` is known."""
     if value not in EXECUTORS:
-        raise ConfigError(f"{section}.executor={value!r} is not an executor; choose {' or '.join(EXECUTORS)}")
+        key = f"{section}.executor" if section else "executor"
+        raise ConfigError(f"{key}={value!r} is not an executor; choose {' or '.join(EXECUTORS)}")
 
 
 def run_jobs(target: Callable, jobs: Sequence[tuple[str, object]], processes: int, *, executor: str = "local",

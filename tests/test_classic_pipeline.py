@@ -16,6 +16,7 @@ def dataset(tmp_path_factory):
     return record_synthetic_dataset(root, objects_per_category=3, frames_per_object=5, size=32, seed=0)
 
 
+@pytest.mark.slow
 def test_cli_fits_all_ten_algorithms_on_a_recorded_dataset(dataset, tmp_path, capsys):
     out = tmp_path / "report" / "classic.json"
     result = main(["--config", "smoke", "--dataset", str(dataset), "--out", str(out)])

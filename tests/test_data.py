@@ -106,6 +106,7 @@ def test_load_frames_gives_what_lerobot_returns(recorded, tmp_path):
     assert not any((tmp_path / "cache").glob("*")), "the datasets cache folder is removed afterwards"
 
 
+@pytest.mark.slow
 def test_plain_lerobot_reads_it(recorded, tmp_path):
     root, _ = recorded
     code = (

@@ -108,6 +108,7 @@ def _evaluations(history):
     return [{k: v for k, v in h.items() if "error" in k or k in ("step", "best")} for h in history]
 
 
+@pytest.mark.slow
 def test_two_processes_train_the_weights_of_one_with_the_same_batch(one, two):
     ref, ref_history = one
     out, (r0, r1) = two
@@ -147,6 +148,7 @@ def test_the_shares_hold_different_numbers_of_labelled_frames():
     assert len(set(counts[0::2]) | set(counts[1::2])) > 1 and counts[0::2] != counts[1::2]
 
 
+@pytest.mark.slow
 def test_only_rank_0_writes_files_and_its_checkpoint_loads_into_a_plain_model(two):
     out, (r0, _) = two
     assert not (out / "rank1").exists()
@@ -158,6 +160,7 @@ def test_only_rank_0_writes_files_and_its_checkpoint_loads_into_a_plain_model(tw
     assert all(type(m) is nn.BatchNorm2d for m in loaded.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm))
 
 
+@pytest.mark.slow
 def test_a_killed_two_process_run_resumes_to_the_uninterrupted_one(two, tmp_path):
     _, (r0, _) = two
     spawn(_killed_then_resumed_worker, tmp_path)
@@ -185,6 +188,7 @@ def _diverging_worker(rank: int, out: Path) -> None:
         (out / f"error{rank}.txt").write_text(str(exc))
 
 
+@pytest.mark.slow
 def test_a_loss_that_goes_nan_on_one_rank_stops_every_rank_at_that_step(tmp_path):
     spawn(_diverging_worker, tmp_path)  # returns: no rank waits for the other in the gradient all-reduce
     for r in range(2):
@@ -217,6 +221,7 @@ def _bn_inputs():
     return x, torch.randn(8, 3, 5, 5, generator=g), torch.randn(3, generator=g), torch.randn(3, generator=g)
 
 
+@pytest.mark.slow
 def test_global_batchnorm_is_batchnorm_on_the_whole_batch(tmp_path):
     x, up, weight, bias = _bn_inputs()
     ref = nn.BatchNorm2d(3, momentum=0.3)
@@ -284,7 +289,7 @@ def test_train_py_under_torchrun_writes_one_run_from_rank_0(tmp_path):
                           f"--dataset={ds}", f"--out_dir={tmp_path / 'runs'}", "--learners=ca_full,dp", "--fit.steps=4",
                           "--fit.num_threads=1", "--jobs=2"], capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stderr.count("note: jobs=2 is set to 1") == 1 and out.stdout.count("dataset ") == 1
+    assert out.stderr.count("note: jobs=2, executor=local is set to jobs=1, executor=local") == 1 and out.stdout.count("dataset ") == 1
     run = tmp_path / "runs" / "smoke"
     results = __import__("json").loads((run / "eval.json").read_text())["results"]
     assert list(results) == ["ca_full", "dp"] and results["ca_full"]["history"][-1]["step"] == 4

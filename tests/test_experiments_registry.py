@@ -65,6 +65,7 @@ def toy(monkeypatch):
     assert "toy" in L.PIPELINES
 
 
+@pytest.mark.slow
 def test_a_registered_learner_runs_through_the_quick_protocols(toy, dataset, tmp_path, capsys):  # noqa: F811
     out = tmp_path / "toy"
     argv = ["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--out", str(out),
@@ -96,6 +97,7 @@ def test_an_unregistered_pipeline_is_a_config_error():
     assert Spec("classic", "C3").label == "C3" and L.starts_from(Spec("classic", "C3")) == Spec("classic", "C1")
 
 
+@pytest.mark.slow
 def test_the_feature_cache_never_serves_another_arrays_extractor():
     """A session's feature cache is keyed by the training array's id. An id is unique only among
     live objects: a later seed's training set could take a freed one's id and be served its PCA

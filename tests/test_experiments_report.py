@@ -45,6 +45,7 @@ def quick_run(dataset, tmp_path_factory):
     return out, argv, first  # no --protocol: all of them
 
 
+@pytest.mark.slow
 def test_quick_report_has_every_section(quick_run):
     out, _, _ = quick_run
     md = (out / "report.md").read_text()
@@ -64,6 +65,7 @@ def test_quick_report_has_every_section(quick_run):
     assert not list(out.rglob("*.tmp*"))  # atomic writes leave nothing behind
 
 
+@pytest.mark.slow
 def test_second_run_comes_from_the_cache(quick_run, capsys):
     out, argv, first = quick_run
     t0 = time.perf_counter()
@@ -91,6 +93,7 @@ def _cache_entries(out) -> dict[str, dict]:
     return entries
 
 
+@pytest.mark.slow
 def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, capsys, monkeypatch):
     """--jobs=2 splits the work by (seed, pipeline) over spawned processes; the cache entries and
     the report are those of one process."""
@@ -122,6 +125,7 @@ def test_worker_processes_give_the_same_report_and_cache(dataset, tmp_path, caps
     assert started == [{(0, "classic"), (1, "classic")}]
 
 
+@pytest.mark.slow
 def test_experiments_on_dask_fill_the_same_cache_and_report(dataset, tmp_path, capsys):
     """The classic units of two seeds computed by a local Dask cluster (two jobs) are those of one process."""
     pytest.importorskip("distributed")
@@ -139,6 +143,7 @@ def test_experiments_on_dask_fill_the_same_cache_and_report(dataset, tmp_path, c
     assert reports[0] == reports[1]
 
 
+@pytest.mark.slow
 def test_cached_results_are_json_with_the_metrics(quick_run):
     out, _, _ = quick_run
     docs = [json.loads(p.read_text()) for p in (out / "cache").glob("*.json")]

@@ -242,6 +242,7 @@ def test_second_train_run_with_one_name_fails_at_once(tiny_dataset, tmp_path, ru
 # 2. resume only the same run
 
 
+@pytest.mark.slow
 def test_resume_refuses_another_dataset_or_split(tiny_dataset, tmp_path, run_train):
     args = (*TRAIN_FAST, f"--out_dir={tmp_path}")
     ok = run_train(*args, f"--dataset={tiny_dataset}")
@@ -538,6 +539,7 @@ def chunked_recordings(tmp_path_factory):
     return one, two, cache
 
 
+@pytest.mark.slow
 def test_statistics_do_not_depend_on_chunking(chunked_recordings):
     one, two, _ = chunked_recordings
     a = json.loads((one / "meta" / "stats.json").read_text())
@@ -671,6 +673,7 @@ def _fuzz(folder: Path, files: list[tuple], load, check, seed: int) -> dict[str,
     return outcome
 
 
+@pytest.mark.slow
 def test_fuzz_dataset_loader(tmp_path):
     root = write_dataset(tmp_path / "ds", synthetic_frames(1, 2, image_size=8, seed=3))
     good = load_frames(root)
@@ -695,6 +698,7 @@ def test_fuzz_dataset_loader(tmp_path):
     assert seconds < 60
 
 
+@pytest.mark.slow
 def test_fuzz_checkpoint_loaders(tmp_path):
     model = CAPModel(TINY_MODEL)
     folder = tmp_path / "model"
@@ -1126,6 +1130,7 @@ def test_train_worker_killed_with_9_ends_the_job_in_one_line_and_a_rerun_resumes
     assert json.loads((tmp_path / "smoke" / "eval.json").read_text())["results"]["ca_full"]["members"] == 3
 
 
+@pytest.mark.slow
 def test_train_jobs_show_each_fit_s_steps(tiny_dataset, tmp_path, run_train):
     res = run_train("--config", "smoke", "--learners=ca_full,dp", "--jobs=2", "--fit.steps=6", "--fit.eval_every=3",
                     f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
@@ -1178,6 +1183,7 @@ def test_label_values_out_of_their_domain_are_one_line(change, needle):
     assert needle in str(err.value) or (needle == "'affordance'" and "NaN or infinite observed" in str(err.value)), str(err.value)
 
 
+@pytest.mark.slow
 def test_dataset_with_labels_out_of_their_domain_names_dataset_column_and_value(tmp_path, run_train):
     frames = _frames_with(affordance=((0, 1), 7.0), affordance_mask=((0, 1), True))
     root = write_dataset(tmp_path / "ds7", frames)

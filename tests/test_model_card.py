@@ -35,6 +35,7 @@ def png_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
+@pytest.mark.slow
 def test_smoke_train_writes_the_card_and_the_picture(smoke_run):
     from PIL import Image
 
@@ -60,6 +61,7 @@ def test_smoke_train_writes_the_card_and_the_picture(smoke_run):
     assert not list(model_dir.glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_extend_appends_its_section_and_keeps_the_card(smoke_run, tmp_path, capsys, tiny_dataset):  # noqa: F811
     from cap_torch.extend import main as extend
 

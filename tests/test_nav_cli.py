@@ -19,6 +19,7 @@ def _cli(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "cap_torch.nav", *args], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_smoke_run_records_a_lerobot_dataset(tmp_path):
     out = tmp_path / "run"
     res = _cli("run", "--config", "smoke", f"--out={out}", "--record=true")
@@ -34,6 +35,7 @@ def test_smoke_run_records_a_lerobot_dataset(tmp_path):
     assert set(ds.features) >= {"observation.image", "observation.state", "action", "label", "signals"}
 
 
+@pytest.mark.slow
 def test_demonstration_then_learn(tmp_path):
     out = tmp_path / "demo"
     args = ["--config", "smoke", "--world.layout=trail_demo", "--world.size_x=10", "--world.size_y=14"]

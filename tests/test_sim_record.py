@@ -33,6 +33,7 @@ def recorded(tmp_path_factory):
     return out, counts, load_frames(out)
 
 
+@pytest.mark.slow
 def test_round_trip_through_lerobot_matches_the_episodes(recorded):
     out, counts, frames = recorded
     assert len(frames) == counts.frames and frames.image_size == (32, 32)
@@ -55,6 +56,7 @@ def test_round_trip_through_lerobot_matches_the_episodes(recorded):
     renderer.close()
 
 
+@pytest.mark.slow
 def test_categories_are_balanced_and_truth_follows_the_sampler(recorded):
     out, counts, frames = recorded
     per_episode = {int(e): int(frames.gt_category[frames.episode == e][0]) for e in np.unique(frames.episode)}
@@ -78,6 +80,7 @@ def test_categories_are_balanced_and_truth_follows_the_sampler(recorded):
     assert all(len(np.unique(frames.episode[frames.object_id == o])) == 1 for o in np.unique(frames.object_id))
 
 
+@pytest.mark.slow
 def test_card_and_counts_agree_with_the_arrays(recorded):
     out, counts, frames = recorded
     m = frames.affordance_mask
@@ -99,6 +102,7 @@ def test_card_and_counts_agree_with_the_arrays(recorded):
     assert not any(p.name.startswith(".") for p in out.parent.iterdir())  # no work folders left
 
 
+@pytest.mark.slow
 def test_loads_in_plain_lerobot_without_cap_torch(recorded):
     out, counts, _ = recorded
     code = (
@@ -117,6 +121,7 @@ def test_loads_in_plain_lerobot_without_cap_torch(recorded):
     assert "traversable" in names
 
 
+@pytest.mark.slow
 def test_killed_run_leaves_nothing_loadable_and_resume_finishes_identically(recorded, tmp_path, monkeypatch):
     out0, _, frames0 = recorded
     out = tmp_path / "ds"
@@ -147,6 +152,7 @@ def test_killed_run_leaves_nothing_loadable_and_resume_finishes_identically(reco
         rec.record(CFG, out, seed=SEED, workers=1, progress=False)
 
 
+@pytest.mark.slow
 def test_incomplete_dataset_root_is_one_clear_error(recorded, tmp_path):
     import shutil
 
@@ -164,6 +170,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_cli_bad_input_prints_one_line(recorded, tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 
@@ -182,6 +189,7 @@ def test_cli_bad_input_prints_one_line(recorded, tmp_path):
         assert len(lines) == 1 and lines[0].startswith("error:") and fragment in lines[0], res.stderr
 
 
+@pytest.mark.slow
 def test_show_writes_a_contact_sheet(recorded, tmp_path):
     from PIL import Image
 

@@ -88,6 +88,7 @@ def test_parts_are_contiguous_disjoint_and_cover_the_recipe(total, count, want):
     assert [Shard(i, count).episodes(total) for i in range(1, count + 1)] == want
 
 
+@pytest.mark.slow
 def test_shards_record_their_part_with_the_recipe_numbers(recorded):
     _, one, shards = recorded
     full = load_frames(one)
@@ -102,6 +103,7 @@ def test_shards_record_their_part_with_the_recipe_numbers(recorded):
         assert f"part {i}/2 of the recipe" in (path / "README.md").read_text()
 
 
+@pytest.mark.slow
 def test_merged_shards_equal_the_one_process_recording(recorded, merged):
     _, one, _ = recorded
     out, counts = merged
@@ -135,6 +137,7 @@ def test_merged_shards_equal_the_one_process_recording(recorded, merged):
     assert hf[0] == hf[1] and "observation.images.front" in hf[0]["features"]
 
 
+@pytest.mark.slow
 def test_merged_shards_read_the_same_through_plain_lerobot(recorded, merged, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -157,6 +160,7 @@ def test_merged_shards_read_the_same_through_plain_lerobot(recorded, merged, tmp
         assert a.meta.episodes["dataset_to_index"] == b.meta.episodes["dataset_to_index"]
 
 
+@pytest.mark.slow
 def test_shards_merge_to_the_bytes_of_a_chunked_one_process_recording(tmp_path):
     """A recording of several chunks is itself joined by ``aggregate_datasets``; three shards
     cut elsewhere (episodes 0-1, 2-3, 4-6 against chunks 0-1, 2-3, 4-5, 6) give the same files,
@@ -236,6 +240,7 @@ def strays(recorded):
     return out
 
 
+@pytest.mark.slow
 def test_bad_merge_inputs_are_one_line_and_leave_nothing(recorded, strays, tmp_path, capsys):
     base, one, (p1, p2) = recorded
     before = _snapshot(base)
@@ -274,6 +279,7 @@ def _small_disk(where: Path, size: str):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
+@pytest.mark.slow
 def test_a_merge_onto_a_full_disk_is_one_line_and_leaves_nothing(recorded, tmp_path):
     _, _, shards = recorded
     with _small_disk(tmp_path / "disk", "400k") as disk:  # less than the merge needs
@@ -283,6 +289,7 @@ def test_a_merge_onto_a_full_disk_is_one_line_and_leaves_nothing(recorded, tmp_p
         assert list(disk.iterdir()) == []  # no OUT, no .ds.merging, no lock
 
 
+@pytest.mark.slow
 def test_a_failed_merge_leaves_nothing(recorded, tmp_path, monkeypatch):
     _, _, shards = recorded
 

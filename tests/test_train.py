@@ -90,6 +90,7 @@ def run_inproc(train_main, capsys):
     return run
 
 
+@pytest.mark.slow
 def test_smoke_preset_trains_all_learners_and_resumes(tiny_dataset, tmp_path):
     out = run_train("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}")
     assert out.returncode == 0, out.stderr
@@ -126,6 +127,7 @@ def test_dataset_without_expected_features_is_refused(tiny_dataset, tmp_path, ru
     assert out.returncode == 2 and "has no feature" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_bad_overrides_and_changed_config_keep_the_run(tiny_dataset, tmp_path, run_inproc):
     out = run_inproc("--config", "smoke", "--model.embed_dimm=3")
     assert out.returncode == 2 and "unknown config key" in out.stderr
@@ -141,6 +143,7 @@ def test_bad_overrides_and_changed_config_keep_the_run(tiny_dataset, tmp_path, r
     assert (tmp_path / "smoke" / "model" / "model.safetensors").read_bytes() == weights
 
 
+@pytest.mark.slow
 def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_dataset, tmp_path, serial_run, run_inproc):
     # each learner's fit is seeded by fit.seed alone; one thread in either case, so the same sums
     args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--fit.num_threads=1"]
@@ -158,11 +161,32 @@ def test_learners_in_worker_processes_give_the_models_of_one_process(tiny_datase
     assert list((tmp_path / "parallel" / "smoke" / "tb" / "dp").glob("events.out.tfevents.*"))
 
 
+@pytest.mark.slow
+def test_fits_on_a_dask_cluster_give_the_models_of_one_process(tiny_dataset, tmp_path, serial_run, run_inproc):
+    pytest.importorskip("distributed")
+    args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--fit.num_threads=1", "--jobs=2", "--executor=dask"]
+    out = run_inproc(*args, f"--out_dir={tmp_path}")  # a local cluster of 2 one-thread workers
+    assert out.returncode == 0, out.stderr
+    assert "fits (dask)" in out.stderr
+    for sub in ("model", "ca_chain/model", "dp/model"):
+        assert (tmp_path / "smoke" / sub / "model.safetensors").read_bytes() == (serial_run / sub / "model.safetensors").read_bytes()
+    a = json.loads((serial_run / "eval.json").read_text())["results"]
+    b = json.loads((tmp_path / "smoke" / "eval.json").read_text())["results"]
+    assert list(b) == list(a) and all(b[k]["test"] == a[k]["test"] for k in a)
+
+
+def test_an_unknown_executor_is_one_line(run_inproc):
+    out = run_inproc("--config", "smoke", "--executor=ray")
+    assert out.returncode == 2 and "executor='ray' is not an executor; choose local or dask" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_jobs_out_of_range_is_refused(run_inproc):
     out = run_inproc("--config", "smoke", "--jobs=0")
     assert out.returncode == 2 and "jobs=0 must lie in 1..64" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_path):
     out = run_train("--config", "smoke", f"--dataset={tiny_dataset}", f"--out_dir={tmp_path}", "--jobs=3",
                     "--fit.lr=1e30", "--fit.warmup_steps=0")
@@ -170,6 +194,7 @@ def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_
     assert "error: training diverged at step" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp_path, serial_run, run_inproc, capsys):
     from cap_torch.models import CAPEnsemble, load_pretrained
     from cap_torch.models.ensemble import calibrate

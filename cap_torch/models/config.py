@@ -15,6 +15,7 @@ from typing import Literal
 from cap_torch import schema
 from cap_torch.config import check_count, check_positive, check_range
 from cap_torch.errors import ConfigError
+from cap_torch.executors import check_executor
 
 LEARNERS = ("ca_full", "ca_chain", "dp")
 
@@ -224,6 +225,10 @@ class JobConfig:
     """Fits (learners, and the members of an ensemble) trained at once, each in a worker process
     with ``fit.num_threads`` threads (:mod:`cap_torch.models.learners`); 1 trains them one after
     another in this process."""
+    executor: str = "local"
+    """Where the fits run when ``jobs`` > 1 (:mod:`cap_torch.executors`): ``local`` spawned worker
+    processes, or ``dask``: the workers of a Dask cluster (``DASK_SCHEDULER_ADDRESS``, else a local
+    cluster of ``jobs`` workers), which must see ``out_dir``."""
     members: dict[str, int] = field(default_factory=dict)
     """Fits pooled into one model per learner (``{ca_full = 2}``; a learner not named gets 1):
     member m is seeded ``fit.seed + 1000 m`` and the pool is a
@@ -260,3 +265,4 @@ class JobConfig:
             members[learner] = int(n)
         self.members = members
         check_count("", "jobs", self.jobs, 1, 64, "(fits trained at once, one worker process each)")
+        check_executor("", self.executor)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from cap_torch import process_pool
+from cap_torch import executors, process_pool
 from cap_torch.config import to_dict
 from cap_torch.errors import CapError
 from cap_torch.models.checkpoint import recover_folder
@@ -154,17 +154,17 @@ def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator
     """``(learner, member, history, seconds, model_dir)`` of every fit, in the order they finish."""
     units = [(learner, m) for learner in cfg.learners for m in range(cfg.n_members(learner))]
     world = current_world()
-    if world.size > 1 and cfg.jobs > 1:
+    if world.size > 1 and (cfg.jobs > 1 or cfg.executor != "local"):
         raise CapError(f"jobs={cfg.jobs} worker processes do not combine with a distributed launch of {world.size} processes, "
-                       "which trains each fit with all of them; pass --jobs=1")
-    if cfg.jobs == 1 or len(units) == 1:
+                       "which trains each fit with all of them; pass --jobs=1 --executor=local")
+    if cfg.executor == "local" and (cfg.jobs == 1 or len(units) == 1):
         for learner, m in units:
             _, history, seconds, model_dir = train_learner(cfg, learner, train, val, run_dir, identity, member=m)
             yield learner, m, history, seconds, model_dir
         return
     n = min(cfg.jobs, len(units))
     label = {u: u[0] if cfg.n_members(u[0]) == 1 else f"{u[0]} member {u[1]}" for u in units}
-    total = tqdm(total=len(units), desc=f"fits ({n} processes)", unit="fit")
+    total = tqdm(total=len(units), desc=f"fits ({n} processes)" if cfg.executor == "local" else f"fits ({cfg.executor})", unit="fit")
     bars: dict[str, tqdm] = {}
     finished: list[str] = []
 
@@ -185,9 +185,9 @@ def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator
     # a worker inherits the environment, so train.py's OMP_WAIT_POLICY, read when torch loads, holds there too
     jobs = [(label[u], u) for u in units]
     try:
-        for fit_label, result in process_pool.run_jobs(_train_in_worker, jobs, n, initializer=_init_worker,
-                                                       initargs=(cfg, train, val, run_dir, identity),
-                                                       on_message=progress, describe=describe):
+        for fit_label, result in executors.run_jobs(_train_in_worker, jobs, n, executor=cfg.executor, initializer=_init_worker,
+                                                    initargs=(cfg, train, val, run_dir, identity),
+                                                    on_message=progress, describe=describe):
             if fit_label in bars:
                 bars.pop(fit_label).close()
             finished.append(fit_label)
