@@ -101,7 +101,7 @@ def table(m: dict, args) -> str:
         "|---|---|---|---|",
         f"| training, one fit, {args.timed_steps} steps: 1 process x 2 threads vs 2 processes x 1 thread (frames/s) "
         f"| {procs[1]:.0f} | {procs[2]:.0f} | {procs[2] / procs[1]:.2f} |",
-        f"| one process, load of the default in memory (s): before ({args.before[:7]}) vs after "
+        f"| one process, load of {Path(args.dataset).name} in memory (s): before ({args.before[:7]}) vs after "
         f"| {ba['before']['load_s']:.1f} | {ba['after']['load_s']:.1f} | {ba['after']['load_s'] / ba['before']['load_s']:.2f} |",
         f"| one process, {args.fit_steps}-step fit with one evaluation (frames/s): before vs after "
         f"| {ba['before']['fps']:.0f} | {ba['after']['fps']:.0f} | {ba['after']['fps'] / ba['before']['fps']:.2f} |",
