@@ -6,10 +6,10 @@ Four parts, one after another on this machine, then one table:
 
 1. training frames/s of one fit data-parallel over 1 and 2 processes (``bench_train.py
    --processes 1 2``: torchrun, the same effective batch and CPU threads in all);
-2. the one-process path before and after: load the default recording in memory, split it and train
-   CA-full for ``--fit-steps`` steps with one evaluation, in a fresh process on this tree and on a
-   ``git worktree`` of ``--before`` (the commit before the data-parallel fit, the mapped reader and
-   the executors), in turn (ABAB), medians;
+2. the one-process path before and after: a worker process on this tree and one on a ``git
+   worktree`` of ``--before`` (the commit before the data-parallel fit, the mapped reader and the
+   executors) each load the default recording in memory and set up one CA-full fit; then their
+   timed segments of ``--segment`` training steps alternate (``--segments`` each), medians;
 3. recording time of 1 process against 2 shards plus their merge (``bench_sim.py --shards 2``);
 4. peak memory of training on the 30k-frame default and on 10 copies of it (300k frames), in memory
    and mapped (``bench_memory.py``).
@@ -20,6 +20,7 @@ The timed parts come first; run it on an otherwise idle machine and say which ma
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -44,47 +45,84 @@ def machine() -> str:
     return f"{os.cpu_count()} cores, {model}, {'AVX-512' if 'avx512f' in flags else 'no AVX-512'}"
 
 
-def one_process_case(dataset: str, steps: int) -> dict:
-    """In a fresh process whose ``cap_torch`` is the tree under test: load, split, fit."""
+def _world_kw(fn) -> dict:
+    """``world=`` for the training functions that take one (this tree's; the older tree's do not)."""
+    import inspect
+
+    if "world" not in inspect.signature(fn).parameters:
+        return {}
+    from cap_torch.models.distributed import World
+
+    return {"world": World()}
+
+
+def one_process_worker(dataset: str, segment: int) -> None:
+    """In a process whose ``cap_torch`` is the tree under test: load the recording in memory, split
+    it, set up one CA-full fit, then for every line on stdin time ``segment`` training steps and
+    answer with a JSON line (the first answer also gives the load time and the package used)."""
+    import torch
+
     import cap_torch
     from cap_torch.config import load_config
     from cap_torch.data import load_frames, split_by_object
-    from cap_torch.models import JobConfig, fit
+    from cap_torch.models import JobConfig, training
 
     t0 = time.perf_counter()
     frames = load_frames(dataset)
     frames = frames.subset(frames.labelled)
-    cfg = load_config(JobConfig, "train", "default", [f"--fit.steps={steps}", f"--fit.eval_every={steps}",
-                                                      "--fit.num_threads=2", "--fit.calibrate=false"])
+    cfg = load_config(JobConfig, "train", "default", ["--fit.num_threads=2", "--fit.calibrate=false"])
     train, val, _ = split_by_object(frames, cfg.split, seed=0)
-    t_load = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    fit(train, val, cfg.model, cfg.fit, progress=False)
-    t_fit = time.perf_counter() - t1
-    return {"package": str(Path(cap_torch.__file__).parent), "load_s": t_load, "fit_s": t_fit,
-            "fps": steps * cfg.fit.batch_size / t_fit}
+    load_s = time.perf_counter() - t0
+    torch.set_num_threads(2)
+    model_cfg = dataclasses.replace(cfg.model, image_size=cfg.model.image_size or int(train.images.shape[1]))
+    data = training.training_data(train, val, model_cfg, cfg.fit, "cpu", **_world_kw(training.training_data))
+    t = training.start(model_cfg, cfg.fit, None, resume=False, identity=None, device=torch.device("cpu"), **_world_kw(training.start))
+    for _ in range(3):
+        training.train_step(t, data, model_cfg, cfg.fit, "cpu")
+    first = {"package": str(Path(cap_torch.__file__).parent), "load_s": load_s}
+    for _ in sys.stdin:
+        t1 = time.perf_counter()
+        for _ in range(segment):
+            training.train_step(t, data, model_cfg, cfg.fit, "cpu")
+        print(json.dumps({**first, "fps": segment * cfg.fit.batch_size / (time.perf_counter() - t1)}), flush=True)
+        first = {}
 
 
-def before_and_after(rev: str, dataset: str, steps: int, repeats: int = 2) -> dict[str, dict[str, float]]:
-    """Part 2: :func:`one_process_case` on ``rev`` and on this tree, in turn, medians."""
+def before_and_after(rev: str, dataset: str, segment: int, segments: int) -> dict[str, dict[str, float]]:
+    """Part 2: a worker on ``rev`` and one on this tree, each with the recording loaded and a fit
+    set up; their timed segments of training steps alternate, so both see the same load."""
     tree = Path(tempfile.mkdtemp(prefix="bench_scale_before_")) / "tree"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tree), rev], check=True)
-    runs: dict[str, list[dict]] = {"before": [], "after": []}
+    workers = {}
     try:
-        for _ in range(repeats):
-            for name, where in (("before", tree), ("after", ROOT)):
-                env = {**os.environ, "PYTHONPATH": str(where), "OMP_NUM_THREADS": "2"}
-                out = subprocess.run([sys.executable, __file__, "--one-process-case", str(ROOT / dataset), str(steps)],
-                                     cwd=where, env=env, check=True, capture_output=True, text=True).stdout
-                r = json.loads(out.strip().splitlines()[-1])
-                if Path(r["package"]).resolve() != (where / "cap_torch").resolve():
-                    raise SystemExit(f"the {name} case imported {r['package']}, not {where / 'cap_torch'}")
-                runs[name].append(r)
-                print(f"  {name}: load {r['load_s']:.1f} s, fit {r['fit_s']:.1f} s ({r['fps']:.0f} frames/s)", flush=True)
+        for name, where in (("before", tree), ("after", ROOT)):
+            env = {**os.environ, "PYTHONPATH": str(where), "OMP_NUM_THREADS": "2"}
+            workers[name] = (where, subprocess.Popen([sys.executable, __file__, "--one-process-worker", str(ROOT / dataset), str(segment)],
+                                                     cwd=where, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+        runs: dict[str, list[dict]] = {"before": [], "after": []}
+        for _ in range(segments):
+            for name, (where, proc) in workers.items():
+                proc.stdin.write("go\n")
+                proc.stdin.flush()
+                line = proc.stdout.readline()
+                if not line:
+                    raise SystemExit(f"the {name} worker ({where}) ended early; run it alone to see why")
+                runs[name].append(json.loads(line))
+        for name, (where, _) in workers.items():
+            if Path(runs[name][0]["package"]).resolve() != (where / "cap_torch").resolve():
+                raise SystemExit(f"the {name} worker imported {runs[name][0]['package']}, not {where / 'cap_torch'}")
     finally:
+        for _, proc in workers.values():
+            proc.kill()
+            proc.wait()
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
         shutil.rmtree(tree.parent, ignore_errors=True)
-    return {name: {k: statistics.median(r[k] for r in rs) for k in ("load_s", "fit_s", "fps")} for name, rs in runs.items()}
+    out = {name: {"load_s": rs[0]["load_s"], "fps": statistics.median(r["fps"] for r in rs), "runs": [r["fps"] for r in rs]}
+           for name, rs in runs.items()}
+    for name, r in out.items():
+        print(f"  {name}: load {r['load_s']:.1f} s; {segment}-step segments: median {r['fps']:.0f} frames/s "
+              f"(runs: {', '.join(f'{x:.0f}' for x in r['runs'])})", flush=True)
+    return out
 
 
 def table(m: dict, args) -> str:
@@ -103,7 +141,7 @@ def table(m: dict, args) -> str:
         f"| {procs[1]:.0f} | {procs[2]:.0f} | {procs[2] / procs[1]:.2f} |",
         f"| one process, load of {Path(args.dataset).name} in memory (s): before ({args.before[:7]}) vs after "
         f"| {ba['before']['load_s']:.1f} | {ba['after']['load_s']:.1f} | {ba['after']['load_s'] / ba['before']['load_s']:.2f} |",
-        f"| one process, {args.fit_steps}-step fit with one evaluation (frames/s): before vs after "
+        f"| one process, training steps (frames/s, median of {args.segments} alternating {args.segment}-step segments): before vs after "
         f"| {ba['before']['fps']:.0f} | {ba['after']['fps']:.0f} | {ba['after']['fps'] / ba['before']['fps']:.2f} |",
         f"| recording {args.episodes} episodes (wall s): 1 process vs 2 shards at once + merge "
         f"| {shards['one']:.1f} | {shards['sharded']:.1f} | {shards['sharded'] / shards['one']:.2f} |",
@@ -136,7 +174,7 @@ def run(args) -> dict:
     m["processes"] = bench_train.compare_processes(
         argparse.Namespace(processes=[1, 2], threads=2, timed_steps=args.timed_steps, config="default", dataset=None), [])
     print(f"\n2. the one-process path, {args.before[:7]} against this tree", flush=True)
-    m["before_after"] = before_and_after(args.before, args.dataset, args.fit_steps)
+    m["before_after"] = before_and_after(args.before, args.dataset, args.segment, args.segments)
     print("\n3. recording, 1 process against 2 shards", flush=True)
     m["shards"] = bench_sim.shard_report(argparse.Namespace(episodes=args.episodes, image_size=64, shards=2, repeats=args.repeats))
     print("\n4. peak memory of training", flush=True)
@@ -150,16 +188,17 @@ def main() -> None:
     ap.add_argument("--before", default=BEFORE, help="the commit the one-process path is compared with")
     ap.add_argument("--dataset", default="datasets/default", help="the 30k-frame recording (relative to the repository)")
     ap.add_argument("--timed-steps", type=int, default=20, help="steps timed per run of part 1")
-    ap.add_argument("--fit-steps", type=int, default=100, help="steps of part 2's fit")
+    ap.add_argument("--segment", type=int, default=20, help="training steps per timed segment of part 2")
+    ap.add_argument("--segments", type=int, default=8, help="timed segments per tree in part 2")
     ap.add_argument("--episodes", type=int, default=28, help="episodes of part 3's recording")
     ap.add_argument("--repeats", type=int, default=3, help="repeats of part 3")
     ap.add_argument("--copies", type=int, default=10, help="copies of the recording in part 4")
     ap.add_argument("--memory-steps", type=int, default=30, help="training steps of part 4's cases")
     ap.add_argument("--write", metavar="PAGE", help="also write the table to this markdown page")
-    ap.add_argument("--one-process-case", nargs=2, metavar=("DATASET", "STEPS"), help=argparse.SUPPRESS)
+    ap.add_argument("--one-process-worker", nargs=2, metavar=("DATASET", "STEPS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.one_process_case:
-        print(json.dumps(one_process_case(args.one_process_case[0], int(args.one_process_case[1]))))
+    if args.one_process_worker:
+        one_process_worker(args.one_process_worker[0], int(args.one_process_worker[1]))
         return
     if not (ROOT / args.dataset / "meta" / "info.json").is_file():
         raise SystemExit(f"no recording at {ROOT / args.dataset}; record it first with `make dataset`")
