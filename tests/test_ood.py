@@ -53,14 +53,33 @@ def test_stage_features_pool_every_stage_and_noisy_frames_are_flagged():
     assert model.out_of_distribution(noisy).float().mean() > 0.5  # an untrained tiny encoder already sees the noise
 
 
+def test_moments_over_batches_give_the_gaussians_of_all_features_at_once():
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(101, 6)) @ rng.normal(size=(6, 6)) + 50.0  # far from 0: the shift keeps the sums accurate
+    labels = rng.integers(0, 4, 101)
+    labels[labels == 2] = 1  # class 2 has no frames: its mean is the overall mean
+    moments = ood.Moments(4)
+    for lo in range(0, 101, 10):
+        moments.add(torch.tensor(f[lo : lo + 10]), torch.tensor(labels[lo : lo + 10]))
+    means, chol = moments.gaussians()
+    mu = np.stack([f[labels == c].mean(0) if (labels == c).any() else f.mean(0) for c in range(4)])
+    np.testing.assert_allclose(means.numpy(), mu, rtol=1e-6)
+    centred = f - mu[labels]
+    cov = centred.T @ centred / (101 - 4)
+    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.trace(cov) / 6 * np.eye(6)
+    np.testing.assert_allclose((chol.double() @ chol.double().T).numpy(), cov, rtol=1e-5, atol=1e-6)
+
+
 def test_training_pass_gives_in_one_pass_what_the_three_passes_give():
     torch.manual_seed(0)
     model = CAPModel(ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3)).eval()
     images = synthetic_frames(4, 6, image_size=16, seed=2).images
-    feats, labels, lpz = ood.training_pass(model, images, batch_size=7)
+    moments, labels, lpz = ood.training_pass(model, images, batch_size=7)
     pixels = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255
     with torch.no_grad():
-        torch.testing.assert_close(feats, ood.stage_features(model.encoder, pixels))
+        feats = ood.stage_features(model.encoder, pixels)
+        for got, want in zip(moments.gaussians(), ood.fit_gaussians(feats, labels, model.config.n_categories)):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(ood.stage_features(model.encoder, pixels, with_z=True)[1], model.embed(images), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(lpz, model.log_p_z(images), rtol=1e-5, atol=1e-4)
     assert torch.equal(labels, model.factors(images)[0].argmax(1))

@@ -137,20 +137,26 @@ def _check_files(root: Path, info: dict) -> list[str]:
     where = f"dataset at {root}"
     parts, first = [], None
     n = 0
-    for p in paths:  # one file at a time: the images of a large dataset never sit in memory together
-        t = _read_parquet(p, again)
-        lost = [k for k in keys if k not in t.column_names]
+    for p in paths:  # one file at a time, its images block by block: memory does not grow with the dataset
+        names = _file_schema(p, again).names
+        lost = [k for k in keys if k not in names]
         if lost:
             raise CapError(f"{p} has no column(s) {lost} although meta/info.json lists them; {again}")
-        t = t.select(keys)
+        t = _read_parquet(p, again, columns=numeric)
+        rows = t.num_rows
+        if schema.IMAGE in keys:
+            image_schema, rows = _check_image_blocks(p, where, again, first=n)
+            t_schema = pa.schema([*t.schema, *image_schema])
+        else:
+            t_schema = t.schema
         if first is None:
-            first = t.schema
-        elif not t.schema.equals(first):
+            first = t_schema
+        elif not t_schema.equals(first):
             raise CapError(f"the parquet files under {root / 'data'} do not share one schema ({p.name} differs from "
                            f"{paths[0].name}); {again}")
-        if schema.IMAGE in keys:
-            _embedded_images(t.column(schema.IMAGE), where, first=n)
-        parts.append(t.select(numeric))
+        if rows != t.num_rows:
+            raise CapError(f"{p} holds {t.num_rows} rows of numbers but {rows} images; {again}")
+        parts.append(t)
         n += t.num_rows
     if n != info["total_frames"]:
         raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
@@ -168,6 +174,37 @@ def _check_files(root: Path, info: dict) -> list[str]:
     if problem:
         raise CapError(f"{where}: {problem}; {again}")
     return keys
+
+
+def _file_schema(path: Path, fix: str):
+    """The arrow schema of the parquet file ``path``, read from its footer."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_schema(path)
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
+        raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
+
+
+def _check_image_blocks(path: Path, where: str, fix: str, first: int) -> tuple[list, int]:
+    """Read the image column of ``path`` :data:`~cap_torch.data.mapped.BLOCK` rows at a time and
+    check every frame's PNG is embedded (:func:`_embedded_images`); return the column's field and
+    the row count. The images are not decoded here."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows, field = 0, None
+    try:
+        for batch in pq.ParquetFile(path).iter_batches(batch_size=BLOCK, columns=[schema.IMAGE]):
+            field = batch.schema.field(schema.IMAGE)
+            _embedded_images(pa.chunked_array([batch.column(0)]), where, first=first + rows)
+            rows += batch.num_rows
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
+        raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
+    if field is None:
+        field = _file_schema(path, fix).field(schema.IMAGE)
+    return [field], rows
 
 
 def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categories: Sequence[str]) -> str | None:

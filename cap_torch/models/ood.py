@@ -46,41 +46,75 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     return feats, encoder.proj(pooled[-1])  # as Encoder.forward
 
 
+class Moments:
+    """Running sums for one Gaussian per class with a shared covariance, in float64, over batches
+    of features: per class the count and the sum of ``f - k``, and the scatter of ``f - k`` over
+    all frames, with ``k`` the first batch's mean (a shift that keeps the sums of squares
+    accurate). Memory does not grow with the number of frames."""
+
+    def __init__(self, n_classes: int) -> None:
+        self.n_classes = n_classes
+        self.shift: torch.Tensor | None = None  # (F,)
+        self.count = torch.zeros(n_classes, dtype=torch.float64)  # (N,)
+        self.sums: torch.Tensor | None = None  # (N, F)
+        self.scatter: torch.Tensor | None = None  # (F, F)
+
+    def add(self, features: torch.Tensor, labels: torch.Tensor) -> None:
+        """Add a batch: ``features (B, F)``, ``labels (B,)`` in ``0..N-1``."""
+        f = features.double()
+        if self.shift is None:
+            self.shift = f.mean(0)
+            self.sums = f.new_zeros(self.n_classes, f.shape[1])
+            self.scatter = f.new_zeros(f.shape[1], f.shape[1])
+        d = f - self.shift
+        self.count += torch.bincount(labels, minlength=self.n_classes).double()
+        self.sums.index_add_(0, labels, d)
+        self.scatter += d.T @ d
+
+    def gaussians(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Class means ``(N, F)`` (a class without frames gets the overall mean) and the Cholesky
+        factor ``(F, F)`` of the shared covariance, shrunk towards its mean diagonal."""
+        n = float(self.count.sum())
+        seen = self.count > 0
+        means = torch.where(seen[:, None], self.sums / self.count.clamp_min(1)[:, None], self.sums.sum(0) / max(n, 1.0))
+        within = self.scatter - (self.sums[seen].T / self.count[seen]) @ self.sums[seen]  # sum_c sum_i (f - mu_c)(f - mu_c)^T
+        cov = within / max(1.0, n - self.n_classes)  # (F, F)
+        scale = cov.diagonal().mean().clamp_min(1e-12)
+        cov = (1 - SHRINKAGE) * cov + SHRINKAGE * scale * torch.eye(len(cov), dtype=cov.dtype)
+        return (means + self.shift).float(), torch.linalg.cholesky(cov).float()
+
+
 @torch.no_grad()
-def training_pass(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """What the two flags are fitted on, for frames ``images``: the stage features ``(F, C)``,
-    the posterior's argmax category ``(F,)`` (0 for DP) and log p(z) ``(F,)`` (None for DP). One
-    encoder pass per frame where z is the encoder's output (one encoder: not DP's separate ones)."""
+def training_pass(model, images, *, batch_size: int = 512) -> tuple[Moments, torch.Tensor, torch.Tensor | None]:
+    """What the two flags are fitted on, for frames ``images``: the :class:`Moments` of the stage
+    features by the posterior's argmax category (0 for DP), that argmax ``(F,)`` and log p(z)
+    ``(F,)`` (None for DP). One encoder pass per frame where z is the encoder's output (one
+    encoder: not DP's separate ones); the features themselves are not kept."""
     enc = model.encoders[0] if model.separate else model.encoder
-    if model.separate:
-        feats = model._batched(images, lambda p: stage_features(enc, p), batch_size)
-        labels = model.factors(images, batch_size=batch_size)[0].argmax(1)
-        return feats, labels, model.log_p_z(images, batch_size=batch_size) if model.has_categories else None
+    moments = Moments(model.config.n_categories)
 
     def one_pass(p):
-        feats, z = stage_features(enc, p, with_z=True)
-        labels = model.factors_from_z(z)[0].argmax(1)
-        lpz = model.category_head.log_p_z(z) if model.has_categories else torch.zeros(len(z))
-        return feats, labels, lpz
+        if model.separate:
+            feats = stage_features(enc, p)
+            labels = model.factors_from_pixels(p)[0].argmax(1)
+            lpz = model.category_head.log_p_z(model.embed_pixels(p)) if model.has_categories else torch.zeros(len(p))
+        else:
+            feats, z = stage_features(enc, p, with_z=True)
+            labels = model.factors_from_z(z)[0].argmax(1)
+            lpz = model.category_head.log_p_z(z) if model.has_categories else torch.zeros(len(z))
+        moments.add(feats.cpu(), labels.cpu())
+        return labels, lpz
 
-    feats, labels, lpz = model._batched(images, one_pass, batch_size)
-    return feats, labels, lpz if model.has_categories else None
+    labels, lpz = model._batched(images, one_pass, batch_size)
+    return moments, labels, lpz if model.has_categories else None
 
 
 def fit_gaussians(features: torch.Tensor, labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Class means ``(N, F)`` and the Cholesky factor ``(F, F)`` of the shared, shrunk covariance."""
-    f = features.double()
-    means = torch.zeros(n_classes, f.shape[1], dtype=torch.float64)
-    centred = torch.empty_like(f)
-    overall = f.mean(0)
-    for c in range(n_classes):
-        sel = labels == c
-        means[c] = f[sel].mean(0) if sel.any() else overall
-        centred[sel] = f[sel] - means[c]
-    cov = centred.T @ centred / max(1, len(f) - n_classes)  # (F, F)
-    scale = cov.diagonal().mean().clamp_min(1e-12)
-    cov = (1 - SHRINKAGE) * cov + SHRINKAGE * scale * torch.eye(len(cov), dtype=cov.dtype)
-    return means.float(), torch.linalg.cholesky(cov).float()
+    """Class means ``(N, F)`` and the Cholesky factor ``(F, F)`` of the shared, shrunk covariance
+    of ``features (F, C)`` held in memory (:class:`Moments` in one batch)."""
+    moments = Moments(n_classes)
+    moments.add(features, labels.long())
+    return moments.gaussians()
 
 
 def gaussian_score(features: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
@@ -97,12 +131,13 @@ def fit_feature_density(model, images, *, quantile: float, batch_size: int = 512
     """Fit ``model``'s out-of-distribution flags on its training frames ``images``: a Gaussian of
     the stage features per model category (posterior argmax; one for DP) with its threshold at
     ``quantile`` of the training frames' scores, and the log p(z) threshold at the same quantile
-    (CA models), from one :func:`training_pass`."""
-    feats, labels, lpz = training_pass(model, images, batch_size=batch_size)
+    (CA models): the Gaussians from one :func:`training_pass`, the scores from a second pass, so
+    the memory used does not grow with the number of frames."""
+    moments, _, lpz = training_pass(model, images, batch_size=batch_size)
     if lpz is not None:
         model.ood_threshold.fill_(float(torch.quantile(lpz.double(), quantile)))
-    mean, chol = fit_gaussians(feats, labels, model.config.n_categories)
+    mean, chol = moments.gaussians()
     model.ood_feature_mean.copy_(mean)
     model.ood_feature_chol.copy_(chol)
-    scores = gaussian_score(feats, mean, chol)
+    scores = model.feature_log_density(images, batch_size=batch_size)
     model.ood_feature_threshold.fill_(float(torch.quantile(scores.double(), quantile)))
