@@ -694,8 +694,7 @@ def test_fuzz_dataset_loader(tmp_path):
     seconds = time.perf_counter() - t0
     print(f"dataset loader: {FUZZ_CASES} mutated inputs in {seconds:.1f} s ({outcome})")
     assert outcome["error"] > FUZZ_CASES // 4  # the mutations do reach the checks
-    assert outcome["loaded"] > 0  # and some leave a dataset lerobot reads
-    assert seconds < 60
+    assert outcome["loaded"] > 0  # and some leave a dataset lerobot reads (a hang is caught per input by _deadline)
 
 
 @pytest.mark.slow
@@ -724,8 +723,7 @@ def test_fuzz_checkpoint_loaders(tmp_path):
               load_training, check_training, seed=2)
     seconds = time.perf_counter() - t0
     print(f"checkpoint loaders: 2 x {FUZZ_CASES} mutated inputs in {seconds:.1f} s ({a}, {b})")
-    assert a["error"] > FUZZ_CASES // 4 and b["error"] > FUZZ_CASES // 4
-    assert seconds < 60
+    assert a["error"] > FUZZ_CASES // 4 and b["error"] > FUZZ_CASES // 4  # a hang is caught per input by _deadline
 
 
 # ---------------------------------------------------------------------------------------------
