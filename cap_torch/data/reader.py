@@ -138,14 +138,14 @@ def _check_files(root: Path, info: dict) -> list[str]:
     parts, first = [], None
     n = 0
     for p in paths:  # one file at a time, its images block by block: memory does not grow with the dataset
-        names = _file_schema(p, again).names
-        lost = [k for k in keys if k not in names]
+        file = _open_parquet(p, again)  # its footer read once for the schema, the columns and the blocks
+        lost = [k for k in keys if k not in file.schema_arrow.names]
         if lost:
             raise CapError(f"{p} has no column(s) {lost} although meta/info.json lists them; {again}")
-        t = _read_parquet(p, again, columns=numeric)
+        t = _parquet_columns(file, p, again, numeric)
         rows = t.num_rows
         if schema.IMAGE in keys:
-            image_schema, rows = _check_image_blocks(p, where, again, first=n)
+            image_schema, rows = _check_image_blocks(file, p, where, again, first=n)
             t_schema = pa.schema([*t.schema, *image_schema])
         else:
             t_schema = t.schema
@@ -176,35 +176,42 @@ def _check_files(root: Path, info: dict) -> list[str]:
     return keys
 
 
-def _file_schema(path: Path, fix: str):
-    """The arrow schema of the parquet file ``path``, read from its footer."""
+def _open_parquet(path: Path, fix: str):
+    """The parquet file ``path`` opened (its footer read) with pyarrow."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
-        return pq.read_schema(path)
+        return pq.ParquetFile(path)
     except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
 
 
-def _check_image_blocks(path: Path, where: str, fix: str, first: int) -> tuple[list, int]:
-    """Read the image column of ``path`` :data:`~cap_torch.data.mapped.BLOCK` rows at a time and
-    check every frame's PNG is embedded (:func:`_embedded_images`); return the column's field and
-    the row count. The images are not decoded here."""
+def _parquet_columns(file, path: Path, fix: str, columns: Sequence[str]):
+    """The ``columns`` of the opened parquet ``file`` (read from ``path``) as one table."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
-    rows, field = 0, None
     try:
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=BLOCK, columns=[schema.IMAGE]):
-            field = batch.schema.field(schema.IMAGE)
+        return file.read(columns=list(columns))
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
+        raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
+
+
+def _check_image_blocks(file, path: Path, where: str, fix: str, first: int) -> tuple[list, int]:
+    """Read the image column of the opened parquet ``file`` (read from ``path``)
+    :data:`~cap_torch.data.mapped.BLOCK` rows at a time and check every frame's PNG is embedded
+    (:func:`_embedded_images`); return the column's field and the row count. The images are not
+    decoded here."""
+    import pyarrow as pa
+
+    rows = 0
+    try:
+        for batch in file.iter_batches(batch_size=BLOCK, columns=[schema.IMAGE]):
             _embedded_images(pa.chunked_array([batch.column(0)]), where, first=first + rows)
             rows += batch.num_rows
     except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
-    if field is None:
-        field = _file_schema(path, fix).field(schema.IMAGE)
-    return [field], rows
+    return [file.schema_arrow.field(schema.IMAGE)], rows
 
 
 def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categories: Sequence[str]) -> str | None:

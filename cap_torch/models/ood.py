@@ -94,10 +94,10 @@ def training_pass(model, images, *, batch_size: int = 512) -> tuple[Moments, tor
     moments = Moments(model.config.n_categories)
 
     def one_pass(p):
-        if model.separate:
+        if model.separate:  # DP with an encoder per affordance: no categories, so no log p(z)
             feats = stage_features(enc, p)
             labels = model.factors_from_pixels(p)[0].argmax(1)
-            lpz = model.category_head.log_p_z(model.embed_pixels(p)) if model.has_categories else torch.zeros(len(p))
+            lpz = torch.zeros(len(p))
         else:
             feats, z = stage_features(enc, p, with_z=True)
             labels = model.factors_from_z(z)[0].argmax(1)
