@@ -122,6 +122,14 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             "",
         ]
     command = f"--seed {seed}" + ("" if shard is None else f" --shard {shard}")
+    look = []
+    if cfg.appearance != "default":
+        command += f" --appearance={cfg.appearance}"
+        look = [
+            f"Appearance condition `{cfg.appearance}`: the same world as the default recipe for this seed (objects, "
+            "poses, labels, physics), seen in faded, cooler colours on a pale floor under a dim, cold, low light.",
+            "",
+        ]
     return "\n".join(
         [
             f"# cap_torch/{name}",
@@ -130,6 +138,7 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             f"Recorded with `python -m cap_torch.sim record {command}`; image size {cfg.image_size}, {cfg.fps} Hz.",
             "",
             *part,
+            *look,
             f"Affordances (index order of `affordance`, `affordance_mask`, `gt.affordance`): {', '.join(schema.AFFORDANCES)}.",
             f"Categories (index order of `category`, `gt.category`): {', '.join(schema.CATEGORIES)}.",
             f"`affordance` holds experiment outcomes, {schema.UNKNOWN_AFFORDANCE} where not measured; "

@@ -23,6 +23,10 @@ RANGE_KEYS: dict[str, tuple[str, float]] = {
 }
 
 
+#: Appearance conditions of the same world (``SimConfig.appearance``).
+APPEARANCES = ("default", "winter")
+
+
 def _check_fraction(name: str, value: float) -> None:
     check_range("sim", name, value, 0, 1)
 
@@ -118,6 +122,12 @@ class SimConfig:
     chunk_episodes: int = 144
     """Episodes per chunk: a chunk is the unit of resuming; several chunks are merged at the end."""
 
+    appearance: str = "default"
+    """How the world looks, not what is in it: "default", or "winter" (faded, cooler colours on the
+    objects and the room, a pale snow-like floor, a dimmer cold light from a low sun). A seed
+    records the same objects, labels and physics under either; a changed condition to notice and
+    adapt to (section 8.2.3, `python -m cap_torch.extend MODEL --adapt`)."""
+
     def __post_init__(self) -> None:
         self.categories = tuple(self.categories)
         self.measured = tuple(self.measured)
@@ -170,6 +180,8 @@ class SimConfig:
         if self.chunk_episodes < 1:
             raise ConfigError(f"sim.chunk_episodes={self.chunk_episodes!r} must be at least 1")
         self.ranges = check_ranges(self.ranges)
+        if self.appearance not in APPEARANCES:
+            raise ConfigError(f"sim.appearance={self.appearance!r} is unknown; choose from {list(APPEARANCES)}")
 
 
 def check_ranges(ranges: dict[str, Any]) -> dict[str, dict[str, tuple[float, float]]]:

@@ -7,6 +7,11 @@ decorations (handles, brackets, casters' arms, books, clutter, walls) are visual
 follows the instance's properties (eq. 5) with small, visible cues for every exception: casters
 on chairs that roll, brackets on bolted boxes, a lock plate, brushed steel on elevator doors,
 speckled carpet.
+
+``SimConfig.appearance`` changes how the same world looks, never what is in it: under "winter"
+every colour is faded and cooled, the floor is pale like trodden snow, and the light is dimmer,
+bluer and comes from a low sun. The transforms run after every draw from the episode's generator,
+so a seed gives the same objects, poses, labels and physics under every appearance.
 """
 
 from __future__ import annotations
@@ -54,12 +59,62 @@ def _shade(c, k: float) -> tuple[float, float, float]:
     return tuple(float(np.clip(x * k, 0, 1)) for x in c)
 
 
+def _same(c):
+    return c
+
+
+def _faded(c) -> tuple[float, float, float]:
+    """A winter colour: two thirds of its saturation gone, then a fifth of the way to a cold pale blue."""
+    c = np.asarray(c, float)
+    grey = float(c @ _LUMA)
+    return tuple(float(x) for x in np.clip(0.8 * (grey + _KEEP_SATURATION * (c - grey)) + 0.2 * _COLD, 0, 1))
+
+
+def _snow(c) -> tuple[float, float, float]:
+    """A winter floor: most of the way to the bluish white of trodden snow, its own shade kept a little."""
+    c = np.asarray(_faded(c))
+    return tuple(float(x) for x in np.clip(0.3 * c + 0.7 * _SNOW, 0, 1))
+
+
+_LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luma weights
+_KEEP_SATURATION = 0.35
+_COLD = np.array([0.85, 0.9, 1.0])
+_SNOW = np.array([0.9, 0.93, 0.97])
+
+
+@dataclass(frozen=True)
+class _Look:
+    """How an appearance condition paints colours (objects and room, the floor) and sets the lights."""
+
+    paint: object  # colour (3,) -> colour (3,)
+    floor: object  # the floor's colour (3,) -> colour (3,)
+    winter: bool
+
+    @classmethod
+    def of(cls, appearance: str) -> _Look:
+        if appearance == "winter":
+            return cls(_faded, _snow, True)
+        return cls(_same, _same, False)
+
+    def light(self, v: _View) -> _View:
+        """The episode's drawn lights under this condition: winter light is a low, cold, dim sun."""
+        if not self.winter:
+            return v
+        cold = np.array([0.75, 0.85, 1.05])
+        ldir = np.array([v.light_dir[0] + 1.2, v.light_dir[1], -0.45])  # from behind the robot, 20-25 deg up
+        return _View(
+            v.pitch, v.fovy, tuple(float(a) * 0.7 * c for a, c in zip(v.ambient, cold)),
+            tuple(float(h) * 0.6 * c for h, c in zip(v.headlight, cold)), ldir, v.light_rgb * 0.85 * cold,
+        )
+
+
 class _Xml:
     """Accumulates geoms; collision geoms get contact bits, the rest are visual only."""
 
-    def __init__(self) -> None:
+    def __init__(self, paint=_same) -> None:
         self.lines: list[str] = []
         self._surround = 0
+        self.paint = paint  # the appearance condition's colour transform
 
     def geom(self, typ, size, pos, rgba=None, *, collide=False, friction=None, euler=None, material=None, extra="", surround=False):
         """One geom; ``surround`` marks a part of the target's body that is not the object
@@ -71,7 +126,7 @@ class _Xml:
         if material:
             attrs.append(f'material="{material}"')
         elif rgba is not None:
-            attrs.append(f'rgba="{_rgba(rgba)}"')
+            attrs.append(f'rgba="{_rgba(self.paint(rgba))}"')
         if euler is not None:
             attrs.append(f'euler="{_f(*euler)}"')
         if collide:
@@ -213,9 +268,9 @@ def _clutter(x: _Xml, rng, n: int, o: Instance, x_spot: float) -> None:
 _BUILDERS = {"box": _box_target, "cabinet": _cabinet, "chair": _chair, "shelf": _shelf, "table": _table, "ground": _ground}
 
 
-def _assets(o: Instance, rng, floor_rgb, floor_kind: int) -> str:
-    c = o.color
-    f1, f2 = floor_rgb, _shade(floor_rgb, float(rng.uniform(0.8, 0.95)))
+def _assets(o: Instance, rng, floor_rgb, floor_kind: int, look: _Look) -> str:
+    c = look.paint(o.color)
+    f1, f2 = look.floor(floor_rgb), _shade(look.floor(floor_rgb), float(rng.uniform(0.8, 0.95)))
     floor_tex = (
         f'<texture name="floor" type="2d" builtin="checker" width="64" height="64" rgb1="{_f(*f1)}" rgb2="{_f(*f2)}" '
         f'mark="random" random="{rng.uniform(0.0, 0.08):.3f}" markrgb="{_f(*_shade(f1, 0.7))}"/>'
@@ -256,22 +311,23 @@ def build_scene(
     wall = PALETTE[str(rng.choice(["white", "beige", "grey", "white"]))]
     wall = _shade(wall, float(rng.uniform(0.85, 1.1)))
     floor_rgb = _shade(PALETTE[str(rng.choice(["grey", "beige", "white", "steel"]))], float(rng.uniform(0.6, 1.0)))
-    body = _Xml()
+    look = _Look.of(cfg.appearance)
+    body = _Xml(look.paint)
     if obj.category == "door":
         _door(body, obj, rng, wall)
     else:
         _BUILDERS[obj.category](body, obj, rng)
     free = obj.anchoring in ("free", "heavy")
-    room = _room(obj, rng, cfg, cx, x_spot, wall, clutter)
-    view = _View.draw(rng, cfg)
-    assets = _assets(obj, rng, floor_rgb, int(rng.integers(0, 2)))
-    xml = _mjcf(obj, cfg, robot, timestep, view, assets, room.lines, body.lines, cx, free)
+    room = _room(obj, rng, cfg, cx, x_spot, wall, clutter, look)
+    view = look.light(_View.draw(rng, cfg))
+    assets = _assets(obj, rng, floor_rgb, int(rng.integers(0, 2)), look)
+    xml = _mjcf(obj, cfg, robot, timestep, view, assets, room.lines, body.lines, cx, free, look)
     return Scene(xml=xml, spot=(x_spot, 0.0), center=(cx, 0.0, 0.0), object_body="target", free=free)
 
 
-def _room(obj: Instance, rng, cfg: SimConfig, cx: float, x_spot: float, wall, clutter: bool) -> _Xml:
+def _room(obj: Instance, rng, cfg: SimConfig, cx: float, x_spot: float, wall, clutter: bool, look: _Look) -> _Xml:
     """The back wall (none behind a door, whose wall is its own), the side walls and the clutter."""
-    room = _Xml()
+    room = _Xml(look.paint)
     back = 0.0 if obj.category == "door" else cx + obj.depth / 2 + float(rng.uniform(0.6, 2.5))
     if obj.category != "door":
         room.geom("box", (0.05, 6.0, 1.4), (back + 0.05, 0, 1.4), wall)
@@ -289,8 +345,8 @@ class _View:
 
     pitch: float  # rad, camera pitch down
     fovy: float  # deg
-    ambient: float
-    headlight: float
+    ambient: tuple[float, float, float]
+    headlight: tuple[float, float, float]
     light_dir: np.ndarray  # (3,)
     light_rgb: np.ndarray  # (3,)
 
@@ -302,11 +358,11 @@ class _View:
         head = float(rng.uniform(0.15, 0.4))
         ldir = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), -1.0])
         tint = np.clip(1 + rng.normal(0, 0.06, 3), 0.8, 1.1) * float(rng.uniform(0.35, 0.75))
-        return cls(pitch, fovy, amb, head, ldir, tint)
+        return cls(pitch, fovy, (amb,) * 3, (head,) * 3, ldir, tint)
 
 
 def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View, assets: str, room: list[str],
-          body: list[str], cx: float, free: bool) -> str:
+          body: list[str], cx: float, free: bool, look: _Look) -> str:
     """The scene's MJCF text from its drawn parts (no draws here)."""
     size = cfg.image_size
     joint = "<freejoint/>" if free else ""
@@ -319,7 +375,7 @@ def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View
 <statistic extent="1" center="0 0 1"/>
 <option timestep="{timestep}" integrator="implicitfast"/>
 <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/>
-<headlight ambient="{_f(v.ambient, v.ambient, v.ambient)}" diffuse="{_f(v.headlight, v.headlight, v.headlight)}" specular="0.05 0.05 0.05"/><map znear="0.02"/></visual>
+<headlight ambient="{_f(*v.ambient)}" diffuse="{_f(*v.headlight)}" specular="0.05 0.05 0.05"/><map znear="0.02"/></visual>
 {assets}
 <worldbody>
 <light directional="true" castshadow="false" pos="0 0 4" dir="{_f(*v.light_dir)}" diffuse="{_f(*v.light_rgb)}" specular="0.1 0.1 0.1"/>
@@ -330,11 +386,11 @@ def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View
 </body>
 <body name="robot" pos="0 0 0">
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
-<geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="0.2 0.2 0.22 1"/>
+<geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="{_rgba(look.paint((0.2, 0.2, 0.22)))}"/>
 <camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
 </body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
-<geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="0.95 0.95 0.95 1" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
+<geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="{_rgba(look.paint((0.95, 0.95, 0.95)))}" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
 </body>
 </worldbody>
 <actuator>
