@@ -18,7 +18,7 @@ from torch import nn
 from cap_torch.atomic import brief
 from cap_torch.data.mapped import MappedImages
 from cap_torch.errors import CapError
-from cap_torch.models import checkpoint, likelihood, ood, weights
+from cap_torch.models import checkpoint, conditions, likelihood, ood, weights
 from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPHeads, grown_head
 from cap_torch.models.category_head import MixtureCategoryHead
 from cap_torch.models.config import ModelConfig
@@ -111,9 +111,13 @@ class CAPModel(nn.Module):
         self._register_load_state_dict_pre_hook(_fusion_defaults, with_module=True)
         # the feature-density flag (cap_torch.models.ood), fitted by fit() on the training frames
         f = 3 + sum(c.channels)  # cap_torch.models.ood.stage_features
-        self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories, f))
+        self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories + c.condition_gaussians, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))
+        if c.conditions > 1:  # adapted to appearance conditions (cap_torch.models.conditions): one-hot memberships
+            self.register_buffer("component_condition", torch.zeros(c.n_components, c.conditions))  # (M, K)
+            self.register_buffer("gaussian_condition", torch.zeros(c.n_categories + c.condition_gaussians, c.conditions))  # (R, K)
+            self.register_buffer("condition_whiten", torch.eye(f))  # inverse Cholesky factor of the features' covariance
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -127,19 +131,35 @@ class CAPModel(nn.Module):
             return torch.stack([enc(pixels) for enc in self.encoders], dim=1)  # (B, K, D)
         return self.encoder(pixels)  # (B, D)
 
-    def factors_from_z(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def factors_from_z(self, z: torch.Tensor, *, log_condition: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log_post (B, N), logits (B, N, K))`` from z; ``log_condition (B, K')`` weighs an
+        adapted model's components by the frames' conditions (:mod:`cap_torch.models.conditions`)."""
         logits = self.heads(z)
         if len(self.grown_heads):
             logits = torch.cat([logits, *(h(z) for h in self.grown_heads)], dim=-1)  # (B, N, K)
         logits = logits / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
-            log_post = torch.log_softmax(self.category_head.log_joint(z) / self.category_temperature, dim=1)  # (B, N) eq. 49
+            if log_condition is None:
+                log_joint = self.category_head.log_joint(z)  # (B, N)
+            else:
+                log_joint = self.category_head.log_prior() + conditions.gated_log_p_z_given_c(z, self.category_head, log_condition,
+                                                                                               self.component_condition)
+            log_post = torch.log_softmax(log_joint / self.category_temperature, dim=1)  # (B, N) eq. 49
             return log_post, logits
         return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
 
     def factors_from_pixels(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_post (B, N), logits (B, N, K))`` from float frames ``(B, 3, H, W)``."""
+        if self.config.conditions > 1:
+            feats, z = ood.stage_features(self.encoder, pixels, with_z=True)
+            return self.factors_from_z(z, log_condition=self.log_condition(feats))
         return self.factors_from_z(self.embed_pixels(pixels))
+
+    def log_condition(self, features: torch.Tensor) -> torch.Tensor:
+        """log g_k(x) ``(B, K)``: which appearance condition frames with stage features ``(B, F)``
+        were seen under (:func:`cap_torch.models.conditions.condition_log_weights`)."""
+        return conditions.condition_log_weights(features, means=self.ood_feature_mean, whiten=self.condition_whiten,
+                                                member=self.gaussian_condition)
 
     def forward(self, batch: Mapping[str, torch.Tensor], *, value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
@@ -278,6 +298,8 @@ class CAPModel(nn.Module):
         for j, head in enumerate(self.grown_heads, k - g):
             head.add_category(weight[j : j + 1], bias[j : j + 1])
         self.ood_feature_mean = torch.cat([self.ood_feature_mean, feats.mean(0, keepdim=True).to(self.ood_feature_mean)])
+        if self.config.conditions > 1:  # the new category is learned from frames of the first condition
+            self.gaussian_condition = torch.cat([self.gaussian_condition, torch.eye(self.config.conditions)[:1].to(self.gaussian_condition)])
         # its affordance evidence is weighed against its own rates (cap_torch.inference.fuse_tracks)
         self.affordance_prior = torch.cat([self.affordance_prior, torch.logit(p.clamp(1e-3, 1 - 1e-3))[None].to(self.affordance_prior)])
         self.config = dataclasses.replace(self.config, categories=(*self.config.categories, name))
@@ -366,7 +388,8 @@ class CAPModel(nn.Module):
 
 #: Settings that make the model build one module per unit, with the most a checkpoint may
 #: claim: past these a damaged or hostile config.json would take minutes just to be built.
-MAX_MODULE_COUNTS = {"blocks_per_stage": 64, "affordances": 64, "categories": 1024, "n_components": 1024}
+MAX_MODULE_COUNTS = {"blocks_per_stage": 64, "affordances": 64, "categories": 1024, "n_components": 1024,
+                     "condition_gaussians": 1024}
 
 
 def expected_shapes(cfg: ModelConfig, source: str | Path = "the config") -> dict[str, tuple[int, ...]]:

@@ -90,6 +90,14 @@ class ModelConfig:
     categorisation (``python -m cap_torch.extend``). Each has a head of its own, so the others'
     logits come from the same operations on the same shapes as before and stay bit-identical."""
 
+    conditions: int = 1
+    """Appearance conditions the category mixtures model: 1 for a trained model, one more per
+    adaptation to a new condition (``python -m cap_torch.extend --adapt``). With more than one,
+    the stage features tell a frame's condition and weigh its components (:mod:`cap_torch.models.conditions`)."""
+    condition_gaussians: int = 0
+    """Gaussians of the out-of-distribution feature density beyond one per category: those the
+    adaptations added, one per category that had frames of the new condition. 0 for a trained model."""
+
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
             raise ConfigError(f"model.learner={self.learner!r} is not one of {list(LEARNERS)}")
@@ -112,6 +120,11 @@ class ModelConfig:
         check_count("model", "embed_dim", self.embed_dim)
         check_range("model", "direct_weight", self.direct_weight, 0, 10, "(0 = no auxiliary direct term)")
         check_count("model", "n_components", self.n_components)
+        check_count("model", "conditions", self.conditions)
+        check_count("model", "condition_gaussians", self.condition_gaussians, low=0)
+        if (self.conditions > 1) != (self.condition_gaussians > 0) or (self.conditions > 1 and self.learner == "dp"):
+            raise ConfigError(f"model.conditions={self.conditions} with model.condition_gaussians={self.condition_gaussians}: "
+                              "an adapted ca_full or ca_chain model has both above their defaults (1 and 0), any other model neither")
         check_positive("model", "reg_covar", self.reg_covar)
         check_range("model", "ood_quantile", self.ood_quantile, 0, 1, open_high=True)
         if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and self.learner == "dp"):

@@ -208,6 +208,9 @@ class CAPEnsemble(nn.Module):
         stored = meta.get("model")
         if stored is not None:
             mine = to_dict(ens.config)
+            if isinstance(stored, dict):  # a setting added since the pool was saved reads as its default
+                defaults = {f.name: f.default for f in dataclasses.fields(ens.config) if f.default is not dataclasses.MISSING}
+                stored = {**{k: v for k, v in mine.items() if k not in stored and k in defaults and v == defaults[k]}, **stored}
             if not isinstance(stored, dict) or stored != mine:
                 keys = sorted(k for k in mine if not isinstance(stored, dict) or stored.get(k) != mine[k]) or ["model"]
                 k = keys[0]
