@@ -315,6 +315,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     what = ap.add_mutually_exclusive_group(required=True)
     what.add_argument("--new-affordance", metavar="NAME", help="learn this affordance of the dataset on the frozen categorisation")
     what.add_argument("--new-category", metavar="NAME", help="add this category of the dataset, leaving the others untouched")
+    what.add_argument("--adapt", metavar="NAME", help="adapt the categories' appearance to the dataset's condition NAME (e.g. winter)")
+    ap.add_argument("--frames", type=int, default=None, help="--adapt: category-labelled frames of the new condition to use (default 50)")
     ap.add_argument("--dataset", required=True, help="LeRobot dataset folder with frames that measure NAME (or are labelled NAME)")
     ap.add_argument("--out", required=True, help="the new model folder (must not exist)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the split of the dataset's objects (default 0)")
@@ -322,15 +324,24 @@ def main(argv: Sequence[str] | None = None) -> None:
     out = Path(args.out)
     if out.exists() or out.is_symlink():
         raise CapError(f"--out {out} already exists; choose a new folder (the source model is never overwritten)")
+    if args.frames is not None and not args.adapt:
+        raise CapError("--frames goes with --adapt; drop it")
     source = read_source(args.model)
     frames = read_frames(args.dataset, source.model)
-    if args.new_affordance:
+    if args.adapt:
+        from cap_torch.extend.adapt import DEFAULT_FRAMES, adapt_condition, report_line
+
+        model, record = adapt_condition(source, frames, args.adapt, n_frames=DEFAULT_FRAMES if args.frames is None else args.frames, seed=args.seed)
+    elif args.new_affordance:
         model, record = grow_affordance(source, frames, args.new_affordance, seed=args.seed)
     else:
         model, record = grow_category(source, frames, args.new_category, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     write(source, model, record, out, Path(args.dataset), args.seed, frames.images[np.sort(rng.permutation(len(frames))[:32])])
-    kept = record["test"][record["learner"]]
-    print(f"{record['kind']} {record['name']!r}: {record['learner']} kept; test error {percent(kept['error'])} on "
-          f"{kept['frames']} held-out frames")
+    if args.adapt:
+        print(report_line(record))
+    else:
+        kept = record["test"][record["learner"]]
+        print(f"{record['kind']} {record['name']!r}: {record['learner']} kept; test error {percent(kept['error'])} on "
+              f"{kept['frames']} held-out frames")
     print(f"model:      {out} (card: {out / 'README.md'})")

@@ -16,6 +16,10 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, identity
     """The model card's section on one extension (Markdown)."""
     r, f = record, record["frames"]
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    if r["kind"] == "adaptation":
+        from cap_torch.extend.adapt import card_section as adaptation_section
+
+        return adaptation_section(record, index, source, dataset, identity, seed, when)
     flag = "--new-affordance" if r["kind"] == "new affordance" else "--new-category"
     lines = [f"## Extension {index}: {r['kind']} `{r['name']}`", "",
              f"- Command: `python -m cap_torch.extend {source} {flag} {r['name']} --dataset {dataset} --seed {seed}` ({when})",

@@ -1,0 +1,273 @@
+"""Adapt a model's category appearance models to a changed appearance condition (section 8.2.3:
+the same categories seen under other light, with faded colours, "in winter") from a few frames of
+it that carry the category label, without forgetting the old condition.
+
+    python -m cap_torch.extend runs/default/model --adapt winter --dataset datasets/winter --frames 50 --out runs/winter/model
+
+The encoder stays frozen, so the new condition's frames land elsewhere in z, and possibly next
+to the old condition's frames of another category; what changes is where each category's density
+(eq. 49's p(z | c)) puts its mass and which of its parts a frame is scored by. Every category
+gets one more mixture component for the condition,
+
+    p'(z | c) = (1 - lam) p(z | c) + lam N(z; m_c, s_c^2),        lam = NEW_WEIGHT,
+
+the old components keeping their means, variances and relative weights. A category with n_c of
+the frames gets m_c = their mean embedding and s_c^2 their variance shrunk towards the old
+components' mean variance as if seen on :data:`PRIOR_FRAMES` frames (a few frames cannot
+estimate a D-dimensional variance); a category without frames gets its old mean moved by the
+shift the other categories showed (their frames' mean minus their old mixture mean, weighted by
+n_c) and its old variance. The feature-density out-of-distribution flag gets one Gaussian per
+category with frames (their mean stage features; the shared covariance kept), which can only
+raise a frame's score (the closest Gaussian counts), and the same Gaussians tell a frame's
+condition: the category posterior weighs each condition's components by g_k(x)
+(:mod:`cap_torch.models.conditions`), so lam cancels there and only sets log p(z), whose
+threshold moves down by log(1 - lam) (old frames' log p(z) falls by at most that).
+
+What the old condition keeps: a frame's joint becomes pi_c (g_0 p(z | c) + g_1 q_c(z)) with q_c
+the new component's density, so with eps_c = g_1 q_c / (g_0 p(z | c)) every log p(c | x) moves
+by at most log(1 + max_c eps_c) / T for a category temperature T (:func:`posterior_bound`): not
+at all where the gate is sure of the old condition or no new component is dense. The affordance
+heads are unchanged. On a pool every member is adapted the same way, each in its own z.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from cap_torch import metrics
+from cap_torch.errors import CapError
+from cap_torch.models import ood
+from cap_torch.models.category_head import diag_gaussian_log_prob
+
+#: lam, the new condition's share of every category's mixture: the old condition's log p(z | c)
+#: falls by at most log 2.
+NEW_WEIGHT = 0.5
+#: Frames' worth of weight given to the old components' variance when a category's new one is
+#: estimated from its few frames (conjugate-style shrinkage).
+PRIOR_FRAMES = 5.0
+#: Frames of the new condition used by default.
+DEFAULT_FRAMES = 50
+
+
+def _old_moments(head) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per category the mixture's mean ``(N, D)`` and its components' weighted mean variance ``(N, D)``."""
+    w = head.log_weight().exp()  # (N, M)
+    mean = (w[..., None] * head.mean).sum(1)  # (N, D)
+    var = (w[..., None] * (head.log_var.exp() + head.reg_covar)).sum(1)  # (N, D)
+    return mean, var
+
+
+@torch.no_grad()
+def condition_components(head, z: torch.Tensor, labels: torch.Tensor, *, prior_frames: float = PRIOR_FRAMES) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The new condition's component of every category, from embeddings ``z (S, D)`` of its
+    frames with categories ``labels (S,)``: ``(mean (N, D), log_var (N, D), counts (N,))``,
+    ``log_var`` such that ``exp(log_var) + reg_covar`` is the variance (as the head stores it)."""
+    n, d = head.n_categories, head.mean.shape[-1]
+    old_mean, old_var = _old_moments(head)
+    z = z.to(old_mean)
+    counts = torch.bincount(labels, minlength=n).to(old_mean)  # (N,)
+    sums = torch.zeros(n, d).to(old_mean).index_add_(0, labels, z)  # (N, D)
+    squares = torch.zeros(n, d).to(old_mean).index_add_(0, labels, z.square())
+    seen = counts > 0
+    mean_c = sums / counts.clamp_min(1)[:, None]  # (N, D)
+    var_c = (squares / counts.clamp_min(1)[:, None] - mean_c.square()).clamp_min(0)  # (N, D), biased
+    shift = ((mean_c - old_mean) * counts[:, None]).sum(0) / counts.sum()  # (D,)
+    mean = torch.where(seen[:, None], mean_c, old_mean + shift)
+    k = counts[:, None]
+    var = torch.where(seen[:, None], (k * var_c + prior_frames * old_var) / (k + prior_frames), old_var)
+    log_var = (var - head.reg_covar).clamp_min(1e-12).log()
+    return mean, log_var, counts
+
+
+@torch.no_grad()
+def add_condition(head, mean: torch.Tensor, log_var: torch.Tensor, *, weight: float = NEW_WEIGHT) -> None:
+    """Append one component per category (``mean``, ``log_var`` ``(N, D)``) holding ``weight`` of
+    its mixture; the old components share the rest in their old ratios."""
+    if not 0.0 < weight < 1.0:
+        raise CapError(f"weight={weight!r} must be in (0, 1)")
+    old = head.log_weight() + math.log(1 - weight)  # (N, M)
+    new = torch.full((head.n_categories, 1), math.log(weight)).to(old)
+    head.mean = nn.Parameter(torch.cat([head.mean, mean[:, None].to(head.mean)], dim=1))  # (N, M + 1, D)
+    head.log_var = nn.Parameter(torch.cat([head.log_var, log_var[:, None].to(head.log_var)], dim=1))
+    head.weight_logit = nn.Parameter(torch.cat([old, new], dim=1))  # log-weights: log_softmax keeps them
+
+
+def posterior_bound(head, z: torch.Tensor, log_g: torch.Tensor, member: torch.Tensor, *, temperature: float = 1.0) -> torch.Tensor:
+    """``(B,)``: log(1 + max_c eps_c) / T, the most the adaptation can move any log p(c | x) of
+    frames with embeddings ``z (B, D)`` and condition weights ``log_g (B, K)`` (module docstring),
+    from the adapted ``head`` and the one-hot ``member (M, K)`` of its components' conditions; the
+    old components are those of the first K - 1 conditions."""
+    lw = head.log_weight()  # (N, M)
+    old = member[:, -1] == 0  # (M,)
+    comp = diag_gaussian_log_prob(z, mean=head.mean, log_var=head.log_var, reg_covar=head.reg_covar) + lw  # (B, N, M)
+    log_old = torch.logsumexp(comp[..., old], -1) - torch.logsumexp(lw[:, old], -1)  # (B, N): log p(z | c) before
+    log_new = torch.logsumexp(comp[..., ~old], -1) - torch.logsumexp(lw[:, ~old], -1)  # (B, N): log q_c(z)
+    log_g_old = torch.logsumexp(log_g[:, :-1], 1, keepdim=True)  # (B, 1)
+    log_eps = log_g[:, -1:] + log_new - log_g_old - log_old  # (B, N)
+    return torch.log1p(log_eps.exp().max(1).values) / temperature
+
+
+@torch.no_grad()
+def adapt_member(member, images, labels: torch.Tensor, *, weight: float = NEW_WEIGHT, prior_frames: float = PRIOR_FRAMES):
+    """A copy of one model with its category mixtures, its condition gate and its
+    out-of-distribution flag adapted to the frames ``images`` (uint8 ``(S, H, W, 3)``) of the new
+    condition, categories ``labels (S,)``."""
+    member = copy.deepcopy(member).eval()
+    head, cfg = member.category_head, member.config
+    z = member.embed(images)  # (S, D)
+    mean, log_var, counts = condition_components(head, z, labels, prior_frames=prior_frames)
+    m_old, r_old, k = head.mean.shape[1], member.ood_feature_mean.shape[0], cfg.conditions + 1
+    add_condition(head, mean, log_var, weight=weight)
+    member.ood_threshold.add_(math.log(1 - weight))  # old frames' log p(z) falls by at most this
+    feats = member._batched(images, lambda px: ood.stage_features(member.encoder, px), 512)  # (S, F)
+    seen = torch.nonzero(counts > 0).flatten()
+    f_mean = torch.stack([feats[labels == c].mean(0) for c in seen.tolist()])  # (N', F)
+    member.ood_feature_mean = torch.cat([member.ood_feature_mean, f_mean.to(member.ood_feature_mean)])
+    if cfg.conditions == 1:
+        comp, gauss = torch.ones(m_old, 1), torch.ones(r_old, 1)
+    else:
+        comp, gauss = member.component_condition.cpu(), member.gaussian_condition.cpu()
+    new = torch.eye(k)[-1:]  # (1, K)
+    comp = torch.cat([torch.nn.functional.pad(comp, (0, 1)), new])  # (M + 1, K)
+    gauss = torch.cat([torch.nn.functional.pad(gauss, (0, 1)), new.expand(len(seen), k)])  # (R + N', K)
+    chol = member.ood_feature_chol.double().cpu()
+    whiten = torch.linalg.solve_triangular(chol, torch.eye(len(chol), dtype=chol.dtype), upper=False).float()  # (F, F)
+    dev = member.ood_feature_mean.device
+    for name, t in (("component_condition", comp), ("gaussian_condition", gauss), ("condition_whiten", whiten)):
+        if name in member._buffers:
+            setattr(member, name, t.to(dev))
+        else:
+            member.register_buffer(name, t.to(dev))
+    member.config = dataclasses.replace(cfg, n_components=head.mean.shape[1], conditions=k,
+                                        condition_gaussians=cfg.condition_gaussians + len(seen))
+    return member.eval()
+
+
+# -- the command's work: frames, the adapted model, figures for the card ---------------------------
+
+def labelled_frames(frames, model, n: int, seed: int):
+    """Up to ``n`` frames of ``frames`` labelled with one of the model's categories, drawn with
+    ``seed``, and their model category indices ``(S,)``."""
+    from cap_torch.models.frames import frame_tensors
+
+    cat = frame_tensors(frames, model.config).category.numpy()  # (F,) model slot or -1
+    idx = np.flatnonzero(cat >= 0)
+    if not len(idx):
+        raise CapError(f"none of the {len(frames)} frames carries a label of the model's categories "
+                       f"({', '.join(model.config.categories)}); record with strong_fraction > 0")
+    pick = np.sort(np.random.default_rng(seed).permutation(idx)[:n])
+    return frames.subset(pick), torch.from_numpy(cat[pick]).long()
+
+
+def adapt(source, frames, labels: torch.Tensor, *, weight: float = NEW_WEIGHT):
+    """``source`` (:class:`cap_torch.extend.Source`) adapted member by member; a pool stays a pool."""
+    from cap_torch.extend import pooled_like
+
+    return pooled_like(source, [adapt_member(m, frames.images, labels, weight=weight) for m in source.members])
+
+
+def condition_figures(model, frames, *, batch_size: int = 512) -> dict:
+    """Frame group error (eq. 64 of the joint prediction, eq. 62), frame category error (the
+    posterior's argmax against the true category), object group error (each episode fused,
+    :func:`cap_torch.metrics.evaluate_tracks`) and the out-of-distribution flag rate of ``model``
+    on ``frames`` (their truth), with the flag's margins for an AUROC."""
+    from cap_torch.models.calibration import fusion
+    from cap_torch.models.frames import frame_tensors
+
+    if not len(frames):
+        return {"frames": 0}
+    data = frame_tensors(frames, model.config)
+    log_post, logits = model.factors(data.images, batch_size=batch_size)
+    ev = metrics.evaluate(log_post, logits, data.gt_affordance, data.gt_mask, true_category=data.gt_category,
+                          n_categories=model.n_categories)
+    objects = metrics.evaluate_tracks(log_post, logits, data.track.numpy(), data.gt_affordance, data.gt_mask, **fusion(model))
+    margin = model.ood_margin(data.images, batch_size=batch_size).numpy()
+    out = {"frames": len(frames), "group_error": ev.group_error, "object_group_error": objects.group_error,
+           "flagged": float((margin < 0).mean()), "margin": margin}
+    if model.has_categories:
+        out["category_error"] = float((log_post.argmax(1) != data.gt_category).float().mean())
+        out["log_p_z"] = float(model.log_p_z(data.images, batch_size=batch_size).mean())
+    return out
+
+
+def mean_log_likelihood(model, frames, labels: torch.Tensor) -> float:
+    """Mean log p(z | c) of ``frames`` under their categories ``labels`` (mean over members)."""
+    members = getattr(model, "members", [model])
+    with torch.no_grad():
+        vals = [m.category_head.log_p_z_given_c(m.embed(frames.images)).gather(1, labels[:, None]).mean() for m in members]
+    return float(torch.stack(vals).mean())
+
+
+def adapt_condition(source, frames, name: str, *, n_frames: int = DEFAULT_FRAMES, seed: int = 0):
+    """The command's work: the source adapted to condition ``name`` from ``n_frames`` category-
+    labelled frames of the training objects of ``frames`` (split by object with ``seed``), and a
+    record for the model card with before/after figures on the held-out objects."""
+    from cap_torch.extend import split
+
+    if n_frames < 1:
+        raise CapError(f"--frames {n_frames} must be at least 1")
+    train, _, test = split(frames, seed)
+    used, labels = labelled_frames(train, source.model, n_frames, seed)
+    adapted = adapt(source, used, labels)
+    before, after = condition_figures(source.model, test), condition_figures(adapted, test)
+    for f in (before, after):
+        f.pop("margin", None)
+    names = source.model.config.categories
+    record = {
+        "kind": "adaptation", "name": name, "learner": source.model.config.learner,
+        "frames": {"used": len(used), "asked": n_frames, "train": len(train), "test": len(test),
+                   "objects": int(len(np.unique(frames.object_id))),
+                   "per_category": {names[c]: int((labels == c).sum()) for c in range(len(names))}},
+        "weight": NEW_WEIGHT, "prior_frames": PRIOR_FRAMES,
+        "likelihood": {"before": mean_log_likelihood(source.model, used, labels), "after": mean_log_likelihood(adapted, used, labels)},
+        "test": {"before": before, "after": after},
+    }
+    return adapted, record
+
+
+def card_section(record: dict, index: int, source, dataset, identity: dict, seed: int, when: str) -> str:
+    """The model card's section on an adaptation (Markdown)."""
+    from cap_torch.extend.card import percent
+
+    r, f = record, record["frames"]
+    per = ", ".join(f"{c} {k}" for c, k in f["per_category"].items())
+    lines = [f"## Extension {index}: adaptation to the appearance condition `{r['name']}`", "",
+             f"- Command: `python -m cap_torch.extend {source} --adapt {r['name']} --dataset {dataset} --frames {f['asked']} "
+             f"--seed {seed}` ({when})",
+             f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)",
+             f"- Frames: {f['used']} category-labelled frames of the training objects ({per}); the dataset's "
+             f"{f['objects']} objects were split by object, {f['test']} test frames held out",
+             f"- What changed: every category's mixture got one component for `{r['name']}` holding "
+             f"{r['weight']:.0%} of its weight (the old components keep theirs in their old ratios); the feature-density "
+             "out-of-distribution flag got one Gaussian per category with frames; the encoder and the affordance heads are unchanged",
+             f"- Mean log p(z | c) of those frames under their category: {r['likelihood']['before']:.1f} before, "
+             f"{r['likelihood']['after']:.1f} after",
+             "", f"Figures on the held-out objects of `{r['name']}`:", "",
+             "| | frame group error | frame category error | object group error | flagged out of distribution |",
+             "|---|---|---|---|---|"]
+    for when_, t in r["test"].items():
+        if t.get("frames"):
+            lines.append(f"| {when_} | {percent(t['group_error'])} | {percent(t.get('category_error', math.nan))} | "
+                         f"{percent(t['object_group_error'])} | {percent(t['flagged'])} |")
+    if not f["test"]:
+        lines += ["", "No object was left for a test split: record more objects for test figures."]
+    return "\n".join(lines) + "\n"
+
+
+
+def report_line(record: dict) -> str:
+    """The command's one-line summary of an adaptation."""
+    from cap_torch.extend.card import percent
+
+    b, a = record["test"]["before"], record["test"]["after"]
+    if not b.get("frames"):
+        return f"adapted to {record['name']!r} from {record['frames']['used']} frames (no held-out objects to score)"
+    return (f"adapted to {record['name']!r} from {record['frames']['used']} frames; on {b['frames']} held-out frames: group error "
+            f"{percent(b['group_error'])} -> {percent(a['group_error'])}, category error {percent(b['category_error'])} -> "
+            f"{percent(a['category_error'])}, flagged {percent(b['flagged'])} -> {percent(a['flagged'])}")
