@@ -119,6 +119,16 @@ def plot(results: list[dict], path: Path, frames: list[int]) -> None:
     plt.close(fig)
 
 
+def cpu_name() -> str:
+    """The processor's model name, and whether it has AVX-512 (Linux), else the platform's word."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine()
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), platform.machine())
+    return name + (", AVX-512" if " avx512f" in info else "")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="runs/default/model", help="the CA-full model (a pool) to adapt")
@@ -137,7 +147,7 @@ def main() -> None:
     dp = load_pretrained(args.dp) if args.dp else None
     default, winter = load_frames(args.default), load_frames(args.winter)
     results = [run_seed(s, args, source, dp, default, winter) for s in args.seeds]
-    machine = f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads"
+    machine = f"{os.cpu_count()} cores, {cpu_name()}, torch {torch.__version__}, {args.threads} threads"
     lines = table(results)
     print("\n".join(lines))
     print(f"{time.perf_counter() - t0:.0f} s on {machine}")

@@ -122,6 +122,7 @@ def _tiny_fitted(old, learner="ca_full"):
     return model
 
 
+@pytest.mark.slow  # about 10 s on 2 cores (two ONNX-checked folders)
 def test_adaptation_keeps_the_old_posteriors_within_the_bound_and_fits_the_new_frames(tmp_path):
     old, new = _old_and_new()
     model = _tiny_fitted(old)
@@ -129,7 +130,8 @@ def test_adaptation_keeps_the_old_posteriors_within_the_bound_and_fits_the_new_f
     labels = torch.arange(60) % n
     before_old = model.factors(old)[0]
     z_new = model.embed(new[:60])
-    ll_before = model.category_head.log_p_z_given_c(z_new).gather(1, labels[:, None]).mean()
+    with torch.no_grad():
+        ll_before = model.category_head.log_p_z_given_c(z_new).gather(1, labels[:, None]).mean()
     assert float(model.out_of_distribution(new[60:]).float().mean()) > 0.9  # the condition is noticed
     adapted = adapt_member(model, new[:60], labels)
     assert adapted.config.n_components == 3 and adapted.config.conditions == 2 and adapted.config.condition_gaussians == n
@@ -143,7 +145,8 @@ def test_adaptation_keeps_the_old_posteriors_within_the_bound_and_fits_the_new_f
     # ... which is tiny where the stage features are sure of the old condition
     assert float(change.mean()) < 1e-3 and float((after_old.exp() - before_old.exp()).abs().sum(1).max()) < 1e-2
     # the new condition: its frames are likelier under their categories and no longer flagged
-    ll_after = adapted.category_head.log_p_z_given_c(z_new).gather(1, labels[:, None]).mean()
+    with torch.no_grad():
+        ll_after = adapted.category_head.log_p_z_given_c(z_new).gather(1, labels[:, None]).mean()
     assert float(ll_after) > float(ll_before) + 1.0
     assert float(adapted.out_of_distribution(new[60:]).float().mean()) < 0.1
     assert float(adapted.out_of_distribution(old).float().mean()) <= float(model.out_of_distribution(old).float().mean())
@@ -214,6 +217,7 @@ def _extend(capsys, *args):
     return rc, out.out, out.err
 
 
+@pytest.mark.slow  # the module's folders take 10-30 s to build on 2 cores
 @pytest.mark.parametrize("which", ["single", "pool"])
 def test_cli_adapts_writes_a_card_and_the_folder_round_trips(folders, which, tmp_path, capsys):
     out = tmp_path / "adapted"
@@ -233,6 +237,7 @@ def test_cli_adapts_writes_a_card_and_the_folder_round_trips(folders, which, tmp
     export_onnx(model, tmp_path / "m.onnx")
 
 
+@pytest.mark.slow  # the module's folders take 10-30 s to build on 2 cores
 @pytest.mark.parametrize("case, message", [
     ("image size", "are 32x32 but the model takes 16x16"),
     ("no labels", "carries a label of the model's categories"),

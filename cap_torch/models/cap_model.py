@@ -114,10 +114,8 @@ class CAPModel(nn.Module):
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories + c.condition_gaussians, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))
-        if c.conditions > 1:  # adapted to appearance conditions (cap_torch.models.conditions): one-hot memberships
-            self.register_buffer("component_condition", torch.zeros(c.n_components, c.conditions))  # (M, K)
-            self.register_buffer("gaussian_condition", torch.zeros(c.n_categories + c.condition_gaussians, c.conditions))  # (R, K)
-            self.register_buffer("condition_whiten", torch.eye(f))  # inverse Cholesky factor of the features' covariance
+        if c.conditions > 1:  # adapted to appearance conditions (cap_torch.models.conditions)
+            conditions.register_buffers(self, c, f)
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -132,18 +130,13 @@ class CAPModel(nn.Module):
         return self.encoder(pixels)  # (B, D)
 
     def factors_from_z(self, z: torch.Tensor, *, log_condition: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(log_post (B, N), logits (B, N, K))`` from z; ``log_condition (B, K')`` weighs an
-        adapted model's components by the frames' conditions (:mod:`cap_torch.models.conditions`)."""
+        """Factors from z; ``log_condition (B, K')`` weighs an adapted model's components (:mod:`~.conditions`)."""
         logits = self.heads(z)
         if len(self.grown_heads):
             logits = torch.cat([logits, *(h(z) for h in self.grown_heads)], dim=-1)  # (B, N, K)
         logits = logits / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
-            if log_condition is None:
-                log_joint = self.category_head.log_joint(z)  # (B, N)
-            else:
-                log_joint = self.category_head.log_prior() + conditions.gated_log_p_z_given_c(z, self.category_head, log_condition,
-                                                                                               self.component_condition)
+            log_joint = self.category_head.log_joint(z) if log_condition is None else conditions.log_joint(self, z, log_condition)
             log_post = torch.log_softmax(log_joint / self.category_temperature, dim=1)  # (B, N) eq. 49
             return log_post, logits
         return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
@@ -156,10 +149,8 @@ class CAPModel(nn.Module):
         return self.factors_from_z(self.embed_pixels(pixels))
 
     def log_condition(self, features: torch.Tensor) -> torch.Tensor:
-        """log g_k(x) ``(B, K)``: which appearance condition frames with stage features ``(B, F)``
-        were seen under (:func:`cap_torch.models.conditions.condition_log_weights`)."""
-        return conditions.condition_log_weights(features, means=self.ood_feature_mean, whiten=self.condition_whiten,
-                                                member=self.gaussian_condition)
+        """log g_k(x) ``(B, K)`` from stage features ``(B, F)``: :func:`~.conditions.condition_log_weights`."""
+        return conditions.condition_log_weights(features, means=self.ood_feature_mean, whiten=self.condition_whiten, member=self.gaussian_condition)
 
     def forward(self, batch: Mapping[str, torch.Tensor], *, value_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """Loss and its terms for a batch with ``pixels (B, 3, H, W)``, ``affordance (B, K)``,
@@ -298,8 +289,7 @@ class CAPModel(nn.Module):
         for j, head in enumerate(self.grown_heads, k - g):
             head.add_category(weight[j : j + 1], bias[j : j + 1])
         self.ood_feature_mean = torch.cat([self.ood_feature_mean, feats.mean(0, keepdim=True).to(self.ood_feature_mean)])
-        if self.config.conditions > 1:  # the new category is learned from frames of the first condition
-            self.gaussian_condition = torch.cat([self.gaussian_condition, torch.eye(self.config.conditions)[:1].to(self.gaussian_condition)])
+        conditions.added_category(self)
         # its affordance evidence is weighed against its own rates (cap_torch.inference.fuse_tracks)
         self.affordance_prior = torch.cat([self.affordance_prior, torch.logit(p.clamp(1e-3, 1 - 1e-3))[None].to(self.affordance_prior)])
         self.config = dataclasses.replace(self.config, categories=(*self.config.categories, name))

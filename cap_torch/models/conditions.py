@@ -46,3 +46,25 @@ def gated_log_p_z_given_c(z: torch.Tensor, head, log_g: torch.Tensor, member: to
     within = lw - log_wk @ member.T  # (N, M): log w_cm / W_c,k(m)
     comp = diag_gaussian_log_prob(z, mean=head.mean, log_var=head.log_var, reg_covar=head.reg_covar)  # (B, N, M)
     return torch.logsumexp(comp + within + (log_g @ member.T).unsqueeze(1), dim=-1)  # (B, N)
+
+
+def register_buffers(model, cfg, n_features: int) -> None:
+    """An adapted model's one-hot memberships: ``component_condition (M, K)`` of its mixture
+    components, ``gaussian_condition (R, K)`` of its stage-feature Gaussians, and
+    ``condition_whiten (F, F)``, the inverse Cholesky factor of their shared covariance."""
+    model.register_buffer("component_condition", torch.zeros(cfg.n_components, cfg.conditions))
+    model.register_buffer("gaussian_condition", torch.zeros(cfg.n_categories + cfg.condition_gaussians, cfg.conditions))
+    model.register_buffer("condition_whiten", torch.eye(n_features))
+
+
+def log_joint(model, z: torch.Tensor, log_g: torch.Tensor) -> torch.Tensor:
+    """log pi_c + log p(z | c, x): ``(B, N)`` (eq. 49's joint with the condition weights)."""
+    return model.category_head.log_prior() + gated_log_p_z_given_c(z, model.category_head, log_g, model.component_condition)
+
+
+def added_category(model) -> None:
+    """A category appended to an adapted model (``add_category``) is learned from frames of the
+    first condition: its stage-feature Gaussian, the last row, belongs to it."""
+    if model.config.conditions > 1:
+        first = torch.eye(model.config.conditions)[:1].to(model.gaussian_condition)
+        model.gaussian_condition = torch.cat([model.gaussian_condition, first])

@@ -8,10 +8,8 @@ follows the instance's properties (eq. 5) with small, visible cues for every exc
 on chairs that roll, brackets on bolted boxes, a lock plate, brushed steel on elevator doors,
 speckled carpet.
 
-``SimConfig.appearance`` changes how the same world looks, never what is in it: under "winter"
-every colour is faded and cooled, the floor is pale like trodden snow, and the light is dimmer,
-bluer and comes from a low sun. The transforms run after every draw from the episode's generator,
-so a seed gives the same objects, poses, labels and physics under every appearance.
+``SimConfig.appearance`` changes how the same world looks, never what is in it
+(:mod:`cap_torch.sim.appearance`).
 """
 
 from __future__ import annotations
@@ -21,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cap_torch.sim.appearance import Look, same
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.objects import PALETTE, ROBOT, Instance, Robot
 
@@ -59,59 +58,10 @@ def _shade(c, k: float) -> tuple[float, float, float]:
     return tuple(float(np.clip(x * k, 0, 1)) for x in c)
 
 
-def _same(c):
-    return c
-
-
-def _faded(c) -> tuple[float, float, float]:
-    """A winter colour: two thirds of its saturation gone, then a fifth of the way to a cold pale blue."""
-    c = np.asarray(c, float)
-    grey = float(c @ _LUMA)
-    return tuple(float(x) for x in np.clip(0.8 * (grey + _KEEP_SATURATION * (c - grey)) + 0.2 * _COLD, 0, 1))
-
-
-def _snow(c) -> tuple[float, float, float]:
-    """A winter floor: most of the way to the bluish white of trodden snow, its own shade kept a little."""
-    c = np.asarray(_faded(c))
-    return tuple(float(x) for x in np.clip(0.3 * c + 0.7 * _SNOW, 0, 1))
-
-
-_LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luma weights
-_KEEP_SATURATION = 0.35
-_COLD = np.array([0.85, 0.9, 1.0])
-_SNOW = np.array([0.9, 0.93, 0.97])
-
-
-@dataclass(frozen=True)
-class _Look:
-    """How an appearance condition paints colours (objects and room, the floor) and sets the lights."""
-
-    paint: object  # colour (3,) -> colour (3,)
-    floor: object  # the floor's colour (3,) -> colour (3,)
-    winter: bool
-
-    @classmethod
-    def of(cls, appearance: str) -> _Look:
-        if appearance == "winter":
-            return cls(_faded, _snow, True)
-        return cls(_same, _same, False)
-
-    def light(self, v: _View) -> _View:
-        """The episode's drawn lights under this condition: winter light is a low, cold, dim sun."""
-        if not self.winter:
-            return v
-        cold = np.array([0.75, 0.85, 1.05])
-        ldir = np.array([v.light_dir[0] + 1.2, v.light_dir[1], -0.45])  # from behind the robot, 20-25 deg up
-        return _View(
-            v.pitch, v.fovy, tuple(float(a) * 0.7 * c for a, c in zip(v.ambient, cold)),
-            tuple(float(h) * 0.6 * c for h, c in zip(v.headlight, cold)), ldir, v.light_rgb * 0.85 * cold,
-        )
-
-
 class _Xml:
     """Accumulates geoms; collision geoms get contact bits, the rest are visual only."""
 
-    def __init__(self, paint=_same) -> None:
+    def __init__(self, paint=same) -> None:
         self.lines: list[str] = []
         self._surround = 0
         self.paint = paint  # the appearance condition's colour transform
@@ -268,7 +218,7 @@ def _clutter(x: _Xml, rng, n: int, o: Instance, x_spot: float) -> None:
 _BUILDERS = {"box": _box_target, "cabinet": _cabinet, "chair": _chair, "shelf": _shelf, "table": _table, "ground": _ground}
 
 
-def _assets(o: Instance, rng, floor_rgb, floor_kind: int, look: _Look) -> str:
+def _assets(o: Instance, rng, floor_rgb, floor_kind: int, look: Look) -> str:
     c = look.paint(o.color)
     f1, f2 = look.floor(floor_rgb), _shade(look.floor(floor_rgb), float(rng.uniform(0.8, 0.95)))
     floor_tex = (
@@ -311,7 +261,7 @@ def build_scene(
     wall = PALETTE[str(rng.choice(["white", "beige", "grey", "white"]))]
     wall = _shade(wall, float(rng.uniform(0.85, 1.1)))
     floor_rgb = _shade(PALETTE[str(rng.choice(["grey", "beige", "white", "steel"]))], float(rng.uniform(0.6, 1.0)))
-    look = _Look.of(cfg.appearance)
+    look = Look.of(cfg.appearance)
     body = _Xml(look.paint)
     if obj.category == "door":
         _door(body, obj, rng, wall)
@@ -325,7 +275,7 @@ def build_scene(
     return Scene(xml=xml, spot=(x_spot, 0.0), center=(cx, 0.0, 0.0), object_body="target", free=free)
 
 
-def _room(obj: Instance, rng, cfg: SimConfig, cx: float, x_spot: float, wall, clutter: bool, look: _Look) -> _Xml:
+def _room(obj: Instance, rng, cfg: SimConfig, cx: float, x_spot: float, wall, clutter: bool, look: Look) -> _Xml:
     """The back wall (none behind a door, whose wall is its own), the side walls and the clutter."""
     room = _Xml(look.paint)
     back = 0.0 if obj.category == "door" else cx + obj.depth / 2 + float(rng.uniform(0.6, 2.5))
@@ -362,7 +312,7 @@ class _View:
 
 
 def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View, assets: str, room: list[str],
-          body: list[str], cx: float, free: bool, look: _Look) -> str:
+          body: list[str], cx: float, free: bool, look: Look) -> str:
     """The scene's MJCF text from its drawn parts (no draws here)."""
     size = cfg.image_size
     joint = "<freejoint/>" if free else ""
