@@ -13,7 +13,7 @@ import torch
 from cap_torch import schema
 from cap_torch.data import load_frames
 from cap_torch.errors import CapError
-from cap_torch.extend.adapt import adapt_member, add_condition, condition_components, posterior_bound
+from cap_torch.extend.adapt import adapt_member, add_condition, condition_components
 from cap_torch.models import CAPModel, ModelConfig, export_onnx, load_pretrained, ood
 from cap_torch.sim.config import SimConfig
 
@@ -135,15 +135,17 @@ def test_adaptation_keeps_the_old_posteriors_within_the_bound_and_fits_the_new_f
     assert float(model.out_of_distribution(new[60:]).float().mean()) > 0.9  # the condition is noticed
     adapted = adapt_member(model, new[:60], labels)
     assert adapted.config.n_components == 3 and adapted.config.conditions == 2 and adapted.config.condition_gaussians == n
-    # the old condition: every log p(c | x) moves by at most log(1 + max_c eps_c) (adapt.py's docstring) ...
+    # the old condition: p'(c | x) = (1 - g) p(c | x) + g p_new(c | z) with g the new condition's
+    # weight (adapt.py's docstring): total variation at most g, log p' >= log p + log(1 - g) ...
     after_old = adapted.factors(old)[0]
     with torch.no_grad():
-        feats, z_old = ood.stage_features(adapted.encoder, torch.from_numpy(old).permute(0, 3, 1, 2).float() / 255, with_z=True)
-        bound = posterior_bound(adapted.category_head, z_old, adapted.log_condition(feats), adapted.component_condition)
-    change = (after_old - before_old).abs().max(1).values
-    assert bool((change <= bound + 1e-4).all()), float((change - bound).max())
+        feats = ood.stage_features(adapted.encoder, torch.from_numpy(old).permute(0, 3, 1, 2).float() / 255)
+        g = adapted.log_condition(feats)[:, -1].exp()  # (B,)
+    tv = 0.5 * (after_old.exp() - before_old.exp()).abs().sum(1)
+    assert bool((tv <= g + 1e-5).all()), float((tv - g).max())
+    assert bool((after_old >= before_old + torch.log1p(-g)[:, None] - 1e-4).all())
     # ... which is tiny where the stage features are sure of the old condition
-    assert float(change.mean()) < 1e-3 and float((after_old.exp() - before_old.exp()).abs().sum(1).max()) < 1e-2
+    assert float(g.max()) < 1e-3 and float(tv.max()) < 1e-3
     # the new condition: its frames are likelier under their categories and no longer flagged
     with torch.no_grad():
         ll_after = adapted.category_head.log_p_z_given_c(z_new).gather(1, labels[:, None]).mean()

@@ -19,15 +19,15 @@ shift the other categories showed (their frames' mean minus their old mixture me
 n_c) and its old variance. The feature-density out-of-distribution flag gets one Gaussian per
 category with frames (their mean stage features; the shared covariance kept), which can only
 raise a frame's score (the closest Gaussian counts), and the same Gaussians tell a frame's
-condition: the category posterior weighs each condition's components by g_k(x)
-(:mod:`cap_torch.models.conditions`), so lam cancels there and only sets log p(z), whose
-threshold moves down by log(1 - lam) (old frames' log p(z) falls by at most that).
+condition, g_k(x): the category posterior becomes sum_k g_k(x) p_k(c | z), eq. 49 on each
+condition's components alone (:mod:`cap_torch.models.conditions`), so lam only sets log p(z),
+whose threshold moves down by log(1 - lam) (old frames' log p(z) falls by at most that).
 
-What the old condition keeps: a frame's joint becomes pi_c (g_0 p(z | c) + g_1 q_c(z)) with q_c
-the new component's density, so with eps_c = g_1 q_c / (g_0 p(z | c)) every log p(c | x) moves
-by at most log(1 + max_c eps_c) / T for a category temperature T (:func:`posterior_bound`): not
-at all where the gate is sure of the old condition or no new component is dense. The affordance
-heads are unchanged. On a pool every member is adapted the same way, each in its own z.
+What the old condition keeps: with g_new(x) the new condition's weight of a frame,
+p'(c | x) = (1 - g_new) p(c | x) + g_new p_new(c | z), so the posterior moves by at most g_new(x)
+in total variation and log p'(c | x) >= log p(c | x) + log(1 - g_new(x)): not at all where the
+stage features are sure of the old condition, however likely the new components make its z. The
+affordance heads are unchanged. On a pool every member is adapted the same way, each in its own z.
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from torch import nn
 from cap_torch import metrics
 from cap_torch.errors import CapError
 from cap_torch.models import ood
-from cap_torch.models.category_head import diag_gaussian_log_prob
 
 #: lam, the new condition's share of every category's mixture: the old condition's log p(z | c)
 #: falls by at most log 2.
@@ -96,21 +95,6 @@ def add_condition(head, mean: torch.Tensor, log_var: torch.Tensor, *, weight: fl
     head.mean = nn.Parameter(torch.cat([head.mean, mean[:, None].to(head.mean)], dim=1))  # (N, M + 1, D)
     head.log_var = nn.Parameter(torch.cat([head.log_var, log_var[:, None].to(head.log_var)], dim=1))
     head.weight_logit = nn.Parameter(torch.cat([old, new], dim=1))  # log-weights: log_softmax keeps them
-
-
-def posterior_bound(head, z: torch.Tensor, log_g: torch.Tensor, member: torch.Tensor, *, temperature: float = 1.0) -> torch.Tensor:
-    """``(B,)``: log(1 + max_c eps_c) / T, the most the adaptation can move any log p(c | x) of
-    frames with embeddings ``z (B, D)`` and condition weights ``log_g (B, K)`` (module docstring),
-    from the adapted ``head`` and the one-hot ``member (M, K)`` of its components' conditions; the
-    old components are those of the first K - 1 conditions."""
-    lw = head.log_weight()  # (N, M)
-    old = member[:, -1] == 0  # (M,)
-    comp = diag_gaussian_log_prob(z, mean=head.mean, log_var=head.log_var, reg_covar=head.reg_covar) + lw  # (B, N, M)
-    log_old = torch.logsumexp(comp[..., old], -1) - torch.logsumexp(lw[:, old], -1)  # (B, N): log p(z | c) before
-    log_new = torch.logsumexp(comp[..., ~old], -1) - torch.logsumexp(lw[:, ~old], -1)  # (B, N): log q_c(z)
-    log_g_old = torch.logsumexp(log_g[:, :-1], 1, keepdim=True)  # (B, 1)
-    log_eps = log_g[:, -1:] + log_new - log_g_old - log_old  # (B, N)
-    return torch.log1p(log_eps.exp().max(1).values) / temperature
 
 
 @torch.no_grad()

@@ -136,9 +136,9 @@ class CAPModel(nn.Module):
             logits = torch.cat([logits, *(h(z) for h in self.grown_heads)], dim=-1)  # (B, N, K)
         logits = logits / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
-            log_joint = self.category_head.log_joint(z) if log_condition is None else conditions.log_joint(self, z, log_condition)
-            log_post = torch.log_softmax(log_joint / self.category_temperature, dim=1)  # (B, N) eq. 49
-            return log_post, logits
+            if log_condition is not None:  # an adapted model: eq. 49 per condition, mixed by the frames' conditions
+                return conditions.log_posterior(self, z, log_condition, self.category_temperature), logits
+            return torch.log_softmax(self.category_head.log_joint(z) / self.category_temperature, dim=1), logits  # (B, N) eq. 49
         return torch.zeros(z.shape[0], 1, dtype=logits.dtype, device=logits.device), logits  # (B, 1) DP
 
     def factors_from_pixels(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

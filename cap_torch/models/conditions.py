@@ -10,10 +10,12 @@ features (colour and texture statistics of the early layers) can. With
 
     g_k(x) = softmax_k( max_{r in k} -1/2 Mahalanobis^2(f(x), mu_r) )      (B, K)
     p_k(z | c) = sum_{m in k} w_cm / W_ck N(z; mu_cm, sigma_cm^2),  W_ck = sum_{m in k} w_cm,
+    p(c | x) = sum_k g_k(x) p_k(c | z),  p_k(c | z) = eq. 49 on the components of condition k.
 
-eq. 49's density becomes p(z | c, x) = sum_k g_k(x) p_k(z | c), and p(c | x) is the softmax of
-log pi_c + log p(z | c, x). A frame of the old condition (g_0 near 1) is categorised by the old
-components alone, as before the adaptation.
+Each condition's posterior is normalised on its own, so components fitted to a few frames of a
+new condition (often far likelier than the trained ones, whose frames lie away from their means)
+cannot take over a frame of another condition: a frame's posterior moves from the old one by at
+most g_new(x) in total variation, and is the old one where the gate is sure of the old condition.
 """
 
 from __future__ import annotations
@@ -36,16 +38,24 @@ def condition_log_weights(features: torch.Tensor, *, means: torch.Tensor, whiten
     return torch.log_softmax(per, dim=1)
 
 
-def gated_log_p_z_given_c(z: torch.Tensor, head, log_g: torch.Tensor, member: torch.Tensor) -> torch.Tensor:
-    """log p(z | c, x) = log sum_k g_k(x) p_k(z | c): ``(B, N)`` from z ``(B, D)``, the category
-    ``head`` (its components ``(N, M, D)``), log g ``(B, K)`` and the one-hot ``member (M, K)``
-    of each component's condition."""
+def condition_log_p_z_given_c(z: torch.Tensor, head, member: torch.Tensor) -> torch.Tensor:
+    """log p_k(z | c) = logsumexp_{m in k}(log w_cm / W_ck + log N(z; mu_cm, sigma_cm^2)): ``(B, N, K)``
+    from z ``(B, D)``, the category ``head`` (components ``(N, M, D)``) and the one-hot ``member
+    (M, K)`` of each component's condition."""
     lw = head.log_weight()  # (N, M)
     hit = torch.where(member > 0, 0.0, _FAR)  # (M, K)
     log_wk = torch.logsumexp(lw.unsqueeze(-1) + hit, dim=1)  # (N, K): log W_ck
     within = lw - log_wk @ member.T  # (N, M): log w_cm / W_c,k(m)
-    comp = diag_gaussian_log_prob(z, mean=head.mean, log_var=head.log_var, reg_covar=head.reg_covar)  # (B, N, M)
-    return torch.logsumexp(comp + within + (log_g @ member.T).unsqueeze(1), dim=-1)  # (B, N)
+    comp = diag_gaussian_log_prob(z, mean=head.mean, log_var=head.log_var, reg_covar=head.reg_covar) + within  # (B, N, M)
+    return torch.logsumexp(comp.unsqueeze(-1) + hit, dim=2)  # (B, N, K)
+
+
+def log_posterior(model, z: torch.Tensor, log_g: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """log p(c | x) = log sum_k g_k(x) softmax_c((log pi_c + log p_k(z | c)) / T): ``(B, N)``, each
+    condition's eq. 49 on its own components, mixed by the condition weights ``log_g (B, K)``."""
+    joint = model.category_head.log_prior()[:, None] + condition_log_p_z_given_c(z, model.category_head, model.component_condition)
+    per = torch.log_softmax(joint / temperature, dim=1)  # (B, N, K): eq. 49 per condition
+    return torch.logsumexp(per + log_g.unsqueeze(1), dim=-1)  # (B, N)
 
 
 def register_buffers(model, cfg, n_features: int) -> None:
@@ -55,11 +65,6 @@ def register_buffers(model, cfg, n_features: int) -> None:
     model.register_buffer("component_condition", torch.zeros(cfg.n_components, cfg.conditions))
     model.register_buffer("gaussian_condition", torch.zeros(cfg.n_categories + cfg.condition_gaussians, cfg.conditions))
     model.register_buffer("condition_whiten", torch.eye(n_features))
-
-
-def log_joint(model, z: torch.Tensor, log_g: torch.Tensor) -> torch.Tensor:
-    """log pi_c + log p(z | c, x): ``(B, N)`` (eq. 49's joint with the condition weights)."""
-    return model.category_head.log_prior() + gated_log_p_z_given_c(z, model.category_head, log_g, model.component_condition)
 
 
 def added_category(model) -> None:
