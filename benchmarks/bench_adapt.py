@@ -5,6 +5,7 @@ under the default condition and under the ``winter`` one, before and after
     python -m cap_torch.sim record --config default --seed 5 --episodes 300 --appearance winter --out datasets/winter
     .venv/bin/python benchmarks/bench_adapt.py --model runs/default/model --dp runs/default/dp/model \\
         --default datasets/new_objects --winter datasets/winter --write docs/results/adapt.md
+    .venv/bin/python benchmarks/bench_adapt.py --report --write docs/results/adapt.md   # page from the kept figures
 
 For each seed, both recordings are split by object (60/20/20, that seed): the N adaptation frames
 are drawn (that seed) from the category-labelled frames of the winter recording's training
@@ -140,7 +141,13 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=4, help="score every N-th test frame (time)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--write", default=None, help="Markdown page to write (and its PNG beside it, under figures/)")
+    ap.add_argument("--report", action="store_true", help="only rewrite --write's page and PNG from its adapt_runs.json")
     args = ap.parse_args()
+    if args.report:
+        kept = json.loads((Path(args.write).parent / "adapt_runs.json").read_text())
+        old = argparse.Namespace(**{**kept["args"], "write": args.write})
+        write(old, table(kept["results"]), kept["machine"], kept["results"])
+        return
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     source = read_source(args.model)
@@ -152,13 +159,41 @@ def main() -> None:
     print("\n".join(lines))
     print(f"{time.perf_counter() - t0:.0f} s on {machine}")
     if args.write:
-        out = Path(args.write)
-        png = out.parent / "figures" / "adapt.png"
-        plot(results, png, args.frames)
-        (out.parent / "adapt_runs.json").write_text(json.dumps({"args": vars(args), "machine": machine, "results": results},
-                                                               indent=1, default=float))
-        out.write_text(page(args, lines, machine, results, png.relative_to(out.parent)))
-        print(f"wrote {out}, {png}")
+        write(args, lines, machine, results)
+
+
+def write(args, lines, machine, results) -> None:
+    """The page, its PNG (under figures/) and the runs' figures (JSON) beside ``args.write``."""
+    out = Path(args.write)
+    png = out.parent / "figures" / "adapt.png"
+    plot(results, png, args.frames)
+    (out.parent / "adapt_runs.json").write_text(json.dumps({"args": vars(args), "machine": machine, "results": results},
+                                                           indent=1, default=float))
+    out.write_text(page(args, lines, machine, results, png.relative_to(out.parent)))
+    print(f"wrote {out}, {png}")
+
+
+def findings(results: list[dict], frames: list[int]) -> list[str]:
+    """What the table says, in numbers taken from it (mean over the seeds)."""
+    def m(name, cond, fig):
+        return 100 * float(np.mean([r[name][cond][fig] for r in results]))
+
+    last = f"after {max(frames)}"
+    first = f"after {min(frames)}"
+    return [
+        f"Read: winter costs the trained pool {m('before', 'winter', 'group_error') - m('before', 'default', 'group_error'):.0f} "
+        f"points of frame group error and its flag catches {m('before', 'winter', 'flagged'):.0f}% of the winter frames "
+        f"(against {m('before', 'default', 'flagged'):.1f}% of the default ones). From {min(frames)} labelled frames the winter "
+        f"group error falls from {m('before', 'winter', 'group_error'):.1f}% to {m(first, 'winter', 'group_error'):.1f}% "
+        f"({m(last, 'winter', 'group_error'):.1f}% from {max(frames)}), the category error from "
+        f"{m('before', 'winter', 'category_error'):.1f}% to {m(first, 'winter', 'category_error'):.1f}%, and "
+        f"{m(first, 'winter', 'flagged'):.1f}% of winter frames stay flagged; on the default condition the group error "
+        f"goes from {m('before', 'default', 'group_error'):.1f}% to {m(last, 'default', 'group_error'):.1f}% "
+        f"(category error {m('before', 'default', 'category_error'):.1f}% to {m(last, 'default', 'category_error'):.1f}%): "
+        "the old condition is kept. More frames help little: with the encoder frozen, the winter frames of different "
+        "categories lie close together in z, so new components in z cannot separate them as well as the default "
+        "condition's; the rest would need the encoder itself to adapt.",
+    ]
 
 
 def page(args, lines, machine, results, png) -> str:
@@ -179,6 +214,10 @@ def page(args, lines, machine, results, png) -> str:
         f"    python benchmarks/bench_adapt.py --model {args.model} --dp {args.dp} --default {args.default} "
         f"--winter {args.winter} --frames {' '.join(map(str, args.frames))} --every {args.every} --write docs/results/adapt.md", "",
         *lines, "",
+        "The AUROC is that of the model's own flag: before adaptation how well it tells winter frames from "
+        "default ones, after it how much of that is left (near 50 or below: winter frames score like default ones, "
+        "which the adaptation is for).", "",
+        *findings(results, args.frames), "",
         f"![errors before and after adaptation]({png})", "",
         f"Machine: {machine}.", "",
     ])

@@ -228,8 +228,9 @@ def card_section(record: dict, index: int, source, dataset, identity: dict, seed
              f"- Frames: {f['used']} category-labelled frames of the training objects ({per}); the dataset's "
              f"{f['objects']} objects were split by object, {f['test']} test frames held out",
              f"- What changed: every category's mixture got one component for `{r['name']}` holding "
-             f"{r['weight']:.0%} of its weight (the old components keep theirs in their old ratios); the feature-density "
-             "out-of-distribution flag got one Gaussian per category with frames; the encoder and the affordance heads are unchanged",
+             f"{r['weight']:.0%} of its weight in log p(z) (the old components keep theirs in their old ratios); the feature-density "
+             "out-of-distribution flag got one Gaussian per category with frames, and these Gaussians tell a frame's condition, "
+             "whose own components categorise it; the encoder and the affordance heads are unchanged",
              f"- Mean log p(z | c) of those frames under their category: {r['likelihood']['before']:.1f} before, "
              f"{r['likelihood']['after']:.1f} after",
              "", f"Figures on the held-out objects of `{r['name']}`:", "",

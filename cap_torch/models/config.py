@@ -93,7 +93,8 @@ class ModelConfig:
     conditions: int = 1
     """Appearance conditions the category mixtures model: 1 for a trained model, one more per
     adaptation to a new condition (``python -m cap_torch.extend --adapt``). With more than one,
-    the stage features tell a frame's condition and weigh its components (:mod:`cap_torch.models.conditions`)."""
+    the stage features tell a frame's condition and each condition's components categorise it
+    (:mod:`cap_torch.models.conditions`)."""
     condition_gaussians: int = 0
     """Gaussians of the out-of-distribution feature density beyond one per category: those the
     adaptations added, one per category that had frames of the new condition. 0 for a trained model."""
