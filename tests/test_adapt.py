@@ -48,11 +48,6 @@ def test_unknown_appearance_names_the_choices():
         SimConfig(appearance="summer")
 
 
-def _saturation(images: np.ndarray) -> float:
-    x = images.astype(float)
-    return float((x.max(-1) - x.min(-1)).mean())
-
-
 @pytest.mark.slow  # four episodes simulated and rendered twice
 def test_winter_changes_the_pixels_but_not_the_labels_or_the_physics():
     from cap_torch.sim.episodes import run_episode
@@ -69,9 +64,11 @@ def test_winter_changes_the_pixels_but_not_the_labels_or_the_physics():
             for key in (schema.STATE, schema.ACTION, schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.CATEGORY):
                 assert np.array_equal(np.stack([f[key] for f in a.frames]), np.stack([f[key] for f in b.frames])), key
             ia, ib = (np.stack([f[schema.IMAGE] for f in e.frames]) for e in (a, b))
-            # dimmer and greyer: the mean brightness and the mean channel spread both fall
-            assert ib.mean() < 0.85 * ia.mean() and _saturation(ib) < _saturation(ia), i
-            assert ib[..., 2].mean() > ib[..., 0].mean()  # and colder: more blue than red
+            # another look (the pale floor can make a frame brighter, not darker) ...
+            assert np.abs(ib.astype(int) - ia.astype(int)).mean() > 15, i
+            # ... and a colder one: blue outweighs red by far more than under the default light
+            cast = [float(x[..., 2].mean() - x[..., 0].mean()) for x in (ia, ib)]
+            assert cast[1] > cast[0] + 15, (i, cast)
     finally:
         renderer.close()
 
