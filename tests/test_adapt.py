@@ -48,6 +48,15 @@ def test_unknown_appearance_names_the_choices():
         SimConfig(appearance="summer")
 
 
+def test_the_dataset_card_names_a_changed_appearance_and_the_default_card_does_not():
+    from cap_torch.sim.card import Counts, dataset_card
+
+    winter = dataset_card("winter", SimConfig(appearance="winter"), 5, Counts())
+    assert "record --seed 5 --appearance=winter`" in winter and "Appearance condition `winter`" in winter
+    default = dataset_card("default", SimConfig(), 0, Counts())
+    assert "appearance" not in default.lower()
+
+
 @pytest.mark.slow  # four episodes simulated and rendered twice
 def test_winter_changes_the_pixels_but_not_the_labels_or_the_physics():
     from cap_torch.sim.episodes import run_episode
