@@ -17,7 +17,7 @@ def _images(n, seed=0, low=0):
     return np.random.default_rng(seed).integers(low, 256, (n, 16, 16, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("learner", ["ca_full", "ca_chain"])
+@pytest.mark.parametrize("learner", ["ca_full", "ca_chain", "dp"])
 def test_add_affordance_keeps_every_old_output_bit_identical(learner, tmp_path):
     torch.manual_seed(0)
     model = CAPModel(ModelConfig(learner=learner, direct_weight=1.0, **TINY)).eval()
@@ -43,10 +43,12 @@ def test_add_affordance_keeps_every_old_output_bit_identical(learner, tmp_path):
         model.add_affordance("magnetic", bias=bias)
 
 
-def test_add_affordance_refuses_dp_and_bad_shapes():
-    dp = CAPModel(ModelConfig(learner="dp", **TINY))
-    with pytest.raises(CapError, match="DP model"):
+def test_add_affordance_refuses_separate_encoders_and_bad_shapes():
+    dp = CAPModel(ModelConfig(learner="dp", dp_mode="separate", **TINY))
+    with pytest.raises(CapError, match="one encoder per affordance"):
         dp.add_affordance("magnetic", bias=torch.zeros(1))
+    with pytest.raises(CapError, match=r"bias \(1,\)"):
+        CAPModel(ModelConfig(learner="dp", **TINY)).add_affordance("magnetic", bias=torch.zeros(7))
     model = CAPModel(ModelConfig(**TINY))
     with pytest.raises(CapError, match=r"bias \(7,\)"):
         model.add_affordance("magnetic", bias=torch.zeros(3))
@@ -111,9 +113,10 @@ def runs(tmp_path_factory):
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
     common = ["--config", "smoke", f"--dataset={ds6}", f"--model.categories={','.join(SIX)}", "--fit.num_threads=1", "--jobs=1"]
-    assert run_cli(train.main, [*common, f"--out_dir={root / 'single'}", "--learners=ca_full,ca_chain"]) == 0
+    assert run_cli(train.main, [*common, f"--out_dir={root / 'single'}", "--learners=ca_full,ca_chain,dp"]) == 0
     assert run_cli(train.main, [*common, f"--out_dir={root / 'pool'}", "--learners=ca_full", "--members.ca_full=2"]) == 0
     return {"full": root / "single" / "smoke" / "model", "chain": root / "single" / "smoke" / "ca_chain" / "model",
+            "dp": root / "single" / "smoke" / "dp" / "model",
             "pool": root / "pool" / "smoke" / "model", "ds6": ds6, "ds7": ds7, "ds32": ds32}
 
 
@@ -181,6 +184,53 @@ def test_extended_checkpoint_predicts_old_affordances_bit_identically(runs, whic
 
 
 @pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
+def test_a_dp_model_learns_a_new_affordance_as_one_logistic_probe(runs, tmp_path, capsys):
+    from cap_torch.data import load_frames, split_by_object
+    from cap_torch.extend import SPLIT
+    from cap_torch.models.new_affordance import fit_logistic
+
+    out = tmp_path / "grown"
+    rc, stdout, err = _extend(capsys, runs["dp"], "--new-affordance", "magnetic", "--dataset", runs["ds6"], "--out", out)
+    assert rc == 0, err
+    assert "probe kept" in stdout
+    src, grown = load_pretrained(runs["dp"]), load_pretrained(out)
+    frames = load_frames(runs["ds6"])
+    lp0, lg0 = src.factors(frames.images)
+    lp1, lg1 = grown.factors(frames.images)
+    assert torch.equal(lp1, lp0) and torch.equal(lg1[..., :3], lg0)
+    measuring = frames.subset(np.flatnonzero(frames.affordance_mask[:, 3]))
+    train = split_by_object(measuring, SPLIT, seed=0)[0]
+    w, b = fit_logistic(src.embed(train.images), torch.from_numpy(train.affordance[:, 3]), torch.ones(len(train)))
+    torch.testing.assert_close(lg1[:, 0, 3], src.embed(frames.images) @ w + b, atol=1e-5, rtol=1e-5)
+    assert "one logistic classifier on the frozen encoder" in (out / "README.md").read_text()
+
+
+@pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
+def test_train_frames_learns_from_that_many_frames_drawn_by_the_seed(runs, tmp_path, capsys):
+    import json
+
+    from cap_torch.data import load_frames
+    from cap_torch.extend import read_source, split_rows
+    from cap_torch.models import learn_new_affordance
+
+    out = tmp_path / "grown"
+    rc, _, err = _extend(capsys, runs["full"], "--new-affordance", "magnetic", "--dataset", runs["ds6"], "--out", out,
+                         "--train-frames", "12", "--seed", "3")
+    assert rc == 0, err
+    ext = json.loads((out / "config.json").read_text())["extensions"][-1]
+    assert ext["frames"]["train"] == 12 and ext["frames"]["train_draw"] == 12
+    assert "--train-frames 12" in (out / "README.md").read_text()
+    frames = load_frames(runs["ds6"])
+    measuring = frames.subset(np.flatnonzero(frames.affordance_mask[:, 3]))
+    train = split_rows(measuring, 3)[0]
+    draw = np.sort(np.random.default_rng(3).permutation(len(train))[:12])
+    src = read_source(runs["full"]).model
+    head = learn_new_affordance(src, train.frames.subset(draw), "magnetic", eps=0.05, classifiers=ext["learner"] == "ca_full")
+    expected = head.logits_from_z(src.embed(frames.images))[..., 0]
+    torch.testing.assert_close(load_pretrained(out).factors(frames.images)[1][..., 3], expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow  # the module's two smoke training runs take 15-30 s on 2 cores
 @pytest.mark.parametrize("which", ["full", "chain", "pool"])
 def test_new_category_leaves_the_other_categories_posterior_ratios(runs, which, tmp_path, capsys):
     out = tmp_path / "grown"
@@ -238,7 +288,10 @@ def _no_partial_output(out):
     ("exists", "already exists"),
     ("known affordance", "already predicts 'movable'"),
     ("no such category", "the dataset has no category 'robot'"),
-    ("dp model", "holds a DP model"),
+    ("separate dp model", "one encoder per affordance"),
+    ("dp new category", "a DP model has no categories to add to"),
+    ("too many frames", "--train-frames 100000: the training objects have only"),
+    ("frames of a category", "--train-frames draws the frames of a new affordance"),
 ])
 def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
     from test_train import write_dataset
@@ -260,8 +313,15 @@ def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path,
         what = ["--new-affordance", "movable"]
     elif case == "no such category":
         what = ["--new-category", "robot"]
-    elif case == "dp model":
-        model = CAPModel(ModelConfig(learner="dp", **TINY)).save_pretrained(tmp_path / "dp")
+    elif case == "separate dp model":
+        model = CAPModel(ModelConfig(learner="dp", dp_mode="separate", **TINY)).save_pretrained(tmp_path / "dp")
+    elif case == "dp new category":
+        model, what = runs["dp"], ["--new-category", "ground"]
+        dataset = runs["ds7"]
+    elif case == "too many frames":
+        what = [*what, "--train-frames", "100000"]
+    elif case == "frames of a category":
+        what, dataset = ["--new-category", "ground", "--train-frames", "5"], runs["ds7"]
     rc, _, err = _extend(capsys, model, *what, "--dataset", dataset, "--out", out)
     assert rc == 2 and message in err, err
     assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err

@@ -46,6 +46,7 @@ SPLIT = (0.6, 0.2, 0.2)
 #: Eq. 68's clip; a category whose estimate is within it of 0 or 1 gets no classifier (6.6.4).
 EPS = 0.05
 KINDS = ("ca_chain", "ca_full")
+ROW = "_row"  # a split's rows in the frames it was split from (split_rows)
 
 
 @dataclass
@@ -76,8 +77,9 @@ def read_source(path: str | Path) -> Source:
     else:
         meta = read_config(path)[1]
         members = [model]
-    if not model.has_categories:
-        raise CapError(f"{path} holds a DP model: it has no categorisation to grow; extend a ca_full or ca_chain model")
+    if not model.has_categories and model.config.dp_mode != "shared":
+        raise CapError(f"{path} holds a DP model with one encoder per affordance; a new affordance needs one shared encoder "
+                       f"(train it with dp_mode=shared)")
     return Source(path, model.eval(), members, meta)
 
 
@@ -134,8 +136,10 @@ def _figures(prob: np.ndarray, y: np.ndarray) -> dict:
 
 def _choose(val: dict[str, dict]) -> str:
     """The kind with the lower validation error, then log loss; CA-chain on a tie or no frames."""
+    if len(val) == 1:
+        return next(iter(val))
     kinds = [k for k in KINDS if k in val]
-    if len(kinds) == 1 or val["ca_chain"]["frames"] == 0:
+    if val["ca_chain"]["frames"] == 0:
         return kinds[0]
     return min(kinds, key=lambda k: (val[k]["error"], val[k]["nll"]))
 
@@ -150,52 +154,136 @@ def _measuring(frames, name: str):
     sel = frames.affordance_mask[:, col].astype(bool)
     if not sel.any():
         raise CapError(f"no frame of the dataset measures {name!r}; nothing to learn it from")
-    return frames.subset(np.flatnonzero(sel)), col
+    return frames.subset(np.flatnonzero(sel)), col, sel
 
 
-def grow_affordance(source: Source, frames, name: str, *, seed: int = 0) -> tuple[torch.nn.Module, dict]:
-    """The source model with affordance ``name`` learned from ``frames`` (every frame that
-    measures it), and a record of what was done for the model card."""
-    from cap_torch.models.new_affordance import learn_new_affordance
+def embed_members(source: Source, frames) -> list[torch.Tensor]:
+    """Each member's embeddings z ``(F, D)`` of every frame of ``frames``: the one encoder pass
+    that every later step of :func:`grow_affordance` reuses (the encoder is frozen)."""
+    return [m.embed(frames.images) for m in source.members]
+
+
+def _factors_from_z(model, zs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log_post, logits)`` of ``model`` (one fit, or a pool with a z per member) from embeddings."""
+    with torch.no_grad():
+        if hasattr(model, "members"):
+            parts = [m.factors_from_z(z) for m, z in zip(model.members, zs)]
+            return model.pool(torch.stack([p[0] for p in parts]), torch.stack([p[1] for p in parts]))
+        return model.factors_from_z(zs[0])
+
+
+def _training_draw(train, n: int, seed: int, name: str):
+    """``n`` frames of the training objects drawn at random (all of them for 0)."""
+    if n == 0:
+        return train
+    if n > len(train):
+        raise CapError(f"--train-frames {n}: the training objects have only {len(train)} frames that measure {name!r}; "
+                       f"ask for at most {len(train)} or record more objects")
+    return train.subset(np.sort(np.random.default_rng(seed).permutation(len(train))[:n]))
+
+
+def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_frames: int = 0,
+                    embeddings: list[torch.Tensor] | None = None) -> tuple[torch.nn.Module, dict]:
+    """The source model with affordance ``name`` learned from ``frames`` (the frames that measure
+    it; of the training objects ``train_frames`` drawn at random, 0 = all), and a record of what
+    was done for the model card. ``embeddings`` are :func:`embed_members` of ``frames`` when the
+    caller has them (a learning curve reuses one pass for every draw).
+
+    A DP model (one shared encoder, no category) learns it as one logistic classifier on z
+    (eq. 43 with a single category: the frozen-encoder probe), the baseline the categorisation's
+    answer is measured against.
+    """
+    from cap_torch.models.new_affordance import fit_logistic, learn_new_affordance
 
     if name in source.model.config.affordances:
         raise CapError(f"the model already predicts {name!r} ({list(source.model.config.affordances)})")
-    frames, col = _measuring(frames, name)
-    train, val, test = split(frames, seed)
-    kinds = KINDS if source.model.config.learner == "ca_full" else ("ca_chain",)
+    if train_frames < 0:
+        raise CapError(f"--train-frames {train_frames} must be >= 0 (0: every training frame)")
+    measuring, col, rows = _measuring(frames, name)
+    if embeddings is None:
+        zs_all = embed_members(source, measuring)
+    else:
+        zs_all = [z[torch.from_numpy(np.flatnonzero(rows))] for z in embeddings]
+    frames = measuring
+    train, val, test = split_rows(frames, seed)
+    train = _training_draw(train, train_frames, seed, name)
+
+    def zs(part):
+        return [z[torch.from_numpy(part.rows)] for z in zs_all]
+
+    def y(part):
+        return part.frames.affordance[:, col].astype(np.float64)
+
+    kinds = KINDS if source.model.config.learner == "ca_full" else ("ca_chain",) if source.model.has_categories else ("probe",)
     k = source.model.config.n_affordances
     candidates, heads = {}, {}
     for kind in kinds:
-        heads[kind] = [learn_new_affordance(m, train, name, eps=EPS, classifiers=kind == "ca_full") for m in source.members]
         grown = []
-        for member, head in zip(source.members, heads[kind]):
-            member = copy.deepcopy(member)
-            head.merge_into(member)
-            grown.append(member.eval())
+        if kind == "probe":
+            heads[kind] = []
+            for member, z in zip(source.members, zs(train)):
+                w, b = fit_logistic(z, torch.from_numpy(y(train)).float(), torch.ones(len(train)))  # eq. 43, one category
+                member = copy.deepcopy(member)
+                member.add_affordance(name, bias=b.reshape(1), weight=w[None])
+                grown.append(member.eval())
+        else:
+            heads[kind] = [learn_new_affordance(m, train.frames, name, eps=EPS, classifiers=kind == "ca_full", z=z)
+                           for m, z in zip(source.members, zs(train))]
+            for member, head in zip(source.members, heads[kind]):
+                member = copy.deepcopy(member)
+                head.merge_into(member)
+                grown.append(member.eval())
         candidates[kind] = pooled_like(source, grown)
 
     def prob(model, part):
-        return inference.marginal(*model.factors(part.images))[:, k].numpy() if len(part) else np.zeros(0)  # eq. 60
-
-    def y(part):
-        return part.affordance[:, col].astype(np.float64)
+        return inference.marginal(*_factors_from_z(model, zs(part)))[:, k].numpy() if len(part) else np.zeros(0)  # eq. 60
 
     val_fig = {kind: _figures(prob(m, val), y(val)) for kind, m in candidates.items()}
     chosen = _choose(val_fig)
     test_fig = {kind: _figures(prob(m, test), y(test)) for kind, m in candidates.items()}
     rate = float(y(train).mean())
     test_fig["training rate"] = _figures(np.full(len(test), rate), y(test))  # no appearance, no category
-    head0 = heads[chosen][0]
+    if chosen == "probe":
+        p_c, with_classifier = {}, []
+    else:
+        head0 = heads[chosen][0]
+        p_c = dict(zip(source.model.config.categories, np.mean([h.p.numpy() for h in heads[chosen]], 0).round(4).tolist()))
+        with_classifier = [c for c, u in zip(source.model.config.categories, head0.classifier.tolist()) if u]
     record = {
         "kind": "new affordance", "name": name, "learner": chosen, "candidates": list(kinds),
         "frames": {"measuring": len(frames), "train": len(train), "val": len(val), "test": len(test),
-                   "objects": int(len(np.unique(frames.object_id)))},
-        "p_given_category": dict(zip(source.model.config.categories,
-                                     np.mean([h.p.numpy() for h in heads[chosen]], 0).round(4).tolist())),
-        "classifier_categories": [c for c, u in zip(source.model.config.categories, head0.classifier.tolist()) if u],
+                   "objects": int(len(np.unique(frames.object_id))), "train_draw": int(train_frames)},
+        "p_given_category": p_c, "classifier_categories": with_classifier,
         "validation": val_fig, "test": test_fig,
     }
     return candidates[chosen], record
+
+
+@dataclass
+class Part:
+    """Frames of a split and their rows in the frames they were split from."""
+
+    frames: object
+    rows: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def subset(self, idx) -> Part:
+        return Part(self.frames.subset(idx), self.rows[idx])
+
+
+def split_rows(frames, seed: int) -> tuple[Part, Part, Part]:
+    """:func:`split` of ``frames``, each part with its rows in ``frames``."""
+    from dataclasses import replace
+
+    tagged = replace(frames, properties={**frames.properties, ROW: np.arange(len(frames))})
+    parts = []
+    for part in split(tagged, seed):
+        props = dict(part.properties)
+        rows = props.pop(ROW)
+        parts.append(Part(replace(part, properties=props), rows))
+    return tuple(parts)
 
 
 # -- a new category -----------------------------------------------------------------------------
@@ -318,6 +406,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--dataset", required=True, help="LeRobot dataset folder with frames that measure NAME (or are labelled NAME)")
     ap.add_argument("--out", required=True, help="the new model folder (must not exist)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the split of the dataset's objects (default 0)")
+    ap.add_argument("--train-frames", type=int, default=0, metavar="N",
+                    help="with --new-affordance: learn from N frames of the training objects drawn at random by --seed "
+                         "(default 0: all of them), e.g. for a learning curve")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if out.exists() or out.is_symlink():
@@ -325,8 +416,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     source = read_source(args.model)
     frames = read_frames(args.dataset, source.model)
     if args.new_affordance:
-        model, record = grow_affordance(source, frames, args.new_affordance, seed=args.seed)
+        model, record = grow_affordance(source, frames, args.new_affordance, seed=args.seed, train_frames=args.train_frames)
     else:
+        if args.train_frames:
+            raise CapError("--train-frames draws the frames of a new affordance; a new category learns from all its frames")
         model, record = grow_category(source, frames, args.new_category, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     write(source, model, record, out, Path(args.dataset), args.seed, frames.images[np.sort(rng.permutation(len(frames))[:32])])

@@ -18,17 +18,23 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, identity
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     flag = "--new-affordance" if r["kind"] == "new affordance" else "--new-category"
     lines = [f"## Extension {index}: {r['kind']} `{r['name']}`", "",
-             f"- Command: `python -m cap_torch.extend {source} {flag} {r['name']} --dataset {dataset} --seed {seed}` ({when})",
+             f"- Command: `python -m cap_torch.extend {source} {flag} {r['name']} --dataset {dataset} --seed {seed}"
+             + (f" --train-frames {f['train_draw']}" if f.get("train_draw") else "") + f"` ({when})",
              f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)"]
     if r["kind"] == "new affordance":
         lines += [f"- Frames that measure `{r['name']}`: {f['measuring']} frames of {f['objects']} objects, split by object into "
                   f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
                   "- Learned on the frozen categorisation (section 6.6): the encoder, the category mixtures and the "
                   "other affordances are unchanged and predict exactly as before"]
-        cls = ", ".join(r["classifier_categories"]) or "none"
-        lines += [f"- Kept: {r['learner']} (chosen on validation among {', '.join(r['candidates'])}); "
-                  f"categories with a classifier: {cls}"]
-        lines += ["- P(" + r["name"] + " = 1 | c): " + ", ".join(f"{c} {p:.2f}" for c, p in r["p_given_category"].items())]
+        if f.get("train_draw"):
+            lines += [f"- Learned from {f['train']} frames drawn at random from the training objects' frames"]
+        if r["learner"] == "probe":
+            lines += ["- Learned as one logistic classifier on the frozen encoder's embedding (a DP model has no categories)"]
+        else:
+            cls = ", ".join(r["classifier_categories"]) or "none"
+            lines += [f"- Kept: {r['learner']} (chosen on validation among {', '.join(r['candidates'])}); "
+                      f"categories with a classifier: {cls}"]
+            lines += ["- P(" + r["name"] + " = 1 | c): " + ", ".join(f"{c} {p:.2f}" for c, p in r["p_given_category"].items())]
     else:
         lines += [f"- Frames labelled `{r['name']}`: {f['labelled']} frames of {f['objects']} objects, split by object into "
                   f"{f['train']} training / {f['val']} validation / {f['test']} test frames",

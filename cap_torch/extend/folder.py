@@ -42,7 +42,8 @@ def check_export(model, path: Path, images: np.ndarray, *, atol: float = 1e-5) -
     lp_o, lg_o = onnx_session(path).run(None, {"images": images})
     lp_t, lg_t = (t.numpy().astype(np.float64) for t in model.factors(images))
     t_c = min(float(model.category_temperature), 1.0)
-    scale = (1.0 + np.maximum(np.abs(model.log_p_z(images).numpy().astype(np.float64))[:, None], np.abs(lp_t))) / t_c
+    log_p_z = model.log_p_z(images).numpy().astype(np.float64) if model.has_categories else np.zeros(len(images))  # DP: log p(c|x) = 0
+    scale = (1.0 + np.maximum(np.abs(log_p_z)[:, None], np.abs(lp_t))) / t_c
     diff = max(float((np.abs(lp_o - lp_t) / scale).max()), float((np.abs(lg_o - lg_t) / (1.0 + np.abs(lg_t))).max()))
     if not diff <= atol:
         raise CapError(f"the ONNX export of the extended model differs from PyTorch by {diff:.3g} (> {atol}); nothing was written")

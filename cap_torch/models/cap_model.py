@@ -289,9 +289,10 @@ class CAPModel(nn.Module):
         (N,)`` holds logit p(a = 1 | c) (eq. 68) and, for CA-full, ``weight (N, D)`` the appearance
         weights of the categories that got a classifier (zero rows elsewhere). The new affordance
         has a head of its own (``config.grown_affordances``), so every other output is computed
-        exactly as before. Returns the new affordance index."""
-        if not self.has_categories:
-            raise CapError("a DP model has no categorisation to learn a new affordance on; use a ca_full or ca_chain model")
+        exactly as before. A DP model (N = 1, one shared encoder) takes one classifier. Returns the
+        new affordance index."""
+        if self.separate:
+            raise CapError("a DP model with one encoder per affordance has no shared embedding to add an affordance on")
         if name in self.config.affordances:
             raise CapError(f"affordance {name!r} already exists ({list(self.config.affordances)})")
         n, d = self.config.n_categories, self.config.embed_dim

@@ -114,9 +114,10 @@ class ModelConfig:
         check_count("model", "n_components", self.n_components)
         check_positive("model", "reg_covar", self.reg_covar)
         check_range("model", "ood_quantile", self.ood_quantile, 0, 1, open_high=True)
-        if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and self.learner == "dp"):
-            raise ConfigError(f"model.grown_affordances={self.grown_affordances!r} must be 0, or for ca_full and ca_chain fewer "
-                              f"than the {len(self.affordances)} affordances")
+        separate = self.learner == "dp" and self.dp_mode == "separate"
+        if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and separate):
+            raise ConfigError(f"model.grown_affordances={self.grown_affordances!r} must be 0, or fewer than the "
+                              f"{len(self.affordances)} affordances on a model with one shared encoder")
 
     @property
     def n_affordances(self) -> int:

@@ -137,6 +137,7 @@ def learn_new_affordance(
     l2: float = 1e-2,
     min_weight: float = 3.0,
     classifiers: bool = True,
+    z: torch.Tensor | None = None,
 ) -> NewAffordanceHead:
     """Learn affordance ``affordance`` (a name or a column of ``frames``) on ``model``'s frozen
     categorization, from the frames where it is observed.
@@ -145,7 +146,8 @@ def learn_new_affordance(
     the frames also carry outcomes of the model's own affordances (section 6.6.4). Step 2 fits a
     classifier for a category only when its estimate is strictly between eps and 1 - eps and it
     has at least ``min_weight`` posterior mass; ``classifiers=False`` stops after step 1
-    (the CA-chain answer of section 6.6.2).
+    (the CA-chain answer of section 6.6.2). ``z (F, D)``, the model's embeddings of every row of
+    ``frames`` when the caller already has them, saves the encoder passes.
     """
     if not model.has_categories:
         raise CapError("learn_new_affordance needs a CA model (ca_full or ca_chain); for DP train a new DP model with fit()")
@@ -167,9 +169,14 @@ def learn_new_affordance(
     y = torch.from_numpy(np.asarray(frames.affordance, dtype=np.float32)[sel, col])
     if not torch.isfinite(y).all() or ((y != 0) & (y != 1)).any():
         raise CapError(f"observed values of {names[col]!r} must be 0 or 1")
-    images = np.asarray(frames.images)[sel]
-    z = model.embed(images)  # (S, D)
-    log_post, logits = model.factors(images)  # (S, N), (S, N, K)
+    if z is None:
+        z = model.embed(np.asarray(frames.images)[sel])  # (S, D)
+    elif z.shape[0] != len(obs):
+        raise CapError(f"z has {z.shape[0]} rows but the frames {len(obs)}")
+    else:
+        z = z[torch.from_numpy(sel)]
+    with torch.no_grad():
+        log_post, logits = model.factors_from_z(z)  # (S, N), (S, N, K)
     q = _posterior(model, frames, sel, col, log_post, logits) if use_known_affordances else log_post.exp()
     p, p_hat, weight = clipped_rate(y, torch.ones_like(y, dtype=torch.bool), q, eps=eps)  # step 1
     n, d = q.shape[1], z.shape[1]
