@@ -200,8 +200,10 @@ def test_a_dp_model_learns_a_new_affordance_as_one_logistic_probe(runs, tmp_path
     assert torch.equal(lp1, lp0) and torch.equal(lg1[..., :3], lg0)
     measuring = frames.subset(np.flatnonzero(frames.affordance_mask[:, 3]))
     train = split_by_object(measuring, SPLIT, seed=0)[0]
-    w, b = fit_logistic(src.embed(train.images), torch.from_numpy(train.affordance[:, 3]), torch.ones(len(train)))
-    torch.testing.assert_close(lg1[:, 0, 3], src.embed(frames.images) @ w + b, atol=1e-5, rtol=1e-5)
+    z = src.embed(train.images)
+    mu, sd = z.mean(0), z.std(0)
+    w, b = fit_logistic((z - mu) / sd, torch.from_numpy(train.affordance[:, 3]), torch.ones(len(train)))
+    torch.testing.assert_close(lg1[:, 0, 3], ((src.embed(frames.images) - mu) / sd) @ w + b, atol=1e-4, rtol=1e-4)
     assert "one logistic classifier on the frozen encoder" in (out / "README.md").read_text()
 
 

@@ -222,7 +222,12 @@ def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_f
         if kind == "probe":
             heads[kind] = []
             for member, z in zip(source.members, zs(train)):
-                w, b = fit_logistic(z, torch.from_numpy(y(train)).float(), torch.ones(len(train)))  # eq. 43, one category
+                # eq. 43 with one category, on z standardised over the training frames (so that the
+                # L2 penalty weighs every dimension alike), folded back into weights on z
+                mu = z.mean(0)
+                sd = z.std(0).clamp_min(1e-6) if len(z) > 1 else torch.ones(z.shape[1])
+                w, b = fit_logistic((z - mu) / sd, torch.from_numpy(y(train)).float(), torch.ones(len(train)))
+                w, b = w / sd, b - (w / sd) @ mu
                 member = copy.deepcopy(member)
                 member.add_affordance(name, bias=b.reshape(1), weight=w[None])
                 grown.append(member.eval())
