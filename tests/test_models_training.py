@@ -125,6 +125,22 @@ def test_resume_refuses_another_config_and_keeps_the_checkpoint(splits, tmp_path
     assert (tmp_path / "last" / WEIGHTS_FILE).read_bytes() == before
 
 
+def test_resume_reads_a_setting_the_checkpoint_predates_as_its_default(splits, tmp_path):
+    import json
+
+    train, val, _ = splits
+    fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path)
+    cfg = tmp_path / "last" / "config.json"
+    meta = json.loads(cfg.read_text())
+    del meta["model"]["grown_affordances"]  # as written before models could grow
+    cfg.write_text(json.dumps(meta))
+    fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path)  # resumes
+    meta["model"]["embed_dim"] = 5
+    cfg.write_text(json.dumps(meta))
+    with pytest.raises(CapError, match="embed_dim: checkpoint has 5"):
+        fit(train, val, ModelConfig(**TINY), TrainConfig(**FAST), progress=False, checkpoint_dir=tmp_path)
+
+
 def test_fit_refuses_other_image_sizes_and_missing_affordances(splits):
     train, val, _ = splits
     with pytest.raises(CapError, match="image_size=16"):

@@ -43,15 +43,23 @@ class RunState:
         return state
 
 
+def _defaults(cls) -> dict:
+    """The JSON values of the fields of config class ``cls`` that have a plain default."""
+    return json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING},
+                                 default=list))
+
+
 def _resume_mismatch(meta: dict, model_cfg: ModelConfig, train_cfg: TrainConfig, identity: Mapping | None) -> str | None:
     want = {"model": to_dict(model_cfg), "fit": {k: v for k, v in to_dict(train_cfg).items() if k not in _RESUME_FREE},
             "identity": json.loads(json.dumps(dict(identity or {}), default=str))}
     have = {"model": meta.get("model", {}), "fit": {k: v for k, v in meta.get("fit", {}).items() if k not in _RESUME_FREE},
             "identity": meta.get("identity", {})}
+    # a field added after the checkpoint was written reads as its default (what the run had)
+    default = {"model": _defaults(ModelConfig), "fit": _defaults(TrainConfig), "identity": {}}
     diffs = []
     for section in want:
         for key in sorted(set(want[section]) | set(have[section])):
-            if want[section].get(key) != have[section].get(key):
+            if want[section].get(key) != have[section].get(key, default[section].get(key)):
                 diffs.append(f"{section}.{key}: checkpoint has {have[section].get(key)!r}, this run {want[section].get(key)!r}")
     return "; ".join(diffs) or None
 
