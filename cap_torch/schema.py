@@ -40,6 +40,18 @@ GT_AFFORDANCE = "gt.affordance"
 GT_CATEGORY = "gt.category"
 GT_OBJECT_ID = "gt.object_id"
 
+#: Continuous affordances (section 8.2.2) the probes measure, in index order of the
+#: ``continuous*`` features, with their units: the horizontal force the drive's push needed and
+#: the height at which the arm's cup came to rest (its bottom). Optional features: recordings
+#: made before them load without.
+CONTINUOUS: tuple[str, ...] = ("push_force", "rest_height")
+CONTINUOUS_UNITS: tuple[str, ...] = ("N", "m")
+CONTINUOUS_VALUE = "continuous"  # (C,) float32, 0 where not measured
+CONTINUOUS_MASK = "continuous_mask"  # (C,) bool, measured on this frame
+#: (C,) bool: the value is a lower bound (right-censored): the true value lies above it
+CONTINUOUS_CENSORED = "continuous_censored"
+CONTINUOUS_FEATURES: tuple[str, ...] = (CONTINUOUS_VALUE, CONTINUOUS_MASK, CONTINUOUS_CENSORED)
+
 #: Features every cap_torch dataset has; readers check for all of them.
 REQUIRED_FEATURES: tuple[str, ...] = (
     IMAGE,

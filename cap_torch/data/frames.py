@@ -32,6 +32,11 @@ class Frames:
     object_id: np.ndarray  # (F,) int64
     episode: np.ndarray  # (F,) int64
     properties: dict[str, np.ndarray] = field(default_factory=dict)  # gt.<name> -> (F, ...)
+    # the optional continuous affordances (schema.CONTINUOUS_FEATURES); None in older recordings
+    continuous: np.ndarray | None = None  # (F, C) float32 in continuous_units, 0 where not measured
+    continuous_mask: np.ndarray | None = None  # (F, C) bool
+    continuous_censored: np.ndarray | None = None  # (F, C) bool, the value is a lower bound
+    continuous_names: tuple[str, ...] = ()
     affordance_names: tuple[str, ...] = schema.AFFORDANCES
     category_names: tuple[str, ...] = schema.CATEGORIES
     fps: float = 4.0

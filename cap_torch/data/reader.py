@@ -108,10 +108,25 @@ def load_frames(root: str | Path, repo_id: str | None = None, *, mapped: bool | 
         object_id=cols[schema.GT_OBJECT_ID].reshape(-1).astype(np.int64),
         episode=cols["episode_index"].reshape(-1).astype(np.int64),
         properties=props,
+        **_continuous(cols, feats, n),
         affordance_names=tuple(_names(feats[schema.AFFORDANCE], schema.AFFORDANCES, f"dataset at {root}")),
         category_names=tuple(_names(feats[schema.CATEGORY], schema.CATEGORIES, f"dataset at {root}")),
         fps=float(info["fps"]),
     )
+
+
+def _continuous(cols: Mapping[str, np.ndarray], feats: Mapping, n: int) -> dict:
+    """The optional continuous-affordance fields of :class:`Frames` (none in older recordings)."""
+    if schema.CONTINUOUS_VALUE not in cols:
+        return {}
+    value = cols[schema.CONTINUOUS_VALUE].reshape(n, -1).astype(np.float32)
+    names = tuple(_names(feats[schema.CONTINUOUS_VALUE], schema.CONTINUOUS, "continuous"))
+    out = {"continuous": value, "continuous_names": names}
+    for key, field_name in ((schema.CONTINUOUS_MASK, "continuous_mask"), (schema.CONTINUOUS_CENSORED, "continuous_censored")):
+        out[field_name] = (cols[key].reshape(n, -1).astype(bool) if key in cols else np.zeros(value.shape, bool))
+    if not np.isfinite(value[out["continuous_mask"]]).all():
+        raise CapError(f"{schema.CONTINUOUS_VALUE} holds a measured value that is not finite; record the dataset again")
+    return out
 
 
 def _check_files(root: Path, info: dict) -> list[str]:

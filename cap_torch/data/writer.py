@@ -34,9 +34,10 @@ from cap_torch.errors import CapError
 
 
 def lerobot_features(
-    image_size: int, property_features: Mapping[str, Mapping] | None = None
+    image_size: int, property_features: Mapping[str, Mapping] | None = None, *, continuous: bool = False
 ) -> dict[str, dict]:
-    """The LeRobot ``features`` dict of a cap_torch dataset (names are part of the API)."""
+    """The LeRobot ``features`` dict of a cap_torch dataset (names are part of the API);
+    ``continuous`` adds the optional continuous affordances (:data:`schema.CONTINUOUS_FEATURES`)."""
     k = len(schema.AFFORDANCES)
     feats: dict[str, dict] = {
         schema.IMAGE: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
@@ -49,6 +50,11 @@ def lerobot_features(
         schema.GT_CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(schema.CATEGORIES)},
         schema.GT_OBJECT_ID: {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if continuous:
+        c = list(schema.CONTINUOUS)
+        feats[schema.CONTINUOUS_VALUE] = {"dtype": "float32", "shape": (len(c),), "names": c}
+        feats[schema.CONTINUOUS_MASK] = {"dtype": "bool", "shape": (len(c),), "names": c}
+        feats[schema.CONTINUOUS_CENSORED] = {"dtype": "bool", "shape": (len(c),), "names": c}
     for name, spec in (property_features or {}).items():
         key = name if name.startswith("gt.") else f"gt.{name}"
         feats[key] = {"dtype": spec.get("dtype", "float32"), "shape": tuple(spec.get("shape", (1,))), "names": spec.get("names")}
@@ -72,6 +78,7 @@ class DatasetWriter:
         fps: float,
         image_size: int,
         property_features: Mapping[str, Mapping] | None = None,
+        continuous: bool = False,
         repo_id: str | None = None,
         overwrite: bool = False,
         robot_type: str = "cap_torch_office_robot",
@@ -91,7 +98,7 @@ class DatasetWriter:
         self.work = self.root.with_name(f".{self.root.name}.partial")
         self.repo_id = repo_id or f"cap_torch/{self.root.name}"
         self.image_size = image_size
-        self.features = lerobot_features(image_size, property_features)
+        self.features = lerobot_features(image_size, property_features, continuous=continuous)
         with self._writing():
             recover_swap(self.root)
             if self.work.exists():

@@ -35,6 +35,8 @@ class Counts:
     wrong: dict[str, int] = field(default_factory=dict)  # of those, outcome != A(Y)
     true_positive_episodes: dict[str, dict[str, int]] = field(default_factory=dict)  # [category][aff]
     timing: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    # [quantity][category]: [episodes measured, of those censored, sum, sum of squares of the rest]
+    continuous: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
     def add_episode(self, ep) -> None:
         cat = ep.instance.category
@@ -55,6 +57,13 @@ class Counts:
             self.positive[a] = self.positive.get(a, 0) + int((values[m, k] == 1).sum())
             self.wrong[a] = self.wrong.get(a, 0) + int((values[m, k] != ep.truth[k]).sum())
             tp[a] = tp.get(a, 0) + int(ep.truth[k])
+        for m in getattr(ep, "measurements", []):
+            row = self.continuous.setdefault(m.name, {}).setdefault(cat, [0, 0, 0.0, 0.0])
+            row[0] += 1
+            row[1] += int(m.censored)
+            if not m.censored:
+                row[2] += m.value
+                row[3] += m.value * m.value
 
     def merge(self, other: Counts) -> None:
         for name in ("episodes", "frames", "labelled_frames", "category_labelled_frames", "strong_episodes"):
@@ -63,6 +72,10 @@ class Counts:
             mine = getattr(self, name)
             for k, v in getattr(other, name).items():
                 mine[k] = mine.get(k, 0) + v
+        for q, per in other.continuous.items():
+            mine = self.continuous.setdefault(q, {})
+            for c, row in per.items():
+                mine[c] = [a + b for a, b in zip(mine.get(c, [0, 0, 0.0, 0.0]), row)]
         for c, d in other.true_positive_episodes.items():
             mine = self.true_positive_episodes.setdefault(c, {})
             for a, v in d.items():
@@ -111,6 +124,39 @@ def summary_lines(counts: Counts) -> list[str]:
     return lines
 
 
+def continuous_lines(counts: Counts) -> list[str]:
+    """The continuous affordances' features and their per-category figures (per episode)."""
+    units = dict(zip(schema.CONTINUOUS, schema.CONTINUOUS_UNITS))
+    lines = [
+        "## Continuous affordances",
+        "",
+        f"`{schema.CONTINUOUS_VALUE}` holds, in the order {', '.join(schema.CONTINUOUS)} "
+        f"({', '.join(schema.CONTINUOUS_UNITS)}), the probes' measurements on the frames their outcome reaches "
+        f"(the rule of `affordance_mask`), 0 elsewhere; `{schema.CONTINUOUS_MASK}` says which are measured and "
+        f"`{schema.CONTINUOUS_CENSORED}` which are only a lower bound (right-censored: the true value is above it).",
+        "",
+        "- `push_force`: the median, over the physics steps the chassis touches the object during the forward drive, "
+        "of the horizontal contact force along the heading; censored at the drive's force limit when the object did not "
+        "move while the robot stalled against it; unmeasured when the robot did not touch it (driven over, missed) or slid past.",
+        "- `rest_height`: where the cup's bottom came to rest after the arm let it go (the floor, about 0, when it fell "
+        "off); censored at the top of the arm's height band when the surface is above the arm's reach.",
+        "",
+        "| quantity | category | episodes measured | censored | mean (uncensored) | std (uncensored) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for q in schema.CONTINUOUS:
+        for c in schema.CATEGORIES:
+            row = counts.continuous.get(q, {}).get(c)
+            if not row:
+                continue
+            n, cens, s1, s2 = row
+            k = n - cens
+            mean = f"{s1 / k:.3g}" if k else "-"
+            std = f"{max(s2 / k - (s1 / k) ** 2, 0.0) ** 0.5:.3g}" if k else "-"
+            lines.append(f"| {q} ({units[q]}) | {c} | {n} | {cens} | {mean} | {std} |")
+    return lines
+
+
 def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Shard | None = None) -> str:
     feats = ", ".join(f"`gt.{k}`" for k in PROPERTY_FEATURES)
     part = []
@@ -140,6 +186,8 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             "## Contents",
             "",
             *summary_lines(counts),
+            "",
+            *continuous_lines(counts),
             "",
             *validator_notes(cfg, counts),
             "",

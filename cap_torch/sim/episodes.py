@@ -6,7 +6,9 @@ throughout. An experiment's outcome arrives when it ends and is attached to ever
 up to then while the robot was within ``association_radius`` of the experiment's spot and the
 object covered at least ``min_visible_fraction`` of the image (MuJoCo's segmentation render);
 other frames stay unlabelled. Category labels are attached to labelled frames of strongly labelled
-episodes only (section 5.5). Truth (``gt.*``) is stored on every frame.
+episodes only (section 5.5). Truth (``gt.*``) is stored on every frame. The probes' continuous
+measurements (the push force, the cup's rest height; ``schema.CONTINUOUS``) reach frames by the
+same rule, each with a flag that says whether it is only a lower bound (right-censored).
 """
 
 from __future__ import annotations
@@ -59,6 +61,18 @@ class Label:
 
 
 @dataclass
+class Measurement:
+    """A probe's continuous measurement: its value in ``schema.CONTINUOUS_UNITS``, whether it is
+    right-censored (the true value lies above ``value``), where and when it arrived."""
+
+    name: str
+    value: float
+    censored: bool
+    spot: tuple[float, float]
+    arrived: int
+
+
+@dataclass
 class Episode:
     """A recorded episode: frames as feature dicts plus a summary for reports."""
 
@@ -70,6 +84,7 @@ class Episode:
     truth: np.ndarray  # (K,) A(Y)
     visible: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) fraction of pixels showing the object
     timing: Timing = field(default_factory=Timing)
+    measurements: list[Measurement] = field(default_factory=list)
 
 
 class _Camera:
@@ -146,13 +161,37 @@ def associate(
     mask = np.zeros((n, len(schema.AFFORDANCES)), dtype=bool)  # (F, K)
     for lab in labels:
         k = schema.AFFORDANCES.index(lab.affordance)
-        near = np.linalg.norm(positions - np.asarray(lab.spot), axis=1) <= radius  # (F,)
-        near[lab.arrived :] = False
-        if visible is not None:
-            near &= visible
+        near = _reached(positions, lab.spot, lab.arrived, radius, visible)  # (F,)
         values[near, k] = float(lab.value)
         mask[near, k] = True
     return values, mask
+
+
+def _reached(positions: np.ndarray, spot, arrived: int, radius: float, visible: np.ndarray | None) -> np.ndarray:
+    """(F,) bool: frames an outcome measured at ``spot`` reaches (:func:`associate`'s rule)."""
+    near = np.linalg.norm(positions - np.asarray(spot), axis=1) <= radius  # (F,)
+    near[arrived:] = False
+    if visible is not None:
+        near &= visible
+    return near
+
+
+def associate_continuous(
+    positions: np.ndarray, measurements: list[Measurement], radius: float, visible: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous measurements per frame by :func:`associate`'s rule: (F, C) values (0 where
+    not measured), (F, C) mask and (F, C) censored flags."""
+    n, c = len(positions), len(schema.CONTINUOUS)
+    values = np.zeros((n, c), dtype=np.float32)  # (F, C)
+    mask = np.zeros((n, c), dtype=bool)  # (F, C)
+    censored = np.zeros((n, c), dtype=bool)  # (F, C)
+    for m in measurements:
+        j = schema.CONTINUOUS.index(m.name)
+        near = _reached(positions, m.spot, m.arrived, radius, visible)  # (F,)
+        values[near, j] = m.value
+        mask[near, j] = True
+        censored[near, j] = m.censored
+    return values, mask, censored
 
 
 def run_episode(
@@ -176,17 +215,20 @@ def run_episode(
     strong = bool(rng.uniform() < cfg.strong_fraction)
     heading = float(rng.normal(0.0, math.radians(cfg.push_angle_std_deg)))
     _approach(world, cam, scene.spot, heading, rng, cfg)
-    labels = _experiment(world, cam, obj, scene.spot, heading, measured, rng, cfg)
+    labels, measurements = _experiment(world, cam, obj, scene.spot, heading, measured, rng, cfg)
     cam.phase = 0.0  # the experiments took their own frames
     timing.physics += world.physics_seconds
 
     visible = np.asarray(cam.visible)  # (F,)
-    values, mask = associate(np.stack(cam.states)[:, :2], labels, cfg.association_radius, visible >= cfg.min_visible_fraction)
+    positions, seen = np.stack(cam.states)[:, :2], visible >= cfg.min_visible_fraction
+    values, mask = associate(positions, labels, cfg.association_radius, seen)
+    continuous = associate_continuous(positions, measurements, cfg.association_radius, seen)
     truth = affordances(obj)
-    frames = _frame_records(cam, obj, values, mask, truth, strong)
+    frames = _frame_records(cam, obj, values, mask, truth, strong, continuous)
     timing.frames += len(frames)
     return Episode(
-        index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, visible=visible, timing=timing
+        index=index, instance=obj, frames=frames, labels=labels, strong=strong, truth=truth, visible=visible, timing=timing,
+        measurements=measurements,
     )
 
 
@@ -209,28 +251,34 @@ def _approach(world: World, cam: _Camera, spot: tuple[float, float], heading: fl
 
 
 def _experiment(world: World, cam: _Camera, obj: Instance, spot: tuple[float, float], heading: float,
-                measured: tuple[str, ...], rng: np.random.Generator, cfg: SimConfig) -> list[Label]:
-    """The measured affordances' outcomes: the drive, the cup, then the probes, in that order."""
+                measured: tuple[str, ...], rng: np.random.Generator, cfg: SimConfig) -> tuple[list[Label], list[Measurement]]:
+    """The measured affordances' outcomes: the drive, the cup, then the probes, in that order;
+    and the drive's and the cup's continuous measurements (read off the same physics, no draw)."""
     labels: list[Label] = []
+    found: list[Measurement] = []
     if "traversable" in measured or "movable" in measured:
         res = drive(world, heading=heading, hook=cam)
         for a, v in (("traversable", res.traversable), ("movable", res.movable)):
             if a in measured:
                 labels.append(Label(a, v, res.spot, len(cam.images)))
+        if res.push_force is not None:
+            found.append(Measurement("push_force", *res.push_force, res.spot, len(cam.images)))
     if "supportive" in measured:
         offset = tuple(float(v) for v in rng.normal(0.0, cfg.cup_offset_std, 2))
         cup = place_cup(world, offset=offset, hook=cam)
         labels.append(Label("supportive", cup.supportive, cup.spot, len(cam.images)))
+        found.append(Measurement("rest_height", *cup.rest_height, cup.spot, len(cam.images)))
     for a in measured:
         if a not in PHYSICAL:
             labels.append(Label(a, probe(obj, a, rng, cfg.probe_error), spot, len(cam.images)))
-    return labels
+    return labels, found
 
 
 def _frame_records(cam: _Camera, obj: Instance, values: np.ndarray, mask: np.ndarray, truth: np.ndarray,
-                   strong: bool) -> list[dict]:
+                   strong: bool, continuous: tuple[np.ndarray, np.ndarray, np.ndarray]) -> list[dict]:
     """One dataset row per frame; the category label only on labelled frames of strong episodes."""
     props = property_values(obj)
+    c_value, c_mask, c_censored = continuous
     frames = []
     for i, img in enumerate(cam.images):
         labelled = bool(mask[i].any())
@@ -245,6 +293,9 @@ def _frame_records(cam: _Camera, obj: Instance, values: np.ndarray, mask: np.nda
                 schema.GT_AFFORDANCE: truth,
                 schema.GT_CATEGORY: np.array([obj.category_index], dtype=np.int64),
                 schema.GT_OBJECT_ID: np.array([obj.object_id], dtype=np.int64),
+                schema.CONTINUOUS_VALUE: c_value[i],
+                schema.CONTINUOUS_MASK: c_mask[i],
+                schema.CONTINUOUS_CENSORED: c_censored[i],
                 **props,
             }
         )

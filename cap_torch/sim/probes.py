@@ -4,9 +4,13 @@
   is a drive-over test (traversable: it covers the distance and the object stays put) and a
   push test (movable: the object is displaced beyond :data:`PUSH_MARGIN`) at once, the way the
   seed's log parser reads both from one forward motion (section 6.1.1).
+  While it drives, the horizontal force the chassis exerts on the object along the heading is
+  read from the contacts at every physics step (:class:`PushForce`): the push force, a
+  continuous affordance (section 8.2.2).
 - :func:`place_cup`: the arm lowers a cup from the top of its height band until it touches a
   surface (or reaches the bottom of the band) and lets go; supportive means the cup is still
-  up there, upright and at rest, after settling.
+  up there, upright and at rest, after settling. Where the cup came to rest is the second
+  continuous affordance.
 - :func:`probe`: magnetic, lockable and flammable have no physics test (the seed labels them
   by hand); a probe returns the affordance function's value, flipped with a small chance.
 
@@ -33,6 +37,8 @@ DRIVE_SPEED = 0.3  # m/s during experiments; slow, so impacts do not shove heavy
 DRIVE_DISTANCE = 0.6  # m the drive-over test asks for
 PROGRESS_FRACTION = 0.9  # share of DRIVE_DISTANCE the robot must cover to have driven over
 CUP_SETTLE = 1.0  # s the cup is left alone before it is checked
+MIN_CONTACT = 0.25  # s the chassis must touch the object for a push force to be read
+PUSH_QUANTILE = 0.5  # of the in-contact force samples: the impact's spike is a few steps only
 
 FrameHook = Callable[["World", tuple[float, float]], None]
 
@@ -101,8 +107,10 @@ class World:
         return self.data.xpos[self.target_body].copy()
 
     # physics -----------------------------------------------------------------------------
-    def run(self, seconds: float, action: tuple[float, float], hook: FrameHook | None, heading: float) -> None:
-        """Step physics for ``seconds`` driving at ``action[0]`` along ``heading``; ``hook`` per frame."""
+    def run(self, seconds: float, action: tuple[float, float], hook: FrameHook | None, heading: float,
+            on_step: Callable[[], None] | None = None) -> None:
+        """Step physics for ``seconds`` driving at ``action[0]`` along ``heading``; ``hook`` per
+        frame, ``on_step`` after every physics step (it must only read the state)."""
         d = self.data
         v = action[0]
         d.ctrl[:] = (v * math.cos(heading), v * math.sin(heading), heading)
@@ -112,9 +120,48 @@ class World:
             t0 = time.perf_counter()
             for _ in range(min(k, n - start)):
                 self.mj.mj_step(self.model, d)
+                if on_step is not None:
+                    on_step()
             self.physics_seconds += time.perf_counter() - t0
             if hook is not None:
                 hook(self, action)
+
+
+class PushForce:
+    """Reads, after each physics step, the force (N) the chassis exerts on the object along
+    ``heading``: the sum over their contacts of the contact force (``mj_contactForce``, in the
+    contact frame) turned into the world frame. Reading changes neither the state nor any draw."""
+
+    def __init__(self, world: World, heading: float) -> None:
+        self.world = world
+        self.direction = np.array([math.cos(heading), math.sin(heading), 0.0])
+        m = world.model
+        self.chassis = world.mj.mj_name2id(m, world.mj.mjtObj.mjOBJ_GEOM, "chassis")
+        self.object = set(int(g) for g in world.object_geoms)
+        self.samples: list[float] = []  # one per step in contact
+        self._f = np.zeros(6)
+
+    def __call__(self) -> None:
+        d, mj = self.world.data, self.world.mj
+        total, touching = 0.0, False
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if self.chassis not in (g1, g2) or (g2 if g1 == self.chassis else g1) not in self.object:
+                continue
+            mj.mj_contactForce(self.world.model, d, i, self._f)
+            # frame rows: the normal (from geom1 to geom2) and two tangents; the force acts on geom2
+            f_world = c.frame.reshape(3, 3).T @ self._f[:3]
+            total += float(f_world @ self.direction) * (1.0 if g1 == self.chassis else -1.0)
+            touching = True
+        if touching:
+            self.samples.append(total)
+
+    def value(self) -> float | None:
+        """The :data:`PUSH_QUANTILE` of the in-contact samples (N); None below :data:`MIN_CONTACT`."""
+        if len(self.samples) * self.world.model.opt.timestep < MIN_CONTACT:
+            return None
+        return max(0.0, float(np.quantile(self.samples, PUSH_QUANTILE)))
 
 
 @dataclass(frozen=True)
@@ -122,6 +169,23 @@ class DriveResult:
     progress: float  # m covered along the heading
     displacement: float  # m the object moved in the plane
     spot: tuple[float, float]
+    contact_force: float | None = None  # N, PushForce.value of the forward drive; None: not touched
+    force_limit: float = ROBOT.push_force  # N, the drive's limit
+
+    @property
+    def push_force(self) -> tuple[float, bool] | None:
+        """The force the push needed (N) and whether it is right-censored, or None (unmeasured).
+
+        The object moved: the force read while pushing it. It stayed put while the chassis
+        pressed on it: the drive gave all it had, so the force needed is above the limit
+        (censored at ``force_limit``). Not touched, or passed by (driven over, missed): unmeasured."""
+        if self.contact_force is None:
+            return None
+        if self.movable:
+            return min(self.contact_force, self.force_limit), False
+        if self.progress >= PROGRESS_FRACTION * DRIVE_DISTANCE:  # slid past it: nothing pushed at the limit
+            return None
+        return self.force_limit, True
 
     @property
     def traversable(self) -> bool:
@@ -132,18 +196,20 @@ class DriveResult:
         return self.displacement >= PUSH_MARGIN
 
 
-def drive(world: World, *, heading: float, hook: FrameHook | None = None) -> DriveResult:
+def drive(world: World, *, heading: float, hook: FrameHook | None = None, robot: Robot = ROBOT) -> DriveResult:
     """Drive forward ``DRIVE_DISTANCE`` along ``heading`` from where the robot stands."""
     start = world.pose()[:2].copy()
     obj0 = world.object_position()[:2]
     seconds = DRIVE_DISTANCE / DRIVE_SPEED + 0.3
-    world.run(seconds, (DRIVE_SPEED, 0.0), hook, heading)
+    force = PushForce(world, heading)
+    world.run(seconds, (DRIVE_SPEED, 0.0), hook, heading, on_step=force)
     world.run(0.5, (0.0, 0.0), hook, heading)  # stop and let the object come to rest
     end = world.pose()[:2]
     direction = np.array([math.cos(heading), math.sin(heading)])
     progress = float((end - start) @ direction)
     displacement = float(np.linalg.norm(world.object_position()[:2] - obj0))
-    return DriveResult(progress=progress, displacement=displacement, spot=(float(start[0]), float(start[1])))
+    return DriveResult(progress=progress, displacement=displacement, spot=(float(start[0]), float(start[1])),
+                       contact_force=force.value(), force_limit=robot.push_force)
 
 
 @dataclass(frozen=True)
@@ -154,6 +220,15 @@ class CupResult:
     upright: bool
     spot: tuple[float, float]
     supportive: bool
+    band_top: float = ROBOT.band[1]  # m, the highest the arm reaches
+
+    @property
+    def rest_height(self) -> tuple[float, bool]:
+        """Where the cup came to rest (m, its bottom) and whether that is right-censored: the
+        arm could not release it, the surface being above ``band_top``."""
+        if not self.released:
+            return self.band_top, True
+        return self.final_height, False
 
 
 def place_cup(
@@ -175,7 +250,7 @@ def place_cup(
     lo, hi = robot.band
     if surface > hi:  # the arm meets the object's side before any top it could reach
         world.run(0.5, (0.0, 0.0), hook, float(world.pose()[2]))
-        return CupResult(surface, False, 0.0, False, spot, False)
+        return CupResult(surface, False, 0.0, False, spot, False, hi)
     release = max(surface, lo) + 0.005
     qa, va = world._cup_q, world._cup_v
     d.qpos[qa : qa + 7] = (x, y, release + CUP_HALF_HEIGHT, 1, 0, 0, 0)
@@ -189,7 +264,7 @@ def place_cup(
     ok = bottom >= lo - 0.05 and upright and speed < 0.05
     d.qpos[qa : qa + 7] = (*CUP_PARK, CUP_HALF_HEIGHT, 1, 0, 0, 0)  # the arm takes the cup back
     d.qvel[va : va + 6] = 0
-    return CupResult(surface, True, bottom, upright, spot, bool(ok))
+    return CupResult(surface, True, bottom, upright, spot, bool(ok), hi)
 
 
 def probe(obj: Instance, affordance: str, rng: np.random.Generator, error: float) -> bool:
