@@ -8,7 +8,8 @@ line of ``python -m cap_torch.predict`` (:func:`main`).
 
 Prints, per frame, p(a^k = 1 | x) for each affordance (eq. 60; with ``--measured`` the
 prediction given those outcomes, eq. 61), the jointly most likely affordance set (eq. 62) and
-the category posterior; with ``--suggest``, which unmeasured affordance to measure next. Inputs may be image files, LeRobot dataset folders, or (from Python)
+the category posterior, and the model's continuous affordances (eq. 87, with their units) when
+it has some; with ``--suggest``, which unmeasured affordance to measure next. Inputs may be image files, LeRobot dataset folders, or (from Python)
 uint8 arrays and :class:`cap_torch.data.Frames`.
 """
 
@@ -41,6 +42,9 @@ class Prediction:
     category_posterior: np.ndarray  # (B, N); (B, 1) ones for DP
     out_of_distribution: np.ndarray | None  # (B,) bool, None for DP
     factors: tuple | None = None  # (log_post (B, N), logits (B, N, K)) the prediction came from (--suggest)
+    continuous: np.ndarray | None = None  # (B, C) the model's continuous affordances (eq. 87), None without
+    continuous_names: tuple[str, ...] = ()
+    continuous_units: tuple[str, ...] = ()
 
     def records(self) -> list[dict]:
         out = []
@@ -53,6 +57,9 @@ class Prediction:
             }
             if len(self.categories) > 1:
                 rec["category_posterior"] = {c: round(float(p), 6) for c, p in zip(self.categories, self.category_posterior[i])}
+            if self.continuous is not None:
+                rec["continuous"] = {q: {"value": round(float(v), 6), "unit": u}
+                                     for q, u, v in zip(self.continuous_names, self.continuous_units, self.continuous[i])}
             if self.out_of_distribution is not None:
                 rec["out_of_distribution"] = bool(self.out_of_distribution[i])
             out.append(rec)
@@ -138,7 +145,26 @@ def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: 
     ood = model.out_of_distribution(images).numpy() if getattr(model, "has_categories", False) else None
     cats = tuple(cfg.categories) if getattr(model, "has_categories", False) else ("-",)
     return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lp.exp().numpy(), post.numpy(), ood,
-                              factors=(log_post, logits)))
+                              factors=(log_post, logits), **_continuous(model, images)))
+
+
+def _continuous(model, images, tracks: torch.Tensor | None = None) -> dict:
+    """The :class:`Prediction` fields of the model's continuous affordances on ``images`` (none
+    without them); with ``tracks (B,)`` the mean over each track's frames, in sorted track order."""
+    heads = getattr(model, "continuous", None)
+    if heads is None or not heads.names:
+        return {}
+    values = heads.predict(model, images)  # (B, C)
+    if tracks is not None:
+        _, inverse = torch.unique(tracks, return_inverse=True)
+        inv = inverse.numpy()
+        sums = np.zeros((int(inv.max()) + 1, values.shape[1]))
+        np.add.at(sums, inv, values)
+        values = sums / np.bincount(inv)[:, None]
+    if not np.isfinite(values).all():
+        raise CapError("the model gave a continuous affordance that is not finite: its weights are damaged; restore the "
+                       "model folder or learn the continuous affordances again")
+    return {"continuous": values, "continuous_names": tuple(heads.names), "continuous_units": tuple(heads.units)}
 
 
 def _finite(pred: Prediction) -> Prediction:
@@ -176,9 +202,10 @@ def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Pr
         parts.append((str(item) if not isinstance(item, Frames) else "frames", frames))
     if not parts or not any(len(f) for _, f in parts):
         raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
-    log_posts, logits_all, tracks, names = [], [], [], []
+    log_posts, logits_all, tracks, names, images = [], [], [], [], []
     for i, (source, frames) in enumerate(parts):
-        lp, lg = model.factors(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
+        images.append(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
+        lp, lg = model.factors(images[-1])
         log_posts.append(lp)
         logits_all.append(lg)
         tracks.append(torch.as_tensor(frames.episode, dtype=torch.long) + i * (1 << 32))
@@ -192,8 +219,9 @@ def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Pr
     prob = inference.marginal(log_post, logits)  # eq. 60 on the fused factors
     joint, lpj = inference.joint_map(log_post, logits)  # eq. 62
     cats = tuple(cfg.categories) if has_cats else ("-",)
+    cont = _continuous(model, np.concatenate([np.asarray(x) for x in images]), torch.cat(tracks)) if getattr(model, "continuous", None) else {}
     return _finite(Prediction(names, tuple(cfg.affordances), cats, prob.numpy(), joint.numpy() > 0.5, lpj.exp().numpy(),
-                              log_post.exp().numpy(), None, factors=(log_post, logits)))
+                              log_post.exp().numpy(), None, factors=(log_post, logits), **cont))
 
 
 def format_table(pred: Prediction, top: int = 3) -> str:
@@ -208,6 +236,8 @@ def format_table(pred: Prediction, top: int = 3) -> str:
         if "category_posterior" in rec:
             best = sorted(rec["category_posterior"].items(), key=lambda kv: -kv[1])[:top]
             lines.append("  category:      " + "  ".join(f"{c}={p:.3f}" for c, p in best))
+        if "continuous" in rec:
+            lines.append("  continuous:    " + "  ".join(f"{q}={v['value']:.3g} {v['unit']}" for q, v in rec["continuous"].items()))
         if rec.get("out_of_distribution"):
             lines.append("  warning:       unlike the training frames (low log p(z)); treat with care")
     return "\n".join(lines)

@@ -3,6 +3,7 @@
 
     python -m cap_torch.extend runs/default/model --new-affordance magnetic --dataset datasets/magnetic --out runs/magnetic/model
     python -m cap_torch.extend runs/default/model --new-category robot --dataset datasets/robots --out runs/robot/model
+    python -m cap_torch.extend runs/default/model --continuous push_force --dataset datasets/new_objects --out runs/force/model
 
 The frames of ``--dataset`` are split by object into training, validation and test parts
 (60/20/20, ``--seed``). A new affordance is learned from the frames that measure it by the two
@@ -315,6 +316,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     what = ap.add_mutually_exclusive_group(required=True)
     what.add_argument("--new-affordance", metavar="NAME", help="learn this affordance of the dataset on the frozen categorisation")
     what.add_argument("--new-category", metavar="NAME", help="add this category of the dataset, leaving the others untouched")
+    what.add_argument("--continuous", metavar="NAME", help="learn this continuous affordance of the dataset (eq. 87; any learner)")
     ap.add_argument("--dataset", required=True, help="LeRobot dataset folder with frames that measure NAME (or are labelled NAME)")
     ap.add_argument("--out", required=True, help="the new model folder (must not exist)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the split of the dataset's objects (default 0)")
@@ -322,6 +324,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     out = Path(args.out)
     if out.exists() or out.is_symlink():
         raise CapError(f"--out {out} already exists; choose a new folder (the source model is never overwritten)")
+    if args.continuous:
+        from cap_torch.extend.continuous import run
+
+        return run(args.model, args.continuous, Path(args.dataset), out, args.seed)
     source = read_source(args.model)
     frames = read_frames(args.dataset, source.model)
     if args.new_affordance:

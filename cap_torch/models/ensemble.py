@@ -317,10 +317,16 @@ def _number(file: Path, key: str, value, low: float, high: float) -> float:
 
 def load_pretrained(path: str | Path, *, map_location: str = "cpu"):
     """The model in folder ``path``: a :class:`CAPEnsemble` when it holds ``ensemble.json``,
-    else a :class:`~cap_torch.models.CAPModel`."""
+    else a :class:`~cap_torch.models.CAPModel`; ``model.continuous`` holds its continuous
+    affordances (:mod:`cap_torch.models.continuous`), None when the folder has none."""
+    from cap_torch.models.continuous import read_continuous
+
     if (Path(path) / ENSEMBLE_FILE).exists() or (Path(path) / ENSEMBLE_FILE).is_symlink():
-        return CAPEnsemble.from_pretrained(path, map_location=map_location)
-    return CAPModel.from_pretrained(path, map_location=map_location)
+        model = CAPEnsemble.from_pretrained(path, map_location=map_location)
+    else:
+        model = CAPModel.from_pretrained(path, map_location=map_location)
+    model.continuous = read_continuous(path, model)
+    return model
 
 
 @torch.no_grad()
