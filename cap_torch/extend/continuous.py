@@ -12,7 +12,9 @@ plain one on its encoder. The values are divided by a scale first: the largest t
 validation frames; the test frames give the card's figures: RMSE on uncensored values, the share
 within :func:`tolerance`, and for censored ones the share predicted at least the bound minus the
 tolerance. The encoder, categories and binary affordances are untouched (the ONNX file, when
-the source has one, is copied as it is and carries the binary affordances only).
+the source has one, is copied as it is and carries the binary affordances only). Quantities
+learned before stay; a later ``--new-affordance`` keeps them, a ``--new-category`` (the category
+posterior changes) does not: learn them again on its folder.
 """
 
 from __future__ import annotations
@@ -69,7 +71,8 @@ def fit(feats, value: np.ndarray, censored: np.ndarray | None, scale: float, *, 
     ``bias (M, N)``; ``censored (S,)`` None treats every value as exact (censoring ignored)."""
     from cap_torch.models.regression import check_targets, fit_regression
 
-    y, m, c = check_targets(value / scale, None, censored)
+    # a cup's bottom a few micrometres below the floor is contact penetration, not a depth
+    y, m, c = check_targets(np.clip(value / scale, 0.0, 1.0), None, censored)
     parts = [fit_regression(z, lp, y, m, c if censored is not None else None, l2=l2) for z, lp in feats]
     return torch.stack([w[:, 0] for w, _ in parts]), torch.stack([b[:, 0] for _, b in parts])
 

@@ -81,6 +81,9 @@ def write(source: Source, model, record: dict, out: Path, dataset: Path, seed: i
 
     def fill(tmp: Path) -> None:
         model.save_pretrained(tmp, extra=_finite(extra))
+        heads = getattr(source.model, "continuous", None)
+        if heads is not None and record["kind"] == "new affordance":  # same embedding and categories: still valid
+            heads.write(tmp)
         (tmp / "README.md").write_text(card)
         if figure.is_file() and not figure.is_symlink():
             shutil.copyfile(figure, tmp / FIGURE)
