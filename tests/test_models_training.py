@@ -276,7 +276,7 @@ def test_continuous_affordance_regression_fits_eq87(trained, splits):
     model, _ = trained
     train, _, _ = splits
     truth = np.linspace(0.1, 0.9, 7)[train.gt_category].astype(np.float32)  # a value per category
-    head = learn_continuous_affordance(model, train.images, truth, steps=200)
+    head = learn_continuous_affordance(model, train.images, truth, max_iter=200)
     pred = head.predict(train.images)[:, 0].numpy()
     # the tiny fixture model confuses some categories, so the fit is judged against the best
     # constant (the seed's eq. 87 with one category) rather than against zero
