@@ -276,3 +276,24 @@ def test_damaged_continuous_file_is_refused(tmp_path):
     other = CAPModel(ModelConfig(image_size=32, channels=(8,), blocks_per_stage=0, embed_dim=5))
     with pytest.raises(CapError, match="do not fit this model"):
         read_continuous(tmp_path, other)
+
+
+@pytest.mark.slow
+def test_dp_model_gets_the_plain_regression(recording, tmp_path):
+    """A DP model has no categories: one regression on its encoder (N = 1, posterior 1)."""
+    from cap_torch.data import load_frames
+    from cap_torch.extend import main
+    from cap_torch.models import CAPModel, ModelConfig, load_pretrained
+    from cap_torch.models.regression import regression_values
+
+    torch.manual_seed(1)
+    src = tmp_path / "dp"
+    CAPModel(ModelConfig(image_size=64, channels=(8, 16), blocks_per_stage=0, embed_dim=8, learner="dp")).save_pretrained(src)
+    main([str(src), "--continuous", "rest_height", "--dataset", str(recording), "--out", str(tmp_path / "dp2")])
+    model = load_pretrained(tmp_path / "dp2")
+    heads = model.continuous
+    assert tuple(heads.weight.shape) == (1, 1, 1, 8)
+    images = load_frames(recording).images[:4]
+    z = model.embed(images)
+    expect = regression_values(z, heads.weight[0], heads.bias[0])[:, 0, 0] * heads.scale[0]  # (B,) no mixture
+    np.testing.assert_allclose(heads.predict(model, images)[:, 0], expect.numpy(), rtol=1e-5, atol=1e-6)

@@ -21,7 +21,9 @@ Public API (used by ``train.py``, ``cap_torch.prediction`` and ``cap_torch.exper
   ``update(model, batch, optimizer, cfg)`` and ``evaluate(model, data)``.
 - ``learn_new_affordance(model, frames, affordance, *, eps=0.05, ...) -> NewAffordanceHead`` with
   ``.factors(images) -> (log_post, logits (B, N, 1))`` (section 6.6, eqs. 67-68).
-- ``learn_continuous_affordance(model, images, targets, ...) -> RegressionHead`` (eq. 87).
+- ``learn_continuous_affordance(model, images, targets, mask, censored, ...) -> RegressionHead``
+  (eq. 87, right-censored targets one-sided); ``load_pretrained(path).continuous`` holds a
+  folder's stored continuous affordances (:mod:`cap_torch.models.continuous`), None without.
 - ``export_onnx(model, path)`` / ``check_onnx(model, path, images)``.
 
 Category slot i is ``ModelConfig.categories[i]``.
