@@ -114,8 +114,7 @@ class CAPModel(nn.Module):
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories + c.condition_gaussians, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))
-        if c.conditions > 1:  # adapted to appearance conditions (cap_torch.models.conditions)
-            conditions.register_buffers(self, c, f)
+        conditions.register_buffers(self, c, f)  # an adapted model's (cap_torch.models.conditions); none before
 
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
@@ -301,9 +300,10 @@ class CAPModel(nn.Module):
         (N,)`` holds logit p(a = 1 | c) (eq. 68) and, for CA-full, ``weight (N, D)`` the appearance
         weights of the categories that got a classifier (zero rows elsewhere). The new affordance
         has a head of its own (``config.grown_affordances``), so every other output is computed
-        exactly as before. Returns the new affordance index."""
-        if not self.has_categories:
-            raise CapError("a DP model has no categorisation to learn a new affordance on; use a ca_full or ca_chain model")
+        exactly as before. A DP model (N = 1, one shared encoder) takes one classifier. Returns the
+        new affordance index."""
+        if self.separate:
+            raise CapError("a DP model with one encoder per affordance has no shared embedding to add an affordance on")
         if name in self.config.affordances:
             raise CapError(f"affordance {name!r} already exists ({list(self.config.affordances)})")
         n, d = self.config.n_categories, self.config.embed_dim

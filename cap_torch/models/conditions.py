@@ -61,7 +61,10 @@ def log_posterior(model, z: torch.Tensor, log_g: torch.Tensor, temperature: torc
 def register_buffers(model, cfg, n_features: int) -> None:
     """An adapted model's one-hot memberships: ``component_condition (M, K)`` of its mixture
     components, ``gaussian_condition (R, K)`` of its stage-feature Gaussians, and
-    ``condition_whiten (F, F)``, the inverse Cholesky factor of their shared covariance."""
+    ``condition_whiten (F, F)``, the inverse Cholesky factor of their shared covariance; nothing for
+    a model of one condition, so a trained model's weights are what they were."""
+    if cfg.conditions == 1:
+        return
     model.register_buffer("component_condition", torch.zeros(cfg.n_components, cfg.conditions))
     model.register_buffer("gaussian_condition", torch.zeros(cfg.n_categories + cfg.condition_gaussians, cfg.conditions))
     model.register_buffer("condition_whiten", torch.eye(n_features))
