@@ -204,7 +204,7 @@ def page(args, lines, machine, results, png) -> str:
         "`make train`, DP beside it) meets new objects under the `winter` condition of the simulator "
         "(`sim.appearance`: faded, cooler colours, a pale floor, a dim cold low sun; the same objects, "
         "labels and physics as the default for a seed), notices it through its out-of-distribution flag, "
-        "and is adapted with `python -m cap_torch.extend MODEL --adapt winter --dataset DIR --frames N` "
+        "and is adapted with `python -m cap_torch.extend MODEL --adapt winter --dataset DIR --train-frames N` "
         "(`cap_torch/extend/adapt.py`: one mixture component per category for the condition, the old ones "
         "kept, the condition told by the stage-feature Gaussians; encoder and affordance heads frozen).", "",
         "Recordings: `python -m cap_torch.sim record --config default --seed 5 --episodes 300 --appearance winter "

@@ -46,7 +46,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cap_torch import inference  # noqa: E402
-from cap_torch.extend import Source, _factors_from_z, embed_members, grow_affordance, read_frames, read_source, split_rows  # noqa: E402
+from cap_torch.extend import (  # noqa: E402
+    Source,
+    embed_members,
+    factors_from_z,
+    grow_affordance,
+    read_frames,
+    read_source,
+    split_rows,
+)
 
 FRAMES = (10, 25, 50, 100, 200, 400)
 
@@ -142,7 +150,7 @@ def experiment_order(sources: dict[str, Source], frames, embeddings: dict, names
         y = frames.affordance[np.ix_(rows_all, cols)].astype(np.float64)
         for label, src in grown.items():
             zs = [e[torch.from_numpy(rows_all)] for e in embeddings[label]]
-            lp, lg = (t.double() for t in _factors_from_z(src.model, zs))
+            lp, lg = (t.double() for t in factors_from_z(src.model, zs))
             for how in ("chosen", "random", "fixed"):
                 errs = order_errors(lp, lg, y, how, steps, np.random.default_rng(seed), list(range(len(affs))))
                 rows.append({"model": label, "order": how, "seed": seed, "frames": len(y), "errors": errs})
@@ -250,17 +258,34 @@ def main() -> None:
         raise SystemExit(f"the command printed test error {cli:.2%} but the benchmark measured {ours:.2%}")
     order = experiment_order(sources, frames, embeddings, names, args.order_frames, args.seeds, args.steps)
     wall = time.perf_counter() - t0
+    text = report(args, sources, frames, names, curve, order, cli, ours, n_check, wall)
+    print(text)
+    if args.write:
+        args.write.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.write.with_name(f".{args.write.name}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, args.write)
+        raw = args.write.with_suffix(".json")
+        raw.with_name(f".{raw.name}.tmp").write_text(json.dumps({"curve": curve, "order": order, "machine": machine()}, indent=1))
+        os.replace(raw.with_name(f".{raw.name}.tmp"), raw)
 
+
+def _shown(path: Path) -> str:
+    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+
+
+def report(args, sources, frames, names, curve, order, cli: float, ours: float, n_check: int, wall: float) -> str:
+    """The results page (Markdown; the PNG is written beside ``--write``)."""
     test_frames = sorted({r["test_frames"] for r in curve})
     kept = {n: sorted({r["kept"] for r in curve if r["model"] == "CA" and r["frames"] == n}) for n in args.frames}
     lines = [
         "# Growing a model: new affordances and the next experiment", "",
         f"`.venv/bin/python benchmarks/bench_growing.py{' --write ' + str(args.write) if args.write else ''}`; machine: {machine()}; "
         f"{wall / 60:.0f} min wall.", "",
-        f"CA model: `{args.model.relative_to(ROOT) if args.model.is_relative_to(ROOT) else args.model}` "
+        f"CA model: `{_shown(args.model)}` "
         f"({'a pool of ' + str(len(sources['CA'].members)) if sources['CA'].pooled else 'one fit'}, "
-        f"{sources['CA'].model.config.learner}); DP model: `{args.dp.relative_to(ROOT) if args.dp.is_relative_to(ROOT) else args.dp}`. "
-        f"Recording: `{args.dataset.relative_to(ROOT) if args.dataset.is_relative_to(ROOT) else args.dataset}` ({len(frames)} frames of "
+        f"{sources['CA'].model.config.learner}); DP model: `{_shown(args.dp)}`. "
+        f"Recording: `{_shown(args.dataset)}` ({len(frames)} frames of "
         f"{len(np.unique(frames.object_id))} objects the models never saw), split by object 60/20/20 per seed "
         f"({', '.join(map(str, args.seeds))}); mean ± std over the seeds, in %.", "",
         "## 1. A new affordance from N frames", "",
@@ -293,16 +318,7 @@ def main() -> None:
         png = args.write.with_suffix(".png")
         plot(curve, order, names, args.frames, args.steps, png)
         lines += [f"![learning curve and experiment order]({png.name})", ""]
-    text = "\n".join(lines)
-    print(text)
-    if args.write:
-        args.write.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.write.with_name(f".{args.write.name}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, args.write)
-        raw = args.write.with_suffix(".json")
-        raw.with_name(f".{raw.name}.tmp").write_text(json.dumps({"curve": curve, "order": order, "machine": machine()}, indent=1))
-        os.replace(raw.with_name(f".{raw.name}.tmp"), raw)
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

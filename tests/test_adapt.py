@@ -229,7 +229,7 @@ def _extend(capsys, *args):
 @pytest.mark.parametrize("which", ["single", "pool"])
 def test_cli_adapts_writes_a_card_and_the_folder_round_trips(folders, which, tmp_path, capsys):
     out = tmp_path / "adapted"
-    rc, text, err = _extend(capsys, folders[which], "--adapt", "winter", "--dataset", folders["winter"], "--frames", 40, "--out", out)
+    rc, text, err = _extend(capsys, folders[which], "--adapt", "winter", "--dataset", folders["winter"], "--train-frames", 40, "--out", out)
     assert rc == 0, err
     assert "adapted to 'winter' from" in text and "flagged" in text
     card = (out / "README.md").read_text()
@@ -251,8 +251,8 @@ def test_cli_adapts_writes_a_card_and_the_folder_round_trips(folders, which, tmp
     ("no labels", "carries a label of the model's categories"),
     ("exists", "already exists"),
     ("not a model", "is not a cap_torch checkpoint"),
-    ("frames", "--frames 0 must be at least 1"),
-    ("frames without adapt", "--frames goes with --adapt"),
+    ("frames", "--train-frames 0 must be at least 1"),
+    ("frames without adapt", "--train-frames draws the frames of a new affordance or an adaptation"),
 ])
 def test_bad_input_ends_in_one_line_and_no_output(folders, case, message, tmp_path, capsys):
     out = tmp_path / "out"
@@ -266,9 +266,9 @@ def test_bad_input_ends_in_one_line_and_no_output(folders, case, message, tmp_pa
     elif case == "not a model":
         model = folders["winter"]
     elif case == "frames":
-        extra += ["--frames", "0"]
+        extra += ["--train-frames", "0"]
     else:
-        extra = ["--new-category", "robot", "--frames", "5"]
+        extra = ["--new-category", "robot", "--train-frames", "5"]
     rc, _, err = _extend(capsys, model, *extra, "--dataset", dataset, "--out", out)
     assert rc == 2 and message in err, err
     assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err

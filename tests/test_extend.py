@@ -293,7 +293,7 @@ def _no_partial_output(out):
     ("separate dp model", "one encoder per affordance"),
     ("dp new category", "a DP model has no categories to add to"),
     ("too many frames", "--train-frames 100000: the training objects have only"),
-    ("frames of a category", "--train-frames draws the frames of a new affordance"),
+    ("frames of a category", "--train-frames draws the frames of a new affordance or an adaptation"),
 ])
 def test_bad_input_ends_in_one_line_and_no_output(runs, case, message, tmp_path, capsys):
     from test_train import write_dataset

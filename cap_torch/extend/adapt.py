@@ -2,7 +2,7 @@
 the same categories seen under other light, with faded colours, "in winter") from a few frames of
 it that carry the category label, without forgetting the old condition.
 
-    python -m cap_torch.extend runs/default/model --adapt winter --dataset datasets/winter --frames 50 --out runs/winter/model
+    python -m cap_torch.extend runs/default/model --adapt winter --dataset datasets/winter --train-frames 50 --out runs/winter/model
 
 The encoder stays frozen, so the new condition's frames land elsewhere in z, and possibly next
 to the old condition's frames of another category; what changes is where each category's density
@@ -195,7 +195,7 @@ def adapt_condition(source, frames, name: str, *, n_frames: int = DEFAULT_FRAMES
     from cap_torch.extend import split
 
     if n_frames < 1:
-        raise CapError(f"--frames {n_frames} must be at least 1")
+        raise CapError(f"--train-frames {n_frames} must be at least 1")
     train, _, test = split(frames, seed)
     used, labels = labelled_frames(train, source.model, n_frames, seed)
     adapted = adapt(source, used, labels)
@@ -222,7 +222,7 @@ def card_section(record: dict, index: int, source, dataset, identity: dict, seed
     r, f = record, record["frames"]
     per = ", ".join(f"{c} {k}" for c, k in f["per_category"].items())
     lines = [f"## Extension {index}: adaptation to the appearance condition `{r['name']}`", "",
-             f"- Command: `python -m cap_torch.extend {source} --adapt {r['name']} --dataset {dataset} --frames {f['asked']} "
+             f"- Command: `python -m cap_torch.extend {source} --adapt {r['name']} --dataset {dataset} --train-frames {f['asked']} "
              f"--seed {seed}` ({when})",
              f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)",
              f"- Frames: {f['used']} category-labelled frames of the training objects ({per}); the dataset's "

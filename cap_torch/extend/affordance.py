@@ -1,0 +1,170 @@
+"""A new affordance on the frozen categorisation (section 6.6): ``python -m cap_torch.extend MODEL
+--new-affordance NAME``."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cap_torch import inference
+from cap_torch.errors import CapError
+from cap_torch.extend.source import EPS, KINDS, Source, _choose, _figures, pooled_like, split
+
+ROW = "_row"  # a split's rows in the frames it was split from (split_rows)
+
+
+def _measuring(frames, name: str):
+    names = list(frames.affordance_names)
+    if name not in names:
+        raise CapError(f"the dataset has no affordance {name!r} (it has {names}); record one that measures it")
+    col = names.index(name)
+    sel = frames.affordance_mask[:, col].astype(bool)
+    if not sel.any():
+        raise CapError(f"no frame of the dataset measures {name!r}; nothing to learn it from")
+    return frames.subset(np.flatnonzero(sel)), col, sel
+
+
+def embed_members(source: Source, frames) -> list[torch.Tensor]:
+    """Each member's embeddings z ``(F, D)`` of every frame of ``frames``: the one encoder pass
+    that every later step of :func:`grow_affordance` reuses (the encoder is frozen)."""
+    return [m.embed(frames.images) for m in source.members]
+
+
+def factors_from_z(model, zs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log_post, logits)`` of ``model`` (one fit, or a pool with a z per member) from embeddings."""
+    with torch.no_grad():
+        if hasattr(model, "members"):
+            parts = [m.factors_from_z(z) for m, z in zip(model.members, zs)]
+            return model.pool(torch.stack([p[0] for p in parts]), torch.stack([p[1] for p in parts]))
+        return model.factors_from_z(zs[0])
+
+
+def _training_draw(train, n: int, seed: int, name: str):
+    """``n`` frames of the training objects drawn at random (all of them for 0)."""
+    if n == 0:
+        return train
+    if n > len(train):
+        raise CapError(f"--train-frames {n}: the training objects have only {len(train)} frames that measure {name!r}; "
+                       f"ask for at most {len(train)} or record more objects")
+    return train.subset(np.sort(np.random.default_rng(seed).permutation(len(train))[:n]))
+
+
+def probe_member(member, z: torch.Tensor, y: torch.Tensor, name: str):
+    """A copy of DP ``member`` with ``name`` as one logistic classifier on its embedding: eq. 43
+    with one category, fitted on z standardised over the training frames (so that the L2 penalty
+    weighs every dimension alike) and folded back into weights on z."""
+    from cap_torch.models.new_affordance import fit_logistic
+
+    mu = z.mean(0)
+    sd = z.std(0).clamp_min(1e-6) if len(z) > 1 else torch.ones(z.shape[1])
+    w, b = fit_logistic((z - mu) / sd, y.float(), torch.ones(len(y)))
+    w, b = w / sd, b - (w / sd) @ mu
+    member = copy.deepcopy(member)
+    member.add_affordance(name, bias=b.reshape(1), weight=w[None])
+    return member.eval()
+
+
+def _candidates(source: Source, train, name: str, zs: list[torch.Tensor], y: torch.Tensor) -> tuple[dict, dict]:
+    """The grown model of each candidate learner (CA-chain and CA-full, CA-chain alone, or the DP
+    probe) and the CA learners' heads, from training frames ``train`` and their embeddings."""
+    from cap_torch.models.new_affordance import learn_new_affordance
+
+    model = source.model
+    kinds = KINDS if model.config.learner == "ca_full" else ("ca_chain",) if model.has_categories else ("probe",)
+    candidates, heads = {}, {}
+    for kind in kinds:
+        if kind == "probe":
+            grown = [probe_member(m, z, y, name) for m, z in zip(source.members, zs)]
+        else:
+            heads[kind] = [learn_new_affordance(m, train.frames, name, eps=EPS, classifiers=kind == "ca_full", z=z)
+                           for m, z in zip(source.members, zs)]
+            grown = []
+            for member, head in zip(source.members, heads[kind]):
+                member = copy.deepcopy(member)
+                head.merge_into(member)
+                grown.append(member.eval())
+        candidates[kind] = pooled_like(source, grown)
+    return candidates, heads
+
+
+def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_frames: int = 0,
+                    embeddings: list[torch.Tensor] | None = None) -> tuple[torch.nn.Module, dict]:
+    """The source model with affordance ``name`` learned from ``frames`` (the frames that measure
+    it; of the training objects ``train_frames`` drawn at random, 0 = all), and a record of what
+    was done for the model card. ``embeddings`` are :func:`embed_members` of ``frames`` when the
+    caller has them (a learning curve reuses one pass for every draw).
+
+    A DP model (one shared encoder, no category) learns it as one logistic classifier on z
+    (:func:`probe_member`), the baseline the categorisation's answer is measured against.
+    """
+    if name in source.model.config.affordances:
+        raise CapError(f"the model already predicts {name!r} ({list(source.model.config.affordances)})")
+    if train_frames < 0:
+        raise CapError(f"--train-frames {train_frames} must be >= 0 (0: every training frame)")
+    frames, col, rows = _measuring(frames, name)
+    if embeddings is None:
+        zs_all = embed_members(source, frames)
+    else:
+        zs_all = [z[torch.from_numpy(np.flatnonzero(rows))] for z in embeddings]
+    train, val, test = split_rows(frames, seed)
+    train = _training_draw(train, train_frames, seed, name)
+
+    def zs(part):
+        return [z[torch.from_numpy(part.rows)] for z in zs_all]
+
+    def y(part):
+        return part.frames.affordance[:, col].astype(np.float64)
+
+    candidates, heads = _candidates(source, train, name, zs(train), torch.from_numpy(y(train)))
+    k = source.model.config.n_affordances
+
+    def prob(model, part):
+        return inference.marginal(*factors_from_z(model, zs(part)))[:, k].numpy() if len(part) else np.zeros(0)  # eq. 60
+
+    val_fig = {kind: _figures(prob(m, val), y(val)) for kind, m in candidates.items()}
+    chosen = _choose(val_fig)
+    test_fig = {kind: _figures(prob(m, test), y(test)) for kind, m in candidates.items()}
+    test_fig["training rate"] = _figures(np.full(len(test), float(y(train).mean())), y(test))  # no appearance, no category
+    p_c, with_classifier = {}, []
+    if chosen in heads:
+        cats = source.model.config.categories
+        p_c = dict(zip(cats, np.mean([h.p.numpy() for h in heads[chosen]], 0).round(4).tolist()))
+        with_classifier = [c for c, u in zip(cats, heads[chosen][0].classifier.tolist()) if u]
+    record = {
+        "kind": "new affordance", "name": name, "learner": chosen, "candidates": list(candidates),
+        "frames": {"measuring": len(frames), "train": len(train), "val": len(val), "test": len(test),
+                   "objects": int(len(np.unique(frames.object_id))), "train_draw": int(train_frames)},
+        "p_given_category": p_c, "classifier_categories": with_classifier,
+        "validation": val_fig, "test": test_fig,
+    }
+    return candidates[chosen], record
+
+
+@dataclass
+class Part:
+    """Frames of a split and their rows in the frames they were split from."""
+
+    frames: object
+    rows: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def subset(self, idx) -> Part:
+        return Part(self.frames.subset(idx), self.rows[idx])
+
+
+def split_rows(frames, seed: int) -> tuple[Part, Part, Part]:
+    """:func:`split` of ``frames``, each part with its rows in ``frames``."""
+    from dataclasses import replace
+
+    tagged = replace(frames, properties={**frames.properties, ROW: np.arange(len(frames))})
+    parts = []
+    for part in split(tagged, seed):
+        props = dict(part.properties)
+        rows = props.pop(ROW)
+        parts.append(Part(replace(part, properties=props), rows))
+    return tuple(parts)

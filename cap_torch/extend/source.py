@@ -1,0 +1,115 @@
+"""What every extension starts from: the source model folder as read, the dataset's frames and
+their split by object, and how candidates are pooled, scored and chosen."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cap_torch.errors import CapError
+
+#: Train / validation / test fractions of the dataset's objects.
+SPLIT = (0.6, 0.2, 0.2)
+#: Eq. 68's clip; a category whose estimate is within it of 0 or 1 gets no classifier (6.6.4).
+EPS = 0.05
+KINDS = ("ca_chain", "ca_full")
+
+
+@dataclass
+class Source:
+    """A model folder as read: the model, its members (itself for one fit) and metadata."""
+
+    path: Path
+    model: torch.nn.Module
+    members: list
+    meta: dict
+
+    @property
+    def pooled(self) -> bool:
+        return self.model is not self.members[0]
+
+
+def read_source(path: str | Path) -> Source:
+    """The model in folder ``path`` (one fit or a pool), refusing what is not a model folder."""
+    from cap_torch.models import load_pretrained
+    from cap_torch.models.checkpoint import read_config
+    from cap_torch.models.ensemble import ENSEMBLE_FILE
+
+    path = Path(path)
+    model = load_pretrained(path)  # a CapError naming the folder when it is not one
+    if (path / ENSEMBLE_FILE).is_file():
+        meta = json.loads((path / ENSEMBLE_FILE).read_text())
+        members = list(model.members)
+    else:
+        meta = read_config(path)[1]
+        members = [model]
+    if not model.has_categories and model.config.dp_mode != "shared":
+        raise CapError(f"{path} holds a DP model with one encoder per affordance; a new affordance needs one shared encoder "
+                       f"(train it with dp_mode=shared)")
+    return Source(path, model.eval(), members, meta)
+
+
+def read_frames(dataset: str | Path, model):
+    """The dataset's frames, refusing another image size than the model's."""
+    from cap_torch.data import load_frames
+
+    frames = load_frames(dataset)
+    size = model.config.image_size
+    if frames.image_size != (size, size):
+        h, w = frames.image_size
+        raise CapError(f"the frames of {dataset} are {w}x{h} but the model takes {size}x{size}; record the dataset at "
+                       f"image_size={size}")
+    return frames
+
+
+def split(frames, seed: int):
+    from cap_torch.data import split_by_object
+
+    train, val, test = split_by_object(frames, SPLIT, seed=seed)
+    if len(train) == 0:
+        raise CapError(f"the {len(np.unique(frames.object_id))} object(s) left no training frames; record more objects")
+    return train, val, test
+
+
+def pooled_like(source: Source, members: list):
+    """``members`` as the source was: the one model, or a pool with the source pool's
+    temperatures and frame correlation (a new affordance's temperature is 1)."""
+    if not source.pooled:
+        return members[0]
+    from cap_torch.models import CAPEnsemble
+
+    old = source.model
+    ens = CAPEnsemble(members)
+    with torch.no_grad():
+        ens.category_temperature.copy_(old.category_temperature)
+        ens.affordance_temperature[: len(old.affordance_temperature)] = old.affordance_temperature
+        ens.track_correlation.copy_(old.track_correlation)
+        n, k = old.affordance_prior.shape  # new rows or columns keep the first member's own rates
+        ens.affordance_prior.copy_(members[0].affordance_prior)
+        ens.affordance_prior[:n, :k] = old.affordance_prior
+        ens.affordance_correlation.copy_(old.affordance_correlation)
+    return ens.eval()
+
+
+def _figures(prob: np.ndarray, y: np.ndarray) -> dict:
+    """Error of the likelier value and log loss of p(a = 1) ``(F,)`` against outcomes ``y``."""
+    if len(y) == 0:
+        return {"frames": 0, "error": math.nan, "nll": math.nan}
+    p = np.clip(prob, 1e-6, 1 - 1e-6)
+    return {"frames": int(len(y)), "error": float(((p > 0.5) != (y > 0.5)).mean()),
+            "nll": float(-(y * np.log(p) + (1 - y) * np.log(1 - p)).mean())}
+
+
+def _choose(val: dict[str, dict]) -> str:
+    """The kind with the lower validation error, then log loss; CA-chain on a tie or no frames."""
+    if len(val) == 1:
+        return next(iter(val))
+    kinds = [k for k in KINDS if k in val]
+    if val["ca_chain"]["frames"] == 0:
+        return kinds[0]
+    return min(kinds, key=lambda k: (val[k]["error"], val[k]["nll"]))
