@@ -43,8 +43,10 @@ CONDITIONS = ("default", "winter")
 
 
 def held_out(frames, seed: int, every: int):
-    """The test objects' frames of ``frames`` (split by object with ``seed``), every ``every``-th."""
+    """The test objects' labelled frames of ``frames`` (the object in view: an outcome reached them;
+    split by object with ``seed``), every ``every``-th, as the generalization benchmark scores."""
     train, _, test = split_by_object(frames, SPLIT, seed=seed)
+    test = test.subset(np.flatnonzero(test.labelled))
     return train, test.subset(np.arange(0, len(test), every))
 
 
@@ -208,8 +210,8 @@ def page(args, lines, machine, results, png) -> str:
         "(`cap_torch/extend/adapt.py`: one mixture component per category for the condition, the old ones "
         "kept, the condition told by the stage-feature Gaussians; encoder and affordance heads frozen).", "",
         "Recordings: `python -m cap_torch.sim record --config default --seed 5 --episodes 300 --appearance winter "
-        f"--out datasets/winter`; default condition: `{args.default}` (seed 1). Test objects of each seed's split, "
-        f"every {args.every}th frame (about {n_test['default']['frames']} default and {n_test['winter']['frames']} winter "
+        f"--out datasets/winter`; default condition: `{args.default}` (seed 1). The labelled frames (those an outcome "
+        f"reached: the object in view, as in generalization.md) of each seed's test objects, every {args.every}th (about {n_test['default']['frames']} default and {n_test['winter']['frames']} winter "
         f"frames); seeds {', '.join(map(str, args.seeds))} (split and frame draw). Errors in %, mean ± std over the seeds.", "",
         f"    python benchmarks/bench_adapt.py --model {args.model} --dp {args.dp} --default {args.default} "
         f"--winter {args.winter} --frames {' '.join(map(str, args.frames))} --every {args.every} --write docs/results/adapt.md", "",

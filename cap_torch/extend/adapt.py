@@ -197,6 +197,7 @@ def adapt_condition(source, frames, name: str, *, n_frames: int = DEFAULT_FRAMES
     if n_frames < 1:
         raise CapError(f"--train-frames {n_frames} must be at least 1")
     train, _, test = split(frames, seed)
+    test = test.subset(np.flatnonzero(test.labelled))  # the object in view: an outcome reached the frame
     used, labels = labelled_frames(train, source.model, n_frames, seed)
     adapted = adapt(source, used, labels)
     before, after = condition_figures(source.model, test), condition_figures(adapted, test)
