@@ -21,7 +21,7 @@ test: setup
 
 # the end-to-end cases marked slow (CI runs them after `make test`)
 test-slow: setup
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow --durations=25
 
 lint: setup
 	$(PY) -m ruff check .
