@@ -175,18 +175,7 @@ def test_recording_has_the_features_and_an_old_one_loads_without(recording, tmp_
     assert f.continuous_mask.any(0).all() and f.continuous_censored.any(0).all()
     assert not (f.continuous_censored & ~f.continuous_mask).any()
     assert "## Continuous affordances" in (recording / "README.md").read_text()
-    # an old recording: the same files without the three features
-    old = tmp_path / "old"
-    shutil.copytree(recording, old)
-    info = json.loads((old / "meta" / "info.json").read_text())
-    for k in schema.CONTINUOUS_FEATURES:
-        del info["features"][k]
-    (old / "meta" / "info.json").write_text(json.dumps(info))
-    import pyarrow.parquet as pq
-
-    for p in (old / "data").glob("*/*.parquet"):
-        t = pq.read_table(p)
-        pq.write_table(t.drop_columns(list(schema.CONTINUOUS_FEATURES)), p)
+    old = _without_continuous(recording, tmp_path / "old")
     g = load_frames(old)
     assert g.continuous is None and len(g) == len(f)
     assert (g.affordance == f.affordance).all()
@@ -240,16 +229,7 @@ def test_cli_round_trip(recording, small_model, tmp_path):
 
 @pytest.mark.slow
 def test_bad_input_is_one_error_line_and_no_folder(recording, small_model, tmp_path):
-    old = tmp_path / "old"
-    shutil.copytree(recording, old)
-    info = json.loads((old / "meta" / "info.json").read_text())
-    for k in schema.CONTINUOUS_FEATURES:
-        del info["features"][k]
-    (old / "meta" / "info.json").write_text(json.dumps(info))
-    import pyarrow.parquet as pq
-
-    for p in (old / "data").glob("*/*.parquet"):
-        pq.write_table(pq.read_table(p).drop_columns(list(schema.CONTINUOUS_FEATURES)), p)
+    old = _without_continuous(recording, tmp_path / "old")
     cases = [(old, "push_force", "record it again with this version"), (recording, "weight", "'weight': the dataset measures")]
     for dataset, name, message in cases:
         out = tmp_path / f"out_{name}"
@@ -297,3 +277,18 @@ def test_dp_model_gets_the_plain_regression(recording, tmp_path):
     z = model.embed(images)
     expect = regression_values(z, heads.weight[0], heads.bias[0])[:, 0, 0] * heads.scale[0]  # (B,) no mixture
     np.testing.assert_allclose(heads.predict(model, images)[:, 0], expect.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def _without_continuous(recording, old):
+    """A copy of ``recording`` as an older version wrote it: the same files without the three
+    continuous features."""
+    import pyarrow.parquet as pq
+
+    shutil.copytree(recording, old)
+    info = json.loads((old / "meta" / "info.json").read_text())
+    for k in schema.CONTINUOUS_FEATURES:
+        del info["features"][k]
+    (old / "meta" / "info.json").write_text(json.dumps(info))
+    for p in (old / "data").glob("*/*.parquet"):
+        pq.write_table(pq.read_table(p).drop_columns(list(schema.CONTINUOUS_FEATURES)), p)
+    return old

@@ -30,6 +30,7 @@ import torch
 
 from cap_torch import schema
 from cap_torch.errors import CapError
+from cap_torch.extend.card import percent
 
 #: L2 weights tried on the validation frames (the first without any).
 L2_GRID = (1e-4, 1e-3, 1e-2)
@@ -164,15 +165,11 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, seed: in
              f"| predictor | uncensored frames | RMSE ({u}) | within tolerance | censored frames | censored: predicted >= bound - tol |",
              "|---|---|---|---|---|---|"]
     for kind, t in r["test"].items():
-        lines.append(f"| {kind} | {t['frames']} | {t['rmse']:.4g} | {_pct(t['within'])} | {t['censored_frames']} | "
-                     f"{_pct(t['censored_above'])} |")
+        lines.append(f"| {kind} | {t['frames']} | {t['rmse']:.4g} | {percent(t['within'])} | {t['censored_frames']} | "
+                     f"{percent(t['censored_above'])} |")
     if not f["test"]:
         lines += ["", "No object was left for a test split: record more objects for test figures."]
     return "\n".join(lines) + "\n"
-
-
-def _pct(v: float) -> str:
-    return "-" if not math.isfinite(v) else f"{100 * v:.1f}%"
 
 
 def run(model_path: str | Path, name: str, dataset: Path, out: Path, seed: int) -> None:
@@ -209,7 +206,7 @@ def run(model_path: str | Path, name: str, dataset: Path, out: Path, seed: int) 
     t = record["test"].get("regression")
     if t:
         print(f"continuous affordance {name!r} ({record['unit']}): test RMSE {t['rmse']:.4g} {record['unit']} on {t['frames']} "
-              f"held-out frames, {_pct(t['within'])} within {record['tolerance']:g} {record['unit']}")
+              f"held-out frames, {percent(t['within'])} within {record['tolerance']:g} {record['unit']}")
     else:
         print(f"continuous affordance {name!r} ({record['unit']}) learned; no test objects were left")
     print(f"model:      {out} (card: {out / 'README.md'})")
