@@ -181,6 +181,33 @@ def test_a_category_added_after_an_adaptation_saves_and_loads(tmp_path):
     assert load_pretrained(tmp_path / "m").config.categories[-1] == "robot"
 
 
+def test_a_new_affordance_on_an_adapted_model_weighs_the_categories_by_its_conditions():
+    from types import SimpleNamespace
+
+    from cap_torch.extend import embed_members, factors_from_z
+    from cap_torch.extend.source import Source
+    from cap_torch.models import learn_new_affordance
+    from cap_torch.models.new_affordance import clipped_rate
+
+    old, new = _old_and_new(80)
+    model = adapt_member(_tiny_fitted(old), new[:30], torch.arange(30) % 7).eval()
+    images = np.concatenate([old, new])
+    y = np.random.default_rng(1).integers(0, 2, (len(images), 1)).astype(np.float32)
+    frames = SimpleNamespace(images=images, affordance_names=("magnetic",), affordance=y, affordance_mask=np.ones_like(y, bool))
+    lp, lg = model.factors(images)  # the pixel path: eq. 49 per condition, mixed by g(x)
+    (e,) = embed_members(Source(None, model, [model], {}), frames)
+    lp_z, lg_z = factors_from_z(model, [e])
+    torch.testing.assert_close(lp_z, lp, atol=1e-5, rtol=0)
+    torch.testing.assert_close(lg_z, lg, atol=1e-5, rtol=0)
+    with torch.no_grad():
+        without = torch.log_softmax(model.category_head.log_joint(e.z), 1)  # every component at once: not the model's posterior
+    assert float((without - lp).abs().max()) > 1e-2
+    p_ref = clipped_rate(torch.from_numpy(y[:, 0]), torch.ones(len(y), dtype=torch.bool), lp.exp(), eps=0.05)[0]
+    for head in (learn_new_affordance(model, frames, "magnetic", classifiers=False),
+                 learn_new_affordance(model, frames, "magnetic", classifiers=False, z=e.z, log_condition=e.log_condition)):
+        torch.testing.assert_close(head.p, p_ref, atol=1e-5, rtol=0)
+
+
 def test_config_refuses_half_an_adaptation():
     from cap_torch.errors import ConfigError
 

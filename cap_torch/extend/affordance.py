@@ -12,6 +12,7 @@ import torch
 from cap_torch import inference
 from cap_torch.errors import CapError
 from cap_torch.extend.source import EPS, KINDS, Source, _choose, _figures, pooled_like, split
+from cap_torch.models import conditions
 
 ROW = "_row"  # a split's rows in the frames it was split from (split_rows)
 
@@ -27,19 +28,35 @@ def _measuring(frames, name: str):
     return frames.subset(np.flatnonzero(sel)), col, sel
 
 
-def embed_members(source: Source, frames) -> list[torch.Tensor]:
-    """Each member's embeddings z ``(F, D)`` of every frame of ``frames``: the one encoder pass
-    that every later step of :func:`grow_affordance` reuses (the encoder is frozen)."""
-    return [m.embed(frames.images) for m in source.members]
+@dataclass
+class Embedded:
+    """One member's embeddings z ``(F, D)`` of some frames and, for a model adapted to appearance
+    conditions, their log condition weights ``(F, K)`` (:mod:`cap_torch.models.conditions`)."""
+
+    z: torch.Tensor
+    log_condition: torch.Tensor | None = None
+
+    def __getitem__(self, rows) -> Embedded:
+        return Embedded(self.z[rows], None if self.log_condition is None else self.log_condition[rows])
+
+    def __len__(self) -> int:
+        return len(self.z)
 
 
-def factors_from_z(model, zs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(log_post, logits)`` of ``model`` (one fit, or a pool with a z per member) from embeddings."""
+def embed_members(source: Source, frames) -> list[Embedded]:
+    """Each member's embeddings of every frame of ``frames``: the one encoder pass that every
+    later step of :func:`grow_affordance` reuses (the encoder is frozen)."""
+    return [Embedded(*conditions.embed(m, frames.images)) for m in source.members]
+
+
+def factors_from_z(model, zs: list[Embedded]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log_post, logits)`` of ``model`` (one fit, or a pool with embeddings per member), as
+    ``model.factors`` gives them for the frames embedded."""
     with torch.no_grad():
+        parts = [m.factors_from_z(e.z, log_condition=e.log_condition) for m, e in zip(getattr(model, "members", [model]), zs)]
         if hasattr(model, "members"):
-            parts = [m.factors_from_z(z) for m, z in zip(model.members, zs)]
             return model.pool(torch.stack([p[0] for p in parts]), torch.stack([p[1] for p in parts]))
-        return model.factors_from_z(zs[0])
+        return parts[0]
 
 
 def _training_draw(train, n: int, seed: int, name: str):
@@ -67,7 +84,7 @@ def probe_member(member, z: torch.Tensor, y: torch.Tensor, name: str):
     return member.eval()
 
 
-def _candidates(source: Source, train, name: str, zs: list[torch.Tensor], y: torch.Tensor) -> tuple[dict, dict]:
+def _candidates(source: Source, train, name: str, zs: list[Embedded], y: torch.Tensor) -> tuple[dict, dict]:
     """The grown model of each candidate learner (CA-chain and CA-full, CA-chain alone, or the DP
     probe) and the CA learners' heads, from training frames ``train`` and their embeddings."""
     from cap_torch.models.new_affordance import learn_new_affordance
@@ -77,10 +94,10 @@ def _candidates(source: Source, train, name: str, zs: list[torch.Tensor], y: tor
     candidates, heads = {}, {}
     for kind in kinds:
         if kind == "probe":
-            grown = [probe_member(m, z, y, name) for m, z in zip(source.members, zs)]
+            grown = [probe_member(m, e.z, y, name) for m, e in zip(source.members, zs)]
         else:
-            heads[kind] = [learn_new_affordance(m, train.frames, name, eps=EPS, classifiers=kind == "ca_full", z=z)
-                           for m, z in zip(source.members, zs)]
+            heads[kind] = [learn_new_affordance(m, train.frames, name, eps=EPS, classifiers=kind == "ca_full", z=e.z,
+                                                log_condition=e.log_condition) for m, e in zip(source.members, zs)]
             grown = []
             for member, head in zip(source.members, heads[kind]):
                 member = copy.deepcopy(member)
@@ -91,7 +108,7 @@ def _candidates(source: Source, train, name: str, zs: list[torch.Tensor], y: tor
 
 
 def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_frames: int = 0,
-                    embeddings: list[torch.Tensor] | None = None) -> tuple[torch.nn.Module, dict]:
+                    embeddings: list[Embedded] | None = None) -> tuple[torch.nn.Module, dict]:
     """The source model with affordance ``name`` learned from ``frames`` (the frames that measure
     it; of the training objects ``train_frames`` drawn at random, 0 = all), and a record of what
     was done for the model card. ``embeddings`` are :func:`embed_members` of ``frames`` when the

@@ -76,3 +76,16 @@ def added_category(model) -> None:
     if model.config.conditions > 1:
         first = torch.eye(model.config.conditions)[:1].to(model.gaussian_condition)
         model.gaussian_condition = torch.cat([model.gaussian_condition, first])
+
+
+def embed(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """z ``(B, D)`` of ``images`` and, for a model adapted to several conditions, their log
+    condition weights ``(B, K)`` (None otherwise): what ``model.factors_from_z`` needs to give
+    the factors ``model.factors`` gives."""
+    from cap_torch.models import ood
+
+    if model.config.conditions == 1:
+        return model.embed(images, batch_size=batch_size), None
+    feats, z = model._batched(images, lambda p: ood.stage_features(model.encoder, p, with_z=True), batch_size)
+    with torch.no_grad():
+        return z, model.log_condition(feats)

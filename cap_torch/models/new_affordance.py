@@ -14,6 +14,7 @@ from torch import nn
 
 from cap_torch import inference
 from cap_torch.errors import CapError
+from cap_torch.models import conditions
 
 
 def clipped_rate(y: torch.Tensor, observed: torch.Tensor, q: torch.Tensor, *, eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -138,6 +139,7 @@ def learn_new_affordance(
     min_weight: float = 3.0,
     classifiers: bool = True,
     z: torch.Tensor | None = None,
+    log_condition: torch.Tensor | None = None,
 ) -> NewAffordanceHead:
     """Learn affordance ``affordance`` (a name or a column of ``frames``) on ``model``'s frozen
     categorization, from the frames where it is observed.
@@ -147,7 +149,9 @@ def learn_new_affordance(
     classifier for a category only when its estimate is strictly between eps and 1 - eps and it
     has at least ``min_weight`` posterior mass; ``classifiers=False`` stops after step 1
     (the CA-chain answer of section 6.6.2). ``z (F, D)``, the model's embeddings of every row of
-    ``frames`` when the caller already has them, saves the encoder passes.
+    ``frames`` when the caller already has them (with ``log_condition``, their log condition
+    weights, for a model adapted to appearance conditions: :func:`cap_torch.models.conditions.embed`),
+    saves the encoder passes.
     """
     if not model.has_categories:
         raise CapError("learn_new_affordance needs a CA model (ca_full or ca_chain); for DP train a new DP model with fit()")
@@ -170,13 +174,14 @@ def learn_new_affordance(
     if not torch.isfinite(y).all() or ((y != 0) & (y != 1)).any():
         raise CapError(f"observed values of {names[col]!r} must be 0 or 1")
     if z is None:
-        z = model.embed(np.asarray(frames.images)[sel])  # (S, D)
+        z, log_condition = conditions.embed(model, np.asarray(frames.images)[sel])  # (S, D)
     elif z.shape[0] != len(obs):
         raise CapError(f"z has {z.shape[0]} rows but the frames {len(obs)}")
     else:
-        z = z[torch.from_numpy(sel)]
+        rows = torch.from_numpy(sel)
+        z, log_condition = z[rows], None if log_condition is None else log_condition[rows]
     with torch.no_grad():
-        log_post, logits = model.factors_from_z(z)  # (S, N), (S, N, K)
+        log_post, logits = model.factors_from_z(z, log_condition=log_condition)  # (S, N), (S, N, K)
     q = _posterior(model, frames, sel, col, log_post, logits) if use_known_affordances else log_post.exp()
     p, p_hat, weight = clipped_rate(y, torch.ones_like(y, dtype=torch.bool), q, eps=eps)  # step 1
     n, d = q.shape[1], z.shape[1]
