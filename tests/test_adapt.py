@@ -206,6 +206,15 @@ def test_a_new_affordance_on_an_adapted_model_weighs_the_categories_by_its_condi
     for head in (learn_new_affordance(model, frames, "magnetic", classifiers=False),
                  learn_new_affordance(model, frames, "magnetic", classifiers=False, z=e.z, log_condition=e.log_condition)):
         torch.testing.assert_close(head.p, p_ref, atol=1e-5, rtol=0)
+    # eq. 87's prediction on the adapted model mixes the regressions by the same posterior
+    from cap_torch.models.regression import RegressionHead, mixture_prediction
+
+    reg = RegressionHead(model, model.config.n_categories, 1, model.config.embed_dim)
+    with torch.no_grad():
+        reg.weight.normal_()
+        reg.bias.normal_()
+        want = mixture_prediction(log_post=lp, values=reg.values(e.z))
+    torch.testing.assert_close(reg.predict(images), want, atol=1e-5, rtol=1e-5)
 
 
 def test_config_refuses_half_an_adaptation():

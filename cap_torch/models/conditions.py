@@ -89,3 +89,15 @@ def embed(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.
     feats, z = model._batched(images, lambda p: ood.stage_features(model.encoder, p, with_z=True), batch_size)
     with torch.no_grad():
         return z, model.log_condition(feats)
+
+
+def z_and_factors(model, pixels: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """z (``(B, D)``, ``(B, K, D)`` for DP with separate encoders) and the factors
+    ``model.factors_from_pixels`` gives, from one encoder pass over float frames ``pixels``."""
+    from cap_torch.models import ood
+
+    if model.config.conditions > 1:
+        feats, z = ood.stage_features(model.encoder, pixels, with_z=True)
+        return z, model.factors_from_z(z, log_condition=model.log_condition(feats))
+    z = model.embed_pixels(pixels)
+    return z, model.factors_from_z(z)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from cap_torch.errors import CapError
+from cap_torch.models import conditions
 from cap_torch.models.regression import mixture_prediction, regression_values
 
 CONFIG_FILE = "continuous.json"
@@ -75,8 +76,7 @@ class ContinuousAffordances:
         """``(B, C)`` predictions in the quantities' units from float frames ``(B, 3, H, W)``."""
         preds = []
         for m, member in enumerate(members_of(model)):
-            z = member.embed_pixels(pixels)  # (B, D), (B, K, D) for DP with separate encoders
-            log_post, _ = member.factors_from_z(z)  # (B, N)
+            z, (log_post, _) = conditions.z_and_factors(member, pixels)  # z (B, D), (B, K, D) for DP with separate encoders
             values = regression_values(z.flatten(1), self.weight[m].to(z), self.bias[m].to(z))  # (B, N, C)
             preds.append(mixture_prediction(log_post=log_post, values=values))  # (B, C) eq. 87's prediction
         return torch.stack(preds).mean(0) * torch.tensor(self.scale, dtype=preds[0].dtype, device=preds[0].device)

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from cap_torch.errors import CapError
+from cap_torch.models import conditions
 
 
 def mixture_prediction(*, log_post: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -72,8 +73,7 @@ class RegressionHead(nn.Module):
 
     def predict_from_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
         """The scaled predictions ``(B, K)`` from float frames ``(B, 3, H, W)``."""
-        z = self.base.embed_pixels(pixels)  # (B, D), (B, K, D) for DP with separate encoders
-        log_post, _ = self.base.factors_from_z(z)
+        z, (log_post, _) = conditions.z_and_factors(self.base, pixels)  # z (B, D), (B, K, D) for DP with separate encoders
         return mixture_prediction(log_post=log_post, values=self.values(z.flatten(1)))
 
     def predict(self, images, *, batch_size: int = 512) -> torch.Tensor:
