@@ -182,10 +182,27 @@ def test_recording_has_the_features_and_an_old_one_loads_without(recording, tmp_
 
 
 def _cli(*args, check=True):
+    """``python ARGS`` in a new process (the ``python -m`` entry points themselves)."""
     r = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True)
     if check and r.returncode:
         raise AssertionError(r.stderr)
     return r
+
+
+def _run(capsys, module: str, *args, check=True):
+    """``python -m MODULE ARGS`` in this process: the module's main through ``run_cli``, as its
+    ``__main__`` runs it (the imports are paid once)."""
+    from types import SimpleNamespace
+
+    from cap_torch.errors import run_cli
+    from cap_torch.extend import main as extend
+    from cap_torch.prediction import main as predict
+
+    rc = run_cli({"cap_torch.extend": extend, "cap_torch.predict": predict}[module], [str(a) for a in args])
+    out = capsys.readouterr()
+    if check and rc:
+        raise AssertionError(out.err)
+    return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +216,7 @@ def small_model(tmp_path_factory, recording):
 
 
 @pytest.mark.slow
-def test_cli_round_trip(recording, small_model, tmp_path):
+def test_cli_round_trip(recording, small_model, tmp_path, capsys):
     from cap_torch.data import load_frames
     from cap_torch.models import load_pretrained
 
@@ -207,7 +224,7 @@ def test_cli_round_trip(recording, small_model, tmp_path):
     r = _cli("-m", "cap_torch.extend", str(small_model), "--continuous", "push_force", "--dataset", str(recording), "--out", str(out))
     assert "push_force" in r.stdout and "RMSE" in r.stdout
     out2 = tmp_path / "grown2"
-    _cli("-m", "cap_torch.extend", str(out), "--continuous", "rest_height", "--dataset", str(recording), "--out", str(out2))
+    _run(capsys, "cap_torch.extend", out, "--continuous", "rest_height", "--dataset", recording, "--out", out2)
     model = load_pretrained(out2)
     assert model.continuous.names == ("push_force", "rest_height") and model.continuous.units == ("N", "m")
     assert load_pretrained(small_model).continuous is None  # a folder without them still loads
@@ -219,22 +236,21 @@ def test_cli_round_trip(recording, small_model, tmp_path):
     import cv2
 
     cv2.imwrite(str(png), cv2.cvtColor(frames.images[0], cv2.COLOR_RGB2BGR))
-    text = _cli("-m", "cap_torch.predict", str(out2), str(png)).stdout
+    text = _run(capsys, "cap_torch.predict", out2, png).stdout
     assert f"push_force={pred[0, 0]:.3g} N" in text and f"rest_height={pred[0, 1]:.3g} m" in text
-    recs = json.loads(_cli("-m", "cap_torch.predict", str(out2), str(png), "--json").stdout)
+    recs = json.loads(_run(capsys, "cap_torch.predict", out2, png, "--json").stdout)
     assert recs[0]["continuous"]["push_force"]["value"] == pytest.approx(pred[0, 0], rel=1e-4)
-    per = json.loads(_cli("-m", "cap_torch.predict", str(out2), str(recording), "--per-episode", "--limit", "2", "--json").stdout)
+    per = json.loads(_run(capsys, "cap_torch.predict", out2, recording, "--per-episode", "--limit", "2", "--json").stdout)
     assert len(per) == 2 and per[0]["continuous"]["rest_height"]["unit"] == "m"
 
 
 @pytest.mark.slow
-def test_bad_input_is_one_error_line_and_no_folder(recording, small_model, tmp_path):
+def test_bad_input_is_one_error_line_and_no_folder(recording, small_model, tmp_path, capsys):
     old = _without_continuous(recording, tmp_path / "old")
     cases = [(old, "push_force", "record it again with this version"), (recording, "weight", "'weight': the dataset measures")]
     for dataset, name, message in cases:
         out = tmp_path / f"out_{name}"
-        r = _cli("-m", "cap_torch.extend", str(small_model), "--continuous", name, "--dataset", str(dataset), "--out", str(out),
-                 check=False)
+        r = _run(capsys, "cap_torch.extend", small_model, "--continuous", name, "--dataset", dataset, "--out", out, check=False)
         lines = r.stderr.strip().splitlines()
         assert r.returncode != 0 and len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], r.stderr
         assert not out.exists() and not list(tmp_path.glob(f".out_{name}*"))
