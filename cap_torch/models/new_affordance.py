@@ -128,6 +128,19 @@ def _posterior(model, frames, sel: np.ndarray, col: int, log_post: torch.Tensor,
     return inference.category_posterior(log_post, logits, torch.from_numpy(v), torch.from_numpy(m)).float()  # eq. 61's weights
 
 
+def _column(frames, affordance: int | str) -> int:
+    """The column of ``frames``' affordances that ``affordance`` (a name or an index) names."""
+    names = list(frames.affordance_names)
+    if isinstance(affordance, str):
+        if affordance not in names:
+            raise CapError(f"affordance {affordance!r} is not in the frames ({names})")
+        return names.index(affordance)
+    col = int(affordance)
+    if not 0 <= col < len(names):
+        raise CapError(f"affordance index {col} is outside 0..{len(names) - 1}")
+    return col
+
+
 def learn_new_affordance(
     model,
     frames,
@@ -157,15 +170,7 @@ def learn_new_affordance(
         raise CapError("learn_new_affordance needs a CA model (ca_full or ca_chain); for DP train a new DP model with fit()")
     if not 0.0 <= eps < 0.5:
         raise CapError(f"eps={eps!r} must be in [0, 0.5)")
-    names = list(frames.affordance_names)
-    if isinstance(affordance, str):
-        if affordance not in names:
-            raise CapError(f"affordance {affordance!r} is not in the frames ({names})")
-        col = names.index(affordance)
-    else:
-        col = int(affordance)
-        if not 0 <= col < len(names):
-            raise CapError(f"affordance index {col} is outside 0..{len(names) - 1}")
+    names, col = list(frames.affordance_names), _column(frames, affordance)
     obs = torch.from_numpy(np.asarray(frames.affordance_mask)[:, col].astype(bool))
     if not obs.any():
         raise CapError(f"no frame has an observed value of {names[col]!r}; nothing to learn from")
