@@ -16,7 +16,7 @@
 - :mod:`~cap_torch.data.offline`: lerobot kept off the Hub, :func:`datasets_cache`.
 """
 
-from cap_torch.data.frames import Frames, split_by_object
+from cap_torch.data.frames import Frames, object_split_rows, split_by_object
 from cap_torch.data.identity import dataset_identity
 from cap_torch.data.mapped import MappedImages
 from cap_torch.data.offline import datasets_cache
@@ -40,5 +40,6 @@ __all__ = [
     "read_json",
     "record_command",
     "recover_swap",
+    "object_split_rows",
     "split_by_object",
 ]

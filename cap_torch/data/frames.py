@@ -84,6 +84,11 @@ def split_by_object(frames: Frames, fractions: Sequence[float], seed: int = 0) -
     Objects are shuffled within each true category and dealt out category by category, so each
     part keeps the category balance; the split depends only on ``seed`` and the object ids.
     """
+    return [frames.subset(rows) for rows in object_split_rows(frames, fractions, seed)]
+
+
+def object_split_rows(frames: Frames, fractions: Sequence[float], seed: int = 0) -> list[np.ndarray]:
+    """The rows of ``frames`` in each part of :func:`split_by_object` (ascending index arrays)."""
     fr = np.asarray(fractions, dtype=float)
     if fr.ndim != 1 or len(fr) < 1 or (fr < 0).any() or not np.isclose(fr.sum(), 1.0):
         raise CapError(f"split fractions must be non-negative and sum to 1, got {list(fractions)}")
@@ -101,4 +106,4 @@ def split_by_object(frames: Frames, fractions: Sequence[float], seed: int = 0) -
         for o, p in zip(objs, np.searchsorted(edges, u, side="right")):
             part_of_object[int(o)] = int(p)
     part = np.array([part_of_object[int(o)] for o in frames.object_id], dtype=int)
-    return [frames.subset(np.flatnonzero(part == p)) for p in range(len(fr))]
+    return [np.flatnonzero(part == p) for p in range(len(fr))]

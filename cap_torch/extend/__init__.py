@@ -37,19 +37,21 @@ import torch
 
 from cap_torch import inference
 from cap_torch.errors import CapError
-from cap_torch.extend.affordance import Part, embed_members, factors_from_z, grow_affordance, split_rows
+from cap_torch.extend.affordance import embed_members, factors_from_z, grow_affordance
 from cap_torch.extend.card import percent
 from cap_torch.extend.folder import write
 from cap_torch.extend.source import (
     EPS,
     KINDS,
     SPLIT,
+    Part,
     Source,
     _choose,
     pooled_like,
     read_frames,
     read_source,
     split,
+    split_rows,
 )
 
 __all__ = ["EPS", "KINDS", "SPLIT", "Part", "Source", "embed_members", "factors_from_z", "grow_affordance", "grow_category",

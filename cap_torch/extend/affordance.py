@@ -11,10 +11,8 @@ import torch
 
 from cap_torch import inference
 from cap_torch.errors import CapError
-from cap_torch.extend.source import EPS, KINDS, Source, _choose, _figures, pooled_like, split
+from cap_torch.extend.source import EPS, KINDS, Source, _choose, _figures, pooled_like, split_rows
 from cap_torch.models import conditions
-
-ROW = "_row"  # a split's rows in the frames it was split from (split_rows)
 
 
 def _measuring(frames, name: str):
@@ -158,30 +156,3 @@ def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_f
         "validation": val_fig, "test": test_fig,
     }
     return candidates[chosen], record
-
-
-@dataclass
-class Part:
-    """Frames of a split and their rows in the frames they were split from."""
-
-    frames: object
-    rows: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def subset(self, idx) -> Part:
-        return Part(self.frames.subset(idx), self.rows[idx])
-
-
-def split_rows(frames, seed: int) -> tuple[Part, Part, Part]:
-    """:func:`split` of ``frames``, each part with its rows in ``frames``."""
-    from dataclasses import replace
-
-    tagged = replace(frames, properties={**frames.properties, ROW: np.arange(len(frames))})
-    parts = []
-    for part in split(tagged, seed):
-        props = dict(part.properties)
-        rows = props.pop(ROW)
-        parts.append(Part(replace(part, properties=props), rows))
-    return tuple(parts)

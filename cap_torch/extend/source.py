@@ -67,13 +67,34 @@ def read_frames(dataset: str | Path, model):
     return frames
 
 
-def split(frames, seed: int):
-    from cap_torch.data import split_by_object
+@dataclass
+class Part:
+    """Frames of a split and their rows in the frames they were split from."""
 
-    train, val, test = split_by_object(frames, SPLIT, seed=seed)
-    if len(train) == 0:
+    frames: object
+    rows: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def subset(self, idx) -> Part:
+        return Part(self.frames.subset(idx), self.rows[idx])
+
+
+def split_rows(frames, seed: int) -> tuple[Part, Part, Part]:
+    """The dataset's objects split 60/20/20 (:data:`SPLIT`, ``seed``), each part with its rows in
+    ``frames``; refused when no training frame is left."""
+    from cap_torch.data import object_split_rows
+
+    parts = tuple(Part(frames.subset(rows), rows) for rows in object_split_rows(frames, SPLIT, seed=seed))
+    if len(parts[0]) == 0:
         raise CapError(f"the {len(np.unique(frames.object_id))} object(s) left no training frames; record more objects")
-    return train, val, test
+    return parts
+
+
+def split(frames, seed: int):
+    """:func:`split_rows` without the rows: training, validation and test frames."""
+    return tuple(part.frames for part in split_rows(frames, seed))
 
 
 def pooled_like(source: Source, members: list):
