@@ -246,7 +246,6 @@ def card_section(record: dict, index: int, source, dataset, identity: dict, seed
     return "\n".join(lines) + "\n"
 
 
-
 def report_line(record: dict) -> str:
     """The command's one-line summary of an adaptation."""
     from cap_torch.extend.card import percent

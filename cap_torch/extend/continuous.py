@@ -61,10 +61,19 @@ def measuring(frames, name: str, dataset):
 
 
 def features(model, images) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per member of ``model``: its embedding ``(B, D)`` and category posterior ``(B, N)``."""
+    """Per member of ``model``: its embedding ``(B, D)`` and category posterior ``(B, N)``, from one
+    encoder pass (:func:`cap_torch.models.conditions.z_and_factors`)."""
+    from cap_torch.models import conditions
     from cap_torch.models.continuous import members_of
 
-    return [(m.embed(images), m.factors(images)[0]) for m in members_of(model)]
+    def both(member):
+        def fn(pixels):
+            z, (log_post, _) = conditions.z_and_factors(member, pixels)
+            return z.flatten(1), log_post
+
+        return member._batched(images, fn, 512)
+
+    return [both(m) for m in members_of(model)]
 
 
 def fit(feats, value: np.ndarray, censored: np.ndarray | None, scale: float, *, l2: float) -> tuple[torch.Tensor, torch.Tensor]:
