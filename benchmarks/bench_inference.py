@@ -39,20 +39,21 @@ def main() -> None:
             cfg = type(cfg)(**{**cfg.__dict__, "image_size": 64})
         torch.manual_seed(0)
         model = CAPModel(cfg).eval()
-    size = model.config.image_size
+    h, w = model.config.input_size
     with tempfile.TemporaryDirectory() as tmp:
         path = export_onnx(model, Path(tmp) / "model.onnx")
         sess = onnx_session(path, threads=args.threads)
         rng = np.random.default_rng(0)
-        batch = rng.integers(0, 256, (args.batch, size, size, 3), dtype=np.uint8)
+        batch = rng.integers(0, 256, (args.batch, h, w, 3), dtype=np.uint8)
         one = batch[:1]
         t_batch = median_seconds(lambda: sess.run(None, {"images": batch}), args.repeats, warmup=3)
         t_one = median_seconds(lambda: sess.run(None, {"images": one}), args.repeats * 10, warmup=3)
         t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3), warmup=3)
         t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3, warmup=3)
     c = model.config
+    views = " (front and fovea)" if c.fovea else ""
     fits = f" x {len(model.members)} pooled fits" if hasattr(model, "members") else ""
-    print(f"model: {c.learner}{fits}, {size}x{size}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
+    print(f"model: {c.learner}{fits}, {w}x{h}{views}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
           f"D={c.embed_dim}, N={c.n_categories}, K={c.n_affordances}; threads: {args.threads}")
     print(f"onnxruntime batched ({args.batch} frames): {args.batch / t_batch:.0f} frames/s (median of {args.repeats})")
     print(f"onnxruntime single frame: {1000 * t_one:.2f} ms (median of {args.repeats * 10})")

@@ -102,7 +102,7 @@ def training_flops(model_cfg, fit_cfg) -> float:
 
     model = CAPModel(model_cfg)
     b = fit_cfg.batch_size
-    batch = {"pixels": torch.rand(b, 3, model_cfg.image_size, model_cfg.image_size), "affordance": torch.zeros(b, model_cfg.n_affordances),
+    batch = {"pixels": torch.rand(b, 3, *model_cfg.input_size), "affordance": torch.zeros(b, model_cfg.n_affordances),
              "affordance_mask": torch.ones(b, model_cfg.n_affordances, dtype=torch.bool), "category": torch.zeros(b, dtype=torch.long)}
     with FlopCounterMode(display=False) as counter:
         loss, _ = model(batch)
@@ -192,8 +192,7 @@ def main() -> None:
         train = synthetic_frames(20, 10, image_size=64, seed=0, label_fraction=0.5)
         val = synthetic_frames(6, 10, image_size=64, seed=1, label_fraction=0.5)
         source = "synthetic 64x64"
-    if model_cfg.image_size == 0:
-        model_cfg = dataclasses.replace(model_cfg, image_size=int(train.images.shape[1]))
+    model_cfg = training.resolve_input(model_cfg, train.images)
     fit_cfg = dataclasses.replace(cfg.fit, num_threads=args.threads, device="cpu")
     if args.worker:
         return timed_steps(train, val, model_cfg, fit_cfg, args.timed_steps)

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -92,24 +93,27 @@ def uint8_update(own):
     return update
 
 
-def sample_from_memory(images: Sequence[np.ndarray], own):
-    """``compute_stats.sample_images`` that takes the episode's frames from memory.
+def sample_from_memory(images: Mapping[str, Sequence[np.ndarray]], own):
+    """``compute_stats.sample_images`` that takes the episode's frames of each camera (feature
+    key -> frames) from memory: the camera is the one whose key names the PNGs' folder.
 
     lerobot decodes the PNGs it has just written; PNG is lossless, so the arrays are the same.
     """
     from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
 
     def sample(image_paths: list[str]) -> np.ndarray:
-        if len(image_paths) != len(images):
+        folder = Path(str(image_paths[0])).parent.parent.name if image_paths else None  # images/<key>/episode-*/frame-*.png
+        frames = images.get(folder)
+        if frames is None or len(image_paths) != len(frames):
             return own(image_paths)
-        picked = [auto_downsample_height_width(images[i].transpose(2, 0, 1)) for i in sample_indices(len(images))]
+        picked = [auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in sample_indices(len(frames))]
         return np.stack(picked)  # (S, C, H, W) uint8
 
     return sample
 
 
 @contextlib.contextmanager
-def faster_save_episode(images: Sequence[np.ndarray]):
+def faster_save_episode(images: Mapping[str, Sequence[np.ndarray]]):
     """lerobot's ``save_episode`` with three of its steps replaced, for this episode's ``images``.
 
     ``embed_images`` runs one batch (:func:`embed_images_batched`), the image statistics count

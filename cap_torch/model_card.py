@@ -174,7 +174,9 @@ def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_fr
     front = ["---", "library_name: cap_torch", "license: mit", "tags:", *[f"- {t}" for t in tags],
              "datasets:", f"- {ds}", "---", ""]
     what = [f"# cap_torch {c.learner} model (run `{name}`)", "",
-            f"Predicts, from one {c.image_size}x{c.image_size} RGB frame of the robot's front camera, whether the object in "
+            f"Predicts, from one {c.image_size}x{c.image_size} RGB frame of the robot's front camera"
+            + (" and one of its fovea camera beside it (the approached object's foot; frames "
+               f"{c.input_size[1]}x{c.input_size[0]})" if c.fovea else "") + ", whether the object in "
             f"view affords {', '.join(f'`{a}`' for a in c.affordances)}: p(a = 1 | x) for each (eq. 60)"
             + (f", by way of its category among {', '.join(c.categories)}." if getattr(model, "has_categories", False) else "."), "",
             "## The model", "",

@@ -66,36 +66,57 @@ class Prediction:
         return out
 
 
-def read_image(path: str | Path, size: int, *, resize: bool = False) -> np.ndarray:
-    """An image file as uint8 RGB ``(size, size, 3)``; refuses other sizes unless ``resize``."""
+def _hw(size: int | tuple[int, int]) -> tuple[int, int]:
+    """``(H, W)`` of a model's frames from its side or its :attr:`~ModelConfig.input_size`."""
+    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
+def _check_views(shape: tuple[int, int], size: tuple[int, int], source) -> None:
+    """Refuse frames whose cameras are not the model's: a fovea model takes the front and the
+    fovea images side by side (twice as wide as high), any other model one square image."""
+    (h, w), (mh, mw) = shape, size
+    if (w == 2 * h) != (mw == 2 * mh):
+        wanted = "the front and the fovea images side by side" if mw == 2 * mh else "one square front image"
+        raise CapError(f"{source} holds {w}x{h} frames but the model takes {mw}x{mh} ({wanted}); "
+                       "record the frames with the model's cameras (sim.fovea) or use a model trained on such frames")
+
+
+def read_image(path: str | Path, size: int | tuple[int, int], *, resize: bool = False) -> np.ndarray:
+    """An image file as uint8 RGB ``(H, W, 3)`` of the model's ``size`` (a side or ``(H, W)``);
+    refuses other sizes unless ``resize``."""
     import cv2
 
+    h, w = _hw(size)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise CapError(f"cannot read an image from {path} (missing, or not a PNG/JPEG/...)")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if img.shape[:2] != (size, size):
+    if img.shape[:2] != (h, w):
         if not resize:
-            raise CapError(f"{path} is {img.shape[1]}x{img.shape[0]} but the model takes {size}x{size}; pass --resize to rescale it")
-        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+            raise CapError(f"{path} is {img.shape[1]}x{img.shape[0]} but the model takes {w}x{h}; pass --resize to rescale it")
+        _check_views(img.shape[:2], (h, w), path)
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     return img
 
 
-def fit_size(images: np.ndarray, size: int, *, resize: bool, source) -> np.ndarray:
-    """A dataset's frames ``(B, H, W, 3)`` at the model's ``size``: as they are, rescaled with
-    ``resize`` (as :func:`read_image` rescales a file), else an error saying so."""
+def fit_size(images: np.ndarray, size: int | tuple[int, int], *, resize: bool, source) -> np.ndarray:
+    """A dataset's frames ``(B, H, W, 3)`` at the model's ``size`` (a side or ``(H, W)``): as
+    they are, rescaled with ``resize`` (as :func:`read_image` rescales a file), else an error
+    saying so."""
     import cv2
 
-    if images.shape[1:3] == (size, size):
+    h, w = _hw(size)
+    if images.shape[1:3] == (h, w):
         return images
+    _check_views(tuple(images.shape[1:3]), (h, w), source)
     if not resize:
-        raise CapError(f"{source} holds {images.shape[2]}x{images.shape[1]} frames but the model takes {size}x{size}; "
+        raise CapError(f"{source} holds {images.shape[2]}x{images.shape[1]} frames but the model takes {w}x{h}; "
                        "pass --resize to rescale them")
-    return np.stack([cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) for img in images]) if len(images) else \
-        np.zeros((0, size, size, 3), np.uint8)
+    return np.stack([cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA) for img in images]) if len(images) else \
+        np.zeros((0, h, w, 3), np.uint8)
 
 
-def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
+def load_inputs(inputs, size: int | tuple[int, int], *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
     """Frames ``(B, size, size, 3)`` uint8 and a name per frame from arrays, Frames, files or dataset folders."""
     from cap_torch.data import Frames, load_frames
 
@@ -124,7 +145,7 @@ def load_inputs(inputs, size: int, *, resize: bool = False, limit: int = 0) -> t
 def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: bool = False, limit: int = 0) -> Prediction:
     """Run ``model`` (a :class:`CAPModel` or anything with ``factors`` and ``config``) on ``inputs``."""
     cfg = model.config
-    images, names = load_inputs(inputs, cfg.image_size, resize=resize, limit=limit)
+    images, names = load_inputs(inputs, cfg.input_size, resize=resize, limit=limit)
     log_post, logits = model.factors(images)
     k = logits.shape[-1]
     if measured:
@@ -204,7 +225,7 @@ def predict_tracks(model, inputs, *, limit: int = 0, resize: bool = False) -> Pr
         raise CapError("no frames to predict per episode; pass LeRobot dataset folders")
     log_posts, logits_all, tracks, names, images = [], [], [], [], []
     for i, (source, frames) in enumerate(parts):
-        images.append(fit_size(frames.images, cfg.image_size, resize=resize, source=source))
+        images.append(fit_size(frames.images, cfg.input_size, resize=resize, source=source))
         lp, lg = model.factors(images[-1])
         log_posts.append(lp)
         logits_all.append(lg)

@@ -31,6 +31,11 @@ UNKNOWN_AFFORDANCE = -1.0
 UNKNOWN_CATEGORY = -1
 
 IMAGE = "observation.images.front"
+#: The optional second camera: beside the front one, turned to the approached object's foot
+#: (``sim.fovea``). A model trained on a recording with it takes both views side by side.
+FOVEA = "observation.images.fovea"
+#: The cameras a dataset may hold, in the order the model takes them side by side.
+CAMERAS: tuple[str, ...] = (IMAGE, FOVEA)
 STATE = "observation.state"
 ACTION = "action"
 AFFORDANCE = "affordance"

@@ -24,6 +24,8 @@ RECORDINGS = {
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     # the camera pitched down to keep the approached object's foot in view to about 0.2 m
     "pitch53": ("pitch53", ["--camera_pitch_deg=48,58"], ("default", "new", "many")),
+    # the second camera turned to the approached object's foot (sim.fovea)
+    "fovea": ("fovea", ["--fovea=true"], ("default", "new", "shifted", "many")),
 }
 #: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
@@ -45,6 +47,7 @@ VARIANTS: dict[str, list[str]] = {
     "direct3": [*SHORT, "--model.direct_weight=3"],
     "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
     "pitch53": [],
+    "fovea": [],
     "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
     "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
     "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
@@ -76,6 +79,7 @@ def curve_of(tag: str) -> tuple[str, int] | None:
 LABELS = {
     "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`)",
     "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
+    "fovea": "as `baseline` on recordings with the fovea camera (`sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes), its 64-pixel image beside the front one's and a trunk of its own in the encoder",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
     "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",

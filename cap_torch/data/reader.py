@@ -81,7 +81,7 @@ def load_frames(root: str | Path, repo_id: str | None = None, *, mapped: bool | 
     info = json.loads((root / "meta" / "info.json").read_bytes())
     feats = info["features"]
     keys = _check_files(root, info)
-    shape = tuple(feats[schema.IMAGE]["shape"])
+    shape = input_shape(feats)
     n = int(info["total_frames"])
     if mapped is None:
         mapped = n * int(np.prod(shape)) > MAPPED_ABOVE
@@ -159,11 +159,10 @@ def _check_files(root: Path, info: dict) -> list[str]:
             raise CapError(f"{p} has no column(s) {lost} although meta/info.json lists them; {again}")
         t = _parquet_columns(file, p, again, numeric)
         rows = t.num_rows
-        if schema.IMAGE in keys:
-            image_schema, rows = _check_image_blocks(file, p, where, again, first=n)
-            t_schema = pa.schema([*t.schema, *image_schema])
-        else:
-            t_schema = t.schema
+        t_schema = t.schema
+        for key in (k for k in schema.CAMERAS if k in keys):
+            image_schema, rows = _check_image_blocks(file, p, where, again, first=n, key=key)
+            t_schema = pa.schema([*t_schema, *image_schema])
         if first is None:
             first = t_schema
         elif not t_schema.equals(first):
@@ -212,8 +211,8 @@ def _parquet_columns(file, path: Path, fix: str, columns: Sequence[str]):
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
 
 
-def _check_image_blocks(file, path: Path, where: str, fix: str, first: int) -> tuple[list, int]:
-    """Read the image column of the opened parquet ``file`` (read from ``path``)
+def _check_image_blocks(file, path: Path, where: str, fix: str, first: int, key: str = schema.IMAGE) -> tuple[list, int]:
+    """Read the image column ``key`` of the opened parquet ``file`` (read from ``path``)
     :data:`~cap_torch.data.mapped.BLOCK` rows at a time and check every frame's PNG is embedded
     (:func:`_embedded_images`); return the column's field and the row count. The images are not
     decoded here."""
@@ -221,12 +220,12 @@ def _check_image_blocks(file, path: Path, where: str, fix: str, first: int) -> t
 
     rows = 0
     try:
-        for batch in file.iter_batches(batch_size=BLOCK, columns=[schema.IMAGE]):
-            _embedded_images(pa.chunked_array([batch.column(0)]), where, first=first + rows)
+        for batch in file.iter_batches(batch_size=BLOCK, columns=[key]):
+            _embedded_images(pa.chunked_array([batch.column(0)]), where, first=first + rows, key=key)
             rows += batch.num_rows
     except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError) as exc:
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
-    return [file.schema_arrow.field(schema.IMAGE)], rows
+    return [file.schema_arrow.field(key)], rows
 
 
 def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categories: Sequence[str]) -> str | None:
@@ -285,21 +284,39 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
             cols = {k: np.asarray(table[k]).astype(feats[k]["dtype"]).reshape(n, *feats[k]["shape"]) for k in numeric}
             if images == "skip":
                 return cols, None
-            raw = hf.select_columns([schema.IMAGE]).cast_column(schema.IMAGE, datasets.Image(decode=False)).with_format(None)
-            shape = tuple(feats[schema.IMAGE]["shape"])
+            cams = [k for k in schema.CAMERAS if k in feats]
+            raw = hf.select_columns(cams)
+            for key in cams:
+                raw = raw.cast_column(key, datasets.Image(decode=False))
+            raw = raw.with_format(None)
+
+            def decode(lo: int, hi: int) -> np.ndarray:  # the cameras' frames lo..hi side by side (F, H, W * cameras, 3)
+                part = raw[lo:hi]
+                views = [_decode_pngs(_png_bytes(part[k]), tuple(feats[k]["shape"]), where, first=lo) for k in cams]
+                return views[0] if len(views) == 1 else np.concatenate(views, axis=2)
+
             if images != "memory":
-                blocks = ((i, _decode_pngs(_png_bytes(raw[i : i + BLOCK][schema.IMAGE]), shape, where, first=i))
-                          for i in range(0, n, BLOCK))
-                decode_into_file(Path(images), n, shape, blocks)
+                decode_into_file(Path(images), n, input_shape(feats), ((i, decode(i, i + BLOCK)) for i in range(0, n, BLOCK)))
                 return cols, None
-            pngs = _png_bytes(raw[:][schema.IMAGE])
+            decoded = decode(0, n)
     except CapError:
         raise
     except Exception as exc:  # noqa: BLE001 - lerobot raises many types for a dataset it cannot open
         raise CapError(f"lerobot could not open the dataset at {root}: {brief(exc, 200)}") from None
     finally:
         datasets.logging.set_verbosity(verbosity)
-    return cols, _decode_pngs(pngs, shape, where)
+    return cols, decoded
+
+
+def input_shape(feats: Mapping) -> tuple[int, int, int]:
+    """``(H, W, 3)`` of a frame as the model takes it: the front image, and beside it (along the
+    width) the fovea's, when the dataset has that camera (:data:`schema.CAMERAS`)."""
+    shapes = [tuple(feats[k]["shape"]) for k in schema.CAMERAS if k in feats]
+    if any(s != shapes[0] for s in shapes):
+        raise CapError(f"the dataset's cameras {[k for k in schema.CAMERAS if k in feats]} have images of shapes {shapes}; "
+                       "they must be of one size: record it again")
+    h, w, c = shapes[0]
+    return h, w * len(shapes), c
 
 
 def _png_bytes(items) -> list[bytes | None]:
@@ -313,14 +330,14 @@ def _names(spec: Mapping, default: Sequence[str], where: str) -> list[str]:
     return names
 
 
-def _embedded_images(column, where: str, first: int = 0):
+def _embedded_images(column, where: str, first: int = 0, key: str = schema.IMAGE):
     """The ``bytes`` field of a parquet column of PNG structs (``{bytes, path}``), every frame's
     present (errors count frames from ``first``)."""
     import pyarrow as pa
 
     col = column.combine_chunks()
     if not pa.types.is_struct(col.type) or col.type.get_field_index("bytes") < 0:
-        raise CapError(f"{where}: column {schema.IMAGE!r} is {col.type}, not embedded images")
+        raise CapError(f"{where}: column {key!r} is {col.type}, not embedded images")
     data = col.field("bytes")
     if data.null_count or col.null_count:
         i = int(np.flatnonzero(np.asarray(data.is_null().to_numpy(zero_copy_only=False)) | np.asarray(col.is_null().to_numpy(zero_copy_only=False)))[0])

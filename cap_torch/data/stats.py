@@ -89,5 +89,6 @@ def exact_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
             ep_stats = compute_episode_stats({k: v[sel] for k, v in cols.items()}, numeric)
             stats = aggregate_stats([stats, ep_stats]) if stats is not None else ep_stats
     stats = dict(stats or {})
-    stats[schema.IMAGE] = _image_stats(_decode_images(table.column(schema.IMAGE), tuple(feats[schema.IMAGE]["shape"]), f"dataset at {root}"))
+    for key in (k for k in schema.CAMERAS if k in feats):
+        stats[key] = _image_stats(_decode_images(table.column(key), tuple(feats[key]["shape"]), f"dataset at {root}"))
     return stats

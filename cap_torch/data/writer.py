@@ -34,10 +34,11 @@ from cap_torch.errors import CapError
 
 
 def lerobot_features(
-    image_size: int, property_features: Mapping[str, Mapping] | None = None, *, continuous: bool = False
+    image_size: int, property_features: Mapping[str, Mapping] | None = None, *, continuous: bool = False, fovea: bool = False
 ) -> dict[str, dict]:
     """The LeRobot ``features`` dict of a cap_torch dataset (names are part of the API);
-    ``continuous`` adds the optional continuous affordances (:data:`schema.CONTINUOUS_FEATURES`)."""
+    ``continuous`` adds the optional continuous affordances (:data:`schema.CONTINUOUS_FEATURES`),
+    ``fovea`` the second camera (:data:`schema.FOVEA`, the front image's size)."""
     k = len(schema.AFFORDANCES)
     feats: dict[str, dict] = {
         schema.IMAGE: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
@@ -50,6 +51,8 @@ def lerobot_features(
         schema.GT_CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(schema.CATEGORIES)},
         schema.GT_OBJECT_ID: {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if fovea:
+        feats[schema.FOVEA] = dict(feats[schema.IMAGE])
     if continuous:
         c = list(schema.CONTINUOUS)
         feats[schema.CONTINUOUS_VALUE] = {"dtype": "float32", "shape": (len(c),), "names": c}
@@ -79,6 +82,7 @@ class DatasetWriter:
         image_size: int,
         property_features: Mapping[str, Mapping] | None = None,
         continuous: bool = False,
+        fovea: bool = False,
         repo_id: str | None = None,
         overwrite: bool = False,
         robot_type: str = "cap_torch_office_robot",
@@ -98,7 +102,7 @@ class DatasetWriter:
         self.work = self.root.with_name(f".{self.root.name}.partial")
         self.repo_id = repo_id or f"cap_torch/{self.root.name}"
         self.image_size = image_size
-        self.features = lerobot_features(image_size, property_features, continuous=continuous)
+        self.features = lerobot_features(image_size, property_features, continuous=continuous, fovea=fovea)
         with self._writing():
             recover_swap(self.root)
             if self.work.exists():
@@ -112,7 +116,8 @@ class DatasetWriter:
                 robot_type=robot_type,
                 use_videos=False,
             )
-        self._all_images: list[np.ndarray] = []
+        # every frame's image of each camera, for the statistics over all pixels
+        self._all_images: dict[str, list[np.ndarray]] = {k: [] for k, v in self.features.items() if v["dtype"] == "image"}
         self.n_frames = 0
         self.n_episodes = 0
 
@@ -133,12 +138,12 @@ class DatasetWriter:
                             f"{key} must be uint8 {(self.image_size, self.image_size, 3)}, got "
                             f"{img.dtype} {img.shape}"
                         )
-                    self._all_images.append(img)
+                    self._all_images[key].append(img)
                     row[key] = img
                 else:
                     row[key] = np.asarray(value, dtype=spec["dtype"]).reshape(spec["shape"])
             self._dataset.add_frame(row)
-        with self._writing(), warnings.catch_warnings(), lerobot_shim.faster_save_episode(self._all_images[-len(frames) :]):
+        with self._writing(), warnings.catch_warnings(), lerobot_shim.faster_save_episode({k: v[-len(frames) :] for k, v in self._all_images.items()}):
             # lerobot's histogram of the bool mask casts to uint8 and says so on every episode
             warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
             self._dataset.save_episode()
@@ -173,7 +178,8 @@ class DatasetWriter:
         # the PNGs lerobot wrote while recording are embedded in the parquet files by now
         shutil.rmtree(self.work / "images", ignore_errors=True)
         stats = dict(self._dataset.meta.stats or {})
-        stats[schema.IMAGE] = _image_stats(np.stack(self._all_images))
+        for key, images in self._all_images.items():
+            stats[key] = _image_stats(np.stack(images))
         write_stats(stats, self.work)
         info_path = self.work / "meta" / "info.json"
         info = json.loads(info_path.read_text())

@@ -70,4 +70,4 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, identity
 def first_card(model) -> str:
     c = model.config
     return (f"# cap_torch {c.learner} model\n\nAffordances: {', '.join(c.affordances)}. Categories: {', '.join(c.categories)}. "
-            f"Frames: {c.image_size}x{c.image_size} RGB. Load with `cap_torch.load_pretrained(folder)`.\n\n")
+            f"Frames: {c.input_size[1]}x{c.input_size[0]} RGB{' (front and fovea side by side)' if c.fovea else ''}. Load with `cap_torch.load_pretrained(folder)`.\n\n")

@@ -60,10 +60,12 @@ def read_frames(dataset: str | Path, model):
 
     frames = load_frames(dataset)
     size = model.config.image_size
-    if frames.image_size != (size, size):
+    if frames.image_size != model.config.input_size:
         h, w = frames.image_size
-        raise CapError(f"the frames of {dataset} are {w}x{h} but the model takes {size}x{size}; record the dataset at "
-                       f"image_size={size}")
+        mh, mw = model.config.input_size
+        views = ", with the fovea camera (sim.fovea=true)" if model.config.fovea else ", without the fovea camera"
+        raise CapError(f"the frames of {dataset} are {w}x{h} but the model takes {mw}x{mh}; record the dataset at "
+                       f"image_size={size}{views}")
     return frames
 
 

@@ -23,36 +23,8 @@ from cap_torch.models.affordance_heads import ChainHeads, FullHeads, SeparateDPH
 from cap_torch.models.category_head import MixtureCategoryHead
 from cap_torch.models.config import ModelConfig
 from cap_torch.models.encoder import Encoder
+from cap_torch.models.frames import to_pixels
 from cap_torch.models.new_affordance import clipped_rate, fit_logistic
-
-
-def to_pixels(images, image_size: int) -> torch.Tensor:
-    """Frames as float ``(B, 3, H, W)`` in [0, 1], checked.
-
-    Accepts uint8 arrays or tensors ``(B, H, W, 3)`` (or one frame ``(H, W, 3)``), and float
-    tensors or arrays ``(B, 3, H, W)`` already in [0, 1].
-    """
-    x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else torch.as_tensor(images)
-    if x.dtype == torch.uint8:
-        if x.ndim == 3:
-            x = x.unsqueeze(0)
-        if x.ndim != 4 or x.shape[-1] != 3:
-            raise CapError(f"uint8 images must be (B, H, W, 3) RGB, got shape {tuple(x.shape)}")
-        x = x.permute(0, 3, 1, 2).float().div_(255.0)
-    elif torch.is_floating_point(x):
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise CapError(f"float images must be (B, 3, H, W) in [0, 1], got shape {tuple(x.shape)}")
-        x = x.float()
-        if not torch.isfinite(x).all():
-            raise CapError("the image batch contains NaN or infinite pixels; check the frames before predicting")
-    else:
-        raise CapError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {x.dtype}")
-    if tuple(x.shape[2:]) != (image_size, image_size):
-        raise CapError(
-            f"images are {x.shape[2]}x{x.shape[3]} but the model takes {image_size}x{image_size}; "
-            f"resize them (python -m cap_torch.predict --resize) or train with --model.image_size={x.shape[2]}"
-        )
-    return x
 
 
 def loss_frames(config: ModelConfig, affordance_mask: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
@@ -83,10 +55,10 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, fovea=c.fovea) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, fovea=c.fovea)
             n, g = c.n_categories, c.grown_affordances
             self.heads = ChainHeads(n, k - g) if c.learner == "ca_chain" else FullHeads(n, k - g, d)
         # affordances added after training (add_affordance): a head each, so that the trained
@@ -193,7 +165,7 @@ class CAPModel(nn.Module):
     # -- arrays in, CPU tensors out (inference API) ----------------------------------------------
 
     def _batched(self, images, fn, batch_size: int):
-        size = self.config.image_size
+        size = self.config.input_size
         if not isinstance(images, (np.ndarray, torch.Tensor, MappedImages)):
             images = np.asarray(images)
         if images.ndim == 3 and images.dtype in (np.uint8, torch.uint8):

@@ -63,6 +63,9 @@ class ModelConfig:
     image_size: int = 64
     """Height and width of the square RGB frames the model takes; other sizes are refused.
     0 = the training dataset's size (resolved by ``fit``; a saved model always has a number)."""
+    fovea: bool = False
+    """The frames hold the fovea camera's image beside the front one's (``sim.fovea``), ``(H, 2H, 3)``:
+    each view has a trunk of its own in the encoder. Set by ``fit`` from the training frames."""
     channels: tuple[int, ...] = (16, 32, 64, 64)
     """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
     blocks_per_stage: int = 1
@@ -108,6 +111,8 @@ class ModelConfig:
             raise ConfigError(f"model.affordances={list(self.affordances)} has a duplicate name")
         if not self.categories or len(set(self.categories)) != len(self.categories):
             raise ConfigError(f"model.categories={list(self.categories)} must be non-empty and distinct")
+        if not isinstance(self.fovea, bool):
+            raise ConfigError(f"model.fovea={self.fovea!r} must be true or false")
         if self.image_size != 0:  # 0 is resolved from the data by fit()
             check_count("model", "image_size", self.image_size, 8, 512, "(or 0: match the dataset)")
         if not self.channels or any(isinstance(c, bool) or not isinstance(c, int) or c <= 0 for c in self.channels):
@@ -132,6 +137,11 @@ class ModelConfig:
         if not 0 <= self.grown_affordances < len(self.affordances) or (self.grown_affordances and separate):
             raise ConfigError(f"model.grown_affordances={self.grown_affordances!r} must be 0, or fewer than the "
                               f"{len(self.affordances)} affordances on a model with one shared encoder")
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """``(H, W)`` of the frames the model takes: the fovea's image beside the front one's."""
+        return self.image_size, self.image_size * (2 if self.fovea else 1)
 
     @property
     def n_affordances(self) -> int:

@@ -24,29 +24,49 @@ class Encoder(nn.Module):
     """Stride-2 conv stages, global average pooling and a linear map to ``embed_dim``.
 
     Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks.
-    Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``.
+    Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``. With
+    ``fovea`` the frames are ``(B, 3, H, 2H)``, the front view and the fovea's side by side:
+    each view goes through a trunk of its own (``features``, ``fovea_features``) and the
+    linear map takes both pooled outputs.
     """
 
-    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1) -> None:
+    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, fovea: bool = False) -> None:
         super().__init__()
         self.stage_channels = tuple(channels)
-        layers: list[nn.Module] = []
-        c_in = 3
-        for c_out in channels:
-            layers.append(Conv2dNormActivation(c_in, c_out, kernel_size=3, stride=2))
-            for _ in range(blocks_per_stage):
-                layers.append(Conv2dNormActivation(c_out, c_out, kernel_size=3, stride=1))
-            c_in = c_out
-        self.features = nn.Sequential(*layers)
-        self.proj = nn.Linear(c_in, embed_dim)
+        self.features = _trunk(channels, blocks_per_stage)
+        self.fovea_features = _trunk(channels, blocks_per_stage) if fovea else None
+        self.proj = nn.Linear(channels[-1] * (2 if fovea else 1), embed_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.pooled(pixels))  # (B, D)
+
+    def views(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The front view and, with a fovea, the fovea's, of centred frames ``x (B, 3, H, W)``."""
+        if self.fovea_features is None:
+            return (x,)
+        return tuple(x.split(x.shape[2], dim=3))
+
+    def pooled(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The last stage's mean-pooled activations ``(B, C)``, the views' side by side ``(B, 2C)``."""
         # channels-last activations make the CPU convolutions about 15-20% faster
         x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
-        if CHANNELS_LAST:
-            x = x.contiguous(memory_format=torch.channels_last)
-        x = self.features(x)  # (B, C, H', W')
-        return self.proj(x.mean(dim=(2, 3)))  # (B, D)
+        out = []
+        for view, trunk in zip(self.views(x), (self.features, self.fovea_features), strict=False):
+            if CHANNELS_LAST:
+                view = view.contiguous(memory_format=torch.channels_last)
+            out.append(trunk(view).mean(dim=(2, 3)))  # (B, C)
+        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
+
+
+def _trunk(channels: tuple[int, ...], blocks_per_stage: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    c_in = 3
+    for c_out in channels:
+        layers.append(Conv2dNormActivation(c_in, c_out, kernel_size=3, stride=2))
+        for _ in range(blocks_per_stage):
+            layers.append(Conv2dNormActivation(c_out, c_out, kernel_size=3, stride=1))
+        c_in = c_out
+    return nn.Sequential(*layers)
 
 
 def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
@@ -81,6 +101,8 @@ def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dic
 def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor]) -> torch.Tensor:
     """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1]."""
     b, _, h, w = pixels.shape
+    if w == 2 * h:  # the front and the fovea views: each changed alike, within its own frame
+        return torch.cat([apply_augment(v, cfg, draws) for v in pixels.split(h, dim=3)], dim=3)
     dev = pixels.device
     out = pixels
     if cfg.flip:

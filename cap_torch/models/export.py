@@ -35,9 +35,9 @@ def export_onnx(model, path: str | Path, *, opset: int = 17, check: bool = True,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    size = model.config.image_size
+    h, w = model.config.input_size
     model = copy.deepcopy(model).cpu().eval()  # the caller's model keeps its device and mode
-    example = torch.zeros(2, size, size, 3, dtype=torch.uint8)
+    example = torch.zeros(2, h, w, 3, dtype=torch.uint8)
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")  # the TorchScript exporter announces its deprecation
@@ -53,7 +53,7 @@ def export_onnx(model, path: str | Path, *, opset: int = 17, check: bool = True,
             )
         if check:
             rng = np.random.default_rng(0)
-            check_onnx(model, tmp, rng.integers(0, 256, (5, size, size, 3), dtype=np.uint8), atol=atol)
+            check_onnx(model, tmp, rng.integers(0, 256, (5, h, w, 3), dtype=np.uint8), atol=atol)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

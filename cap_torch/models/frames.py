@@ -1,6 +1,7 @@
 """The tensors a fit trains on: :class:`FrameTensors`, picked out of a dataset's
 :class:`~cap_torch.data.Frames` in the model's column and category order by :func:`frame_tensors`,
-with every label checked against its domain."""
+with every label checked against its domain, and :func:`to_pixels`, the check and conversion of
+frames the inference API is given."""
 
 from __future__ import annotations
 
@@ -69,11 +70,12 @@ def _check_labels(frames, cols, aff, mask, gt) -> None:
 def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     """Pick the model's affordance columns and category slots out of ``frames``, checked."""
     imgs = frames.images if isinstance(frames.images, MappedImages) else np.asarray(frames.images)
-    if imgs.ndim != 4 or imgs.shape[1:] != (cfg.image_size, cfg.image_size, 3) or imgs.dtype != np.uint8:
+    if imgs.ndim != 4 or imgs.shape[1:] != (*cfg.input_size, 3) or imgs.dtype != np.uint8:
+        views = "front and fovea images side by side" if cfg.fovea else "front images"
         raise CapError(
             f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
-            f"({cfg.image_size}, {cfg.image_size}, 3); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
-            "or record the dataset at that size"
+            f"{(*cfg.input_size, 3)} ({views}); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
+            "or record the dataset at that size, with the model's cameras (sim.fovea)"
         )
     names = list(frames.affordance_names)
     missing = [a for a in cfg.affordances if a not in names]
@@ -97,3 +99,35 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
         gt_category=torch.from_numpy(cmap[np.asarray(frames.gt_category, dtype=np.int64)]),
         track=torch.from_numpy(np.asarray(frames.episode, dtype=np.int64)),
     )
+
+
+def to_pixels(images, image_size: int | tuple[int, int]) -> torch.Tensor:
+    """Frames as float ``(B, 3, H, W)`` in [0, 1], checked against ``image_size`` (a side, or
+    ``(H, W)``: a fovea model's frames are twice as wide, :attr:`ModelConfig.input_size`).
+
+    Accepts uint8 arrays or tensors ``(B, H, W, 3)`` (or one frame ``(H, W, 3)``), and float
+    tensors or arrays ``(B, 3, H, W)`` already in [0, 1].
+    """
+    x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else torch.as_tensor(images)
+    if x.dtype == torch.uint8:
+        if x.ndim == 3:
+            x = x.unsqueeze(0)
+        if x.ndim != 4 or x.shape[-1] != 3:
+            raise CapError(f"uint8 images must be (B, H, W, 3) RGB, got shape {tuple(x.shape)}")
+        x = x.permute(0, 3, 1, 2).float().div_(255.0)
+    elif torch.is_floating_point(x):
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise CapError(f"float images must be (B, 3, H, W) in [0, 1], got shape {tuple(x.shape)}")
+        x = x.float()
+        if not torch.isfinite(x).all():
+            raise CapError("the image batch contains NaN or infinite pixels; check the frames before predicting")
+    else:
+        raise CapError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {x.dtype}")
+    h, w = (image_size, image_size) if isinstance(image_size, int) else image_size
+    if tuple(x.shape[2:]) != (h, w):
+        views = " (the front and the fovea images side by side)" if w == 2 * h else ""
+        raise CapError(
+            f"images are {x.shape[2]}x{x.shape[3]} but the model takes {h}x{w}{views}; "
+            f"resize them (python -m cap_torch.predict --resize) or train with --model.image_size={x.shape[2]}"
+        )
+    return x

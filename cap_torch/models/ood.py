@@ -32,7 +32,8 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
     of ``encoder``: ``(B, 3 + sum(channels))``. With ``with_z``, also the embedding z ``(B, D)``
     the encoder's forward gives, from the same activations."""
-    x = (pixels - 0.5) / 0.25  # as Encoder.forward
+    views = encoder.views((pixels - 0.5) / 0.25)  # as Encoder.forward
+    x = views[0]  # the front view's: a fovea model's fovea adds to z only
     pooled = [high_pass_energy(x)]
     blocks = list(encoder.features)
     per_stage = len(blocks) // len(encoder.stage_channels)
@@ -43,7 +44,8 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     feats = torch.cat(pooled, dim=1)  # (B, F)
     if not with_z:
         return feats
-    return feats, encoder.proj(pooled[-1])  # as Encoder.forward
+    last = pooled[-1] if len(views) == 1 else torch.cat([pooled[-1], encoder.fovea_features(views[1]).mean(dim=(2, 3))], dim=1)
+    return feats, encoder.proj(last)  # as Encoder.forward
 
 
 class Moments:

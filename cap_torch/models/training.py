@@ -74,6 +74,14 @@ def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainC
     return out
 
 
+def resolve_input(model_cfg: ModelConfig, images) -> ModelConfig:
+    """``model_cfg`` with the frames' size where it says 0 (match the dataset), and the fovea
+    set from them: frames ``(F, H, 2H, 3)`` hold the fovea's view beside the front one's."""
+    if model_cfg.image_size == 0:
+        model_cfg = dataclasses.replace(model_cfg, image_size=int(images.shape[1]))
+    return dataclasses.replace(model_cfg, fovea=tuple(images.shape[1:3]) == (model_cfg.image_size, 2 * model_cfg.image_size))
+
+
 def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_size: int = 512) -> metrics.Evaluation:
     """Section 6.2's figures through :func:`cap_torch.metrics.evaluate`.
 
@@ -353,8 +361,7 @@ def fit(
     if train_cfg.num_threads:
         torch.set_num_threads(train_cfg.num_threads)
     device = select_device(train_cfg.device, world)
-    if model_cfg.image_size == 0:
-        model_cfg = dataclasses.replace(model_cfg, image_size=int(train.images.shape[1]))
+    model_cfg = resolve_input(model_cfg, train.images)
     frames = training_data(train, val, model_cfg, train_cfg, device, world)
     select_by = SelectBy(train_cfg.select_by if frames.vdata is not None or train_cfg.select_by != "val" else "train")
     last = Path(checkpoint_dir) / "last" if checkpoint_dir is not None else None

@@ -110,6 +110,12 @@ class SimConfig:
     camera_noise_std: float = 4.0
     """Standard deviation of the Gaussian pixel noise added to every frame (0..255 scale)."""
 
+    fovea: bool = False
+    """A second camera at the front one's place, turned to the approached object's foot each
+    frame, its field of view fitted to the object's footprint (``observation.images.fovea``, the
+    same size as the front image): the foot, where the cues of the exceptions sit (a bolted
+    box's brackets, a chair's legs or casters), fills its image at every distance."""
+
     start_distance: tuple[float, float] = (2.0, 3.0)
     """Range of the robot's starting distance from the experiment spot (m)."""
 
@@ -180,6 +186,8 @@ class SimConfig:
         if self.chunk_episodes < 1:
             raise ConfigError(f"sim.chunk_episodes={self.chunk_episodes!r} must be at least 1")
         self.ranges = check_ranges(self.ranges)
+        if not isinstance(self.fovea, bool):
+            raise ConfigError(f"sim.fovea={self.fovea!r} must be true or false")
         if self.appearance not in APPEARANCES:
             raise ConfigError(f"sim.appearance={self.appearance!r} is unknown; choose from {list(APPEARANCES)}")
 

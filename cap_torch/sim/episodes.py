@@ -90,10 +90,16 @@ class Episode:
 class _Camera:
     """Takes frames: renders, adds noise, remembers pose and action."""
 
-    def __init__(self, world: World, renderer: OffscreenRenderer, rng: np.random.Generator, noise: float, timing: Timing):
+    def __init__(self, world: World, renderer: OffscreenRenderer, rng: np.random.Generator, noise: float, timing: Timing,
+                 foot_radius: float = 0.0):
         self.world, self.renderer, self.rng, self.noise, self.timing = world, renderer, rng, noise, timing
         renderer.set_model(world.model, "front")
+        # sim.fovea: the camera turned to the object's foot and the radius (m) its view must cover
+        self.fovea_id, self.foot_radius = renderer.camera_id("fovea"), foot_radius
+        # the fovea's pixel noise from a stream of its own: the episode's draws stay those of a recording without it
+        self.fovea_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if self.fovea_id >= 0 else None
         self.images: list[np.ndarray] = []
+        self.fovea: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.actions: list[tuple[float, float]] = []
         self.visible: list[float] = []
@@ -101,14 +107,27 @@ class _Camera:
 
     def __call__(self, world: World, action: tuple[float, float]) -> None:
         t0 = time.perf_counter()
-        img = self.renderer.render(world.data)  # (H, W, 3) uint8
-        if self.noise > 0:
-            img = np.clip(img + self.rng.normal(0.0, self.noise, img.shape), 0, 255).astype(np.uint8)
+        img = self._noisy(self.renderer.render(world.data))  # (H, W, 3) uint8
         self.visible.append(self.renderer.visible_fraction(world.object_geoms))
+        if self.fovea_id >= 0:
+            self.fovea.append(self._noisy(self._render_fovea(world), self.fovea_rng))
         self.timing.rendering += time.perf_counter() - t0
         self.images.append(img)
         self.states.append(world.state())
         self.actions.append(action)
+
+    def _noisy(self, img: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        if self.noise <= 0:
+            return img
+        return np.clip(img + (rng or self.rng).normal(0.0, self.noise, img.shape), 0, 255).astype(np.uint8)
+
+    def _render_fovea(self, world: World) -> np.ndarray:
+        """The fovea's frame: its vertical field of view spans the foot's circle of
+        ``foot_radius`` around the target's origin as seen from the camera, 5-120 degrees."""
+        data, cam = world.data, self.fovea_id
+        dist = float(np.linalg.norm(data.cam_xpos[cam] - data.xpos[world.target_body]))
+        world.model.cam_fovy[cam] = float(np.clip(2 * math.degrees(math.atan2(self.foot_radius, dist)), 5.0, 120.0))
+        return self.renderer.render(data, camera=cam)
 
     def _frame_times(self, duration: float, fps: float) -> list[float]:
         """Times within a motion segment of ``duration`` s at which frames fall (clock runs on)."""
@@ -209,7 +228,8 @@ def run_episode(
     t0 = time.perf_counter()
     scene = build_scene(obj, rng, cfg)
     world = World(scene, fps=cfg.fps)
-    cam = _Camera(world, renderer, rng, cfg.camera_noise_std, timing)
+    # the fovea covers the footprint's circumscribed circle and a 10 cm margin
+    cam = _Camera(world, renderer, rng, cfg.camera_noise_std, timing, foot_radius=0.5 * math.hypot(obj.width, obj.depth) + 0.1)
     timing.scene += time.perf_counter() - t0
     measured = choose_measured(rng, cfg)
     strong = bool(rng.uniform() < cfg.strong_fraction)
@@ -285,6 +305,7 @@ def _frame_records(cam: _Camera, obj: Instance, values: np.ndarray, mask: np.nda
         frames.append(
             {
                 schema.IMAGE: img,
+                **({schema.FOVEA: cam.fovea[i]} if cam.fovea else {}),
                 schema.STATE: cam.states[i],
                 schema.ACTION: np.asarray(cam.actions[i], dtype=np.float32),
                 schema.AFFORDANCE: values[i],

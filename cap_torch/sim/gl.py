@@ -120,9 +120,20 @@ class OffscreenRenderer:
             raise ValueError(f"model has no camera {camera!r}")
         self._camera.fixedcamid = cam
 
-    def render(self, data) -> np.ndarray:
-        """(H, W, 3) uint8 image of ``data`` seen from the camera."""
+    def camera_id(self, name: str) -> int:
+        """The id of the current model's camera ``name``, -1 when it has none."""
+        return int(self._mj.mj_name2id(self._model, self._mj.mjtObj.mjOBJ_CAMERA.value, name))
+
+    def render(self, data, camera: int | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 image of ``data`` seen from the camera of :meth:`set_model`, or from
+        the model's camera of id ``camera``; :meth:`visible_fraction` counts the last render."""
         mj = self._mj
+        if camera is not None:
+            fixed, self._camera.fixedcamid = self._camera.fixedcamid, camera
+            try:
+                return self.render(data)
+            finally:
+                self._camera.fixedcamid = fixed
         mj.mjv_updateScene(self._model, data, self._option, None, self._camera, mj.mjtCatBit.mjCAT_ALL.value, self._scene)
         mj.mjr_render(self._rect, self._scene, self._ctx)
         out = np.empty((self.height, self.width, 3), dtype=np.uint8)

@@ -311,6 +311,15 @@ class _View:
         return cls(pitch, fovy, (amb,) * 3, (head,) * 3, ldir, tint)
 
 
+def _fovea_camera(robot: Robot, cfg: SimConfig) -> str:
+    """The ``sim.fovea`` camera: at the front camera's place, always turned to the target body's
+    origin (its foot, on the floor); its field of view is set per frame (``episodes._Camera``)."""
+    if not cfg.fovea:
+        return ""
+    return (f'<camera name="fovea" mode="targetbody" target="target" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" '
+            'fovy="45"/>\n')
+
+
 def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View, assets: str, room: list[str],
           body: list[str], cx: float, free: bool, look: Look) -> str:
     """The scene's MJCF text from its drawn parts (no draws here)."""
@@ -338,7 +347,7 @@ def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
 <geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="{_rgba(look.paint((0.2, 0.2, 0.22)))}"/>
 <camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
-</body>
+{_fovea_camera(robot, cfg)}</body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
 <geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="{_rgba(look.paint((0.95, 0.95, 0.95)))}" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
 </body>
