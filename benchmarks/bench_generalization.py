@@ -60,7 +60,7 @@ import torch  # noqa: E402
 from generalization.pools import ensemble, split_ensemble  # noqa: E402
 from generalization.recipes import CURVE_VARIANT, CURVE_VARIANTS, LABELS, ROOT, VARIANTS  # noqa: E402
 from generalization.report import _get, load_cache, report, table  # noqa: E402
-from generalization.runs import rescore, run_job  # noqa: E402
+from generalization.runs import refit_ood, rescore, run_job  # noqa: E402
 
 from cap_torch import executors  # noqa: E402
 
@@ -82,6 +82,7 @@ def main() -> None:
     ap.add_argument("--report", action="store_true", help="only write the report from the cache")
     ap.add_argument("--no-report", action="store_true", help="train and score only (several benchmark processes at once)")
     ap.add_argument("--rescore", action="store_true", help="add the rule-breaking and unflagged-frame figures to cached runs from their kept models")
+    ap.add_argument("--refit-ood", action="store_true", help="refit the kept models' feature-density flag and score it again")
     ap.add_argument("--ensemble", action="store_true",
                     help="pool the kept models of --seeds of each --variants and --learners (no training)")
     ap.add_argument("--split-ensemble", action="store_true",
@@ -89,6 +90,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.refit_ood:
+        refit_ood(args.variants, args.learners, args.seeds, args.config)
+        return
     if args.rescore:
         rescore(args.variants, args.learners, args.seeds, args.config)
     elif args.split_ensemble:

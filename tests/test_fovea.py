@@ -17,7 +17,7 @@ from cap_torch.models.config import AugmentConfig
 from cap_torch.models.encoder import Encoder, apply_augment
 from cap_torch.models.export import export_onnx
 from cap_torch.models.frames import frame_tensors, to_pixels
-from cap_torch.models.ood import stage_features
+from cap_torch.models.ood import feature_count, stage_features
 from cap_torch.models.synthetic import synthetic_frames
 from cap_torch.models.training import score
 from cap_torch.prediction import fit_size
@@ -110,10 +110,12 @@ def test_the_fovea_trunk_takes_the_right_half_and_z_is_both_trunks_pooled():
         torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)
         feats, z = stage_features(enc, x, with_z=True)
         torch.testing.assert_close(z, want, atol=1e-5, rtol=1e-5)
-        assert feats.shape == (3, 3 + 4 + 8)
+        assert feats.shape == (3, feature_count(ModelConfig(channels=(4, 8), fovea=True))) == (3, 2 * (3 + 4 + 8))  # both views' stages
         y = x.clone()
         y[..., 16:] = torch.rand(3, 3, 16, 16)  # another fovea image: only the fovea's half of the pooled output moves
         assert torch.equal(enc.pooled(x)[:, :8], enc.pooled(y)[:, :8]) and not torch.equal(enc.pooled(x)[:, 8:], enc.pooled(y)[:, 8:])
+        moved = stage_features(enc, y)
+        assert torch.equal(moved[:, :15], feats[:, :15]) and not torch.equal(moved[:, 15:], feats[:, 15:])
 
 
 def test_augmentation_changes_each_view_within_its_own_frame():

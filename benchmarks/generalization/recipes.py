@@ -19,14 +19,19 @@ RECORDINGS = {
     "many": ("datasets/many_objects", 2, 1400, []),
 }
 #: Variants trained and scored on recordings of another recipe (the same seeds, so the same objects
-#: and episodes): folder suffix, sim overrides, and the recordings they apply to (``shifted`` sets
-#: its own camera, so a camera variant shares it).
+#: and episodes): folder suffix ("" = the preset's own folder), sim overrides, and the recordings they
+#: apply to (``shifted`` sets its own camera, so a camera variant shares it). The preset records the
+#: fovea camera (``sim.fovea``); a variant not listed here was measured before it, on the front
+#: camera alone (:data:`FRONT`).
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     # the camera pitched down to keep the approached object's foot in view to about 0.2 m
-    "pitch53": ("pitch53", ["--camera_pitch_deg=48,58"], ("default", "new", "many")),
-    # the second camera turned to the approached object's foot (sim.fovea)
-    "fovea": ("fovea", ["--fovea=true"], ("default", "new", "shifted", "many")),
+    "pitch53": ("pitch53", ["--fovea=false", "--camera_pitch_deg=48,58"], ("default", "new", "many")),
+    # the second camera turned to the approached object's foot: the preset's recordings
+    "fovea": ("", [], ()),
+    "fovea1200": ("", [], ()),
 }
+#: The recipe of the variants measured before the fovea camera: the front camera alone.
+FRONT = ("front", ["--fovea=false"], ("default", "new", "shifted", "many"))
 #: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
 #: The default's length before it became 2,400 steps; the rows measured then carry it.
@@ -38,16 +43,17 @@ MEMBER_SEED = {"member1": 1000, "member2": 2000}
 #: Rows measured before the direct term and the value weights became the default carry PLAIN;
 #: rows measured before the default became 2,400 steps carry SHORT.
 VARIANTS: dict[str, list[str]] = {
-    "baseline": [],
-    **{name: [] for name in MEMBER_SEED},
+    "baseline": ["--fit.steps=2400"],
+    **{name: ["--fit.steps=2400"] for name in MEMBER_SEED},
     "steps1200": SHORT,
     "plain": [*SHORT, *PLAIN],
     "no_balance": [*SHORT, "--fit.balance=0"],
     "no_direct": [*SHORT, "--model.direct_weight=0"],
     "direct3": [*SHORT, "--model.direct_weight=3"],
     "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
-    "pitch53": [],
-    "fovea": [],
+    "pitch53": ["--fit.steps=2400"],
+    "fovea": ["--fit.steps=2400"],
+    "fovea1200": [],
     "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
     "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
     "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
@@ -77,10 +83,11 @@ def curve_of(tag: str) -> tuple[str, int] | None:
     return (variant, int(n)) if sep and n.isdigit() else None
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "one fit of the default preset (1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps); the main job pools two such fits of CA-full (`member1`)",
+    "baseline": "one fit of the previous default preset, the front camera alone (`sim.fovea=false`; 1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps)",
     "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
+    "fovea1200": "one fit of the default preset: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step); the main job pools two such fits of CA-full",
     "fovea": "as `baseline` on recordings with the fovea camera (`sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes), its 64-pixel image beside the front one's and a trunk of its own in the encoder",
-    "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the main job's CA-full pool",
+    "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the previous main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
     "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
     "plain": "as `steps1200` without the direct term and the value weights (the plain CA-full CLL, the default before those)",
@@ -107,8 +114,8 @@ def recording(name: str, preset: str = "default", variant: str = "") -> Path:
     """The folder of recording ``name``, recorded first when missing (``variant``: in that
     variant's recipe, :data:`RECIPES`, instead of the preset's)."""
     folder, seed, episodes, extra = RECORDINGS[name]
-    if variant in RECIPES and name in RECIPES[variant][2]:
-        suffix, sim, _ = RECIPES[variant]
+    suffix, sim, names = RECIPES.get(variant, FRONT)
+    if name in names:
         folder, extra = f"{folder}_{suffix}", [*extra, *sim]
     root = ROOT / folder
     while not (root / "meta" / "info.json").is_file() and (root.parent / f".{root.name}.chunks").is_dir():

@@ -210,3 +210,37 @@ def rescore(variants, learners, seeds, preset: str) -> None:
                 result["affordance_correlation"] = float(model.affordance_correlation)
                 write_text_atomic(path, json.dumps(result, indent=1, default=float))
                 print(f"rescored {variant} {learner} seed {seed}", flush=True)
+
+
+def refit_ood(variants, learners, seeds, preset: str) -> None:
+    """Refit the feature-density flag of cached runs' kept models on their training frames (the
+    stage features changed: a fovea model's now hold both views), then score the flag again: its
+    AUROC, the shares flagged and the unflagged-frame error. The rest of each run stays as measured
+    (the flag takes no part in training, calibration or prediction)."""
+    from cap_torch.models import CAPModel, ood, weights
+    from cap_torch.models import checkpoint as ckpt
+
+    cfg = load_config(JobConfig, "train", preset)
+    for variant in variants:
+        for learner in learners:
+            for seed in seeds:
+                path, folder = CACHE / variant / f"{learner}-seed{seed}.json", MODELS / variant / f"{learner}-seed{seed}"
+                if not (path.is_file() and folder.is_dir()):
+                    continue
+                result = json.loads(path.read_text())
+                model_cfg, _ = ckpt.read_config(folder)
+                model = CAPModel(model_cfg)
+                kept = weights.load_tensors(folder / ckpt.WEIGHTS_FILE, "cpu")
+                model.load_state_dict({k: v for k, v in kept.items() if not k.startswith("ood_feature")}, strict=False)
+                model.eval()
+                train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
+                sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+                bs = cfg.fit.eval_batch_size
+                ood.fit_feature_density(model, train.images, quantile=model_cfg.ood_quantile, batch_size=bs)
+                scores = {name: model.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
+                result["ood"]["features"] = metrics.auroc(-scores["shifted"], -scores["new"])
+                result["ood"]["flagged"] = {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in scores.items()}
+                result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+                model.save_pretrained(folder)
+                write_text_atomic(path, json.dumps(result, indent=1, default=float))
+                print(f"refitted the feature density of {variant} {learner} seed {seed}: AUROC {result['ood']['features']:.3f}", flush=True)

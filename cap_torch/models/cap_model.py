@@ -82,7 +82,7 @@ class CAPModel(nn.Module):
         self.register_buffer("affordance_correlation", torch.tensor(1.0))
         self._register_load_state_dict_pre_hook(_fusion_defaults, with_module=True)
         # the feature-density flag (cap_torch.models.ood), fitted by fit() on the training frames
-        f = 3 + sum(c.channels)  # cap_torch.models.ood.stage_features
+        f = ood.feature_count(c)  # cap_torch.models.ood.stage_features
         self.register_buffer("ood_feature_mean", torch.zeros(c.n_categories + c.condition_gaussians, f))
         self.register_buffer("ood_feature_chol", torch.eye(f))
         self.register_buffer("ood_feature_threshold", torch.tensor(float("-inf")))

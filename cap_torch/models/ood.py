@@ -30,22 +30,35 @@ def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
 
 def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
-    of ``encoder``: ``(B, 3 + sum(channels))``. With ``with_z``, also the embedding z ``(B, D)``
+    of ``encoder``: ``(B, 3 + sum(channels))``, and for a fovea encoder those of both views side
+    by side, ``(B, 2 * (3 + sum(channels)))``. With ``with_z``, also the embedding z ``(B, D)``
     the encoder's forward gives, from the same activations."""
-    views = encoder.views((pixels - 0.5) / 0.25)  # as Encoder.forward
-    x = views[0]  # the front view's: a fovea model's fovea adds to z only
+    feats, last = [], []
+    for view, trunk in zip(encoder.views((pixels - 0.5) / 0.25), (encoder.features, encoder.fovea_features), strict=False):
+        pooled = _stages(view, trunk, len(encoder.stage_channels))
+        feats.extend(pooled)
+        last.append(pooled[-1])
+    feats = torch.cat(feats, dim=1)  # (B, F)
+    if not with_z:
+        return feats
+    return feats, encoder.proj(torch.cat(last, dim=1))  # as Encoder.forward
+
+
+def feature_count(cfg) -> int:
+    """How many :func:`stage_features` a model of ``cfg`` (a ``ModelConfig``) has."""
+    return (3 + sum(cfg.channels)) * (2 if cfg.fovea else 1)
+
+
+def _stages(x: torch.Tensor, trunk, n_stages: int) -> list[torch.Tensor]:
+    """High-pass energy ``(B, 3)`` of centred frames ``x`` and the mean of every stage's output."""
     pooled = [high_pass_energy(x)]
-    blocks = list(encoder.features)
-    per_stage = len(blocks) // len(encoder.stage_channels)
+    blocks = list(trunk)
+    per_stage = len(blocks) // n_stages
     for i, block in enumerate(blocks):
         x = block(x)
         if (i + 1) % per_stage == 0:
             pooled.append(x.mean(dim=(2, 3)))  # (B, C_s)
-    feats = torch.cat(pooled, dim=1)  # (B, F)
-    if not with_z:
-        return feats
-    last = pooled[-1] if len(views) == 1 else torch.cat([pooled[-1], encoder.fovea_features(views[1]).mean(dim=(2, 3))], dim=1)
-    return feats, encoder.proj(last)  # as Encoder.forward
+    return pooled
 
 
 class Moments:

@@ -176,6 +176,13 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             "poses, labels, physics), seen in faded, cooler colours on a pale floor under a dim, cold, low light.",
             "",
         ]
+    if cfg.fovea:
+        command += " --fovea=true"
+        look += [
+            f"`{schema.FOVEA}`: a second camera at the front one's place, turned to the approached object's foot each "
+            "frame, its field of view spanning the object's footprint and a 10 cm margin (5-120 degrees).",
+            "",
+        ]
     return "\n".join(
         [
             f"# cap_torch/{name}",
