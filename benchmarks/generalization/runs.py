@@ -174,6 +174,17 @@ def run_job(job: tuple) -> dict:
     return run_one(*job)
 
 
+def kept_runs(variants, learners, seeds):
+    """``(variant, learner, seed, json path, model folder, cached figures)`` of each cached run
+    whose calibrated model was kept."""
+    for variant in variants:
+        for learner in learners:
+            for seed in seeds:
+                path, folder = CACHE / variant / f"{learner}-seed{seed}.json", MODELS / variant / f"{learner}-seed{seed}"
+                if path.is_file() and folder.is_dir():
+                    yield variant, learner, seed, path, folder, json.loads(path.read_text())
+
+
 def rescore(variants, learners, seeds, preset: str) -> None:
     """Refit the track fusion (the frame correlation and the affordance evidence, on the
     validation objects; the temperatures stay) of cached runs' kept models, then score them
@@ -183,33 +194,27 @@ def rescore(variants, learners, seeds, preset: str) -> None:
     from cap_torch.models.calibration import fit_affordance_fusion, fit_track_correlation
 
     cfg = load_config(JobConfig, "train", preset)
-    for variant in variants:
-        for learner in learners:
-            for seed in seeds:
-                path, folder = CACHE / variant / f"{learner}-seed{seed}.json", MODELS / variant / f"{learner}-seed{seed}"
-                if not (path.is_file() and folder.is_dir()):
-                    continue
-                result = json.loads(path.read_text())
-                model = CAPModel.from_pretrained(folder).eval()
-                train, val, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
-                sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
-                bs = cfg.fit.eval_batch_size
-                vdata = frame_tensors(val, model.config)
-                model.affordance_correlation.fill_(1.0)
-                fit_track_correlation(model, vdata, batch_size=bs)
-                fit_affordance_fusion(model, vdata, batch_size=bs)
-                for name, frames in sets.items():
-                    scored = score(model, frames, bs)
-                    scored.pop("log_p_z", None)
-                    scored.pop("feature_score")
-                    result["calibrated"][name] = scored
-                result["track_correlation"] = float(model.track_correlation)
-                model.save_pretrained(folder)
-                result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
-                result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
-                result["affordance_correlation"] = float(model.affordance_correlation)
-                write_text_atomic(path, json.dumps(result, indent=1, default=float))
-                print(f"rescored {variant} {learner} seed {seed}", flush=True)
+    for variant, learner, seed, path, folder, result in kept_runs(variants, learners, seeds):
+        model = CAPModel.from_pretrained(folder).eval()
+        train, val, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
+        sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+        bs = cfg.fit.eval_batch_size
+        vdata = frame_tensors(val, model.config)
+        model.affordance_correlation.fill_(1.0)
+        fit_track_correlation(model, vdata, batch_size=bs)
+        fit_affordance_fusion(model, vdata, batch_size=bs)
+        for name, frames in sets.items():
+            scored = score(model, frames, bs)
+            scored.pop("log_p_z", None)
+            scored.pop("feature_score")
+            result["calibrated"][name] = scored
+        result["track_correlation"] = float(model.track_correlation)
+        model.save_pretrained(folder)
+        result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
+        result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+        result["affordance_correlation"] = float(model.affordance_correlation)
+        write_text_atomic(path, json.dumps(result, indent=1, default=float))
+        print(f"rescored {variant} {learner} seed {seed}", flush=True)
 
 
 def refit_ood(variants, learners, seeds, preset: str) -> None:
@@ -221,26 +226,20 @@ def refit_ood(variants, learners, seeds, preset: str) -> None:
     from cap_torch.models import checkpoint as ckpt
 
     cfg = load_config(JobConfig, "train", preset)
-    for variant in variants:
-        for learner in learners:
-            for seed in seeds:
-                path, folder = CACHE / variant / f"{learner}-seed{seed}.json", MODELS / variant / f"{learner}-seed{seed}"
-                if not (path.is_file() and folder.is_dir()):
-                    continue
-                result = json.loads(path.read_text())
-                model_cfg, _ = ckpt.read_config(folder)
-                model = CAPModel(model_cfg)
-                kept = weights.load_tensors(folder / ckpt.WEIGHTS_FILE, "cpu")
-                model.load_state_dict({k: v for k, v in kept.items() if not k.startswith("ood_feature")}, strict=False)
-                model.eval()
-                train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
-                sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
-                bs = cfg.fit.eval_batch_size
-                ood.fit_feature_density(model, train.images, quantile=model_cfg.ood_quantile, batch_size=bs)
-                scores = {name: model.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
-                result["ood"]["features"] = metrics.auroc(-scores["shifted"], -scores["new"])
-                result["ood"]["flagged"] = {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in scores.items()}
-                result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
-                model.save_pretrained(folder)
-                write_text_atomic(path, json.dumps(result, indent=1, default=float))
-                print(f"refitted the feature density of {variant} {learner} seed {seed}: AUROC {result['ood']['features']:.3f}", flush=True)
+    for variant, learner, seed, path, folder, result in kept_runs(variants, learners, seeds):
+        model_cfg, _ = ckpt.read_config(folder)
+        model = CAPModel(model_cfg)
+        kept = weights.load_tensors(folder / ckpt.WEIGHTS_FILE, "cpu")
+        model.load_state_dict({k: v for k, v in kept.items() if not k.startswith("ood_feature")}, strict=False)
+        model.eval()
+        train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
+        sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+        bs = cfg.fit.eval_batch_size
+        ood.fit_feature_density(model, train.images, quantile=model_cfg.ood_quantile, batch_size=bs)
+        scores = {name: model.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
+        result["ood"]["features"] = metrics.auroc(-scores["shifted"], -scores["new"])
+        result["ood"]["flagged"] = {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in scores.items()}
+        result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+        model.save_pretrained(folder)
+        write_text_atomic(path, json.dumps(result, indent=1, default=float))
+        print(f"refitted the feature density of {variant} {learner} seed {seed}: AUROC {result['ood']['features']:.3f}", flush=True)
