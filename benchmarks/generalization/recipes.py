@@ -85,7 +85,7 @@ def curve_of(tag: str) -> tuple[str, int] | None:
 LABELS = {
     "baseline": "one fit of the previous default preset, the front camera alone (`sim.fovea=false`; 1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps)",
     "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
-    "fovea1200": "one fit of the default preset: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step); the main job pools two such fits of CA-full",
+    "fovea1200": "one fit of the default preset: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step); the main job's CA-full is one such fit",
     "fovea": "as `baseline` on recordings with the fovea camera (`sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes), its 64-pixel image beside the front one's and a trunk of its own in the encoder",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the previous main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",

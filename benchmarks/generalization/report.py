@@ -233,9 +233,9 @@ def report(out_dir: Path) -> Path:
         "category's training frames (bolted boxes, chairs without casters) that the model gets wrong, on 4,096",
         "training frames and on `new`; 100% is what a model that predicts each category's rule would score.",
         "Every row below is one fit per seed. The default preset is `fovea1200` (the fovea camera, 1,200 steps);",
-        "`baseline` is the previous default, the front camera alone. The main job's CA-full is the pool of two",
-        "fits on one split (`[train] members`); \"Ensembles on one split\" further down measured that pool with",
-        "the previous default.",
+        "`baseline` is the previous default, the front camera alone. The main job's CA-full is one fit; the",
+        "pool of two fits on one split (`[train] members`), its previous default, is measured under",
+        "\"Ensembles on one split\" further down with the front camera alone.",
         "",
         "The floor of any prediction through the category alone (`oracle()`: the true category and its majority",
         "affordances on the training split, seeds 0-2) is a frame group error of "
