@@ -66,11 +66,6 @@ class Prediction:
         return out
 
 
-def _hw(size: int | tuple[int, int]) -> tuple[int, int]:
-    """``(H, W)`` of a model's frames from its side or its :attr:`~ModelConfig.input_size`."""
-    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
-
-
 def _check_views(shape: tuple[int, int], size: tuple[int, int], source) -> None:
     """Refuse frames whose cameras are not the model's: a fovea model takes the front and the
     fovea images side by side (twice as wide as high), any other model one square image."""
@@ -86,7 +81,9 @@ def read_image(path: str | Path, size: int | tuple[int, int], *, resize: bool = 
     refuses other sizes unless ``resize``."""
     import cv2
 
-    h, w = _hw(size)
+    from cap_torch.models.frames import frame_hw
+
+    h, w = frame_hw(size)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise CapError(f"cannot read an image from {path} (missing, or not a PNG/JPEG/...)")
@@ -105,7 +102,9 @@ def fit_size(images: np.ndarray, size: int | tuple[int, int], *, resize: bool, s
     saying so."""
     import cv2
 
-    h, w = _hw(size)
+    from cap_torch.models.frames import frame_hw
+
+    h, w = frame_hw(size)
     if images.shape[1:3] == (h, w):
         return images
     _check_views(tuple(images.shape[1:3]), (h, w), source)

@@ -121,8 +121,10 @@ def test_the_fovea_trunk_takes_the_right_half_and_z_is_both_trunks_pooled():
 def test_augmentation_changes_each_view_within_its_own_frame():
     front, fov = torch.rand(2, 1, 3, 8, 8)
     cfg = AugmentConfig(flip=True, shift=0, hue=0, saturation=0, brightness=0, contrast=0)
-    out = apply_augment(torch.cat([front, fov], 3), cfg, {"flip": torch.tensor([True])})
+    out = apply_augment(torch.cat([front, fov], 3), cfg, {"flip": torch.tensor([True])}, n_views=2)
     torch.testing.assert_close(out, torch.cat([front.flip(-1), fov.flip(-1)], 3))  # not the views swapped
+    whole = apply_augment(torch.cat([front, fov], 3), cfg, {"flip": torch.tensor([True])})  # one view: the frame flips
+    torch.testing.assert_close(whole, torch.cat([fov.flip(-1), front.flip(-1)], 3))
 
 
 def test_a_fovea_model_exports_and_refuses_frames_without_the_fovea(tmp_path):

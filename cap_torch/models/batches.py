@@ -33,7 +33,7 @@ def make_batch(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     g = _augment_generator(seed, step)
     pixels = torch.as_tensor(data.images[idx]).to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B, 3, H, W)
     return {
-        "pixels": augment(pixels, cfg.augment, g),
+        "pixels": augment(pixels, cfg.augment, g, cfg.n_views),
         "affordance": data.affordance[idx].to(device),
         "affordance_mask": data.mask[idx].to(device),
         "category": data.category[idx].to(device),
@@ -50,7 +50,7 @@ def make_shard(data: FrameTensors, idx: torch.Tensor, cfg: ModelConfig, step: in
     mine = idx[share]
     pixels = torch.as_tensor(data.images[mine]).to(device).permute(0, 3, 1, 2).float().div_(255.0)  # (B / N, 3, H, W)
     return {
-        "pixels": apply_augment(pixels, cfg.augment, {k: v[share] for k, v in draws.items()}),
+        "pixels": apply_augment(pixels, cfg.augment, {k: v[share] for k, v in draws.items()}, cfg.n_views),
         "affordance": data.affordance[mine].to(device),
         "affordance_mask": data.mask[mine].to(device),
         "category": data.category[mine].to(device),

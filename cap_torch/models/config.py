@@ -139,9 +139,15 @@ class ModelConfig:
                               f"{len(self.affordances)} affordances on a model with one shared encoder")
 
     @property
+    def n_views(self) -> int:
+        """Square views side by side in the frames the model takes: the front camera's, and the
+        fovea's beside it (``fovea``)."""
+        return 2 if self.fovea else 1
+
+    @property
     def input_size(self) -> tuple[int, int]:
         """``(H, W)`` of the frames the model takes: the fovea's image beside the front one's."""
-        return self.image_size, self.image_size * (2 if self.fovea else 1)
+        return self.image_size, self.image_size * self.n_views
 
     @property
     def n_affordances(self) -> int:

@@ -40,22 +40,37 @@ class Encoder(nn.Module):
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.proj(self.pooled(pixels))  # (B, D)
 
-    def views(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The front view and, with a fovea, the fovea's, of centred frames ``x (B, 3, H, W)``."""
-        if self.fovea_features is None:
-            return (x,)
-        return tuple(x.split(x.shape[2], dim=3))
+    @property
+    def n_views(self) -> int:
+        """Views side by side in a frame: the front one, and the fovea's with a fovea."""
+        return 1 if self.fovea_features is None else 2
+
+    def stages(self, pixels: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Per view (:func:`split_views`), its centred image ``(B, 3, H, H)`` followed by the
+        output of every stage of its trunk, from frames ``pixels`` in [0, 1]."""
+        x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
+        per_stage = len(self.features) // len(self.stage_channels)
+        out = []
+        for view, trunk in zip(split_views(x, self.n_views), (self.features, self.fovea_features), strict=False):
+            if CHANNELS_LAST:  # channels-last activations make the CPU convolutions about 15-20% faster
+                view = view.contiguous(memory_format=torch.channels_last)
+            maps = [view]
+            for i, block in enumerate(trunk):
+                view = block(view)
+                if (i + 1) % per_stage == 0:
+                    maps.append(view)
+            out.append(maps)
+        return out
 
     def pooled(self, pixels: torch.Tensor) -> torch.Tensor:
         """The last stage's mean-pooled activations ``(B, C)``, the views' side by side ``(B, 2C)``."""
-        # channels-last activations make the CPU convolutions about 15-20% faster
-        x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
-        out = []
-        for view, trunk in zip(self.views(x), (self.features, self.fovea_features), strict=False):
-            if CHANNELS_LAST:
-                view = view.contiguous(memory_format=torch.channels_last)
-            out.append(trunk(view).mean(dim=(2, 3)))  # (B, C)
-        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
+        return torch.cat([maps[-1].mean(dim=(2, 3)) for maps in self.stages(pixels)], dim=1)
+
+
+def split_views(x: torch.Tensor, n_views: int) -> tuple[torch.Tensor, ...]:
+    """The ``n_views`` square views side by side in frames ``x (B, 3, H, n_views * H)``: the front
+    one first, then the fovea's (:attr:`Encoder.n_views`)."""
+    return tuple(x.split(x.shape[2], dim=3)) if n_views > 1 else (x,)
 
 
 def _trunk(channels: tuple[int, ...], blocks_per_stage: int) -> nn.Sequential:
@@ -69,13 +84,14 @@ def _trunk(channels: tuple[int, ...], blocks_per_stage: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
-    """Randomly flip, shift, turn the hue of and jitter a batch ``(B, 3, H, W)`` in [0, 1].
+def augment(pixels: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator, n_views: int = 1) -> torch.Tensor:
+    """Randomly flip, shift, turn the hue of and jitter a batch ``(B, 3, H, W)`` in [0, 1]
+    (each of ``n_views`` views side by side alike, within its own frame: :func:`split_views`).
 
     All randomness comes from ``generator`` (a CPU generator), so a run is reproducible and a
     resumed run draws the same changes as an uninterrupted one.
     """
-    return apply_augment(pixels, cfg, augment_draws(pixels.shape[0], cfg, generator))
+    return apply_augment(pixels, cfg, augment_draws(pixels.shape[0], cfg, generator), n_views)
 
 
 def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
@@ -98,11 +114,12 @@ def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dic
     return draws
 
 
-def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1]."""
+def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor], n_views: int = 1) -> torch.Tensor:
+    """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1], to each
+    of ``n_views`` views side by side alike (the front and the fovea's: :func:`split_views`)."""
+    if n_views > 1:
+        return torch.cat([apply_augment(v, cfg, draws) for v in split_views(pixels, n_views)], dim=3)
     b, _, h, w = pixels.shape
-    if w == 2 * h:  # the front and the fovea views: each changed alike, within its own frame
-        return torch.cat([apply_augment(v, cfg, draws) for v in pixels.split(h, dim=3)], dim=3)
     dev = pixels.device
     out = pixels
     if cfg.flip:

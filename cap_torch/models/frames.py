@@ -101,6 +101,11 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     )
 
 
+def frame_hw(size: int | tuple[int, int]) -> tuple[int, int]:
+    """``(H, W)`` of a model's frames from its side or its :attr:`ModelConfig.input_size`."""
+    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
 def to_pixels(images, image_size: int | tuple[int, int]) -> torch.Tensor:
     """Frames as float ``(B, 3, H, W)`` in [0, 1], checked against ``image_size`` (a side, or
     ``(H, W)``: a fovea model's frames are twice as wide, :attr:`ModelConfig.input_size`).
@@ -123,7 +128,7 @@ def to_pixels(images, image_size: int | tuple[int, int]) -> torch.Tensor:
             raise CapError("the image batch contains NaN or infinite pixels; check the frames before predicting")
     else:
         raise CapError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {x.dtype}")
-    h, w = (image_size, image_size) if isinstance(image_size, int) else image_size
+    h, w = frame_hw(image_size)
     if tuple(x.shape[2:]) != (h, w):
         views = " (the front and the fovea images side by side)" if w == 2 * h else ""
         raise CapError(

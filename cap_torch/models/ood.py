@@ -34,8 +34,8 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     by side, ``(B, 2 * (3 + sum(channels)))``. With ``with_z``, also the embedding z ``(B, D)``
     the encoder's forward gives, from the same activations."""
     feats, last = [], []
-    for view, trunk in zip(encoder.views((pixels - 0.5) / 0.25), (encoder.features, encoder.fovea_features), strict=False):
-        pooled = _stages(view, trunk, len(encoder.stage_channels))
+    for maps in encoder.stages(pixels):
+        pooled = [high_pass_energy(maps[0]), *(m.mean(dim=(2, 3)) for m in maps[1:])]  # (B, 3), (B, C_s) ...
         feats.extend(pooled)
         last.append(pooled[-1])
     feats = torch.cat(feats, dim=1)  # (B, F)
@@ -46,19 +46,7 @@ def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
 
 def feature_count(cfg) -> int:
     """How many :func:`stage_features` a model of ``cfg`` (a ``ModelConfig``) has."""
-    return (3 + sum(cfg.channels)) * (2 if cfg.fovea else 1)
-
-
-def _stages(x: torch.Tensor, trunk, n_stages: int) -> list[torch.Tensor]:
-    """High-pass energy ``(B, 3)`` of centred frames ``x`` and the mean of every stage's output."""
-    pooled = [high_pass_energy(x)]
-    blocks = list(trunk)
-    per_stage = len(blocks) // n_stages
-    for i, block in enumerate(blocks):
-        x = block(x)
-        if (i + 1) % per_stage == 0:
-            pooled.append(x.mean(dim=(2, 3)))  # (B, C_s)
-    return pooled
+    return (3 + sum(cfg.channels)) * cfg.n_views
 
 
 class Moments:
