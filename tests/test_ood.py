@@ -18,7 +18,7 @@ def test_gaussian_score_is_the_closest_mahalanobis_distance():
     np.testing.assert_allclose(means.numpy(), mu, rtol=1e-5, atol=1e-5)
     centred = f - mu[labels]
     cov = centred.T @ centred / (300 - 3)
-    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.trace(cov) / 5 * np.eye(5)
+    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.diag(np.diag(cov))
     np.testing.assert_allclose((chol @ chol.T).numpy(), cov, rtol=1e-4, atol=1e-4)
     x = rng.normal(size=(7, 5)) * 3
     inv = np.linalg.inv(cov)  # the reference may invert; the library solves with the Cholesky factor
@@ -66,7 +66,7 @@ def test_moments_over_batches_give_the_gaussians_of_all_features_at_once():
     np.testing.assert_allclose(means.numpy(), mu, rtol=1e-6)
     centred = f - mu[labels]
     cov = centred.T @ centred / (101 - 4)
-    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.trace(cov) / 6 * np.eye(6)
+    cov = (1 - ood.SHRINKAGE) * cov + ood.SHRINKAGE * np.diag(np.diag(cov))
     np.testing.assert_allclose((chol.double() @ chol.double().T).numpy(), cov, rtol=1e-5, atol=1e-6)
 
 
@@ -83,3 +83,22 @@ def test_training_pass_gives_in_one_pass_what_the_three_passes_give():
         torch.testing.assert_close(ood.stage_features(model.encoder, pixels, with_z=True)[1], model.embed(images), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(lpz, model.log_p_z(images), rtol=1e-5, atol=1e-4)
     assert torch.equal(labels, model.factors(images)[0].argmax(1))
+
+
+def test_the_score_does_not_depend_on_a_features_scale_and_a_constant_feature_is_kept_finite():
+    # shrinking towards each feature's own variance: rescaling a feature (the high-pass energy's
+    # variance is 0.3% of the stage activations') leaves every score as it is; towards the mean
+    # variance, the small feature would drown in the shrinkage
+    rng = np.random.default_rng(5)
+    f = rng.normal(size=(400, 4)) @ rng.normal(size=(4, 4))
+    labels = rng.integers(0, 2, 400)
+    x = rng.normal(size=(9, 4)) * 2
+    scale = np.array([0.05, 1.0, 1.0, 1.0])
+    ref = ood.gaussian_score(torch.tensor(x, dtype=torch.float32), *ood.fit_gaussians(torch.tensor(f), torch.tensor(labels), 2))
+    got = ood.gaussian_score(torch.tensor(x * scale, dtype=torch.float32), *ood.fit_gaussians(torch.tensor(f * scale), torch.tensor(labels), 2))
+    torch.testing.assert_close(got, ref, rtol=1e-3, atol=1e-3)
+    dead = np.concatenate([f, np.zeros((400, 1))], 1)  # a channel that never fires on the training frames
+    means, chol = ood.fit_gaussians(torch.tensor(dead), torch.tensor(labels), 2)
+    assert torch.isfinite(chol).all() and bool((chol.diagonal() > 0).all())
+    fired = ood.gaussian_score(torch.tensor(np.concatenate([x, np.ones((9, 1))], 1), dtype=torch.float32), means, chol)
+    assert bool((fired < ref - 100).all())  # firing where it never fired is far from every Gaussian

@@ -17,8 +17,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-#: Shrinkage of the shared covariance towards its mean diagonal (keeps it well conditioned).
+#: Shrinkage of the shared covariance towards its own diagonal, each feature's variance (keeps it
+#: well conditioned without changing any feature's scale: towards the mean diagonal instead, the
+#: frame's high-pass energy, whose variance is 0.3% of the mean, was swamped, and the flag's AUROC on
+#: the shifted recording was 0.87 against 0.998; docs/results/generalization.md, row fovea1200).
 SHRINKAGE = 0.05
+#: A feature constant on the training frames (a channel that never fires) keeps this share of the
+#: mean variance, so the covariance stays positive definite.
+VARIANCE_FLOOR = 1e-4
 
 
 def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
@@ -76,14 +82,14 @@ class Moments:
 
     def gaussians(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Class means ``(N, F)`` (a class without frames gets the overall mean) and the Cholesky
-        factor ``(F, F)`` of the shared covariance, shrunk towards its mean diagonal."""
+        factor ``(F, F)`` of the shared covariance, shrunk towards its diagonal."""
         n = float(self.count.sum())
         seen = self.count > 0
         means = torch.where(seen[:, None], self.sums / self.count.clamp_min(1)[:, None], self.sums.sum(0) / max(n, 1.0))
         within = self.scatter - (self.sums[seen].T / self.count[seen]) @ self.sums[seen]  # sum_c sum_i (f - mu_c)(f - mu_c)^T
         cov = within / max(1.0, n - self.n_classes)  # (F, F)
-        scale = cov.diagonal().mean().clamp_min(1e-12)
-        cov = (1 - SHRINKAGE) * cov + SHRINKAGE * scale * torch.eye(len(cov), dtype=cov.dtype)
+        var = cov.diagonal().clamp_min(VARIANCE_FLOOR * cov.diagonal().mean().clamp_min(1e-12))  # (F,)
+        cov = (1 - SHRINKAGE) * cov + SHRINKAGE * torch.diag(var)
         return (means + self.shift).float(), torch.linalg.cholesky(cov).float()
 
 
