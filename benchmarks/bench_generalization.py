@@ -34,9 +34,10 @@ calibrates on the validation objects of the default one. ``--threads 1`` lets tw
 2 cores.
 The default preset trains CA-full and CA-chain with the auxiliary direct term
 (``model.direct_weight``) and the value weights (``fit.balance``); ``plain`` is the CLL alone,
-the previous default, and the rows measured before the change carry its overrides (``PLAIN``);
-the default trains 2,400 steps, ``steps1200`` is the previous 1,200, and the rows measured
-then carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor;
+the previous default, and the rows measured before the change carry its overrides (``PLAIN``).
+The preset records the fovea camera and trains 1,200 steps (``fovea1200``); ``baseline``, the
+front camera alone, trains 2,400 (the same FLOPs), and the front-camera rows measured at 1,200
+steps carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor;
 ``--split-ensemble`` pools, on each seed's split, ``baseline`` with its members (``member1``,
 ``member2``: other fit seeds), as the main job's ``members`` does for CA-full.
 Each run's figures are kept in ``docs/results/generalization_runs/`` (JSON, under version control

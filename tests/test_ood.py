@@ -87,7 +87,7 @@ def test_training_pass_gives_in_one_pass_what_the_three_passes_give():
 
 def test_the_score_does_not_depend_on_a_features_scale_and_a_constant_feature_is_kept_finite():
     # shrinking towards each feature's own variance: rescaling a feature (the high-pass energy's
-    # variance is 0.3% of the stage activations') leaves every score as it is; towards the mean
+    # variance is far below the stage activations') leaves every score as it is; towards the mean
     # variance, the small feature would drown in the shrinkage
     rng = np.random.default_rng(5)
     f = rng.normal(size=(400, 4)) @ rng.normal(size=(4, 4))

@@ -85,6 +85,33 @@ def rules_lines(rows: dict[str, dict[str, list[dict]]], names: list[str], figure
     return lines
 
 
+def ood_lines(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> list[str]:
+    """The out-of-distribution flag of the runs that carry its unflagged-frame figures: AUROC per
+    seed, the share of frames flagged and the frame group error of the frames it passes."""
+    order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
+    kept = [(v, lr, runs) for v in names for lr, runs in sorted(rows.get(v, {}).items(), key=lambda kv: order.get(kv[0], 3))
+            if all("unflagged" in r.get("ood", {}) for r in runs)]
+    if not kept:
+        return []
+    lines = ["## The out-of-distribution flag", "",
+             "The feature-density flag (`CAPModel.out_of_distribution`, its threshold at the 1% quantile of the",
+             "training frames' scores): AUROC of `shifted` against `new` per seed, the share of frames flagged, and",
+             "the frame group error (eq. 62) of the frames it passes, with the share passed. A flag worth trusting",
+             "passes shifted frames no worse than new ones; `-` where it passes none. `shrunk towards`: the",
+             "target of the covariance's shrinkage the flag was fitted with (`cap_torch.models.ood`): its own",
+             "`diagonal` (the default since commit c466ef1; `--refit-ood` refits a kept model), or the `mean` variance.", "",
+             "| variant | learner | seeds | shrunk towards | AUROC per seed | flagged new / shifted | passed shifted | unflagged group error new / shifted |",
+             "|---|---|---|---|---|---|---|---|"]
+    for variant, learner, runs in kept:
+        o = [r["ood"] for r in runs]
+        shrunk = " / ".join(sorted({x.get("shrinkage", "mean") for x in o}))
+        lines.append(f"| {variant} | {learner} | {len(runs)} | {shrunk} | {' / '.join(_auc(x['features']) for x in o)} | "
+                     f"{_cell([x['flagged']['new'] for x in o])} / {_cell([x['flagged']['shifted'] for x in o])} | "
+                     f"{_cell([x['unflagged']['shifted']['passed'] for x in o])} | "
+                     f"{_cell([x['unflagged']['new']['group_error'] for x in o])} / {_cell([x['unflagged']['shifted']['group_error'] for x in o])} |")
+    return [*lines, ""]
+
+
 COLUMNS = [("new", "frame", "average"), ("new", "frame", "group"), ("new", "frame", "category"), ("new", "object", "group"),
            ("new", "object", "category"), ("test", "frame", "group"), ("shifted", "frame", "group")]
 
@@ -250,6 +277,7 @@ def report(out_dir: Path) -> Path:
         "",
     ]
     text += rules_lines(rows, list(dict.fromkeys(variants)), figures / "distance.png")
+    text += ood_lines(rows, list(dict.fromkeys(variants)))
     text += ensemble_lines()
     if curve_lines:
         text += ["## Learning curve", "", "Training objects per category drawn from a larger recording (sim seed 2);",

@@ -13,7 +13,7 @@ from cap_torch import metrics
 from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.data import split_by_object
-from cap_torch.models import JobConfig, fit
+from cap_torch.models import JobConfig, fit, ood
 from cap_torch.models.training import calibrate, frame_tensors
 from cap_torch.models.training import score as score_model
 
@@ -154,7 +154,8 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
                 sets_scores[name] = feats
     # model.out_of_distribution's flag is the feature density; log p(z) is reported beside it
     result["ood"] = {"features": metrics.auroc(-sets_scores["shifted"], -sets_scores["new"]),
-                     "flagged": {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in sets_scores.items()}}
+                     "flagged": {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in sets_scores.items()},
+                     "shrinkage": ood.SHRINKAGE_TARGET}
     if model.has_categories:
         lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
@@ -222,7 +223,7 @@ def refit_ood(variants, learners, seeds, preset: str) -> None:
     stage features changed: a fovea model's now hold both views), then score the flag again: its
     AUROC, the shares flagged and the unflagged-frame error. The rest of each run stays as measured
     (the flag takes no part in training, calibration or prediction)."""
-    from cap_torch.models import CAPModel, ood, weights
+    from cap_torch.models import CAPModel, weights
     from cap_torch.models import checkpoint as ckpt
 
     cfg = load_config(JobConfig, "train", preset)
@@ -240,6 +241,7 @@ def refit_ood(variants, learners, seeds, preset: str) -> None:
         result["ood"]["features"] = metrics.auroc(-scores["shifted"], -scores["new"])
         result["ood"]["flagged"] = {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in scores.items()}
         result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+        result["ood"]["shrinkage"] = ood.SHRINKAGE_TARGET
         model.save_pretrained(folder)
         write_text_atomic(path, json.dumps(result, indent=1, default=float))
         print(f"refitted the feature density of {variant} {learner} seed {seed}: AUROC {result['ood']['features']:.3f}", flush=True)

@@ -18,10 +18,13 @@ import torch
 import torch.nn.functional as F
 
 #: Shrinkage of the shared covariance towards its own diagonal, each feature's variance (keeps it
-#: well conditioned without changing any feature's scale: towards the mean diagonal instead, the
-#: frame's high-pass energy, whose variance is 0.3% of the mean, was swamped, and the flag's AUROC on
-#: the shifted recording was 0.87 against 0.998; docs/results/generalization.md, row fovea1200).
+#: well conditioned without changing any feature's scale: towards the mean variance instead, the
+#: frame's high-pass energy, whose variance is far below the mean, was swamped; the flag's AUROC on the
+#: shifted recording, CA-full of the default preset on 3 seeds, went from 0.87 / 0.82 / 0.91 to
+#: 0.998 / 0.993 / 0.997: docs/results/generalization.md).
 SHRINKAGE = 0.05
+#: What the covariance is shrunk towards, as the benchmarks record it beside a fitted flag.
+SHRINKAGE_TARGET = "diagonal"
 #: A feature constant on the training frames (a channel that never fires) keeps this share of the
 #: mean variance, so the covariance stays positive definite.
 VARIANCE_FLOOR = 1e-4
