@@ -27,6 +27,14 @@ from .recipes import (
 )
 from .runs import oracle
 
+#: The learners' order in every table: the main job's model first.
+LEARNER_ORDER = {"ca_full": 0, "ca_chain": 1, "dp": 2}
+
+
+def learner_runs(rows: dict[str, dict[str, list[dict]]], variant: str) -> list[tuple[str, list[dict]]]:
+    """``(learner, runs)`` of ``variant`` in :data:`LEARNER_ORDER` (others last)."""
+    return sorted(rows.get(variant, {}).items(), key=lambda kv: LEARNER_ORDER.get(kv[0], len(LEARNER_ORDER)))
+
 
 def rules_lines(rows: dict[str, dict[str, list[dict]]], names: list[str], figure: Path) -> list[str]:
     """The per-variant and per-distance tables (runs that carry ``rules``) and the distance plot."""
@@ -35,11 +43,9 @@ def rules_lines(rows: dict[str, dict[str, list[dict]]], names: list[str], figure
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    kept = [(v, lr, runs) for v in names for lr, runs in rows.get(v, {}).items() if all("rules" in r for r in runs)]
+    kept = [(v, lr, runs) for v in names for lr, runs in learner_runs(rows, v) if all("rules" in r for r in runs)]
     if not kept:
         return []
-    order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
-    kept.sort(key=lambda t: (names.index(t[0]), order.get(t[1], 3)))
     variants = list(kept[0][2][0]["rules"]["new"]["evidence"]["variants"])
     head = ["variant", "learner", "seeds", "fusion", *[f"{v} frame / object" for v in variants], "object group",
             "rule-breaking pairs wrong (frame)"]
@@ -88,9 +94,7 @@ def rules_lines(rows: dict[str, dict[str, list[dict]]], names: list[str], figure
 def ood_lines(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> list[str]:
     """The out-of-distribution flag of the runs that carry its unflagged-frame figures: AUROC per
     seed, the share of frames flagged and the frame group error of the frames it passes."""
-    order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
-    kept = [(v, lr, runs) for v in names for lr, runs in sorted(rows.get(v, {}).items(), key=lambda kv: order.get(kv[0], 3))
-            if all("unflagged" in r.get("ood", {}) for r in runs)]
+    kept = [(v, lr, runs) for v in names for lr, runs in learner_runs(rows, v) if all("unflagged" in r.get("ood", {}) for r in runs)]
     if not kept:
         return []
     lines = ["## The out-of-distribution flag", "",
@@ -144,8 +148,7 @@ def table(rows: dict[str, dict[str, list[dict]]], names: list[str]) -> str:
             "ECE new (raw → calibrated)", "OOD AUROC features", "OOD AUROC log p(z)", "frames/s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for variant in names:
-        order = {"ca_full": 0, "ca_chain": 1, "dp": 2}
-        for learner, runs in sorted(rows.get(variant, {}).items(), key=lambda kv: order.get(kv[0], 3)):
+        for learner, runs in learner_runs(rows, variant):
             cells = [_cell([_get(r, *c) for r in runs]) for c in COLUMNS]
             exc = [r["exceptions"] for r in runs if "exceptions" in r]
             cells.append(f"{_cell([e['train']['error'] for e in exc])} / {_cell([e['new']['error'] for e in exc])}" if exc else "-")
