@@ -109,6 +109,11 @@ def oracle(train, frames, model_cfg) -> dict:
     return {"frame": float(wrong.mean()), "object": float(np.mean([wrong[frames.object_id == o].any() for o in objects]))}
 
 
+def scored_sets(test, preset: str, variant: str) -> dict:
+    """The frames a run is scored on: the test split ``test``, the new objects and the shifted camera."""
+    return {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+
+
 def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | None, curve: int | None, threads: int = 2) -> dict:
     """Train one learner and score it (cached)."""
     tag = curve_tag(variant, curve) if curve else variant
@@ -128,7 +133,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     model, history = fit(train, val, model_cfg, dataclasses.replace(cfg.fit, calibrate=False), progress=sys.stderr.isatty())
     seconds = time.perf_counter() - t0
     bs = cfg.fit.eval_batch_size
-    sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+    sets = scored_sets(test, preset, variant)
     # the model as trained (frame correlation 0.5 for the object level), then calibrated on
     # validation as fit.calibrate does: both are scored, the table shows what the config delivers
     raw = {name: score(model, frames, bs) for name, frames in sets.items()}
@@ -198,7 +203,7 @@ def rescore(variants, learners, seeds, preset: str) -> None:
     for variant, learner, seed, path, folder, result in kept_runs(variants, learners, seeds):
         model = CAPModel.from_pretrained(folder).eval()
         train, val, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
-        sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+        sets = scored_sets(test, preset, variant)
         bs = cfg.fit.eval_batch_size
         vdata = frame_tensors(val, model.config)
         model.affordance_correlation.fill_(1.0)
@@ -234,7 +239,7 @@ def refit_ood(variants, learners, seeds, preset: str) -> None:
         model.load_state_dict({k: v for k, v in kept.items() if not k.startswith("ood_feature")}, strict=False)
         model.eval()
         train, _, test = split_by_object(labelled(recording("default", preset, variant)), cfg.split, seed=seed)
-        sets = {"test": test, "new": labelled(recording("new", preset, variant)), "shifted": labelled(recording("shifted", preset, variant))}
+        sets = scored_sets(test, preset, variant)
         bs = cfg.fit.eval_batch_size
         ood.fit_feature_density(model, train.images, quantile=model_cfg.ood_quantile, batch_size=bs)
         scores = {name: model.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
