@@ -102,3 +102,34 @@ def test_the_score_does_not_depend_on_a_features_scale_and_a_constant_feature_is
     assert torch.isfinite(chol).all() and bool((chol.diagonal() > 0).all())
     fired = ood.gaussian_score(torch.tensor(np.concatenate([x, np.ones((9, 1))], 1), dtype=torch.float32), means, chol)
     assert bool((fired < ref - 100).all())  # firing where it never fired is far from every Gaussian
+
+
+@pytest.mark.parametrize("learner, fovea", [("ca_full", False), ("ca_full", True), ("dp", False)])
+def test_encoded_gives_the_models_own_figures_from_one_encoder_pass_per_set(learner, fovea, monkeypatch):
+    from cap_torch.models.frames import frame_tensors
+    from cap_torch.models.scoring import Encoded, rule_breakdown, training_rule
+    from cap_torch.models.training import score
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3, learner=learner, fovea=fovea)
+    model = CAPModel(cfg).eval()
+    frames = synthetic_frames(3, 4, image_size=16, seed=0)
+    if fovea:  # the second view: the frames mirrored beside them
+        frames.images = np.concatenate([frames.images, frames.images[:, :, ::-1]], axis=2)
+    ood.fit_feature_density(model, frames.images, quantile=0.1)
+    data = frame_tensors(frames, cfg)
+    passes, stage_features = [], ood.stage_features
+    monkeypatch.setattr(ood, "stage_features", lambda *a, **k: passes.append(len(a[1])) or stage_features(*a, **k))
+    cached = Encoded(model, batch_size=5)
+    scored = [score(cached, data, batch_size=5), score(cached, frame_tensors(frames, cfg), batch_size=5)]
+    with torch.no_grad():
+        model.affordance_temperature.mul_(2.0)  # calibration between calls is seen
+    after = score(cached, data, batch_size=5)
+    assert sum(passes) == len(frames) and max(passes) == 5  # one pass over the frames, in batches of 5
+    assert score(model, data, batch_size=5) == pytest.approx(after, rel=1e-5, abs=1e-6, nan_ok=True)
+    # the second frame_tensors' tensor shares the first's buffer: the same set
+    assert scored[0] == pytest.approx(scored[1], nan_ok=True) and scored[0] != pytest.approx(after, nan_ok=True)
+    for name in ("feature_log_density", "ood_margin", "out_of_distribution", *(("log_p_z",) if learner != "dp" else ())):
+        torch.testing.assert_close(getattr(cached, name)(frames.images), getattr(model, name)(frames.images, batch_size=5), rtol=1e-5, atol=1e-5)
+    rule = training_rule(cfg, data)
+    assert rule_breakdown(cached, data, rule)["object_group"] == pytest.approx(rule_breakdown(model, data, rule)["object_group"])

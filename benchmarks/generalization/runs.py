@@ -14,6 +14,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.data import split_by_object
 from cap_torch.models import JobConfig, fit, ood
+from cap_torch.models.scoring import Encoded
 from cap_torch.models.training import calibrate, frame_tensors
 from cap_torch.models.training import score as score_model
 
@@ -134,9 +135,10 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
     seconds = time.perf_counter() - t0
     bs = cfg.fit.eval_batch_size
     sets = scored_sets(test, preset, variant)
+    scored = Encoded(model, batch_size=bs)  # one encoder pass per set for every figure below
     # the model as trained (frame correlation 0.5 for the object level), then calibrated on
     # validation as fit.calibrate does: both are scored, the table shows what the config delivers
-    raw = {name: score(model, frames, bs) for name, frames in sets.items()}
+    raw = {name: score(scored, frames, bs) for name, frames in sets.items()}
     calibrate(model, frame_tensors(train, model.config), frame_tensors(val, model.config), model.config,
               dataclasses.replace(cfg.fit, calibrate=True))
     result = {
@@ -148,7 +150,7 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
         "track_correlation": float(model.track_correlation),
         "temperature": [float(model.category_temperature), *model.affordance_temperature.tolist()],
         "delivered": "calibrated" if cfg.fit.calibrate else "raw",
-        "raw": raw, "calibrated": {name: score(model, frames, bs) for name, frames in sets.items()},
+        "raw": raw, "calibrated": {name: score(scored, frames, bs) for name, frames in sets.items()},
     }
     sets_scores: dict[str, np.ndarray] = {}
     for part in ("raw", "calibrated"):
@@ -162,13 +164,13 @@ def run_one(variant: str, learner: str, seed: int, preset: str, steps: int | Non
                      "flagged": {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in sets_scores.items()},
                      "shrinkage": ood.SHRINKAGE_TARGET}
     if model.has_categories:
-        lpz = {name: model.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
+        lpz = {name: scored.log_p_z(sets[name].images, batch_size=bs).numpy() for name in ("new", "shifted")}
         result["ood"]["log_p_z"] = metrics.auroc(-lpz["shifted"], -lpz["new"])
     fit_frames = train.subset(np.random.default_rng(seed).permutation(len(train))[:EXCEPTION_FRAMES])
-    result["exceptions"] = {"train": exceptions(model, train, fit_frames, bs), "new": exceptions(model, train, sets["new"], bs)}
-    result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+    result["exceptions"] = {"train": exceptions(scored, train, fit_frames, bs), "new": exceptions(scored, train, sets["new"], bs)}
+    result["ood"]["unflagged"] = {name: unflagged_error(scored, sets[name], bs) for name in ("new", "shifted")}
     result["affordance_correlation"] = float(model.affordance_correlation)
-    result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
+    result["rules"] = rule_scores(scored, train, {"test": test, "new": sets["new"]}, bs)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(MODELS / tag / f"{learner}-seed{seed}")  # the calibrated model, for a closer look
     write_text_atomic(path, json.dumps(result, indent=1, default=float))
@@ -209,15 +211,16 @@ def rescore(variants, learners, seeds, preset: str) -> None:
         model.affordance_correlation.fill_(1.0)
         fit_track_correlation(model, vdata, batch_size=bs)
         fit_affordance_fusion(model, vdata, batch_size=bs)
+        encoded = Encoded(model, batch_size=bs)
         for name, frames in sets.items():
-            scored = score(model, frames, bs)
+            scored = score(encoded, frames, bs)
             scored.pop("log_p_z", None)
             scored.pop("feature_score")
             result["calibrated"][name] = scored
         result["track_correlation"] = float(model.track_correlation)
         model.save_pretrained(folder)
-        result["rules"] = rule_scores(model, train, {"test": test, "new": sets["new"]}, bs)
-        result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+        result["rules"] = rule_scores(encoded, train, {"test": test, "new": sets["new"]}, bs)
+        result["ood"]["unflagged"] = {name: unflagged_error(encoded, sets[name], bs) for name in ("new", "shifted")}
         result["affordance_correlation"] = float(model.affordance_correlation)
         write_text_atomic(path, json.dumps(result, indent=1, default=float))
         print(f"rescored {variant} {learner} seed {seed}", flush=True)
@@ -242,10 +245,11 @@ def refit_ood(variants, learners, seeds, preset: str) -> None:
         sets = scored_sets(test, preset, variant)
         bs = cfg.fit.eval_batch_size
         ood.fit_feature_density(model, train.images, quantile=model_cfg.ood_quantile, batch_size=bs)
-        scores = {name: model.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
+        encoded = Encoded(model, batch_size=bs)
+        scores = {name: encoded.feature_log_density(frames.images, batch_size=bs).numpy() for name, frames in sets.items()}
         result["ood"]["features"] = metrics.auroc(-scores["shifted"], -scores["new"])
         result["ood"]["flagged"] = {name: float(np.mean(v < float(model.ood_feature_threshold))) for name, v in scores.items()}
-        result["ood"]["unflagged"] = {name: unflagged_error(model, sets[name], bs) for name in ("new", "shifted")}
+        result["ood"]["unflagged"] = {name: unflagged_error(encoded, sets[name], bs) for name in ("new", "shifted")}
         result["ood"]["shrinkage"] = ood.SHRINKAGE_TARGET
         model.save_pretrained(folder)
         write_text_atomic(path, json.dumps(result, indent=1, default=float))

@@ -4,9 +4,12 @@ per frame and per fused object track, per variant and by distance to the object.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from cap_torch import inference, rules
+from cap_torch.models import ood
 from cap_torch.models.calibration import fusion
+from cap_torch.models.cap_model import CAPModel
 
 
 def rule_breakdown(model, data, rule: np.ndarray, *, distance=None, batch_size: int = 512, affordance_correlation: float | None = None) -> dict:
@@ -38,3 +41,63 @@ def training_rule(config, data) -> np.ndarray:
     frames ``data`` (a ``FrameTensors``)."""
     return rules.category_rule(data.gt_category.numpy(), data.gt_affordance.numpy(), data.gt_mask.numpy(),
                                n_categories=len(config.categories))
+
+
+class Encoded:
+    """``model`` (a :class:`~cap_torch.models.CAPModel`) that runs its encoder once per set of
+    frames: the embedding z and the stage features of each ``images`` it is asked about are kept
+    (:func:`cap_torch.models.ood.stage_features` gives both from one pass), and the heads, the
+    temperatures, the category mixtures and the flag's Gaussians are applied to them on every call.
+    So scoring a fitted model on the same frames many times (raw, then calibrated; the flag; the
+    per-variant breakdowns) costs one encoder pass per set, and calibrating ``model`` between
+    calls is seen. Every other attribute is ``model``'s. The encoder's weights must not change
+    while it is in use. A model whose z is not the shared encoder's (``dp_mode="separate"``) or
+    whose factors read the stage features (``conditions > 1``) is passed through uncached."""
+
+    def __init__(self, model: CAPModel, *, batch_size: int = 512):
+        self.model, self.batch_size, self._kept = model, batch_size, {}
+        self.cached = not model.separate and model.config.conditions == 1
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def _encoded(self, images) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(stage features (F, S), z (F, D))`` of ``images``, computed on first use. Frames are
+        known by their buffer (an array or a tensor: its address, shape and type) or by the
+        object (a :class:`~cap_torch.data.MappedImages`), which is held so that its id stays its own."""
+        if isinstance(images, torch.Tensor):  # a tensor from_numpy of an array is that array's set
+            key = ("buffer", images.data_ptr(), tuple(images.shape), images.element_size())
+        elif isinstance(images, np.ndarray):
+            key = ("buffer", images.__array_interface__["data"][0], images.shape, images.itemsize)
+        else:
+            key = ("object", id(images), len(images))
+        if key not in self._kept:
+            enc = self.model.encoder
+            feats, z = self.model._batched(images, lambda p: ood.stage_features(enc, p, with_z=True), self.batch_size)
+            self._kept[key] = (images, feats, z)
+        return self._kept[key][1:]
+
+    @torch.no_grad()
+    def factors(self, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`CAPModel.factors`."""
+        if not self.cached:
+            return self.model.factors(images, batch_size=batch_size)
+        return self.model.factors_from_z(self._encoded(images)[1])
+
+    @torch.no_grad()
+    def log_p_z(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """As :meth:`CAPModel.log_p_z`."""
+        if not self.cached or not self.model.has_categories:
+            return self.model.log_p_z(images, batch_size=batch_size)
+        return self.model.category_head.log_p_z(self._encoded(images)[1])
+
+    @torch.no_grad()
+    def feature_log_density(self, images, *, batch_size: int = 512) -> torch.Tensor:
+        """As :meth:`CAPModel.feature_log_density`."""
+        if not self.cached:
+            return self.model.feature_log_density(images, batch_size=batch_size)
+        return ood.gaussian_score(self._encoded(images)[0], self.model.ood_feature_mean, self.model.ood_feature_chol)
+
+    # the flag from the kept densities, as the model decides it
+    ood_margin = CAPModel.ood_margin
+    out_of_distribution = CAPModel.out_of_distribution
