@@ -19,7 +19,7 @@ Two figures, each against its baseline, mean ± std over split seeds:
 
     .venv/bin/python benchmarks/bench_growing.py --write docs/results/growing.md
 
-The CA model defaults to ``runs/default/model`` (``make train``'s pool) and the DP model to
+The CA model defaults to ``runs/default/model`` (``make train``'s CA-full) and the DP model to
 ``runs/default/dp/model``; the recording to ``datasets/new_objects`` (sim seed 1, objects the
 models never saw).
 """
@@ -229,7 +229,7 @@ def plot(curve, order, names, sizes, steps, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, default=ROOT / "runs/default/model", help="a CA model folder (make train's pool)")
+    ap.add_argument("--model", type=Path, default=ROOT / "runs/default/model", help="a CA model folder (make train's CA-full)")
     ap.add_argument("--dp", type=Path, default=ROOT / "runs/default/dp/model", help="a DP model folder (one shared encoder)")
     ap.add_argument("--dataset", type=Path, default=ROOT / "datasets/new_objects", help="a recording of objects the models never saw")
     ap.add_argument("--affordances", nargs="+", default=None, help="new affordances (default: the recording's that the models lack)")
