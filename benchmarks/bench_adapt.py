@@ -88,7 +88,7 @@ def table(results: list[dict]) -> list[str]:
     head.append("flag AUROC (winter vs default)")
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for name in names:
-        label = {"before": "CA-full pool, before", "dp": "DP (no categories to adapt)"}.get(name, f"CA-full pool, {name} winter frames")
+        label = {"before": "CA-full, before", "dp": "DP (no categories to adapt)"}.get(name, f"CA-full, {name} winter frames")
         cells = [label]
         for cond in CONDITIONS:
             cells += [_cell([r[name][cond].get(f) for r in results]) for f in FIGURES]
@@ -134,7 +134,7 @@ def cpu_name() -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", default="runs/default/model", help="the CA-full model (a pool) to adapt")
+    ap.add_argument("--model", default="runs/default/model", help="the CA-full model (one fit or a pool) to adapt")
     ap.add_argument("--dp", default="runs/default/dp/model", help="a DP model for reference ('' for none)")
     ap.add_argument("--default", default="datasets/new_objects", help="new objects under the default condition")
     ap.add_argument("--winter", default="datasets/winter", help="new objects under the winter condition")
@@ -183,7 +183,7 @@ def findings(results: list[dict], frames: list[int]) -> list[str]:
     last = f"after {max(frames)}"
     first = f"after {min(frames)}"
     return [
-        f"Read: winter costs the trained pool {m('before', 'winter', 'group_error') - m('before', 'default', 'group_error'):.0f} "
+        f"Read: winter costs the trained model {m('before', 'winter', 'group_error') - m('before', 'default', 'group_error'):.0f} "
         f"points of frame group error and its flag catches {m('before', 'winter', 'flagged'):.0f}% of the winter frames "
         f"(against {m('before', 'default', 'flagged'):.1f}% of the default ones). From {min(frames)} labelled frames the winter "
         f"group error falls from {m('before', 'winter', 'group_error'):.1f}% to {m(first, 'winter', 'group_error'):.1f}% "
@@ -202,8 +202,8 @@ def page(args, lines, machine, results, png) -> str:
     n_test = results[0]["before"]
     return "\n".join([
         "# Adapting to a changed appearance (winter)", "",
-        "Section 8.2.3's change of appearance: the model trained on the default recording (CA-full pool of "
-        "`make train`, DP beside it) meets new objects under the `winter` condition of the simulator "
+        "Section 8.2.3's change of appearance: the model trained on the default recording (CA-full of "
+        f"`make train`, `{args.model}`, DP beside it) meets new objects under the `winter` condition of the simulator "
         "(`sim.appearance`: faded, cooler colours, a pale floor, a dim cold low sun; the same objects, "
         "labels and physics as the default for a seed), notices it through its out-of-distribution flag, "
         "and is adapted with `python -m cap_torch.extend MODEL --adapt winter --dataset DIR --train-frames N` "
