@@ -1,5 +1,5 @@
 """Continuous affordances on new objects (section 8.2.2, eq. 87): the push force and the cup's
-rest height predicted by CA-full (the trained pool) and by DP, both on frozen encoders trained
+rest height predicted by CA-full (``make train``'s model: one fit or a pool) and by DP, both on frozen encoders trained
 on sim seed 0's recording, with the censored values handled and ignored.
 
     .venv/bin/python benchmarks/bench_continuous.py                                   # prints the figures
@@ -11,7 +11,7 @@ object into 60/20/20 training / validation / test parts (:func:`cap_torch.data.s
 split seeds 0, 1, 2), exactly as ``python -m cap_torch.extend MODEL --continuous NAME`` does;
 the L2 weight is chosen on validation. The encoders never saw these objects. Predictors:
 
-- ``CA-full``: eq. 87 per category on each pool member's embedding, censored values one-sided,
+- ``CA-full``: eq. 87 per category on each fit's embedding, censored values one-sided,
   the members' predictions averaged;
 - ``CA-full, censoring ignored``: the same with each censored bound taken as the value;
 - ``CA-full, censored values dropped``: the same on the uncensored training values alone;
@@ -125,11 +125,17 @@ def table(name: str, unit: str, tol: float, result: dict) -> list[str]:
     return lines
 
 
+def fits(model) -> str:
+    """``model`` in words: one fit, or a pool of how many."""
+    members = getattr(model, "members", None)
+    return f"a pool of {len(members)} fits, their predictions averaged" if members is not None else "one fit"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", type=Path, default=REPO / "datasets" / "new_objects_continuous",
                     help="recording of new objects with the continuous features (recorded when missing)")
-    ap.add_argument("--pool", type=Path, default=REPO / "runs" / "default" / "model", help="the CA-full model (make train's pool)")
+    ap.add_argument("--pool", type=Path, default=REPO / "runs" / "default" / "model", help="the CA-full model (make train's: one fit or a pool)")
     ap.add_argument("--dp", type=Path, default=REPO / "runs" / "default" / "dp" / "model", help="the DP model")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="split seeds")
     ap.add_argument("--write", type=Path, help="write the figures as Markdown here")
@@ -175,7 +181,7 @@ def main(argv=None) -> None:
             "split seeds. RMSE and the share within the tolerance are over the uncensored test frames; a censored frame "
             "(its value is only a lower bound: the drive's 60 N limit, the arm band's 1.3 m top) counts as right when the "
             "prediction is at least the bound minus the tolerance.", "",
-            "CA-full is the trained pool of 2 (make train), DP the trained DP model; both encoders frozen. 'Censoring ignored' "
+            f"CA-full is make train's model ({fits(models['ca_full'])}), DP the trained DP model; both encoders frozen. 'Censoring ignored' "
             "takes each bound as the value, 'censored values dropped' trains on the uncensored values alone. 'Training mean' "
             "predicts the uncensored training values' mean everywhere.", "",
         ]
