@@ -63,7 +63,7 @@ class Encoded:
 
     def _encoded(self, images) -> tuple[torch.Tensor, torch.Tensor]:
         """``(stage features (F, S), z (F, D))`` of ``images``, computed on first use. Frames are
-        known by their buffer (an array or a tensor: its address, shape and type) or by the
+        known by their buffer (an array or a tensor: its address, shape and element size) or by the
         object (a :class:`~cap_torch.data.MappedImages`), which is held so that its id stays its own."""
         if isinstance(images, torch.Tensor):  # a tensor from_numpy of an array is that array's set
             key = ("buffer", images.data_ptr(), tuple(images.shape), images.element_size())
