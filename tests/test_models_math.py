@@ -227,52 +227,6 @@ def test_direct_term_adds_eq9_on_the_same_embedding():
         ModelConfig(direct_weight=-1)
 
 
-def test_direct_offset_adds_the_shared_classifier_to_each_category():
-    torch.manual_seed(0)
-    cfg = ModelConfig(image_size=16, channels=(8, 16), blocks_per_stage=0, embed_dim=4, direct_weight=1.0, direct_offset=True)
-    model = CAPModel(cfg).eval()
-    with torch.no_grad():
-        for p in (*model.heads.parameters(), *model.direct_heads.parameters()):
-            p.normal_(0, 1)
-        model.affordance_temperature.copy_(torch.tensor([0.5, 1.0, 2.0]))
-    z = torch.randn(6, 4)
-    _, logits = model.factors_from_z(z)
-    w, b = model.heads.weight, model.heads.bias  # (N, K, D), (N, K)
-    d, e = model.direct_heads.weight[0], model.direct_heads.bias[0]  # (K, D), (K,)
-    for n in range(cfg.n_categories):
-        for k in range(3):
-            by_hand = (z @ (w[n, k] + d[k]) + b[n, k] + e[k]) / model.affordance_temperature[k]
-            torch.testing.assert_close(logits[:, n, k], by_hand)
-    # CA-chain stays a chain: its affordance logits do not look at z
-    chain = CAPModel(dataclasses.replace(cfg, learner="ca_chain")).eval()
-    assert chain.offset_heads is None
-    torch.testing.assert_close(chain.factors_from_z(z)[1], chain.factors_from_z(torch.zeros(6, 4))[1])
-    with pytest.raises(ConfigError, match=r"direct_offset=true needs .* model\.direct_weight > 0"):
-        dataclasses.replace(cfg, direct_weight=0.0)
-
-
-def test_direct_offset_add_category_predicts_the_fitted_classifiers():
-    """A category added to an offset model predicts what the same category added to the plain
-    model with the same weights does: the fitted classifiers are stored as offsets."""
-    torch.manual_seed(0)
-    cfg = ModelConfig(image_size=16, channels=(8, 16), blocks_per_stage=0, embed_dim=4, direct_weight=1.0)
-    plain = CAPModel(cfg).eval()
-    offset = CAPModel(dataclasses.replace(cfg, direct_offset=True)).eval()
-    with torch.no_grad():
-        offset.direct_heads.weight.normal_(0, 1)
-        offset.direct_heads.bias.normal_(0, 1)
-    offset.load_state_dict({**plain.state_dict(), **{k: v for k, v in offset.state_dict().items() if k.startswith("direct_heads")}})
-    new = np.random.default_rng(1).integers(150, 256, (30, 16, 16, 3), dtype=np.uint8)
-    z = plain.embed(new)
-    y = np.zeros((30, 3), np.float32)
-    y[:, 1] = (z[:, 0] > z[:, 0].median()).numpy()  # movable varies within the new category, with its look
-    for m in (plain, offset):
-        assert m.add_category(new, name="robot", affordance=y, classifiers=True, eps=0.05) == 7
-    probe = np.random.default_rng(2).integers(0, 256, (20, 16, 16, 3), dtype=np.uint8)
-    torch.testing.assert_close(offset.factors(probe)[1][:, 7], plain.factors(probe)[1][:, 7], atol=1e-5, rtol=1e-5)
-    assert bool(plain.heads.weight[7, 1].abs().sum() > 0)  # movable got a classifier
-
-
 def test_objective_is_finite_for_extreme_and_empty_batches():
     log_post = torch.log_softmax(torch.tensor([[0.0, -1e4], [-1e4, 0.0]]), 1)
     logits = torch.tensor([[[1e4], [-1e4]], [[-1e4], [1e4]]], requires_grad=True)

@@ -91,11 +91,6 @@ class CAPModel(nn.Module):
     # -- tensors in, tensors out (used by training and export) --------------------------------
 
     @property
-    def offset_heads(self) -> FullHeads | None:
-        """The direct term's classifiers when CA-full's are offsets on them (``config.direct_offset``)."""
-        return self.direct_heads if self.config.direct_offset and self.config.learner == "ca_full" else None
-
-    @property
     def has_categories(self) -> bool:
         return self.config.learner != "dp"
 
@@ -110,8 +105,6 @@ class CAPModel(nn.Module):
         logits = self.heads(z)
         if len(self.grown_heads):
             logits = torch.cat([logits, *(h(z) for h in self.grown_heads)], dim=-1)  # (B, N, K)
-        if self.offset_heads is not None:
-            logits = logits + self.offset_heads(z)  # (B, N, K) + (B, 1, K): eq. 41 with w_ck offset on d_k
         logits = logits / self.affordance_temperature  # (B, N, K)
         if self.has_categories:
             if log_condition is not None:  # an adapted model: eq. 49 per condition, mixed by the frames' conditions
@@ -263,8 +256,6 @@ class CAPModel(nn.Module):
         feats = self._batched(images, lambda px: ood.stage_features(enc, px), 512)  # (S, F)
         idx = self.category_head.add_category(z.to(self.category_head.mean.device), prior=prior)
         g = len(self.grown_heads)
-        if self.offset_heads is not None:  # the classifiers fitted above are the sum's: store their offsets
-            weight, bias = weight - self.offset_heads.weight[0].to(weight), bias - self.offset_heads.bias[0].to(bias)
         self.heads.add_category(weight[: k - g], bias[: k - g])
         for j, head in enumerate(self.grown_heads, k - g):
             head.add_category(weight[j : j + 1], bias[j : j + 1])

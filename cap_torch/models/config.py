@@ -79,11 +79,6 @@ class ModelConfig:
     The per-category biases explain each category's rule, so the CLL alone sends the encoder
     little of the affordance signal; this term makes z carry what looks fixed, heavy or
     supportive across categories, where a category's exceptions can be told apart. 0 = off."""
-    direct_offset: bool = False
-    """CA-full with the direct term: each category's classifier is an offset on the direct term's
-    shared one, ``logit[c, k] = (d_k + w_ck) . z + e_k + b_ck``, so a cue learned across categories
-    (brackets on a box or a cabinet) reaches every category's prediction and ``w_ck`` learns only
-    where the category departs from it; the shared classifier then predicts too."""
     n_components: int = 2
     """Gaussian components M per category (section 6.1.2 uses 2)."""
     reg_covar: float = 1e-3
@@ -130,10 +125,6 @@ class ModelConfig:
         check_count("model", "blocks_per_stage", self.blocks_per_stage, low=0)
         check_count("model", "embed_dim", self.embed_dim)
         check_range("model", "direct_weight", self.direct_weight, 0, 10, "(0 = no auxiliary direct term)")
-        if not isinstance(self.direct_offset, bool):
-            raise ConfigError(f"model.direct_offset={self.direct_offset!r} must be true or false")
-        if self.direct_offset and self.direct_weight == 0:
-            raise ConfigError("model.direct_offset=true needs the shared classifiers of the direct term: set model.direct_weight > 0")
         check_count("model", "n_components", self.n_components)
         check_count("model", "conditions", self.conditions)
         check_count("model", "condition_gaussians", self.condition_gaussians, low=0)
