@@ -1,4 +1,4 @@
-"""Wall time of ``train.py``'s fits (the three learners, CA-full as the preset's pool of two)
+"""Wall time of ``train.py``'s fits (the three learners, CA-full as ``[train] members`` fits)
 one after another against at once in worker processes (``--jobs``), on the same dataset and
 split, side by side in one run.
 
