@@ -29,6 +29,8 @@ RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     # the second camera turned to the approached object's foot: the preset's recordings
     "fovea": ("", [], ()),
     "fovea1200": ("", [], ()),
+    "lean": ("", [], ()),
+    "balance2": ("", [], ()),
 }
 #: The recipe of the variants measured before the fovea camera: the front camera alone.
 FRONT = ("front", ["--fovea=false"], ("default", "new", "shifted", "many"))
@@ -54,6 +56,8 @@ VARIANTS: dict[str, list[str]] = {
     "pitch53": ["--fit.steps=2400"],
     "fovea": ["--fit.steps=2400"],
     "fovea1200": SHORT,
+    "lean": ["--fit.steps=2400", "--model.blocks_per_stage=0"],
+    "balance2": ["--fit.steps=2400", "--fit.balance=2"],
     "ema": [*SHORT, *PLAIN, "--fit.ema_decay=0.99"],
     "wd": [*SHORT, *PLAIN, "--fit.weight_decay=0.05"],
     "shallow": [*SHORT, *PLAIN, "--model.blocks_per_stage=0"],
@@ -87,6 +91,7 @@ LABELS = {
     "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
     "fovea1200": "the previous default preset: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step)",
     "fovea": "one fit of the default preset: as `baseline` on recordings with the fovea camera, 2,400 training steps, twice the FLOPs of a `baseline` fit; the main job's CA-full is one such fit (the fovea camera, `sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes; its 64-pixel image beside the front one's and a trunk of its own in the encoder)",
+    "lean": "as `fovea` without the stride-1 block after each stride-2 one in the encoder's trunks (`model.blocks_per_stage=0`): 2.5 GFLOP per 64-frame training step against 8.4, a step 1.2-1.9x faster on one thread (`benchmarks/bench_train.py --threads 1`, ABAB); worse on every figure on `new` (object group 0.4 -> 4.3%, bolted boxes 20, 33 and 28 of 35 wrong against 0, 6 and 1), so the preset keeps the block: the FLOPs it costs are what carry the exceptions",
     "offset": "as `fovea` with CA-full's classifiers as offsets on the direct term's shared ones (`model.direct_offset`: logit = (d_k + w_ck) . z + e_k + b_ck, so a cue learned across categories reaches each category's prediction); no better than `fovea` beyond the seed spread on any figure (frame and object group slightly worse, the bolted boxes 1, 3 and 0 of 35 against 0, 6 and 1), so its option is not in the models: commit 6dc9201 measures it again with `--variants offset`",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the previous main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
