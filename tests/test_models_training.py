@@ -72,8 +72,8 @@ def test_balanced_training_keeps_the_category_rates(splits, balance):
 
 
 def test_balance_out_of_range_is_refused():
-    with pytest.raises(ConfigError, match=r"^fit\.balance=3\.5 must lie in 0\.\.3 "):
-        TrainConfig(balance=3.5)
+    with pytest.raises(ConfigError, match=r"^fit\.balance=1\.5 must lie in 0\.\.1 "):
+        TrainConfig(balance=1.5)
 
 
 def _interrupted_then_resumed(train, val, mcfg, tcfg, tmp_path, monkeypatch):

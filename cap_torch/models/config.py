@@ -187,7 +187,7 @@ class TrainConfig:
     balance: float = 0.0
     """Weigh each affordance's rare value within a category by its rate to the power -balance
     (:func:`cap_torch.models.likelihood.balance_weights`; 0 = the plain CLL, 1 = both values
-    equal in total, above 1 the rare value outweighs the common one), on logits shifted so the fitted probabilities keep their meaning: a bolted
+    equal in total), on logits shifted so the fitted probabilities keep their meaning: a bolted
     box's frames pull on the encoder as much as all free boxes' together. DP, without
     categories, is trained unweighted."""
     ema_decay: float = 0.0
@@ -225,7 +225,7 @@ class TrainConfig:
         for name in ("weight_decay", "grad_clip"):
             check_positive("fit", name, getattr(self, name), allow_zero=True)
         check_positive("fit", "lr", self.lr)
-        check_range("fit", "balance", self.balance, 0, 3, "(0 = unweighted, 1 = both values equal in total, above 1 the rare one counts more)")
+        check_range("fit", "balance", self.balance, 0, 1, "(0 = unweighted, 1 = rare values weighed up fully)")
         check_range("fit", "ema_decay", self.ema_decay, 0, 1, open_high=True)
         check_range("fit", "min_lr_ratio", self.min_lr_ratio, 0, 1)
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
