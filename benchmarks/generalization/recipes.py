@@ -23,14 +23,12 @@ RECORDINGS = {
 #: apply to (``shifted`` sets its own camera, so a camera variant shares it). The preset records the
 #: fovea camera (``sim.fovea``); a variant not listed here was measured before it, on the front
 #: camera alone (:data:`FRONT`).
+#: The recipe of the preset's own recordings: the second camera turned to the approached object's foot.
+PRESET = ("", [], ())
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     # the camera pitched down to keep the approached object's foot in view to about 0.2 m
     "pitch53": ("pitch53", ["--fovea=false", "--camera_pitch_deg=48,58"], ("default", "new", "many")),
-    # the second camera turned to the approached object's foot: the preset's recordings
-    "fovea": ("", [], ()),
-    "fovea1200": ("", [], ()),
-    "lean": ("", [], ()),
-    "fovea3600": ("", [], ()),
+    **{name: PRESET for name in ("fovea", "fovea1200", "lean", "fovea3600")},
 }
 #: The recipe of the variants measured before the fovea camera: the front camera alone.
 FRONT = ("front", ["--fovea=false"], ("default", "new", "shifted", "many"))
