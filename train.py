@@ -63,7 +63,16 @@ def parse(argv: Sequence[str] | None) -> tuple[JobConfig, argparse.Namespace]:
     ap.add_argument("--config", default="default", help="preset in configs/ (default: default)")
     ap.add_argument("--record-missing", action="store_true", help="record the dataset first when it does not exist (the preset's [sim] table)")
     args, overrides = ap.parse_known_args(argv)
-    return load_config(JobConfig, "train", args.config, overrides), args
+    return load_config(JobConfig, "train", args.config, overrides, refused=REFUSED), args
+
+
+#: Keys of [train] that would load and change nothing: each fit sets them itself.
+REFUSED = {
+    "model.learner": "train.py trains each of [train] learners in turn: choose them with --learners=ca_full,dp",
+    "model.second_view": "it is derived from the dataset's cameras: record the dataset with or without sim.bumper",
+    **{f"model.{k}": "growing writes it (python -m cap_torch.extend), training starts from none"
+       for k in ("grown_affordances", "conditions", "condition_gaussians")},
+}
 
 
 def ensure_dataset(cfg: JobConfig, preset: str, record_missing: bool) -> Path:
@@ -88,7 +97,7 @@ def run_identity(cfg: JobConfig) -> dict:
     from cap_torch.data import dataset_identity
 
     ds = dataset_identity(cfg.dataset)
-    return {"dataset": ds["path"], "dataset_frames": ds["frames"], "dataset_episodes": ds["episodes"],
+    return {"dataset": ds["path"], "dataset_repo_id": ds["repo_id"], "cameras": ds["cameras"], "dataset_frames": ds["frames"], "dataset_episodes": ds["episodes"],
             "dataset_sha256": ds["sha256"], "split": list(cfg.split), "split_seed": cfg.split_seed,
             "max_train_frames": cfg.max_train_frames}
 

@@ -51,7 +51,7 @@ def main() -> None:
         t_batch_pt = median_seconds(lambda: model.factors(batch), max(5, args.repeats // 3), warmup=3)
         t_one_pt = median_seconds(lambda: model.factors(one), args.repeats * 3, warmup=3)
     c = model.config
-    views = " (front and fovea)" if c.fovea else ""
+    views = " (front and second camera)" if c.second_view else ""
     fits = f" x {len(model.members)} pooled fits" if hasattr(model, "members") else ""
     print(f"model: {c.learner}{fits}, {w}x{h}{views}, channels {list(c.channels)}, blocks/stage {c.blocks_per_stage}, "
           f"D={c.embed_dim}, N={c.n_categories}, K={c.n_affordances}; threads: {args.threads}")

@@ -330,8 +330,22 @@ def load_config(
     preset: str = "default",
     overrides: Sequence[str] | Mapping[str, Any] = (),
     config_dir: Path = CONFIG_DIR,
+    refused: Mapping[str, str] | None = None,
 ) -> T:
-    """Preset ``preset``'s table ``section``, updated by ``overrides``, as a validated ``cls``."""
+    """Preset ``preset``'s table ``section``, updated by ``overrides``, as a validated ``cls``.
+
+    ``refused`` maps dotted keys that this entry point accepts nowhere (they would load and change
+    nothing) to what to do instead; a preset or override that sets one is an error naming it."""
     data = {k.replace("-", "_"): v for k, v in load_preset(preset, section, config_dir).items()}
     extra = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
-    return from_dict(cls, _merge(data, extra))
+    merged = _merge(data, extra)
+    for dotted, instead in (refused or {}).items():
+        node: Any = merged
+        for part in dotted.split("."):
+            node = node.get(part, _ABSENT) if isinstance(node, Mapping) else _ABSENT
+        if node is not _ABSENT:
+            raise ConfigError(f"{section + '.' if section else ''}{dotted}={node!r} has no effect here; {instead}")
+    return from_dict(cls, merged)
+
+
+_ABSENT = object()

@@ -15,11 +15,14 @@ the out-of-distribution flag.
 from __future__ import annotations
 
 import io
+import json
+import shlex
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from cap_torch import schema
 from cap_torch.atomic import write_bytes_atomic, write_text_atomic
 
 #: The picture's file name in the model folder; ``python -m cap_torch.extend`` copies it along.
@@ -170,15 +173,18 @@ def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_fr
 
     c = model.config
     members = len(getattr(model, "members", [model]))
-    ds, tags = identity["dataset"], ["cap_torch", "robotics", "affordance-prediction", "lerobot", c.learner]
+    ds, tags = _code(identity["dataset"]), ["cap_torch", "robotics", "affordance-prediction", "lerobot", c.learner]
+    repo = identity.get("dataset_repo_id") or f"cap_torch/{Path(str(identity['dataset'])).name}"
     front = ["---", "library_name: cap_torch", "license: mit", "tags:", *[f"- {t}" for t in tags],
-             "datasets:", f"- {ds}", "---", ""]
-    what = [f"# cap_torch {c.learner} model (run `{name}`)", "",
+             "datasets:", f"- {json.dumps(repo)}", "---", ""]  # a JSON string is a YAML scalar: no text can break out
+    cameras = list(identity.get("cameras") or [schema.IMAGE, *([schema.BUMPER] if c.second_view else [])])
+    what = [f"# cap_torch {c.learner} model (run {_code(name)})", "",
             f"Predicts, from one {c.image_size}x{c.image_size} RGB frame of the robot's front camera"
-            + (" and one of its fovea camera beside it (the approached object's foot; frames "
-               f"{c.input_size[1]}x{c.input_size[0]})" if c.fovea else "") + ", whether the object in "
+            + (" and one of its second camera beside it (frames "
+               f"{c.input_size[1]}x{c.input_size[0]})" if c.second_view else "") + ", whether the object in "
             f"view affords {', '.join(f'`{a}`' for a in c.affordances)}: p(a = 1 | x) for each (eq. 60)"
             + (f", by way of its category among {', '.join(c.categories)}." if getattr(model, "has_categories", False) else "."), "",
+            *_sensors(c, cameras),
             "## The model", "",
             f"- Learner: {LEARNERS.get(c.learner, c.learner)}"]
     if members > 1:
@@ -188,7 +194,7 @@ def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_fr
              + (f"; n_components {c.n_components} per category" if getattr(model, "has_categories", False) else ""),
              f"- Training: {cfg.fit.steps} steps of batches of {cfg.fit.batch_size}, learning rate {cfg.fit.lr:g}, seed {cfg.fit.seed} "
              "(the run's `eval.json` holds every setting)",
-             f"- Dataset: `{ds}` (LeRobot, sha256 `{identity['dataset_sha256']}`, {identity['dataset_frames']} frames "
+             f"- Dataset: {_code(repo)} at {ds} (LeRobot, sha256 `{identity['dataset_sha256']}`, {identity['dataset_frames']} frames "
              f"of {identity['dataset_episodes']} episodes)",
              f"- Split by object instance {list(identity['split'])} (seed {identity['split_seed']}), labelled frames only: "
              f"{n_frames['train']} training / {n_frames['val']} validation / {n_frames['test']} test frames", "",
@@ -204,19 +210,42 @@ def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_fr
                  + ("; the largest entries of the category posterior p(c | x), the true category marked; and the "
                     "out-of-distribution flag (frames unlike the training frames)." if getattr(model, "has_categories", False) else "."),
                  "Drawn when train.py wrote this card, from the model it trained.", ""]
-    what += ["## Use", "", f"train.py wrote this folder as `{model_dir}`.", "", "```python", "import cap_torch", "", f'model = cap_torch.load_pretrained("{model_dir}")',
+    what += _use(model, model_dir)
+    return "\n".join(front + what)
+
+
+def _sensors(c, cameras: list[str]) -> list[str]:
+    """What a user's rig must match: each camera the model was trained on, its mounting and size."""
+    return ["## Sensors to match", "",
+            f"The frames must come from these cameras, {c.image_size}x{c.image_size} RGB each (a larger photo of the "
+            "front camera's view is cropped to square and scaled down by `predict`):", "",
+            *(f"- `{k}`: {schema.CAMERA_MOUNTS.get(k, 'unknown')}" for k in cameras), ""]
+
+
+def _use(model, model_dir: Path) -> list[str]:
+    """The card's snippets: loading and predicting, and growing a model with categories."""
+    c, what = model.config, []
+    sh, frame = shlex.quote(str(model_dir)), "front.png,bumper.png" if c.second_view else "frame.png"
+    what += ["## Use", "", f"train.py wrote this folder as {_code(model_dir)}.", "", "```python", "import cap_torch", "",
+             f"model = cap_torch.load_pretrained({json.dumps(str(model_dir))})",
              "pred = cap_torch.predict(model, images)  # uint8 (B, H, W, 3) frames, image files or a LeRobot dataset folder",
              "pred.probability  # (B, K) p(a = 1 | x)", "```", "", "```bash",
-             f"python -m cap_torch.predict {model_dir} frame.png",
-             f"python -m cap_torch.predict {model_dir} DATASET --per-episode --limit 5   # one prediction per object track",
-             f"python -m cap_torch.predict {model_dir} frame.png --suggest   # which affordance to measure next",
+             f"python -m cap_torch.predict {sh} {frame}" + ("   # one frame: both cameras' images, comma-separated" if c.second_view else ""),
+             f"python -m cap_torch.predict {sh} DATASET --per-episode --limit 5   # one prediction per object track",
+             f"python -m cap_torch.predict {sh} {frame} --suggest   # which affordance to measure next",
              "```", ""]
     if getattr(model, "has_categories", False):
         what += ["## Growing the model", "",
                  "`python -m cap_torch.extend` writes a new model folder with this card and a section on what it learned:", "",
-                 "```bash", f"python -m cap_torch.extend {model_dir} --new-affordance NAME --dataset DIR --out NEW_MODEL",
-                 f"python -m cap_torch.extend {model_dir} --new-category NAME --dataset DIR --out NEW_MODEL", "```", ""]
-    return "\n".join(front + what)
+                 "```bash", f"python -m cap_torch.extend {sh} --new-affordance NAME --dataset DIR --out NEW_MODEL",
+                 f"python -m cap_torch.extend {sh} --new-category NAME --dataset DIR --out NEW_MODEL", "```", ""]
+    return what
+
+
+def _code(text) -> str:
+    """``text`` as inline Markdown code on one line: no backtick, newline or HTML can leave it."""
+    flat = " ".join(str(text).split()).replace("`", "'")
+    return f"`{flat}`"
 
 
 def write_card(model_dir: str | Path, *, cfg, identity: Mapping, n_frames: Mapping, table: str, test=None, train=None) -> Path:

@@ -27,6 +27,7 @@ import torch
 
 from cap_torch import inference
 from cap_torch.errors import CapError
+from cap_torch.inputs import fit_size, load_inputs
 
 
 @dataclass
@@ -64,81 +65,6 @@ class Prediction:
                 rec["out_of_distribution"] = bool(self.out_of_distribution[i])
             out.append(rec)
         return out
-
-
-def _check_views(shape: tuple[int, int], size: tuple[int, int], source) -> None:
-    """Refuse frames whose cameras are not the model's: a fovea model takes the front and the
-    fovea images side by side (twice as wide as high), any other model one square image."""
-    (h, w), (mh, mw) = shape, size
-    if (w == 2 * h) != (mw == 2 * mh):
-        wanted = "the front and the fovea images side by side" if mw == 2 * mh else "one square front image"
-        raise CapError(f"{source} holds {w}x{h} frames but the model takes {mw}x{mh} ({wanted}); "
-                       "record the frames with the model's cameras (sim.fovea) or use a model trained on such frames")
-
-
-def read_image(path: str | Path, size: int | tuple[int, int], *, resize: bool = False) -> np.ndarray:
-    """An image file as uint8 RGB ``(H, W, 3)`` of the model's ``size`` (a side or ``(H, W)``);
-    refuses other sizes unless ``resize``."""
-    import cv2
-
-    from cap_torch.models.frames import frame_hw
-
-    h, w = frame_hw(size)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise CapError(f"cannot read an image from {path} (missing, or not a PNG/JPEG/...)")
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if img.shape[:2] != (h, w):
-        if not resize:
-            raise CapError(f"{path} is {img.shape[1]}x{img.shape[0]} but the model takes {w}x{h}; pass --resize to rescale it")
-        _check_views(img.shape[:2], (h, w), path)
-        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-    return img
-
-
-def fit_size(images: np.ndarray, size: int | tuple[int, int], *, resize: bool, source) -> np.ndarray:
-    """A dataset's frames ``(B, H, W, 3)`` at the model's ``size`` (a side or ``(H, W)``): as
-    they are, rescaled with ``resize`` (as :func:`read_image` rescales a file), else an error
-    saying so."""
-    import cv2
-
-    from cap_torch.models.frames import frame_hw
-
-    h, w = frame_hw(size)
-    if images.shape[1:3] == (h, w):
-        return images
-    _check_views(tuple(images.shape[1:3]), (h, w), source)
-    if not resize:
-        raise CapError(f"{source} holds {images.shape[2]}x{images.shape[1]} frames but the model takes {w}x{h}; "
-                       "pass --resize to rescale them")
-    return np.stack([cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA) for img in images]) if len(images) else \
-        np.zeros((0, h, w, 3), np.uint8)
-
-
-def load_inputs(inputs, size: int | tuple[int, int], *, resize: bool = False, limit: int = 0) -> tuple[np.ndarray, list[str]]:
-    """Frames ``(B, size, size, 3)`` uint8 and a name per frame from arrays, Frames, files or dataset folders."""
-    from cap_torch.data import Frames, load_frames
-
-    if isinstance(inputs, (np.ndarray, torch.Tensor)):
-        arr = np.asarray(inputs)
-        arr = arr[None] if arr.ndim == 3 else arr
-        return arr, [f"[{i}]" for i in range(len(arr))]
-    if isinstance(inputs, Frames):
-        return inputs.images, [f"frame {i}" for i in range(len(inputs))]
-    images, names = [], []
-    for item in [inputs] if isinstance(inputs, (str, Path)) else inputs:
-        p = Path(item)
-        if p.is_dir():
-            frames = load_frames(p)
-            n = len(frames) if not limit else min(limit, len(frames))
-            images.extend(fit_size(frames.images[:n], size, resize=resize, source=p))
-            names.extend(f"{p}#{i}" for i in range(n))
-        else:
-            images.append(read_image(p, size, resize=resize))
-            names.append(str(p))
-    if not images:
-        raise CapError("no input frames; pass image files or a dataset folder")
-    return np.stack(images), names
 
 
 def predict(model, inputs, *, measured: dict[str, float] | None = None, resize: bool = False, limit: int = 0) -> Prediction:
@@ -326,7 +252,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(prog="python -m cap_torch.predict", description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors, or an ensemble's ensemble.json + members), e.g. runs/default/model")
-    ap.add_argument("inputs", nargs="+", help="image files or LeRobot dataset folders")
+    ap.add_argument("inputs", nargs="+", help="image files (a larger photo is cropped to the centre square and scaled down; FRONT.png,SECOND.png for a two-camera model) or LeRobot dataset folders")
     ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
     ap.add_argument("--resize", action="store_true", help="rescale images (files or dataset frames) of another size to the model's")
     ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")

@@ -31,11 +31,20 @@ UNKNOWN_AFFORDANCE = -1.0
 UNKNOWN_CATEGORY = -1
 
 IMAGE = "observation.images.front"
-#: The optional second camera: beside the front one, turned to the approached object's foot
-#: (``sim.fovea``). A model trained on a recording with it takes both views side by side.
+#: The optional second camera, one of two: fixed low on the bumper, looking at the floor just
+#: ahead (``sim.bumper``), or the oracle turned to the approached object's foot (``sim.fovea``,
+#: a reference only). A model trained on a recording with one takes both views side by side.
+BUMPER = "observation.images.bumper"
 FOVEA = "observation.images.fovea"
 #: The cameras a dataset may hold, in the order the model takes them side by side.
-CAMERAS: tuple[str, ...] = (IMAGE, FOVEA)
+CAMERAS: tuple[str, ...] = (IMAGE, BUMPER, FOVEA)
+#: What each camera is, for the cards: where it is mounted and how it is aimed.
+CAMERA_MOUNTS = {
+    IMAGE: "on the chassis' front edge at `sim.camera_height` (1.2 m), pitched `sim.camera_pitch_deg` down",
+    BUMPER: "fixed on the chassis' front face 0.3 m above the floor, pitched 30 degrees down, a 70-degree vertical view",
+    FOVEA: "the oracle (no robot has it): at the front camera's place, turned to the approached object's foot each "
+           "frame, its view spanning the object's true footprint",
+}
 STATE = "observation.state"
 ACTION = "action"
 AFFORDANCE = "affordance"

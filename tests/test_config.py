@@ -160,3 +160,20 @@ def test_shipped_presets_build_every_section(name):
     for cls, section in ((JobConfig, "train"), (ClassicConfig, "classic"), (ExperimentsConfig, "experiments"),
                          (SimConfig, "sim"), (NavConfig, "nav")):
         load_config(cls, section, name)
+
+
+@pytest.mark.parametrize("key, value, says", [
+    ("model.learner", "dp", "--learners="),
+    ("model.second_view", "true", "dataset's cameras"),
+    ("model.grown_affordances", "1", "growing writes it"),
+    ("model.conditions", "2", "growing writes it"),
+])
+def test_train_refuses_the_model_keys_that_each_fit_sets_itself(key, value, says, capsys):
+    """Each of these would load and change nothing (the fit overwrites it): train.py refuses it in one line."""
+    import train
+    from cap_torch.errors import run_cli
+
+    rc = run_cli(train.main, ["--config", "smoke", f"--{key}={value}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and f"train.{key}={value!r} has no effect here" in err and says in err, err
+    train.parse(["--config", "smoke", "--model.embed_dim=4"])  # a key that does change the run still loads

@@ -20,7 +20,7 @@ from cap_torch.models.frames import frame_tensors, to_pixels
 from cap_torch.models.ood import feature_count, stage_features
 from cap_torch.models.synthetic import synthetic_frames
 from cap_torch.models.training import score
-from cap_torch.prediction import fit_size
+from cap_torch.inputs import fit_size
 
 TINY = dict(image_size=16, channels=(8, 16), blocks_per_stage=0, embed_dim=4)
 
@@ -54,16 +54,16 @@ def test_the_fovea_frames_the_objects_foot_and_leaves_the_episode_as_it_was():
     world.set_pose(-2.5, 0.0, 0.0)
     cam(world, (0.0, 0.0))
     front = cam.visible[-1]
-    renderer.render(world.data, camera=cam.fovea_id)
+    renderer.render(world.data, camera=cam.second_id)
     fovea = renderer.visible_fraction(world.object_geoms)
     assert fovea > 4 * front > 0
-    dist = np.linalg.norm(world.data.cam_xpos[cam.fovea_id] - world.data.xpos[world.target_body])
-    assert world.model.cam_fovy[cam.fovea_id] == pytest.approx(2 * math.degrees(math.atan(radius / dist)), rel=1e-6)
+    dist = np.linalg.norm(world.data.cam_xpos[cam.second_id] - world.data.xpos[world.target_body])
+    assert world.model.cam_fovy[cam.second_id] == pytest.approx(2 * math.degrees(math.atan(radius / dist)), rel=1e-6)
     renderer.close()
 
 
 def _write(root, fovea: bool, rng):
-    writer = DatasetWriter(root, fps=4, image_size=8, fovea=fovea, overwrite=True)
+    writer = DatasetWriter(root, fps=4, image_size=8, second_camera=schema.FOVEA if fovea else None, overwrite=True)
     k = len(schema.AFFORDANCES)
     views = []
     for ep in range(2):
@@ -102,15 +102,15 @@ def test_a_fovea_dataset_reads_back_as_both_views_side_by_side(tmp_path, monkeyp
 
 def test_the_fovea_trunk_takes_the_right_half_and_z_is_both_trunks_pooled():
     torch.manual_seed(0)
-    enc = Encoder((4, 8), 5, 0, fovea=True).eval()
+    enc = Encoder((4, 8), 5, 0, second_view=True).eval()
     x = torch.rand(3, 3, 16, 32)
     centred = (x - 0.5) / 0.25
-    want = enc.proj(torch.cat([enc.features(centred[..., :16]).mean((2, 3)), enc.fovea_features(centred[..., 16:]).mean((2, 3))], 1))
+    want = enc.proj(torch.cat([enc.features(centred[..., :16]).mean((2, 3)), enc.second_features(centred[..., 16:]).mean((2, 3))], 1))
     with torch.no_grad():
         torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)
         feats, z = stage_features(enc, x, with_z=True)
         torch.testing.assert_close(z, want, atol=1e-5, rtol=1e-5)
-        assert feats.shape == (3, feature_count(ModelConfig(channels=(4, 8), fovea=True))) == (3, 2 * (3 + 4 + 8))  # both views' stages
+        assert feats.shape == (3, feature_count(ModelConfig(channels=(4, 8), second_view=True))) == (3, 2 * (3 + 4 + 8))  # both views' stages
         y = x.clone()
         y[..., 16:] = torch.rand(3, 3, 16, 16)  # another fovea image: only the fovea's half of the pooled output moves
         assert torch.equal(enc.pooled(x)[:, :8], enc.pooled(y)[:, :8]) and not torch.equal(enc.pooled(x)[:, 8:], enc.pooled(y)[:, 8:])
@@ -129,7 +129,7 @@ def test_augmentation_changes_each_view_within_its_own_frame():
 
 def test_a_fovea_model_exports_and_refuses_frames_without_the_fovea(tmp_path):
     torch.manual_seed(0)
-    model = CAPModel(ModelConfig(**TINY, fovea=True))
+    model = CAPModel(ModelConfig(**TINY, second_view=True))
     assert model.config.input_size == (16, 32)
     export_onnx(model, tmp_path / "m.onnx")  # checked against PyTorch on random 16x32 frames
     with pytest.raises(CapError, match="side by side"):
@@ -152,7 +152,7 @@ def test_a_fovea_that_shows_what_the_front_view_cuts_off_is_used():
         train, val, test = split_by_object(dataclasses.replace(frames, images=images), (0.6, 0.2, 0.2), seed=0)
         torch.manual_seed(0)
         model, _ = fit(train, val, ModelConfig(**{**TINY, "image_size": 0, "direct_weight": 1.0}), cfg, progress=False)
-        assert model.config.fovea == (name == "fovea")
+        assert model.config.second_view == (name == "fovea")
         errors[name] = score(model, frame_tensors(test, model.config))
     assert errors["fovea"]["error/category"] < 0.5 * errors["front"]["error/category"], errors
     assert errors["fovea"]["error/group"] < 0.6 * errors["front"]["error/group"], errors

@@ -111,7 +111,7 @@ def test_encoded_gives_the_models_own_figures_from_one_encoder_pass_per_set(lear
     from cap_torch.models.training import score
 
     torch.manual_seed(0)
-    cfg = ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3, learner=learner, fovea=fovea)
+    cfg = ModelConfig(image_size=16, channels=(4, 8), blocks_per_stage=1, embed_dim=3, learner=learner, second_view=fovea)
     model = CAPModel(cfg).eval()
     frames = synthetic_frames(3, 4, image_size=16, seed=0)
     if fovea:  # the second view: the frames mirrored beside them

@@ -11,6 +11,8 @@ from cap_torch import inference
 from cap_torch.errors import run_cli
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
+from cap_torch.errors import CapError
+from cap_torch.inputs import read_image
 from cap_torch.prediction import main, predict
 
 
@@ -71,11 +73,43 @@ def test_measured_affordances_use_eq61(saved, capsys):
     assert rc == 2 and "not affordances of this model" in err
 
 
+def test_a_larger_photo_is_the_cameras_view_cropped_to_its_centre_square_and_scaled_down(saved, tmp_path):
+    model_dir, _, _, _ = saved
+    model = CAPModel.from_pretrained(model_dir)
+    rng = np.random.default_rng(0)
+    photo = rng.integers(0, 256, (48, 80, 3), dtype=np.uint8)  # a wide photo, three times the camera's height
+    path = tmp_path / "photo.png"
+    cv2.imwrite(str(path), cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))
+    by_hand = cv2.resize(photo[:, 16:64], (16, 16), interpolation=cv2.INTER_AREA)  # the centre 48x48, scaled by 1/3
+    np.testing.assert_array_equal(read_image(path, 16), by_hand)
+    np.testing.assert_allclose(predict(model, [str(path)]).probability, predict(model, by_hand).probability, atol=1e-6)
+
+
+def test_a_two_camera_model_takes_both_cameras_files_or_one_file_of_both(tmp_path):
+    rng = np.random.default_rng(1)
+    front, second = (rng.integers(0, 256, (16, 16, 3), dtype=np.uint8) for _ in range(2))
+    paths = []
+    for name, img in (("front", front), ("second", second), ("both", np.concatenate([front, second], 1))):
+        paths.append(tmp_path / f"{name}.png")
+        cv2.imwrite(str(paths[-1]), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    both = np.concatenate([front, second], axis=1)
+    np.testing.assert_array_equal(read_image(f"{paths[0]},{paths[1]}", (16, 32)), both)
+    np.testing.assert_array_equal(read_image(paths[2], (16, 32)), both)
+    with pytest.raises(CapError, match="pass both as FRONT.png,SECOND.png"):
+        read_image(paths[0], (16, 32))
+    with pytest.raises(CapError, match="names 2 files but the model takes one image file"):
+        read_image(f"{paths[0]},{paths[1]}", 16)
+
+
 def test_bad_inputs_give_one_line_errors(saved, capsys, tmp_path):
     model_dir, paths, _, big = saved
-    rc, _, err = _cli(capsys, str(model_dir), big)
-    assert rc == 2 and "40x40 but the model takes 16x16" in err and "--resize" in err
-    rc, out, err = _cli(capsys, str(model_dir), big, "--resize", "--json")
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((12, 12, 3), np.uint8))
+    rc, _, err = _cli(capsys, str(model_dir), str(small))
+    assert rc == 2 and "12x12 but the model takes 16x16" in err and "--resize" in err
+    rc, out, err = _cli(capsys, str(model_dir), str(small), "--resize", "--json")
+    assert rc == 0 and len(json.loads(out)) == 1
+    rc, out, err = _cli(capsys, str(model_dir), big, "--json")  # larger than the camera's: taken as it is
     assert rc == 0 and len(json.loads(out)) == 1
     rc, _, err = _cli(capsys, str(model_dir), str(tmp_path / "none.png"))
     assert rc == 2 and "cannot read an image" in err

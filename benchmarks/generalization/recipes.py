@@ -21,17 +21,21 @@ RECORDINGS = {
 #: Variants trained and scored on recordings of another recipe (the same seeds, so the same objects
 #: and episodes): folder suffix ("" = the preset's own folder), sim overrides, and the recordings they
 #: apply to (``shifted`` sets its own camera, so a camera variant shares it). The preset records the
-#: fovea camera (``sim.fovea``); a variant not listed here was measured before it, on the front
-#: camera alone (:data:`FRONT`).
-#: The recipe of the preset's own recordings: the second camera turned to the approached object's foot.
+#: bumper camera (``sim.bumper``); a variant not listed here was measured before the second camera,
+#: on the front camera alone (:data:`FRONT`).
+#: The recipe of the preset's own recordings: the second camera fixed low on the bumper.
 PRESET = ("", [], ())
+#: The oracle's recordings: the second camera turned to the approached object's foot and zoomed to its
+#: true footprint (``sim.fovea``), which no robot has; the rows measured with it are the reference.
+FOVEA = ("fovea", ["--bumper=false", "--fovea=true"], ("default", "new", "shifted", "many"))
 RECIPES: dict[str, tuple[str, list[str], tuple[str, ...]]] = {
     # the camera pitched down to keep the approached object's foot in view to about 0.2 m
-    "pitch53": ("pitch53", ["--fovea=false", "--camera_pitch_deg=48,58"], ("default", "new", "many")),
-    **{name: PRESET for name in ("fovea", "fovea1200", "lean", "fovea3600")},
+    "pitch53": ("pitch53", ["--bumper=false", "--camera_pitch_deg=48,58"], ("default", "new", "many")),
+    "bumper": PRESET,
+    **{name: FOVEA for name in ("fovea", "fovea1200", "lean", "fovea3600", "balance2", "offset")},
 }
 #: The recipe of the variants measured before the fovea camera: the front camera alone.
-FRONT = ("front", ["--fovea=false"], ("default", "new", "shifted", "many"))
+FRONT = ("front", ["--bumper=false"], ("default", "new", "shifted", "many"))
 #: The plain CA-full CLL, the default before the auxiliary direct term and the value weights.
 PLAIN = ["--model.direct_weight=0", "--fit.balance=0"]
 #: The default's length before it became 2,400 steps; the rows measured then carry it.
@@ -52,6 +56,7 @@ VARIANTS: dict[str, list[str]] = {
     "direct3": [*SHORT, "--model.direct_weight=3"],
     "saturation15": [*SHORT, "--model.augment.saturation=0.15"],
     "pitch53": ["--fit.steps=2400"],
+    "bumper": ["--fit.steps=2400"],
     "fovea": ["--fit.steps=2400"],
     "fovea1200": SHORT,
     "lean": ["--fit.steps=2400", "--model.blocks_per_stage=0"],
@@ -87,8 +92,9 @@ def curve_of(tag: str) -> tuple[str, int] | None:
 LABELS = {
     "baseline": "one fit of the previous default preset, the front camera alone (`sim.fovea=false`; 1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps)",
     "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
-    "fovea1200": "the previous default preset: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step)",
-    "fovea": "one fit of the default preset: as `baseline` on recordings with the fovea camera, 2,400 training steps, twice the FLOPs of a `baseline` fit; the main job's CA-full is one such fit (the fovea camera, `sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes; its 64-pixel image beside the front one's and a trunk of its own in the encoder)",
+    "bumper": "one fit of the default preset: as `baseline` on recordings with a second camera fixed low on the chassis' front face (`sim.bumper`: 0.3 m above the floor, pitched 30 degrees down, a 70-degree view; same sim seeds: same objects and episodes), looking at the floor just ahead, where the approached object's foot stays in view as the robot closes in; its 64-pixel image beside the front one's and a trunk of its own in the encoder, 2,400 training steps; the main job's CA-full is one such fit",
+    "fovea1200": "a previous default preset, before the rig rule: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step)",
+    "fovea": "the oracle reference, the default preset before the rig rule: as `baseline` on recordings with the fovea camera (no robot has it: it is aimed and zoomed with the object's true pose and size), 2,400 training steps, twice the FLOPs of a `baseline` fit (the fovea camera, `sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes; its 64-pixel image beside the front one's and a trunk of its own in the encoder)",
     "lean": "as `fovea` without the stride-1 block after each stride-2 one in the encoder's trunks (`model.blocks_per_stage=0`): 2.5 GFLOP per 64-frame training step against 8.4, a step 1.2-1.9x faster on one thread (`benchmarks/bench_train.py --threads 1`, ABAB) and a fit 524-532 s against 843-853 s for `balance2`'s, which has the preset's FLOPs (three fits at once on 2 cores); worse on every figure on `new` (object group 0.4 -> 4.3%, bolted boxes 20, 33 and 28 of 35 wrong against 0, 6 and 1), so the preset keeps the block: the FLOPs it costs are what carry the exceptions",
     "fovea3600": "as `fovea` with 3,600 training steps, 1.5x the FLOPs (fits 1,314-1,352 s against 843-853 s for the preset's FLOPs, three at once on 2 cores): CA-full's object group error 0.4 -> 0.3% (3, 5 and 1 of 1,000 new objects wrong), DP's 0.7 -> 0.6% (2, 7 and 8); both gain less than the seed spread and CA-full stays level with DP on objects (ahead on frames, every seed), so the preset keeps 2,400 steps",
     "balance2": "as `fovea` with each affordance's rare value within a category weighed by its rate to the power -2 instead of -1 (`fit.balance=2`: the rare value outweighs the common one in total, where 1 makes them equal); no gain (object group 0.4 -> 0.7%: the bolted boxes 0, 4 and 1 of 35 wrong against 0, 6 and 1, but 6, 3 and 3 rule-following objects against 2, 2 and 0), so `fit.balance` stays within 0..1: commit 321bb8b measures it again with `--variants balance2`",

@@ -236,18 +236,9 @@ EARLIER = (
 )
 
 
-def report(out_dir: Path) -> Path:
-    rows = load_cache()
-    variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and curve_of(v) is None)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    figures = out_dir / "figures"
-    figures.mkdir(exist_ok=True)
-    cfg = load_config(JobConfig, "train", "default", [])
-    default, new = labelled(recording("default")), labelled(recording("new"))
-    model_cfg = dataclasses.replace(cfg.model, image_size=default.images.shape[1])  # as fit() resolves image_size = 0
-    floor = [oracle(split_by_object(default, cfg.split, seed=s)[0], new, model_cfg) for s in (0, 1, 2)]
-    curve_lines = curve_plot(rows, figures / "learning_curve.png", {k: float(np.mean([f[k] for f in floor])) for k in ("frame", "object")})
-    text = [
+def _intro(floor: list[dict]) -> list[str]:
+    """The page's opening: what each column and row means, and the floor of the category alone."""
+    return [
         "# Generalisation to new objects",
         "",
         "Made by `.venv/bin/python benchmarks/bench_generalization.py` (each run's figures in `generalization_runs/`;",
@@ -262,8 +253,12 @@ def report(out_dir: Path) -> Path:
         "Exceptions wrong: the share of (frame, affordance) pairs whose truth differs from the majority of that",
         "category's training frames (bolted boxes, chairs without casters) that the model gets wrong, on 4,096",
         "training frames and on `new`; 100% is what a model that predicts each category's rule would score.",
-        "Every row below is one fit per seed. The default preset is `fovea` (the fovea camera, 2,400 steps),",
-        "`fovea1200` the previous one (1,200 steps), `baseline` the one before it, the front camera alone.",
+        "Every row below is one fit per seed. The default preset is `bumper` (a second camera fixed low on the",
+        "bumper, 2,400 steps): a rig a robot can carry, every camera's pose and view fixed on the chassis",
+        "(`tests/test_rig.py`). `baseline` is the front camera alone; `fovea` and the rows measured with it",
+        "(`fovea1200`, `lean`, `fovea3600`, `balance2`, `offset`) use the oracle, a second camera turned to the",
+        "approached object's foot and zoomed to its true footprint, which no robot has: they show how far the",
+        "rig is from a perfect glimpse.",
         "The main job's CA-full is one fit; the",
         "pool of two fits on one split (`[train] members`), its previous default, is measured under",
         "\"Ensembles on one split\" further down with the front camera alone.",
@@ -273,6 +268,22 @@ def report(out_dir: Path) -> Path:
         f"{_cell([f['frame'] for f in floor])}% and an object group error of {_cell([f['object'] for f in floor])}% on `new`:",
         "the frames and objects that break their category's rule.",
         "",
+    ]
+
+
+def report(out_dir: Path) -> Path:
+    rows = load_cache()
+    variants = [v for v in [*VARIANTS, *LABELS] if v in rows] + sorted(v for v in rows if v not in VARIANTS and v not in LABELS and curve_of(v) is None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = out_dir / "figures"
+    figures.mkdir(exist_ok=True)
+    cfg = load_config(JobConfig, "train", "default", [])
+    default, new = labelled(recording("default")), labelled(recording("new"))
+    model_cfg = dataclasses.replace(cfg.model, image_size=default.images.shape[1])  # as fit() resolves image_size = 0
+    floor = [oracle(split_by_object(default, cfg.split, seed=s)[0], new, model_cfg) for s in (0, 1, 2)]
+    curve_lines = curve_plot(rows, figures / "learning_curve.png", {k: float(np.mean([f[k] for f in floor])) for k in ("frame", "object")})
+    text = [
+        *_intro(floor),
         table(rows, list(dict.fromkeys(variants))),
         "",
         *[f"- `{v}`: {LABELS.get(v, ' '.join(VARIANTS.get(v, [])) or 'the default preset')}" for v in dict.fromkeys(variants)],

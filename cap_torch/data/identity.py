@@ -27,8 +27,14 @@ def dataset_identity(root: str | Path) -> dict[str, object]:
         with open(path, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
+    from cap_torch import schema
+
+    features = info.get("features") if isinstance(info.get("features"), dict) else {}
     return {
         "path": str(root.resolve()),
+        # the name a shared copy goes by (the recorder's repo id, cap_torch/<folder>) and the cameras it holds
+        "repo_id": f"cap_torch/{root.resolve().name}",
+        "cameras": [k for k in schema.CAMERAS if k in features],
         "frames": int(info["total_frames"]),
         "episodes": int(info["total_episodes"]),
         "sha256": h.hexdigest(),

@@ -34,11 +34,12 @@ from cap_torch.errors import CapError
 
 
 def lerobot_features(
-    image_size: int, property_features: Mapping[str, Mapping] | None = None, *, continuous: bool = False, fovea: bool = False
+    image_size: int, property_features: Mapping[str, Mapping] | None = None, *, continuous: bool = False, second_camera: str | None = None
 ) -> dict[str, dict]:
     """The LeRobot ``features`` dict of a cap_torch dataset (names are part of the API);
     ``continuous`` adds the optional continuous affordances (:data:`schema.CONTINUOUS_FEATURES`),
-    ``fovea`` the second camera (:data:`schema.FOVEA`, the front image's size)."""
+    ``second_camera`` the rig's second camera (:data:`schema.BUMPER` or the oracle :data:`schema.FOVEA`,
+    the front image's size)."""
     k = len(schema.AFFORDANCES)
     feats: dict[str, dict] = {
         schema.IMAGE: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
@@ -51,8 +52,10 @@ def lerobot_features(
         schema.GT_CATEGORY: {"dtype": "int64", "shape": (1,), "names": list(schema.CATEGORIES)},
         schema.GT_OBJECT_ID: {"dtype": "int64", "shape": (1,), "names": None},
     }
-    if fovea:
-        feats[schema.FOVEA] = dict(feats[schema.IMAGE])
+    if second_camera is not None:
+        if second_camera not in schema.CAMERAS[1:]:
+            raise CapError(f"second_camera={second_camera!r} is not one of {list(schema.CAMERAS[1:])}")
+        feats[second_camera] = dict(feats[schema.IMAGE])
     if continuous:
         c = list(schema.CONTINUOUS)
         feats[schema.CONTINUOUS_VALUE] = {"dtype": "float32", "shape": (len(c),), "names": c}
@@ -82,7 +85,7 @@ class DatasetWriter:
         image_size: int,
         property_features: Mapping[str, Mapping] | None = None,
         continuous: bool = False,
-        fovea: bool = False,
+        second_camera: str | None = None,
         repo_id: str | None = None,
         overwrite: bool = False,
         robot_type: str = "cap_torch_office_robot",
@@ -102,7 +105,7 @@ class DatasetWriter:
         self.work = self.root.with_name(f".{self.root.name}.partial")
         self.repo_id = repo_id or f"cap_torch/{self.root.name}"
         self.image_size = image_size
-        self.features = lerobot_features(image_size, property_features, continuous=continuous, fovea=fovea)
+        self.features = lerobot_features(image_size, property_features, continuous=continuous, second_camera=second_camera)
         with self._writing():
             recover_swap(self.root)
             if self.work.exists():

@@ -8,8 +8,8 @@ import math
 from pathlib import Path
 
 
-def percent(v: float) -> str:
-    return "-" if not math.isfinite(v) else f"{100 * v:.1f}%"
+def percent(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{100 * v:.1f}%"
 
 
 def card_section(record: dict, index: int, source: Path, dataset: Path, identity: dict, seed: int) -> str:
@@ -70,4 +70,4 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, identity
 def first_card(model) -> str:
     c = model.config
     return (f"# cap_torch {c.learner} model\n\nAffordances: {', '.join(c.affordances)}. Categories: {', '.join(c.categories)}. "
-            f"Frames: {c.input_size[1]}x{c.input_size[0]} RGB{' (front and fovea side by side)' if c.fovea else ''}. Load with `cap_torch.load_pretrained(folder)`.\n\n")
+            f"Frames: {c.input_size[1]}x{c.input_size[0]} RGB{' (front and second camera side by side)' if c.second_view else ''}. Load with `cap_torch.load_pretrained(folder)`.\n\n")

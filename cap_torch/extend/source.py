@@ -63,7 +63,7 @@ def read_frames(dataset: str | Path, model):
     if frames.image_size != model.config.input_size:
         h, w = frames.image_size
         mh, mw = model.config.input_size
-        views = ", with the fovea camera (sim.fovea=true)" if model.config.fovea else ", without the fovea camera"
+        views = ", with a second camera (sim.bumper or sim.fovea)" if model.config.second_view else ", with the front camera alone"
         raise CapError(f"the frames of {dataset} are {w}x{h} but the model takes {mw}x{mh}; record the dataset at "
                        f"image_size={size}{views}")
     return frames

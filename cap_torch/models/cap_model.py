@@ -55,10 +55,10 @@ class CAPModel(nn.Module):
         k, d = c.n_affordances, c.embed_dim
         self.separate = c.learner == "dp" and c.dp_mode == "separate"
         if self.separate:
-            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, fovea=c.fovea) for _ in range(k))
+            self.encoders = nn.ModuleList(Encoder(c.channels, d, c.blocks_per_stage, second_view=c.second_view) for _ in range(k))
             self.heads: nn.Module = SeparateDPHeads(k, d)
         else:
-            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, fovea=c.fovea)
+            self.encoder = Encoder(c.channels, d, c.blocks_per_stage, second_view=c.second_view)
             n, g = c.n_categories, c.grown_affordances
             self.heads = ChainHeads(n, k - g) if c.learner == "ca_chain" else FullHeads(n, k - g, d)
         # affordances added after training (add_affordance): a head each, so that the trained

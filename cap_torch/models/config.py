@@ -63,9 +63,10 @@ class ModelConfig:
     image_size: int = 64
     """Height and width of the square RGB frames the model takes; other sizes are refused.
     0 = the training dataset's size (resolved by ``fit``; a saved model always has a number)."""
-    fovea: bool = False
-    """The frames hold the fovea camera's image beside the front one's (``sim.fovea``), ``(H, 2H, 3)``:
-    each view has a trunk of its own in the encoder. Set by ``fit`` from the training frames."""
+    second_view: bool = False
+    """The frames hold the rig's second camera's image beside the front one's (``sim.bumper``, or
+    the oracle ``sim.fovea``), ``(H, 2H, 3)``: each view has a trunk of its own in the encoder.
+    Derived from the training frames by ``fit``, never chosen."""
     channels: tuple[int, ...] = (16, 32, 64, 64)
     """Output channels of the encoder's stride-2 conv blocks (depth = their number)."""
     blocks_per_stage: int = 1
@@ -111,8 +112,8 @@ class ModelConfig:
             raise ConfigError(f"model.affordances={list(self.affordances)} has a duplicate name")
         if not self.categories or len(set(self.categories)) != len(self.categories):
             raise ConfigError(f"model.categories={list(self.categories)} must be non-empty and distinct")
-        if not isinstance(self.fovea, bool):
-            raise ConfigError(f"model.fovea={self.fovea!r} must be true or false")
+        if not isinstance(self.second_view, bool):
+            raise ConfigError(f"model.second_view={self.second_view!r} must be true or false")
         if self.image_size != 0:  # 0 is resolved from the data by fit()
             check_count("model", "image_size", self.image_size, 8, 512, "(or 0: match the dataset)")
         if not self.channels or any(isinstance(c, bool) or not isinstance(c, int) or c <= 0 for c in self.channels):
@@ -141,12 +142,12 @@ class ModelConfig:
     @property
     def n_views(self) -> int:
         """Square views side by side in the frames the model takes: the front camera's, and the
-        fovea's beside it (``fovea``)."""
-        return 2 if self.fovea else 1
+        second camera's beside it (``second_view``)."""
+        return 2 if self.second_view else 1
 
     @property
     def input_size(self) -> tuple[int, int]:
-        """``(H, W)`` of the frames the model takes: the fovea's image beside the front one's."""
+        """``(H, W)`` of the frames the model takes: the second camera's image beside the front one's."""
         return self.image_size, self.image_size * self.n_views
 
     @property

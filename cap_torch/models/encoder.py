@@ -25,25 +25,25 @@ class Encoder(nn.Module):
 
     Each stage is a stride-2 conv block followed by ``blocks_per_stage`` stride-1 conv blocks.
     Takes float frames ``(B, 3, H, W)`` in [0, 1] and returns ``z`` of shape ``(B, D)``. With
-    ``fovea`` the frames are ``(B, 3, H, 2H)``, the front view and the fovea's side by side:
-    each view goes through a trunk of its own (``features``, ``fovea_features``) and the
+    ``second_view`` the frames are ``(B, 3, H, 2H)``, the front view and the second camera's side by side:
+    each view goes through a trunk of its own (``features``, ``second_features``) and the
     linear map takes both pooled outputs.
     """
 
-    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, fovea: bool = False) -> None:
+    def __init__(self, channels: tuple[int, ...], embed_dim: int, blocks_per_stage: int = 1, second_view: bool = False) -> None:
         super().__init__()
         self.stage_channels = tuple(channels)
         self.features = _trunk(channels, blocks_per_stage)
-        self.fovea_features = _trunk(channels, blocks_per_stage) if fovea else None
-        self.proj = nn.Linear(channels[-1] * (2 if fovea else 1), embed_dim)
+        self.second_features = _trunk(channels, blocks_per_stage) if second_view else None
+        self.proj = nn.Linear(channels[-1] * (2 if second_view else 1), embed_dim)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.proj(self.pooled(pixels))  # (B, D)
 
     @property
     def n_views(self) -> int:
-        """Views side by side in a frame: the front one, and the fovea's with a fovea."""
-        return 1 if self.fovea_features is None else 2
+        """Views side by side in a frame: the front one, and the second camera's with one."""
+        return 1 if self.second_features is None else 2
 
     def stages(self, pixels: torch.Tensor) -> list[list[torch.Tensor]]:
         """Per view (:func:`split_views`), its centred image ``(B, 3, H, H)`` followed by the
@@ -51,7 +51,7 @@ class Encoder(nn.Module):
         x = (pixels - PIXEL_MEAN) / PIXEL_STD  # (B, 3, H, W)
         per_stage = len(self.features) // len(self.stage_channels)
         out = []
-        for view, trunk in zip(split_views(x, self.n_views), (self.features, self.fovea_features), strict=False):
+        for view, trunk in zip(split_views(x, self.n_views), (self.features, self.second_features), strict=False):
             if CHANNELS_LAST:  # channels-last activations make the CPU convolutions about 15-20% faster
                 view = view.contiguous(memory_format=torch.channels_last)
             maps = [view]
@@ -69,7 +69,7 @@ class Encoder(nn.Module):
 
 def split_views(x: torch.Tensor, n_views: int) -> tuple[torch.Tensor, ...]:
     """The ``n_views`` square views side by side in frames ``x (B, 3, H, n_views * H)``: the front
-    one first, then the fovea's (:attr:`Encoder.n_views`)."""
+    one first, then the second camera's (:attr:`Encoder.n_views`)."""
     return tuple(x.split(x.shape[2], dim=3)) if n_views > 1 else (x,)
 
 
@@ -116,7 +116,7 @@ def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dic
 
 def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor], n_views: int = 1) -> torch.Tensor:
     """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1], to each
-    of ``n_views`` views side by side alike (the front and the fovea's: :func:`split_views`)."""
+    of ``n_views`` views side by side alike (the front and the second camera's: :func:`split_views`)."""
     if n_views > 1:
         return torch.cat([apply_augment(v, cfg, draws) for v in split_views(pixels, n_views)], dim=3)
     b, _, h, w = pixels.shape

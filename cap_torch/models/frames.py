@@ -71,11 +71,11 @@ def frame_tensors(frames, cfg: ModelConfig) -> FrameTensors:
     """Pick the model's affordance columns and category slots out of ``frames``, checked."""
     imgs = frames.images if isinstance(frames.images, MappedImages) else np.asarray(frames.images)
     if imgs.ndim != 4 or imgs.shape[1:] != (*cfg.input_size, 3) or imgs.dtype != np.uint8:
-        views = "front and fovea images side by side" if cfg.fovea else "front images"
+        views = "front and second-camera images side by side" if cfg.second_view else "front images"
         raise CapError(
             f"dataset images are {imgs.dtype} {tuple(imgs.shape[1:])} but the model takes uint8 "
             f"{(*cfg.input_size, 3)} ({views}); pass --model.image_size={imgs.shape[1] if imgs.ndim == 4 else '?'} "
-            "or record the dataset at that size, with the model's cameras (sim.fovea)"
+            "or record the dataset at that size, with the model's cameras (sim.bumper)"
         )
     names = list(frames.affordance_names)
     missing = [a for a in cfg.affordances if a not in names]
@@ -108,7 +108,7 @@ def frame_hw(size: int | tuple[int, int]) -> tuple[int, int]:
 
 def to_pixels(images, image_size: int | tuple[int, int]) -> torch.Tensor:
     """Frames as float ``(B, 3, H, W)`` in [0, 1], checked against ``image_size`` (a side, or
-    ``(H, W)``: a fovea model's frames are twice as wide, :attr:`ModelConfig.input_size`).
+    ``(H, W)``: a two-camera model's frames are twice as wide, :attr:`ModelConfig.input_size`).
 
     Accepts uint8 arrays or tensors ``(B, H, W, 3)`` (or one frame ``(H, W, 3)``), and float
     tensors or arrays ``(B, 3, H, W)`` already in [0, 1].
@@ -130,7 +130,7 @@ def to_pixels(images, image_size: int | tuple[int, int]) -> torch.Tensor:
         raise CapError(f"images must be uint8 (B, H, W, 3) or float (B, 3, H, W), got dtype {x.dtype}")
     h, w = frame_hw(image_size)
     if tuple(x.shape[2:]) != (h, w):
-        views = " (the front and the fovea images side by side)" if w == 2 * h else ""
+        views = " (the front and the second camera's images side by side)" if w == 2 * h else ""
         raise CapError(
             f"images are {x.shape[2]}x{x.shape[3]} but the model takes {h}x{w}{views}; "
             f"resize them (python -m cap_torch.predict --resize) or train with --model.image_size={x.shape[2]}"

@@ -39,7 +39,7 @@ def high_pass_energy(x: torch.Tensor) -> torch.Tensor:
 
 def stage_features(encoder, pixels: torch.Tensor, *, with_z: bool = False):
     """The frame's high-pass energy and the mean-pooled activations after every stride-2 stage
-    of ``encoder``: ``(B, 3 + sum(channels))``, and for a fovea encoder those of both views side
+    of ``encoder``: ``(B, 3 + sum(channels))``, and for a two-view encoder those of both views side
     by side, ``(B, 2 * (3 + sum(channels)))``. With ``with_z``, also the embedding z ``(B, D)``
     the encoder's forward gives, from the same activations."""
     feats, last = [], []

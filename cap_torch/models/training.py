@@ -75,11 +75,11 @@ def update(model: CAPModel, batch, optimizer: torch.optim.Optimizer, cfg: TrainC
 
 
 def resolve_input(model_cfg: ModelConfig, images) -> ModelConfig:
-    """``model_cfg`` with the frames' size where it says 0 (match the dataset), and the fovea
-    set from them: frames ``(F, H, 2H, 3)`` hold the fovea's view beside the front one's."""
+    """``model_cfg`` with the frames' size where it says 0 (match the dataset), and the second
+    view set from them: frames ``(F, H, 2H, 3)`` hold the second camera's view beside the front one's."""
     if model_cfg.image_size == 0:
         model_cfg = dataclasses.replace(model_cfg, image_size=int(images.shape[1]))
-    return dataclasses.replace(model_cfg, fovea=tuple(images.shape[1:3]) == (model_cfg.image_size, 2 * model_cfg.image_size))
+    return dataclasses.replace(model_cfg, second_view=tuple(images.shape[1:3]) == (model_cfg.image_size, 2 * model_cfg.image_size))
 
 
 def evaluate(model: CAPModel, data: FrameTensors, *, truth: str = "gt", batch_size: int = 512) -> metrics.Evaluation:

@@ -176,13 +176,15 @@ def dataset_card(name: str, cfg: SimConfig, seed: int, counts: Counts, shard: Sh
             "poses, labels, physics), seen in faded, cooler colours on a pale floor under a dim, cold, low light.",
             "",
         ]
+    if cfg.bumper:
+        command += " --bumper=true"
     if cfg.fovea:
         command += " --fovea=true"
-        look += [
-            f"`{schema.FOVEA}`: a second camera at the front one's place, turned to the approached object's foot each "
-            "frame, its field of view spanning the object's footprint and a 10 cm margin (5-120 degrees).",
-            "",
-        ]
+    look += [
+        f"Cameras ({cfg.image_size}x{cfg.image_size} RGB, {cfg.fps} Hz, Gaussian pixel noise of {cfg.camera_noise_std:g}/255):",
+        *(f"- `{key}`: {schema.CAMERA_MOUNTS[key]}" for key in schema.CAMERAS if key in (schema.IMAGE, cfg.second_camera)),
+        "",
+    ]
     return "\n".join(
         [
             f"# cap_torch/{name}",

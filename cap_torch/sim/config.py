@@ -111,10 +111,18 @@ class SimConfig:
     """Standard deviation of the Gaussian pixel noise added to every frame (0..255 scale)."""
 
     fovea: bool = False
-    """A second camera at the front one's place, turned to the approached object's foot each
+    """The oracle's second camera, kept as a reference (no robot has it: it sees with what only the
+    simulator knows): at the front one's place, turned to the approached object's foot each
     frame, its field of view fitted to the object's footprint (``observation.images.fovea``, the
     same size as the front image): the foot, where the cues of the exceptions sit (a bolted
     box's brackets, a chair's legs or casters), fills its image at every distance."""
+
+    bumper: bool = False
+    """A second camera fixed low on the chassis' front face (0.3 m up, pitched 30 degrees down, a
+    70-degree view: ``scene.BUMPER_HEIGHT``; ``observation.images.bumper``, the same size as the
+    front image), looking at the floor just ahead, where the foot of what the robot approaches
+    (a bolted box's brackets, a chair's legs or casters) stays in view as it closes in. Nothing of
+    it depends on the object, so a real robot can carry it; ``fovea`` is the oracle beside it."""
 
     start_distance: tuple[float, float] = (2.0, 3.0)
     """Range of the robot's starting distance from the experiment spot (m)."""
@@ -186,10 +194,19 @@ class SimConfig:
         if self.chunk_episodes < 1:
             raise ConfigError(f"sim.chunk_episodes={self.chunk_episodes!r} must be at least 1")
         self.ranges = check_ranges(self.ranges)
-        if not isinstance(self.fovea, bool):
-            raise ConfigError(f"sim.fovea={self.fovea!r} must be true or false")
+        for name in ("fovea", "bumper"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"sim.{name}={getattr(self, name)!r} must be true or false")
+        if self.fovea and self.bumper:
+            raise ConfigError("sim.fovea and sim.bumper are both true; a rig has one second camera: set one of them to false")
         if self.appearance not in APPEARANCES:
             raise ConfigError(f"sim.appearance={self.appearance!r} is unknown; choose from {list(APPEARANCES)}")
+
+
+    @property
+    def second_camera(self) -> str | None:
+        """The dataset key of the rig's second camera, None for the front camera alone."""
+        return schema.BUMPER if self.bumper else schema.FOVEA if self.fovea else None
 
 
 def check_ranges(ranges: dict[str, Any]) -> dict[str, dict[str, tuple[float, float]]]:

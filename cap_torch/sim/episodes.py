@@ -94,12 +94,16 @@ class _Camera:
                  foot_radius: float = 0.0):
         self.world, self.renderer, self.rng, self.noise, self.timing = world, renderer, rng, noise, timing
         renderer.set_model(world.model, "front")
-        # sim.fovea: the camera turned to the object's foot and the radius (m) its view must cover
-        self.fovea_id, self.foot_radius = renderer.camera_id("fovea"), foot_radius
-        # the fovea's pixel noise from a stream of its own: the episode's draws stay those of a recording without it
-        self.fovea_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if self.fovea_id >= 0 else None
+        # the rig's second camera, if any (sim.bumper, or the oracle sim.fovea), and its dataset key
+        self.second_key, self.second_id = next(
+            ((key, renderer.camera_id(name)) for key, name in ((schema.BUMPER, "bumper"), (schema.FOVEA, "fovea"))
+             if renderer.camera_id(name) >= 0), (None, -1))
+        # the oracle's view must cover the foot's circle of this radius (m) around the target's origin
+        self.foot_radius = foot_radius
+        # the second camera's pixel noise from a stream of its own: the episode's draws stay those of a recording without it
+        self.second_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0]) if self.second_id >= 0 else None
         self.images: list[np.ndarray] = []
-        self.fovea: list[np.ndarray] = []
+        self.second: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.actions: list[tuple[float, float]] = []
         self.visible: list[float] = []
@@ -109,8 +113,10 @@ class _Camera:
         t0 = time.perf_counter()
         img = self._noisy(self.renderer.render(world.data))  # (H, W, 3) uint8
         self.visible.append(self.renderer.visible_fraction(world.object_geoms))
-        if self.fovea_id >= 0:
-            self.fovea.append(self._noisy(self._render_fovea(world), self.fovea_rng))
+        if self.second_key == schema.FOVEA:
+            self.second.append(self._noisy(self._render_fovea(world), self.second_rng))
+        elif self.second_key is not None:
+            self.second.append(self._noisy(self.renderer.render(world.data, camera=self.second_id), self.second_rng))
         self.timing.rendering += time.perf_counter() - t0
         self.images.append(img)
         self.states.append(world.state())
@@ -124,7 +130,7 @@ class _Camera:
     def _render_fovea(self, world: World) -> np.ndarray:
         """The fovea's frame: its vertical field of view spans the foot's circle of
         ``foot_radius`` around the target's origin as seen from the camera, 5-120 degrees."""
-        data, cam = world.data, self.fovea_id
+        data, cam = world.data, self.second_id
         dist = float(np.linalg.norm(data.cam_xpos[cam] - data.xpos[world.target_body]))
         world.model.cam_fovy[cam] = float(np.clip(2 * math.degrees(math.atan2(self.foot_radius, dist)), 5.0, 120.0))
         return self.renderer.render(data, camera=cam)
@@ -305,7 +311,7 @@ def _frame_records(cam: _Camera, obj: Instance, values: np.ndarray, mask: np.nda
         frames.append(
             {
                 schema.IMAGE: img,
-                **({schema.FOVEA: cam.fovea[i]} if cam.fovea else {}),
+                **({cam.second_key: cam.second[i]} if cam.second else {}),
                 schema.STATE: cam.states[i],
                 schema.ACTION: np.asarray(cam.actions[i], dtype=np.float32),
                 schema.AFFORDANCE: values[i],

@@ -311,13 +311,30 @@ class _View:
         return cls(pitch, fovy, (amb,) * 3, (head,) * 3, ldir, tint)
 
 
-def _fovea_camera(robot: Robot, cfg: SimConfig) -> str:
-    """The ``sim.fovea`` camera: at the front camera's place, always turned to the target body's
-    origin (its foot, on the floor); its field of view is set per frame (``episodes._Camera``)."""
-    if not cfg.fovea:
-        return ""
-    return (f'<camera name="fovea" mode="targetbody" target="target" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" '
-            'fovy="45"/>\n')
+#: The ``sim.bumper`` camera's mount, fixed on the chassis: its height above the floor (m), its
+#: downward pitch and its vertical field of view (degrees). From 0.3 m, pitched 30 degrees down
+#: with a 70-degree view, it sees the floor from 0.15 m ahead of the bumper to above the horizon:
+#: the foot of what the robot approaches stays in view to the experiment spot (0.15-0.35 m away),
+#: seen from the side at close range, where the front camera (1.2 m up) has lost it.
+BUMPER_HEIGHT, BUMPER_PITCH_DEG, BUMPER_FOVY_DEG = 0.3, 30.0, 70.0
+
+
+def _second_camera(robot: Robot, cfg: SimConfig) -> str:
+    """The second camera of the rig, if any.
+
+    ``sim.bumper``: fixed low on the chassis' front face (:data:`BUMPER_HEIGHT`), nothing about it
+    depends on the object. ``sim.fovea``, the oracle kept as a reference: at the front camera's
+    place, always turned to the target body's origin (its foot, on the floor), its field of view
+    set per frame from the object's true footprint (``episodes._Camera``): no robot has it.
+    """
+    if cfg.bumper:
+        pitch = math.radians(BUMPER_PITCH_DEG)
+        return (f'<camera name="bumper" pos="{_f(robot.half_length + 0.005, 0, BUMPER_HEIGHT)}" '
+                f'xyaxes="{_f(0, -1, 0, math.sin(pitch), 0, math.cos(pitch))}" fovy="{BUMPER_FOVY_DEG:.4g}"/>\n')
+    if cfg.fovea:
+        return (f'<camera name="fovea" mode="targetbody" target="target" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" '
+                'fovy="45"/>\n')
+    return ""
 
 
 def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View, assets: str, room: list[str],
@@ -347,7 +364,7 @@ def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
 <geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="{_rgba(look.paint((0.2, 0.2, 0.22)))}"/>
 <camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
-{_fovea_camera(robot, cfg)}</body>
+{_second_camera(robot, cfg)}</body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
 <geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="{_rgba(look.paint((0.95, 0.95, 0.95)))}" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
 </body>
