@@ -313,12 +313,12 @@ def parse_overrides(args: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+def merge_tables(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in extra.items():
         k = k.replace("-", "_")
         if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _merge(dict(out[k]), v)
+            out[k] = merge_tables(dict(out[k]), v)
         else:
             out[k] = v
     return out
@@ -338,14 +338,20 @@ def load_config(
     nothing) to what to do instead; a preset or override that sets one is an error naming it."""
     data = {k.replace("-", "_"): v for k, v in load_preset(preset, section, config_dir).items()}
     extra = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
-    merged = _merge(data, extra)
-    for dotted, instead in (refused or {}).items():
-        node: Any = merged
+    merged = merge_tables(data, extra)
+    check_refused(section, merged, refused or {})
+    return from_dict(cls, merged)
+
+
+def check_refused(section: str, table: Mapping[str, Any], refused: Mapping[str, str]) -> None:
+    """Refuse each dotted key of ``refused`` that ``table`` sets (it would load and change
+    nothing): one error naming the key, its value and what to do instead."""
+    for dotted, instead in refused.items():
+        node: Any = table
         for part in dotted.split("."):
             node = node.get(part, _ABSENT) if isinstance(node, Mapping) else _ABSENT
         if node is not _ABSENT:
             raise ConfigError(f"{section + '.' if section else ''}{dotted}={node!r} has no effect here; {instead}")
-    return from_dict(cls, merged)
 
 
 _ABSENT = object()

@@ -121,3 +121,14 @@ def test_the_feature_cache_never_serves_another_arrays_extractor():
     # the entry made keeps the array alive, and the next fit on it reuses the extractor
     assert cache[(id(train.images), "features")] == (train.images, fit.inputs)
     assert L.fit(spec, train, aff, cfg, seed=0, feature_cache=cache).inputs is fit.inputs
+
+
+@pytest.mark.parametrize("key", ["fit.checkpoint_every=50", "fit.calibrate=true"])
+def test_experiments_refuse_the_fit_keys_they_never_read(key):
+    """The protocols fit without checkpoints or a validation split: these keys would load and change nothing."""
+    from cap_torch.errors import ConfigError
+    from cap_torch.experiments.__main__ import build_config
+
+    with pytest.raises(ConfigError, match=f"experiments.{key.split('=')[0]}=.* has no effect here"):
+        build_config("default", [f"--{key}"], quick=False, dataset=None)
+    assert build_config("default", ["--fit.steps=7"], quick=False, dataset=None).fit.steps == 7

@@ -13,7 +13,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from cap_torch.config import from_dict, load_preset, parse_overrides, to_dict
+from cap_torch.config import check_refused, from_dict, load_preset, merge_tables, parse_overrides, to_dict
 from cap_torch.datasets import record_if_missing
 from cap_torch.errors import CapError, run_cli
 from cap_torch.experiments.config import PROTOCOLS, ExperimentsConfig
@@ -29,25 +29,26 @@ def parse_protocols(values: Sequence[str]) -> list[str]:
     return [p for p in PROTOCOLS if p in names]
 
 
+#: Keys of [experiments] that would load and change nothing: the runs keep no checkpoints and
+#: have no validation split (each protocol fits on its training frames alone).
+REFUSED = {
+    "fit.checkpoint_every": "the experiments keep no checkpoints; remove the key",
+    "fit.calibrate": "the experiments' fits have no validation split to calibrate on; remove the key",
+}
+
+
 def build_config(preset: str, overrides: Sequence[str], quick: bool, dataset: str | None) -> ExperimentsConfig:
     """Preset table, then ``--quick``'s scaling, then the command-line overrides."""
-    cfg = from_dict(ExperimentsConfig, load_preset(preset, "experiments"))
+    table, extra = load_preset(preset, "experiments"), parse_overrides(overrides)
+    check_refused("experiments", merge_tables(table, extra), REFUSED)
+    cfg = from_dict(ExperimentsConfig, table)
     if quick:
         cfg = cfg.quickened()
-    extra = parse_overrides(overrides)
     if dataset is not None:
         extra["dataset"] = dataset
     if extra:
-        cfg = from_dict(ExperimentsConfig, _merge(to_dict(cfg), extra))
+        cfg = from_dict(ExperimentsConfig, merge_tables(to_dict(cfg), extra))
     return cfg
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        k = k.replace("-", "_")
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> None:
