@@ -53,8 +53,8 @@ from cap_torch.model_card import write_card
 from cap_torch.models import JobConfig
 from cap_torch.models.distributed import World, check_batch, launched
 from cap_torch.models.distributed import current as current_world
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.learners import FitWorkerDied, train_learners
-from cap_torch.models.training import frame_tensors
 from cap_torch.models.training import score as score_frames
 
 

@@ -38,6 +38,7 @@ from _timing import median_seconds  # noqa: E402
 
 from cap_torch.config import load_config  # noqa: E402
 from cap_torch.models import CAPModel, JobConfig, fit, training  # noqa: E402
+from cap_torch.models.frames import frame_tensors  # noqa: E402
 from cap_torch.models.synthetic import synthetic_frames  # noqa: E402
 
 
@@ -67,7 +68,7 @@ def median_step_seconds(train, model_cfg, fit_cfg, repeats: int = 20) -> float:
     torch.manual_seed(fit_cfg.seed)
     model = CAPModel(model_cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=fit_cfg.lr, weight_decay=fit_cfg.weight_decay)
-    data = training.frame_tensors(train, model_cfg)
+    data = frame_tensors(train, model_cfg)
     times = []
     for step in range(repeats + 3):
         t0 = time.perf_counter()

@@ -84,8 +84,8 @@ def predictions_figure(model, frames, path: str | Path, *, reference=None, n: in
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from cap_torch.models.frames import frame_tensors
     from cap_torch.models.scoring import training_rule
-    from cap_torch.models.training import frame_tensors
     from cap_torch.prediction import predict
     from cap_torch.rules import breaks, variants
 

@@ -22,6 +22,7 @@ from cap_torch.models import CAPModel, ModelConfig, TrainConfig, fit, training
 from cap_torch.models import distributed as dd
 from cap_torch.models.checkpoint import STATE_FILE, WEIGHTS_FILE
 from cap_torch.models.distributed import GlobalBatchNorm2d, World
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.synthetic import synthetic_frames
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -139,7 +140,7 @@ def test_two_processes_train_the_weights_of_one_with_the_same_batch(one, two):
 def test_the_shares_hold_different_numbers_of_labelled_frames():
     # what makes a mean over each share's own labelled frames wrong, so the test above can fail
     train, _ = frames()
-    data = training.frame_tensors(train, ModelConfig(**MODEL))
+    data = frame_tensors(train, ModelConfig(**MODEL))
     used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
     counts = []
     for step in range(FIT["steps"]):

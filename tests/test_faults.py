@@ -1173,7 +1173,7 @@ LABEL_CASES = [
 
 @pytest.mark.parametrize("change, needle", LABEL_CASES)
 def test_label_values_out_of_their_domain_are_one_line(change, needle):
-    from cap_torch.models.training import frame_tensors
+    from cap_torch.models.frames import frame_tensors
 
     frames = _frames_with(**change)
     with pytest.raises(CapError) as err:

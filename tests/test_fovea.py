@@ -12,6 +12,7 @@ import torch
 from cap_torch import schema
 from cap_torch.data import DatasetWriter, _image_stats, load_frames, split_by_object
 from cap_torch.errors import CapError
+from cap_torch.inputs import fit_size
 from cap_torch.models import CAPModel, ModelConfig, TrainConfig, fit
 from cap_torch.models.config import AugmentConfig
 from cap_torch.models.encoder import Encoder, apply_augment
@@ -20,7 +21,6 @@ from cap_torch.models.frames import frame_tensors, to_pixels
 from cap_torch.models.ood import feature_count, stage_features
 from cap_torch.models.synthetic import synthetic_frames
 from cap_torch.models.training import score
-from cap_torch.inputs import fit_size
 
 TINY = dict(image_size=16, channels=(8, 16), blocks_per_stage=0, embed_dim=4)
 

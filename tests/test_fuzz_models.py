@@ -25,8 +25,8 @@ from cap_torch.errors import CapError, run_cli
 from cap_torch.models import load_pretrained
 from cap_torch.models.cap_model import CAPModel
 from cap_torch.models.ensemble import CAPEnsemble
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.synthetic import synthetic_frames
-from cap_torch.models.training import frame_tensors
 from cap_torch.prediction import predict
 
 IMAGES = np.random.default_rng(0).integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)

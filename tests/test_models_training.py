@@ -12,6 +12,7 @@ from cap_torch.errors import CapError, ConfigError
 from cap_torch.models import CAPModel, ModelConfig, TrainConfig, fit, training
 from cap_torch.models.checkpoint import STATE_FILE, WEIGHTS_FILE
 from cap_torch.models.export import check_onnx, export_onnx
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.new_affordance import clipped_rate, fit_logistic, learn_new_affordance
 from cap_torch.models.regression import learn_continuous_affordance, mixture_prediction
 from cap_torch.models.synthetic import synthetic_frames
@@ -58,7 +59,7 @@ def test_balanced_training_keeps_the_category_rates(splits, balance):
     torch.set_num_threads(2)
     cfg = ModelConfig(**TINY, learner="ca_chain")
     model, _ = fit(train, val, cfg, TrainConfig(**{**FAST, "steps": 300, "eval_every": 300, "lr": 3e-2, "balance": balance}), progress=False)
-    data = training.frame_tensors(train, dataclasses.replace(cfg, image_size=16))
+    data = frame_tensors(train, dataclasses.replace(cfg, image_size=16))
     got = torch.sigmoid(model.heads.logit.detach())  # (N, K)
     checked = 0
     for c in range(cfg.n_categories):
@@ -406,7 +407,7 @@ def test_training_error_on_a_fixed_subset(splits):
     _, sub = fit(train, val, ModelConfig(**TINY), TrainConfig(**{**FAST, "train_eval_frames": 5}), progress=False)
     # the same training run (the subset changes only what is measured): same validation figures
     assert [h["val/error/average"] for h in sub] == [h["val/error/average"] for h in full]
-    data = training.frame_tensors(train, ModelConfig(**TINY))
+    data = frame_tensors(train, ModelConfig(**TINY))
     used = torch.nonzero(data.mask.any(1) | (data.category >= 0)).flatten()
     pick = used[torch.randperm(len(used), generator=torch.Generator().manual_seed(0))[:5].sort().values]
     n_known = int(data.mask[pick].sum())

@@ -8,11 +8,10 @@ import pytest
 import torch
 
 from cap_torch import inference
-from cap_torch.errors import run_cli
+from cap_torch.errors import CapError, run_cli
+from cap_torch.inputs import read_image
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
-from cap_torch.errors import CapError
-from cap_torch.inputs import read_image
 from cap_torch.prediction import main, predict
 
 

@@ -198,7 +198,8 @@ def test_a_learner_failing_in_a_worker_ends_in_one_error_line(tiny_dataset, tmp_
 def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp_path, serial_run, run_inproc, capsys):
     from cap_torch.models import CAPEnsemble, load_pretrained
     from cap_torch.models.ensemble import calibrate
-    from cap_torch.models.training import frame_tensors, score
+    from cap_torch.models.frames import frame_tensors
+    from cap_torch.models.training import score
 
     args = ["--config", "smoke", f"--dataset={tiny_dataset}", "--learners=ca_full,dp", "--fit.num_threads=1"]
     pooled = run_inproc(*args, f"--out_dir={tmp_path / 'pooled'}", "--jobs=2", "--members.ca_full=2")

@@ -11,7 +11,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config
 from cap_torch.data import split_by_object
 from cap_torch.models import JobConfig
-from cap_torch.models.training import frame_tensors
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.training import score as score_model
 
 from .recipes import CACHE, ENSEMBLE, MODELS, labelled, recording

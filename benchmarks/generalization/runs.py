@@ -14,8 +14,9 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config, to_dict
 from cap_torch.data import split_by_object
 from cap_torch.models import JobConfig, fit, ood
+from cap_torch.models.frames import frame_tensors
 from cap_torch.models.scoring import Encoded
-from cap_torch.models.training import calibrate, frame_tensors
+from cap_torch.models.training import calibrate
 from cap_torch.models.training import score as score_model
 
 from .recipes import CACHE, EXCEPTION_FRAMES, MEMBER_SEED, MODELS, VARIANTS, curve_tag, labelled, recording

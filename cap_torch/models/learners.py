@@ -39,7 +39,8 @@ from cap_torch.models.distributed import current as current_world
 from cap_torch.models.ensemble import CAPEnsemble, load_pretrained
 from cap_torch.models.ensemble import calibrate as calibrate_pool
 from cap_torch.models.export import export_onnx
-from cap_torch.models.training import fit, frame_tensors
+from cap_torch.models.frames import frame_tensors
+from cap_torch.models.training import fit
 
 #: Member m of an ensemble is fitted with ``fit.seed + MEMBER_SEED_STRIDE * m``.
 MEMBER_SEED_STRIDE = 1000
