@@ -109,8 +109,12 @@ def load_inputs(inputs, size: int | tuple[int, int], *, resize: bool = False, li
     if isinstance(inputs, (np.ndarray, torch.Tensor)):
         arr = np.asarray(inputs)
         arr = arr[None] if arr.ndim == 3 else arr
+        if not len(arr):
+            raise CapError("no input frames: the array holds none; pass at least one (H, W, 3) uint8 frame")
         return arr, [f"[{i}]" for i in range(len(arr))]
     if isinstance(inputs, Frames):
+        if not len(inputs):
+            raise CapError("no input frames: the Frames hold none; pass a recording with frames")
         return inputs.images, [f"frame {i}" for i in range(len(inputs))]
     images, names = [], []
     for item in [inputs] if isinstance(inputs, (str, Path)) else inputs:

@@ -50,8 +50,8 @@ def test_mapped_frames_are_the_in_memory_frames(dataset, cache, monkeypatch):
     assert isinstance(mapped.images, MappedImages) and isinstance(mapped.images.base, np.memmap)
     assert mapped.images.shape == memory.images.shape and mapped.images.dtype == np.uint8
     _same_frames(memory, mapped)
-    files = list(cache.iterdir())
-    assert len(files) == 1 and files[0].stat().st_size == memory.images.nbytes
+    files = sorted(cache.iterdir())  # the frames and their record (shape, size, checksum)
+    assert [f.name for f in files[1:]] == [files[0].name + ".json"] and files[0].stat().st_size == memory.images.nbytes
     # a second load reads the file it wrote: no image is decoded again
     stamp = files[0].stat().st_mtime_ns
     decoded = []

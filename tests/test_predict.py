@@ -123,3 +123,9 @@ def test_predict_accepts_arrays_and_frames(saved):
     b = predict(model, synthetic_frames(1, 1, image_size=16, seed=3).subset(np.arange(3)))
     np.testing.assert_array_equal(a.probability, b.probability)
     assert a.out_of_distribution.shape == (3,)
+
+
+def test_no_frames_from_python_is_one_error(saved):
+    model = CAPModel.from_pretrained(saved[0])
+    with pytest.raises(CapError, match="no input frames: the array holds none"):
+        predict(model, np.zeros((0, 16, 16, 3), np.uint8))

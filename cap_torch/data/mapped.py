@@ -10,6 +10,13 @@ labels stay in memory (a few bytes a frame). Training and evaluation index the f
 (a batch, an evaluation block), so the memory the process owns stays flat as the dataset grows;
 the pages read are the kernel's page cache, reclaimable.
 
+Beside the file, ``<name>.json`` records its shape, dtype, size and a BLAKE2b checksum of its
+bytes; :func:`open_cached` serves the file only when it is a regular file (never a link, which it
+does not follow), of that size, and its bytes give that checksum. Anything else (a file another
+process or a full disk truncated, bytes overwritten, a link planted at the name) is decoded again
+by :func:`cap_torch.data.load_frames`, never served and never an error. The check reads the file
+once per load: about a second per GB, where decoding the PNGs again costs far more.
+
 Random access is what the training loop needs: its batches are a deterministic function of
 (seed, step) over the whole training set. lerobot's ``StreamingLeRobotDataset`` reads the
 parquet files in order (with a shuffle buffer), which cannot give those batches, so the frames go
@@ -20,7 +27,11 @@ place, so an interrupted decode leaves no file that could be mistaken for a comp
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -90,14 +101,111 @@ def images_file(sha256: str, n: int, shape: tuple[int, ...]) -> Path:
     return cache_dir() / f"{sha256[:24]}-{n}x{'x'.join(map(str, shape))}.u8"
 
 
-def open_images(path: Path, n: int, shape: tuple[int, ...]) -> MappedImages:
-    """The decoded images at ``path`` (written by :func:`decode_into_file`), read-only."""
-    return MappedImages(np.memmap(path, dtype=np.uint8, mode="r", shape=(n, *shape)))
+#: The record beside a cache file is under a hundred bytes; one past this is not a record.
+MAX_RECORD_BYTES = 4096
+#: Bytes hashed at a time.
+_CHUNK = 1 << 22
 
 
-def decode_into_file(path: Path, n: int, shape: tuple[int, ...], blocks) -> None:
+def record_file(path: Path) -> Path:
+    """The record of the cache file ``path`` (shape, dtype, size, checksum): ``<name>.json`` beside it."""
+    return path.with_name(path.name + ".json")
+
+
+def _expected(n: int, shape: tuple[int, ...]) -> dict:
+    """What the record of ``n`` decoded frames of ``shape`` must say (the checksum apart)."""
+    rows = max(n, 1)  # a file of 0 bytes cannot be mapped: an empty dataset's holds one row of zeros
+    return {"format": "cap_torch.decoded_frames", "dtype": "uint8", "shape": [n, *shape], "bytes": rows * int(np.prod(shape))}
+
+
+def _digest(fd: int, size: int) -> str:
+    """BLAKE2b of the first ``size`` bytes of the open file ``fd``."""
+    h = hashlib.blake2b(digest_size=16)
+    done = 0
+    while done < size:
+        block = os.pread(fd, min(_CHUNK, size - done), done)
+        if not block:
+            break
+        h.update(block)
+        done += len(block)
+    return h.hexdigest()
+
+
+def _open_regular(path: Path, limit: int | None = None) -> tuple[int, os.stat_result] | None:
+    """A read-only descriptor on ``path`` and its status when it is a regular file (of at most
+    ``limit`` bytes); None for a link (not followed), a FIFO (not waited on), a folder, a device,
+    or nothing there."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or (limit is not None and st.st_size > limit):
+        os.close(fd)
+        return None
+    return fd, st
+
+
+def _read_record(path: Path) -> dict | None:
+    """The record of the cache file ``path``, or None when there is no readable one."""
+    opened = _open_regular(record_file(path), MAX_RECORD_BYTES)
+    if opened is None:
+        return None
+    fd, _ = opened
+    try:
+        data = os.read(fd, MAX_RECORD_BYTES)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+    try:
+        meta = json.loads(data)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def open_cached(path: Path, n: int, shape: tuple[int, ...]) -> MappedImages | None:
+    """The decoded images at ``path``, read-only, when they are what :func:`decode_into_file` wrote
+    there: a regular file (a link is not followed), of the size of ``n`` frames of ``shape``, whose
+    bytes give the checksum its record holds. Otherwise None: decode them again."""
+    want = _expected(n, shape)
+    meta = _read_record(path)
+    if meta is None or {k: meta.get(k) for k in want} != want or not isinstance(meta.get("blake2b"), str):
+        return None
+    opened = _open_regular(path)
+    if opened is None:
+        return None
+    fd, st = opened
+    try:
+        if st.st_size != want["bytes"] or _digest(fd, st.st_size) != meta["blake2b"]:
+            return None
+        return _map(fd, n, shape)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+
+
+def _map(fd: int, n: int, shape: tuple[int, ...]) -> MappedImages:
+    """The frames of the open file ``fd`` mapped read-only (the mapping outlives ``fd``)."""
+    with open(fd, "rb", closefd=False) as f:
+        return MappedImages(np.memmap(f, dtype=np.uint8, mode="r", shape=(n, *shape)))
+
+
+def _clear(path: Path) -> None:
+    """Make room for a file at ``path``: a folder there is removed (a link or a file is replaced
+    by the rename itself, and a link is never followed)."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+
+
+def decode_into_file(path: Path, n: int, shape: tuple[int, ...], blocks) -> MappedImages:
     """Write the frames of ``blocks`` (an iterator of ``(start, (B, H, W, 3) uint8)``) into ``path``,
-    atomically: a partial file is never left under the final name."""
+    atomically (a partial file is never left under the final name), and its record beside it;
+    return them mapped read-only from what was written."""
+    from cap_torch.atomic import write_text_atomic
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -114,7 +222,19 @@ def decode_into_file(path: Path, n: int, shape: tuple[int, ...], blocks) -> None
             raise CapError(f"decoded {done} frames into {path}, expected {n}")
         out.flush()
         del out
+        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        try:
+            record = {**_expected(n, shape), "blake2b": _digest(fd, os.fstat(fd).st_size)}
+            images = _map(fd, n, shape)
+        finally:
+            os.close(fd)
+        _clear(path)
         os.replace(tmp, path)
-    except BaseException:
+        _clear(record_file(path))
+        write_text_atomic(record_file(path), json.dumps(record))
+        return images
+    except OSError as exc:
+        raise CapError(f"cannot write the decoded frames under {path.parent}: {exc.strerror or exc}; "
+                       "set CAP_TORCH_CACHE to a folder with room for them") from None
+    finally:
         tmp.unlink(missing_ok=True)
-        raise

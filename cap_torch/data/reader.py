@@ -23,7 +23,15 @@ from cap_torch import schema
 from cap_torch.atomic import brief
 from cap_torch.data.frames import Frames
 from cap_torch.data.identity import dataset_identity
-from cap_torch.data.mapped import BLOCK, MAPPED_ABOVE, decode_into_file, images_file, open_images
+from cap_torch.data.labels import continuous_problem, flag_problem, label_problem
+from cap_torch.data.mapped import (
+    BLOCK,
+    MAPPED_ABOVE,
+    MappedImages,
+    decode_into_file,
+    images_file,
+    open_cached,
+)
 from cap_torch.data.offline import _quiet_datasets, datasets_cache
 from cap_torch.data.root import _regular_files, check_dataset_root, record_command
 from cap_torch.errors import CapError
@@ -41,8 +49,9 @@ def _read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
 
 
-def _column(table, key: str, spec: Mapping, n: int, where: str) -> np.ndarray:
-    """Column ``key`` as a NumPy array ``(n, *shape)`` of the feature's dtype."""
+def _column(table, key: str, spec: Mapping, n: int, where: str, fix: str = "record the dataset again") -> np.ndarray:
+    """Column ``key`` as a NumPy array ``(n, *shape)`` of the feature's dtype; a ``bool`` one must
+    store 0 or 1 (a 0.25 is refused, not read as true)."""
     import pyarrow as pa
 
     shape = tuple(spec["shape"])
@@ -56,12 +65,16 @@ def _column(table, key: str, spec: Mapping, n: int, where: str) -> np.ndarray:
         if col.null_count:
             raise CapError(f"{where}: column {key!r} has missing values")
     try:
-        values = np.asarray(col.to_numpy(zero_copy_only=False)).astype(spec["dtype"])
+        stored = np.asarray(col.to_numpy(zero_copy_only=False))
+        values = stored.astype(spec["dtype"])
     except (pa.ArrowException, TypeError, ValueError) as exc:
         raise CapError(f"{where}: column {key!r} cannot be read as {spec['dtype']} ({brief(exc)})") from None
     size = int(np.prod(shape))
     if values.size != n * size:
         raise CapError(f"{where}: column {key!r} holds {values.size} values, {n} frames of shape {list(shape)} need {n * size}")
+    problem = flag_problem(stored.reshape(n, size)) if spec["dtype"] == "bool" else None
+    if problem:
+        raise CapError(f"{where}: column {key!r} {problem}; {fix}")
     return values.reshape(n, *shape)
 
 
@@ -86,11 +99,12 @@ def load_frames(root: str | Path, repo_id: str | None = None, *, mapped: bool | 
     if mapped is None:
         mapped = n * int(np.prod(shape)) > MAPPED_ABOVE
     target = images_file(dataset_identity(root)["sha256"], n, shape) if mapped else None
-    # mapped: decode into the file once; once it is there, lerobot reads the other columns only
-    into = "memory" if target is None else "skip" if target.is_file() else target
+    # mapped: decode into the file once; once it is there and checks out, lerobot reads the other columns only
+    cached = open_cached(target, n, shape) if target is not None else None
+    into = "memory" if target is None else "skip" if cached is not None else target
     cols, images = _read_with_lerobot(root, repo_id or f"cap_torch/{root.name}", keys, feats, images=into)
-    if target is not None:
-        images = open_images(target, n, shape)
+    if cached is not None:
+        images = cached
     props = {
         k[len("gt.") :]: cols[k]
         for k in cols
@@ -124,12 +138,20 @@ def _continuous(cols: Mapping[str, np.ndarray], feats: Mapping, n: int) -> dict:
     out = {"continuous": value, "continuous_names": names}
     for key, field_name in ((schema.CONTINUOUS_MASK, "continuous_mask"), (schema.CONTINUOUS_CENSORED, "continuous_censored")):
         out[field_name] = (cols[key].reshape(n, -1).astype(bool) if key in cols else np.zeros(value.shape, bool))
-    if not np.isfinite(value[out["continuous_mask"]]).all():
-        raise CapError(f"{schema.CONTINUOUS_VALUE} holds a measured value that is not finite; record the dataset again")
-    return out
+    return out  # the values and flags were checked with the files (cap_torch.data.labels)
 
 
-def _check_files(root: Path, info: dict) -> list[str]:
+def check_dataset(root: str | Path, fix: str | None = None) -> dict:
+    """Check the dataset at ``root`` as :func:`load_frames` does before reading it (every file,
+    column and label; the images not decoded); return its ``meta/info.json``. ``fix`` replaces
+    the errors' advice (record the dataset again)."""
+    root = check_dataset_root(root)
+    info = json.loads((root / "meta" / "info.json").read_bytes())
+    _check_files(root, info, fix)
+    return info
+
+
+def _check_files(root: Path, info: dict, again: str | None = None) -> list[str]:
     """Check the parquet files of a dataset that passed :func:`check_dataset_root`; return the
     feature keys stored in ``data/``.
 
@@ -140,7 +162,7 @@ def _check_files(root: Path, info: dict) -> list[str]:
     """
     import pyarrow as pa
 
-    again = f"record the dataset again with `{record_command(root)} --overwrite`"
+    again = again or f"record the dataset again with `{record_command(root)} --overwrite`"
     feats = info["features"]
     for meta_file in _regular_files([root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))], again):
         _read_parquet(meta_file, again)
@@ -150,6 +172,34 @@ def _check_files(root: Path, info: dict) -> list[str]:
     keys = [k for k, spec in feats.items() if spec["dtype"] != "video"]
     numeric = [k for k in keys if feats[k]["dtype"] != "image"]
     where = f"dataset at {root}"
+    parts = _check_data_files(paths, keys, numeric, where, again)
+    n = sum(t.num_rows for t in parts)
+    if n != info["total_frames"]:
+        raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
+    if n == 0:
+        raise CapError(f"{where} holds no frames (meta/info.json: total_frames=0): nothing to read; {again}")
+    table = pa.concat_tables(parts)
+    cols = {k: _column(table, k, feats[k], n, where, again) for k in numeric}
+    names = _names(feats[schema.AFFORDANCE], schema.AFFORDANCES, where)
+    categories = _names(feats[schema.CATEGORY], schema.CATEGORIES, where)
+    for key in (schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.GT_AFFORDANCE):
+        if cols[key].shape[1:] != (len(names),):
+            raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
+    for key in (schema.CATEGORY, schema.GT_CATEGORY, schema.GT_OBJECT_ID, "episode_index"):
+        if key not in cols or cols[key].size != n:
+            raise CapError(f"{where}: {key} must hold one value per frame; {again}")
+    problem = label_problem(cols, names, categories) or continuous_problem(
+        cols, _names(feats[schema.CONTINUOUS_VALUE], schema.CONTINUOUS, where) if schema.CONTINUOUS_VALUE in cols else ())
+    if problem:
+        raise CapError(f"{where}: {problem}; {again}")
+    return keys
+
+
+def _check_data_files(paths: Sequence[Path], keys: Sequence[str], numeric: Sequence[str], where: str, again: str) -> list:
+    """The ``numeric`` columns of each parquet file under ``data/`` (pyarrow tables), after checking
+    every file holds the columns ``keys``, one schema, and an embedded image per row."""
+    import pyarrow as pa
+
     parts, first = [], None
     n = 0
     for p in paths:  # one file at a time, its images block by block: memory does not grow with the dataset
@@ -166,28 +216,13 @@ def _check_files(root: Path, info: dict) -> list[str]:
         if first is None:
             first = t_schema
         elif not t_schema.equals(first):
-            raise CapError(f"the parquet files under {root / 'data'} do not share one schema ({p.name} differs from "
+            raise CapError(f"the parquet files under {p.parent.parent} do not share one schema ({p.name} differs from "
                            f"{paths[0].name}); {again}")
         if rows != t.num_rows:
             raise CapError(f"{p} holds {t.num_rows} rows of numbers but {rows} images; {again}")
         parts.append(t)
         n += t.num_rows
-    if n != info["total_frames"]:
-        raise CapError(f"{root / 'meta' / 'info.json'} says {info['total_frames']} frames but data/ holds {n}; {again}")
-    table = pa.concat_tables(parts)
-    cols = {k: _column(table, k, feats[k], n, where) for k in numeric}
-    names = _names(feats[schema.AFFORDANCE], schema.AFFORDANCES, where)
-    categories = _names(feats[schema.CATEGORY], schema.CATEGORIES, where)
-    for key in (schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.GT_AFFORDANCE):
-        if cols[key].shape[1:] != (len(names),):
-            raise CapError(f"{where}: {key} has shape {list(cols[key].shape[1:])} but {len(names)} affordance names; {again}")
-    for key in (schema.CATEGORY, schema.GT_CATEGORY, schema.GT_OBJECT_ID, "episode_index"):
-        if key not in cols or cols[key].size != n:
-            raise CapError(f"{where}: {key} must hold one value per frame; {again}")
-    problem = label_problem(cols, names, categories)
-    if problem:
-        raise CapError(f"{where}: {problem}; {again}")
-    return keys
+    return parts
 
 
 def _open_parquet(path: Path, fix: str):
@@ -228,38 +263,12 @@ def _check_image_blocks(file, path: Path, where: str, fix: str, first: int, key:
     return [file.schema_arrow.field(key)], rows
 
 
-def label_problem(cols: Mapping[str, np.ndarray], names: Sequence[str], categories: Sequence[str]) -> str | None:
-    """What is wrong with the label columns ``cols`` (by feature key), or None: a measured
-    affordance outcome not 0 or 1, a category outside ``-1..N-1`` (-1: not given), a true
-    category outside ``0..N-1``, a true affordance not 0 or 1 (a NaN one included)."""
-    aff = np.asarray(cols[schema.AFFORDANCE], dtype=np.float64).reshape(len(cols[schema.AFFORDANCE]), -1)
-    mask = np.asarray(cols[schema.AFFORDANCE_MASK]).reshape(aff.shape)
-    gt = np.asarray(cols[schema.GT_AFFORDANCE], dtype=np.float64).reshape(aff.shape)
-    checks = [
-        (schema.AFFORDANCE_MASK, (mask != 0) & (mask != 1), mask, "a measured flag is 0 or 1"),
-        (schema.AFFORDANCE, (mask != 0) & (aff != 0) & (aff != 1), aff, "a measured outcome is 0 or 1"),
-        (schema.GT_AFFORDANCE, (gt != 0) & (gt != 1), gt, "a true outcome is 0 or 1"),
-    ]
-    for key, bad, values, rule in checks:
-        if bad.any():
-            i, k = np.argwhere(bad)[0]
-            return f"column {key!r} ({names[k]!r}) holds {float(values[i, k])!r} at frame {i}, but {rule}"
-    n = len(categories)
-    for key, low in ((schema.CATEGORY, -1), (schema.GT_CATEGORY, 0)):
-        c = np.asarray(cols[key]).reshape(-1)
-        bad = (c < low) | (c >= n)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            return f"column {key!r} holds {int(c[i])} at frame {i}, outside {low}..{n - 1} ({n} categories)"
-    return None
-
-
 def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Mapping, *,
-                       images: str | Path = "memory") -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+                       images: str | Path = "memory") -> tuple[dict[str, np.ndarray], np.ndarray | MappedImages | None]:
     """The columns ``keys`` of the dataset at ``root`` as ``LeRobotDataset`` reads them: the
     numeric ones as ``(F, *shape)`` arrays of their dtype, and the images: ``"memory"`` decoded
-    to (F, H, W, 3) uint8; a path: decoded block by block into that file; ``"skip"``: not read
-    (None is returned for them in both of those cases).
+    to (F, H, W, 3) uint8; a path: decoded block by block into that file, and returned mapped from
+    it; ``"skip"``: not read (None is returned for them).
 
     lerobot copies the parquet files into the ``datasets`` cache; that copy goes to a temporary
     folder, removed afterwards, so loading leaves nothing in the home folder.
@@ -296,8 +305,7 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
                 return views[0] if len(views) == 1 else np.concatenate(views, axis=2)
 
             if images != "memory":
-                decode_into_file(Path(images), n, input_shape(feats), ((i, decode(i, i + BLOCK)) for i in range(0, n, BLOCK)))
-                return cols, None
+                return cols, decode_into_file(Path(images), n, input_shape(feats), ((i, decode(i, i + BLOCK)) for i in range(0, n, BLOCK)))
             decoded = decode(0, n)
     except CapError:
         raise
@@ -310,7 +318,7 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
 
 def input_shape(feats: Mapping) -> tuple[int, int, int]:
     """``(H, W, 3)`` of a frame as the model takes it: the front image, and beside it (along the
-    width) the fovea's, when the dataset has that camera (:data:`schema.CAMERAS`)."""
+    width) the rig's second camera's, when the dataset has one (:data:`schema.CAMERAS`)."""
     shapes = [tuple(feats[k]["shape"]) for k in schema.CAMERAS if k in feats]
     if any(s != shapes[0] for s in shapes):
         raise CapError(f"the dataset's cameras {[k for k in schema.CAMERAS if k in feats]} have images of shapes {shapes}; "

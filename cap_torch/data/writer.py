@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 import warnings
 from collections.abc import Mapping, Sequence
@@ -30,6 +29,7 @@ from cap_torch import lerobot_shim, schema
 from cap_torch.atomic import os_error_in, remove_tree, write_error, write_text_atomic
 from cap_torch.data.offline import _quiet_datasets
 from cap_torch.data.stats import _image_stats
+from cap_torch.data.swap import move_into_place, recover_swap
 from cap_torch.errors import CapError
 
 
@@ -194,41 +194,6 @@ class DatasetWriter:
         write_text_atomic(info_path, json.dumps(info, indent=4))
         write_text_atomic(self.work / "README.md", card or default_card(self.repo_id, self.n_episodes, self.n_frames))
         move_into_place(self.work, self.root, overwrite=self.overwrite)
-
-
-def recover_swap(root: str | Path) -> None:
-    """Finish what a process killed inside :func:`move_into_place` left: put ``.<root>.old``
-    back when ``root`` is missing, else remove it."""
-    root = Path(root)
-    trash = root.with_name(f".{root.name}.old")
-    if trash.exists():
-        if root.exists():
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(trash, root)
-
-
-def move_into_place(work: Path, root: Path, *, overwrite: bool) -> None:
-    """Rename the finished folder ``work`` to ``root`` (replacing it only with ``overwrite``).
-
-    ``root`` is checked again here, at the very end: a folder that appeared there while this
-    one was written is never replaced without ``overwrite``.
-    """
-    if root.exists() and not overwrite:
-        remove_tree(work)
-        raise CapError(
-            f"{root} appeared while this recording ran (another writer?) and was kept; this recording "
-            "was discarded. Choose another --out, or pass --overwrite to replace it"
-        )
-    if root.exists():
-        trash = root.with_name(f".{root.name}.old")
-        if trash.exists():
-            shutil.rmtree(trash)
-        os.replace(root, trash)
-        os.replace(work, root)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(work, root)
 
 
 def default_card(repo_id: str, n_episodes: int, n_frames: int) -> str:

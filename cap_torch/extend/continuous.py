@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -117,13 +116,18 @@ def predict(feats, weight: torch.Tensor, bias: torch.Tensor, scale: float) -> np
 
 def figures(pred: np.ndarray, value: np.ndarray, censored: np.ndarray, tol: float) -> dict:
     """RMSE and share within ``tol`` on the uncensored values; on the censored ones the share
-    predicted at least the bound minus ``tol`` (a robot told the value is near or past its limit)."""
+    predicted at least the bound minus ``tol`` (a robot told the value is near or past its limit).
+    A figure with no frame to compute it on is None (JSON ``null``, ``-`` on the card)."""
     exact = ~censored
     err = pred[exact] - value[exact]
     return {"frames": int(exact.sum()), "censored_frames": int(censored.sum()),
-            "rmse": float(np.sqrt(np.mean(err ** 2))) if exact.any() else math.nan,
-            "within": float(np.mean(np.abs(err) <= tol)) if exact.any() else math.nan,
-            "censored_above": float(np.mean(pred[censored] >= value[censored] - tol)) if censored.any() else math.nan}
+            "rmse": float(np.sqrt(np.mean(err ** 2))) if exact.any() else None,
+            "within": float(np.mean(np.abs(err) <= tol)) if exact.any() else None,
+            "censored_above": float(np.mean(pred[censored] >= value[censored] - tol)) if censored.any() else None}
+
+
+def _figure(v: float | None) -> str:
+    return "-" if v is None else f"{v:.4g}"
 
 
 def _part(frames, col: int):
@@ -174,7 +178,7 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, seed: in
              f"| predictor | uncensored frames | RMSE ({u}) | within tolerance | censored frames | censored: predicted >= bound - tol |",
              "|---|---|---|---|---|---|"]
     for kind, t in r["test"].items():
-        lines.append(f"| {kind} | {t['frames']} | {t['rmse']:.4g} | {percent(t['within'])} | {t['censored_frames']} | "
+        lines.append(f"| {kind} | {t['frames']} | {_figure(t['rmse'])} | {percent(t['within'])} | {t['censored_frames']} | "
                      f"{percent(t['censored_above'])} |")
     if not f["test"]:
         lines += ["", "No object was left for a test split: record more objects for test figures."]
@@ -213,9 +217,12 @@ def run(model_path: str | Path, name: str, dataset: Path, out: Path, seed: int) 
 
     write_folder_atomic(out, fill, then="nothing was written; free some space and run the command again")
     t = record["test"].get("regression")
-    if t:
+    if t and t["rmse"] is not None:
         print(f"continuous affordance {name!r} ({record['unit']}): test RMSE {t['rmse']:.4g} {record['unit']} on {t['frames']} "
               f"held-out frames, {percent(t['within'])} within {record['tolerance']:g} {record['unit']}")
+    elif t:
+        print(f"continuous affordance {name!r} ({record['unit']}) learned; every one of its {t['censored_frames']} held-out "
+              f"frames is censored: {percent(t['censored_above'])} predicted at least the bound - {record['tolerance']:g} {record['unit']}")
     else:
         print(f"continuous affordance {name!r} ({record['unit']}) learned; no test objects were left")
     print(f"model:      {out} (card: {out / 'README.md'})")

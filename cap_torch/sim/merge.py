@@ -4,7 +4,8 @@ Episode ``i`` depends only on ``(seed, i)`` (:func:`cap_torch.sim.episodes.episo
 ``record --shard I/N`` records part ``I`` of ``N``, the contiguous episodes
 ``[(I-1)·E//N, I·E//N)`` of the recipe's ``E``, and N machines can record one dataset.
 :func:`merge_shards` checks that the shards are one recipe and seed with every part exactly
-once, and joins them in part order (which is episode order) with lerobot's own
+once and hold the episodes of their part, every file sound (:mod:`cap_torch.sim.shard_check`),
+and joins them in part order (which is episode order) with lerobot's own
 ``aggregate_datasets``. The result equals a one-process recording of the recipe: the same
 frames, labels and episode numbering, and after the post-processing below the same statistics,
 ``meta/info.json`` and dataset card. Where ``aggregate_datasets`` leaves something else:
@@ -275,6 +276,17 @@ def _in_order(parts: list[_Part]) -> list[_Part]:
     return [seen[i] for i in range(1, first.shard.count + 1)]
 
 
+def _check_frames(p: _Part) -> None:
+    """Refuse shard ``p`` unless its files are sound and its frames are its part's episodes
+    (:func:`cap_torch.sim.shard_check.check_episodes`)."""
+    from cap_torch.sim.shard_check import check_episodes
+
+    total, n = int(p.config["episodes"]), p.shard.count
+    parts = {str(Shard(i, n)): Shard(i, n).episodes(total) for i in range(1, n + 1)}
+    check_episodes(p.path, str(p.shard), parts, f"record it again with `{RECORD} --shard {p.shard} --seed {p.seed} --out {p.path} "
+                   "--overwrite` and its other options")
+
+
 def _check_out(out: Path, paths: Sequence[Path], overwrite: bool) -> None:
     for p in paths:
         a, b = out.resolve(), p.resolve()
@@ -299,6 +311,8 @@ def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bo
         raise CapError("merge needs the shard folders to join: python -m cap_torch.sim merge OUT SHARD...")
     _check_out(out, paths, overwrite)
     parts = _in_order([_read_part(p) for p in paths])
+    for p in parts:  # the frames themselves, not only what each shard's meta/info.json says
+        _check_frames(p)
     cfg = from_dict(SimConfig, parts[0].config, prefix="sim.")
     seed = parts[0].seed
     counts = Counts()
