@@ -228,6 +228,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     run_dir = check_run_folder(cfg)
     with launched(cfg.fit.device) as world, contextlib.ExitStack() as held:
         cfg = one_fit_at_a_time(cfg, world)
+        world.agree_settings(launch_settings(cfg))
         if world.size > 1 and args.record_missing and not Path(cfg.dataset).exists():
             from cap_torch.data import record_command
 
@@ -243,6 +244,22 @@ def main(argv: Sequence[str] | None = None) -> None:
             run(cfg, run_dir)
         except FitWorkerDied as exc:
             raise CapError(f"{exc}: `{rerun_command(argv)}`") from None
+
+
+def launch_settings(cfg: JobConfig) -> dict[str, object]:
+    """Every setting the processes of a launch must share, as dotted keys (the dataset's and the
+    output's paths may differ between machines: the dataset is compared by its content)."""
+    out: dict[str, object] = {}
+
+    def walk(prefix: str, value) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}{k}.", v)
+        else:
+            out[prefix[:-1]] = value
+
+    walk("", {k: v for k, v in to_dict(cfg).items() if k not in ("dataset", "out_dir")})
+    return out
 
 
 def check_new_or_resumed(cfg: JobConfig, run_dir: Path) -> None:

@@ -182,7 +182,7 @@ def card_text(model, *, name: str, model_dir: Path, cfg, identity: Mapping, n_fr
             f"Predicts, from one {c.image_size}x{c.image_size} RGB frame of the robot's front camera"
             + (" and one of its second camera beside it (frames "
                f"{c.input_size[1]}x{c.input_size[0]})" if c.second_view else "") + ", whether the object in "
-            f"view affords {', '.join(f'`{a}`' for a in c.affordances)}: p(a = 1 | x) for each (eq. 60)"
+            f"view affords {', '.join(_code(a) for a in c.affordances)}: p(a = 1 | x) for each (eq. 60)"
             + (f", by way of its category among {', '.join(c.categories)}." if getattr(model, "has_categories", False) else "."), "",
             *_sensors(c, cameras),
             "## The model", "",

@@ -295,3 +295,22 @@ def test_train_py_under_torchrun_writes_one_run_from_rank_0(tmp_path):
     results = __import__("json").loads((run / "eval.json").read_text())["results"]
     assert list(results) == ["ca_full", "dp"] and results["ca_full"]["history"][-1]["step"] == 4
     assert isinstance(load_pretrained(run / "model"), CAPModel) and (run / "dp" / "model" / "model.onnx").is_file()
+
+
+def _settings_worker(rank: int, out: Path) -> None:
+    import train
+
+    argv = ["--config", "smoke", f"--fit.lr={0.01 if rank == 0 else 0.02}"]
+    try:
+        World(rank, 2).agree_settings(train.launch_settings(train.parse(argv)[0]))
+        (out / f"agreed{rank}.txt").write_text("yes")
+    except CapError as exc:
+        (out / f"error{rank}.txt").write_text(str(exc))
+
+
+def test_ranks_started_with_other_settings_are_refused_on_every_rank_before_training(tmp_path):
+    spawn(_settings_worker, tmp_path)
+    for r in range(2):
+        assert not (tmp_path / f"agreed{r}.txt").exists()
+        assert (tmp_path / f"error{r}.txt").read_text() == (
+            "rank 1 was started with fit.lr=0.02 where rank 0 has 0.01; start every process of the launch with the same command line")

@@ -43,7 +43,9 @@ def test_smoke_train_writes_the_card_and_the_picture(smoke_run):
     card = (model_dir / "README.md").read_text()
     ev = json.loads((smoke_run / "eval.json").read_text())
     assert card.startswith("---\nlibrary_name: cap_torch\n") and "\ntags:\n- cap_torch\n" in card
-    assert f"datasets:\n- {ev['identity']['dataset']}\n---\n" in card
+    assert f"datasets:\n- \"{ev['identity']['dataset_repo_id']}\"\n---\n" in card  # the dataset's name, not a local path
+    assert ev["identity"]["dataset_repo_id"] == "cap_torch/" + Path(ev["identity"]["dataset"]).name
+    assert "## Sensors to match" in card and "- `observation.images.front`: on the chassis' front edge" in card
     assert f"sha256 `{ev['identity']['dataset_sha256']}`" in card
     n = ev["n_frames"]
     assert f"{n['train']} training / {n['val']} validation / {n['test']} test frames" in card
@@ -101,3 +103,23 @@ def test_pick_frames_spreads_over_categories_and_objects_breakers_first(n, first
     assert (np.diff(category[idx]) >= 0).all()  # grouped by category
     assert obj[idx][category[idx] == 0].tolist() == first_category  # the rule breaker first, its frames together
     assert dict(zip(*np.unique(obj[idx], return_counts=True))) == counts
+
+
+def test_text_that_reaches_the_card_cannot_leave_its_place(smoke_run):
+    """A dataset path with a newline and YAML, a run name with backticks and HTML: the front matter
+    keeps its keys, the headings and snippets their shape."""
+    from cap_torch.config import load_config
+    from cap_torch.models import JobConfig, load_pretrained
+
+    model = load_pretrained(smoke_run / "model")
+    ev = json.loads((smoke_run / "eval.json").read_text())
+    identity = dict(ev["identity"], dataset="/data/x\nlicense: evil\nbase_model: y", dataset_repo_id="cap_torch/x\nlicense: evil")
+    cfg = load_config(JobConfig, "train", "smoke", [])
+    card = model_card.card_text(model, name="a`b<script>", model_dir=Path("/tmp/my model; rm -rf ~"), cfg=cfg, identity=identity,
+                                n_frames=ev["n_frames"], table="", figure=False)
+    front = card.split("\n---\n")[0]
+    keys = [line.split(":")[0] for line in front.splitlines() if ":" in line and not line.startswith("- ")]
+    assert keys == ["library_name", "license", "tags", "datasets"] and '- "cap_torch/x\\nlicense: evil"' in front
+    assert "# cap_torch ca_full model (run `a'b<script>`)" in card
+    assert "python -m cap_torch.predict '/tmp/my model; rm -rf ~' frame.png" in card
+    assert all(line.count("`") % 2 == 0 for line in card.splitlines() if not line.startswith("```"))

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -80,6 +80,22 @@ class World:
         if other is not None:
             raise CapError(f"rank {other} has another {what} than rank 0 ({values[other]!r}, not {values[0]!r}); "
                            "give every machine of the launch the same copy")
+
+    def agree_settings(self, settings: Mapping[str, object]) -> None:
+        """Refuse, on every rank, a launch whose processes were started with other settings
+        (``settings``: dotted key -> value): it would train a model that matches no command line,
+        or fail later in a collective after rank 0 wrote files."""
+        if self.size == 1:
+            return
+        values: list = [None] * self.size
+        dist.all_gather_object(values, dict(settings))
+        for r, v in enumerate(values):
+            diff = sorted(k for k in set(v) | set(values[0]) if v.get(k) != values[0].get(k))
+            if diff:
+                k = diff[0]
+                raise CapError(f"rank {r} was started with {k}={v.get(k)!r} where rank 0 has {values[0].get(k)!r}"
+                               + (f" (and {len(diff) - 1} more settings)" if len(diff) > 1 else "")
+                               + "; start every process of the launch with the same command line")
 
     def first(self, fn: Callable[[], T]) -> T:
         """``fn()`` run on rank 0 alone and its (picklable) result on every rank; a
