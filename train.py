@@ -97,7 +97,8 @@ def run_identity(cfg: JobConfig) -> dict:
     from cap_torch.data import dataset_identity
 
     ds = dataset_identity(cfg.dataset)
-    return {"dataset": ds["path"], "dataset_repo_id": ds["repo_id"], "cameras": ds["cameras"], "dataset_frames": ds["frames"], "dataset_episodes": ds["episodes"],
+    return {"dataset": ds["path"], "dataset_repo_id": ds["repo_id"], "cameras": ds["cameras"], "dataset_frames": ds["frames"],
+            "dataset_episodes": ds["episodes"],
             "dataset_sha256": ds["sha256"], "split": list(cfg.split), "split_seed": cfg.split_seed,
             "max_train_frames": cfg.max_train_frames}
 

@@ -211,7 +211,8 @@ def page(args, lines, machine, results, png) -> str:
         "kept, the condition told by the stage-feature Gaussians; encoder and affordance heads frozen).", "",
         "Recordings: `python -m cap_torch.sim record --config default --seed 5 --episodes 300 --appearance winter "
         f"--out datasets/winter`; default condition: `{args.default}` (seed 1). The labelled frames (those an outcome "
-        f"reached: the object in view, as in generalization.md) of each seed's test objects, every {args.every}th (about {n_test['default']['frames']} default and {n_test['winter']['frames']} winter "
+        f"reached: the object in view, as in generalization.md) of each seed's test objects, every {args.every}th "
+        f"(about {n_test['default']['frames']} default and {n_test['winter']['frames']} winter "
         f"frames); seeds {', '.join(map(str, args.seeds))} (split and frame draw). Errors in %, mean ± std over the seeds.", "",
         f"    python benchmarks/bench_adapt.py --model {args.model} --dp {args.dp} --default {args.default} "
         f"--winter {args.winter} --frames {' '.join(map(str, args.frames))} --every {args.every} --write docs/results/adapt.md", "",

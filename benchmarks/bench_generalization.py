@@ -37,7 +37,8 @@ The default preset trains CA-full and CA-chain with the auxiliary direct term
 the previous default, and the rows measured before the change carry its overrides (``PLAIN``).
 The preset records the bumper camera and trains 2,400 steps (``bumper``); ``fovea`` is the oracle
 reference (a second camera turned to the object's true foot, recipe ``FOVEA``) and ``fovea1200``
-its 1,200-step row; ``baseline``, the front camera alone, trains 2,400, and the rows measured at 1,200 steps carry ``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor;
+its 1,200-step row; ``baseline``, the front camera alone, trains 2,400, and the rows measured at 1,200 steps carry
+``SHORT``. ``--ensemble`` pools the kept models of the seeds into one predictor;
 ``--split-ensemble`` pools, on each seed's split, ``baseline`` with its members (``member1``,
 ``member2``: other fit seeds), as the main job's ``members`` does for CA-full.
 Each run's figures are kept in ``docs/results/generalization_runs/`` (JSON, under version control

@@ -252,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(prog="python -m cap_torch.predict", description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", help="model folder (config.json + model.safetensors, or an ensemble's ensemble.json + members), e.g. runs/default/model")
-    ap.add_argument("inputs", nargs="+", help="image files (a larger photo is cropped to the centre square and scaled down; FRONT.png,SECOND.png for a two-camera model) or LeRobot dataset folders")
+    ap.add_argument("inputs", nargs="+", help="image files (a larger photo is cropped to the centre square and scaled down; "
+                    "FRONT.png,SECOND.png for a two-camera model) or LeRobot dataset folders")
     ap.add_argument("--measured", action="append", default=[], metavar="NAME=0|1", help="an affordance already measured (repeatable)")
     ap.add_argument("--resize", action="store_true", help="rescale images (files or dataset frames) of another size to the model's")
     ap.add_argument("--limit", type=int, default=0, help="at most this many frames per dataset folder")

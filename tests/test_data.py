@@ -115,7 +115,8 @@ def test_plain_lerobot_reads_it(recorded, tmp_path):
         "assert 'cap_torch' not in sys.modules;"
         "print(len(ds), tuple(item['observation.images.front'].shape), item['affordance'].tolist())"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"HF_HUB_OFFLINE": "1", "PATH": "", "HF_DATASETS_CACHE": str(tmp_path / "cache")})
+    env = {"HF_HUB_OFFLINE": "1", "PATH": "", "HF_DATASETS_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     n, shape = out.stdout.split(" (")[0], out.stdout.split("(")[1].split(")")[0]
     assert n == "42" and shape == "3, 12, 12"

@@ -295,7 +295,8 @@ def test_eq61_and_eq62_on_model_factors_match_brute_force():
     for b in range(3):
         best, best_p = None, -1.0
         for a in itertools.product((0, 1), repeat=4):
-            pa = sum(math.exp(float(log_post[b, c])) * math.prod(float(p[b, c, k]) if a[k] else 1 - float(p[b, c, k]) for k in range(4)) for c in range(log_post.shape[1]))
+            pa = sum(math.exp(float(log_post[b, c])) * math.prod(float(p[b, c, k]) if a[k] else 1 - float(p[b, c, k]) for k in range(4))
+                     for c in range(log_post.shape[1]))
             if pa > best_p:
                 best, best_p = a, pa
         assert tuple(int(v) for v in a_hat[b]) == best

@@ -90,18 +90,42 @@ def curve_of(tag: str) -> tuple[str, int] | None:
     return (variant, int(n)) if sep and n.isdigit() else None
 #: What a variant's rows mean in the report.
 LABELS = {
-    "baseline": "one fit of the previous default preset, the front camera alone (`sim.fovea=false`; 1,000-episode recording, hue turns up to 0.05, EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps)",
-    "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
-    "bumper": "one fit of the default preset: as `baseline` on recordings with a second camera fixed low on the chassis' front face (`sim.bumper`: 0.3 m above the floor, pitched 30 degrees down, a 70-degree view; same sim seeds: same objects and episodes), looking at the floor just ahead, where the approached object's foot stays in view as the robot closes in; its 64-pixel image beside the front one's and a trunk of its own in the encoder, 2,400 training steps; the main job's CA-full is one such fit",
-    "fovea1200": "a previous default preset, before the rig rule: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step)",
-    "fovea": "the oracle reference, the default preset before the rig rule: as `baseline` on recordings with the fovea camera (no robot has it: it is aimed and zoomed with the object's true pose and size), 2,400 training steps, twice the FLOPs of a `baseline` fit (the fovea camera, `sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the footprint; same sim seeds: same objects and episodes; its 64-pixel image beside the front one's and a trunk of its own in the encoder)",
-    "lean": "as `fovea` without the stride-1 block after each stride-2 one in the encoder's trunks (`model.blocks_per_stage=0`): 2.5 GFLOP per 64-frame training step against 8.4, a step 1.2-1.9x faster on one thread (`benchmarks/bench_train.py --threads 1`, ABAB) and a fit 524-532 s against 843-853 s for `balance2`'s, which has the preset's FLOPs (three fits at once on 2 cores); worse on every figure on `new` (object group 0.4 -> 4.3%, bolted boxes 20, 33 and 28 of 35 wrong against 0, 6 and 1), so the preset keeps the block: the FLOPs it costs are what carry the exceptions",
-    "fovea3600": "as `fovea` with 3,600 training steps, 1.5x the FLOPs (fits 1,314-1,352 s against 843-853 s for the preset's FLOPs, three at once on 2 cores): CA-full's object group error 0.4 -> 0.3% (3, 5 and 1 of 1,000 new objects wrong), DP's 0.7 -> 0.6% (2, 7 and 8); both gain less than the seed spread and CA-full stays level with DP on objects (ahead on frames, every seed), so the preset keeps 2,400 steps",
-    "balance2": "as `fovea` with each affordance's rare value within a category weighed by its rate to the power -2 instead of -1 (`fit.balance=2`: the rare value outweighs the common one in total, where 1 makes them equal); no gain (object group 0.4 -> 0.7%: the bolted boxes 0, 4 and 1 of 35 wrong against 0, 6 and 1, but 6, 3 and 3 rule-following objects against 2, 2 and 0), so `fit.balance` stays within 0..1: commit 321bb8b measures it again with `--variants balance2`",
-    "offset": "as `fovea` with CA-full's classifiers as offsets on the direct term's shared ones (`model.direct_offset`: logit = (d_k + w_ck) . z + e_k + b_ck, so a cue learned across categories reaches each category's prediction); no better than `fovea` beyond the seed spread on any figure (frame and object group slightly worse, the bolted boxes 1, 3 and 0 of 35 against 0, 6 and 1), so its option is not in the models: commit 6dc9201 measures it again with `--variants offset`",
+    "baseline": "one fit of the previous default preset, the front camera alone (`sim.fovea=false`; 1,000-episode recording, hue turns up to 0.05, "
+                "EMA, calibrated with the affordance evidence fusion, the auxiliary direct term and the value weights, 2,400 steps)",
+    "pitch53": "as `baseline` on recordings whose camera is pitched 48-58 degrees down instead of 32-46 (same sim seeds: same objects and "
+               "episodes), which keeps the approached object's foot in view to about 0.2 m instead of 0.5 m",
+    "bumper": "one fit of the default preset: as `baseline` on recordings with a second camera fixed low on the chassis' front face "
+              "(`sim.bumper`: 0.3 m above the floor, pitched 30 degrees down, a 70-degree view; same sim seeds: same objects and episodes), "
+              "looking at the floor just ahead, where the approached object's foot stays in view as the robot closes in; its 64-pixel image "
+              "beside the front one's and a trunk of its own in the encoder, 2,400 training steps; the main job's CA-full is one such fit",
+    "fovea1200": "a previous default preset, before the rig rule: as `baseline` on recordings with the fovea camera (`sim.fovea`), 1,200 training "
+                 "steps, the FLOPs of one `baseline` fit (the fovea's trunk doubles those of a step)",
+    "fovea": "the oracle reference, the default preset before the rig rule: as `baseline` on recordings with the fovea camera (no robot has it: "
+             "it is aimed and zoomed with the object's true pose and size), 2,400 training steps, twice the FLOPs of a `baseline` fit (the fovea "
+             "camera, `sim.fovea`: at the front camera's place, turned to the approached object's foot, its field of view spanning the "
+             "footprint; same sim seeds: same objects and episodes; its 64-pixel image beside the front one's and a trunk of its own in the "
+             "encoder)",
+    "lean": "as `fovea` without the stride-1 block after each stride-2 one in the encoder's trunks (`model.blocks_per_stage=0`): 2.5 GFLOP per "
+            "64-frame training step against 8.4, a step 1.2-1.9x faster on one thread (`benchmarks/bench_train.py --threads 1`, ABAB) and a fit "
+            "524-532 s against 843-853 s for `balance2`'s, which has the preset's FLOPs (three fits at once on 2 cores); worse on every figure "
+            "on `new` (object group 0.4 -> 4.3%, bolted boxes 20, 33 and 28 of 35 wrong against 0, 6 and 1), so the preset keeps the block: the "
+            "FLOPs it costs are what carry the exceptions",
+    "fovea3600": "as `fovea` with 3,600 training steps, 1.5x the FLOPs (fits 1,314-1,352 s against 843-853 s for the preset's FLOPs, three at once "
+                 "on 2 cores): CA-full's object group error 0.4 -> 0.3% (3, 5 and 1 of 1,000 new objects wrong), DP's 0.7 -> 0.6% (2, 7 and 8); both "
+                 "gain less than the seed spread and CA-full stays level with DP on objects (ahead on frames, every seed), so the preset keeps 2,400 "
+                 "steps",
+    "balance2": "as `fovea` with each affordance's rare value within a category weighed by its rate to the power -2 instead of -1 (`fit.balance=2`: "
+                "the rare value outweighs the common one in total, where 1 makes them equal); no gain (object group 0.4 -> 0.7%: the bolted boxes "
+                "0, 4 and 1 of 35 wrong against 0, 6 and 1, but 6, 3 and 3 rule-following objects against 2, 2 and 0), so `fit.balance` stays "
+                "within 0..1: commit 321bb8b measures it again with `--variants balance2`",
+    "offset": "as `fovea` with CA-full's classifiers as offsets on the direct term's shared ones (`model.direct_offset`: logit = (d_k + w_ck) . z "
+              "+ e_k + b_ck, so a cue learned across categories reaches each category's prediction); no better than `fovea` beyond the seed "
+              "spread on any figure (frame and object group slightly worse, the bolted boxes 1, 3 and 0 of 35 against 0, 6 and 1), so its option "
+              "is not in the models: commit 6dc9201 measures it again with `--variants offset`",
     "member1": "as `baseline` on the same split, the fit seeded `seed + 1000`: the second member of the previous main job's CA-full pool",
     "member2": "as `baseline` on the same split, the fit seeded `seed + 2000`: a third member",
-    "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` and `batch128`",
+    "steps1200": "the previous default: as `baseline` with 1,200 training steps; the rows below it are measured at 1,200 steps too, except `long` "
+                 "and `batch128`",
     "plain": "as `steps1200` without the direct term and the value weights (the plain CA-full CLL, the default before those)",
     "no_balance": "as `steps1200` without the value weights (`fit.balance=0`)",
     "no_direct": "as `steps1200` without the direct term (`model.direct_weight=0`)",

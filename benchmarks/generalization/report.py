@@ -199,7 +199,8 @@ def curve_plot(rows, out: Path, floor: dict[str, float] | None = None) -> list[s
                     ys[m].append(100 * np.mean([_get(r, "new", level, what) for r in runs]))
                 steps = runs[0]["fit"]["steps"]
                 lines.append(f"| {n} | {learner} | {steps:,} | {len(runs)} | " + " | ".join(
-                    _cell([_get(r, "new", lv, w) for r in runs]) for lv, w in (("frame", "average"), ("frame", "group"), ("object", "group"), ("frame", "category"))) + " |")
+                    _cell([_get(r, "new", lv, w) for r in runs])
+                    for lv, w in (("frame", "average"), ("frame", "group"), ("object", "group"), ("frame", "category"))) + " |")
             for ax, (m, y) in zip(axes, ys.items()):
                 ax.plot(xs, y, marker="o", color=colours[learner], linestyle="-" if k == 0 else "--", alpha=1.0 if k == 0 else 0.45,
                         label=learner if k == 0 else f"{learner} ({variant})")

@@ -35,7 +35,8 @@ def robot_mjcf(start, cfg: NavConfig) -> str:
       <inertial pos="0 0 0.4" mass="{r.mass}" diaginertia="{yaw_inertia} {yaw_inertia} {yaw_inertia}"/>
       <geom name="chassis" type="box" size="{hl - 0.05} {hw} {body_h / 2}" pos="0 0 {0.15 + body_h / 2}" rgba="0.8 0.5 0.1 1" contype="2" conaffinity="1"/>
       <geom name="bumper" type="box" size="0.04 {hw} 0.08" pos="{hl - 0.04} 0 0.3" rgba="0.1 0.1 0.1 1" contype="2" conaffinity="1"/>
-      <geom name="mast" type="box" size="0.05 0.05 {(r.height - 0.6) / 2}" pos="{cam.mount_forward - 0.1} 0 {0.6 + (r.height - 0.6) / 2}" rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0"/>
+      <geom name="mast" type="box" size="0.05 0.05 {(r.height - 0.6) / 2}" pos="{cam.mount_forward - 0.1} 0 {0.6 + (r.height - 0.6) / 2}"
+        rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0"/>
       <geom name="wl" type="cylinder" size="0.19 0.05" pos="0.1 {hw} 0.19" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1" contype="0" conaffinity="0"/>
       <geom name="wr" type="cylinder" size="0.19 0.05" pos="0.1 {-hw} 0.19" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1" contype="0" conaffinity="0"/>
       <camera name="eye" pos="{cam.mount_forward} 0 {cam.mount_height}" xyaxes="0 -1 0 {np.sin(p):.6f} 0 {np.cos(p):.6f}" fovy="{cam.fovy}"/>

@@ -233,6 +233,7 @@ def validator_notes(cfg: SimConfig, counts: Counts) -> list[str]:
         "it is 0 on most frames and the standard deviation is tiny; the few frames where a push or a contact "
         "makes the base slide lie more than 10 standard deviations out (a real reading, not a glitch);",
         "- abnormally short episodes: an episode's length is its approach (the robot starts "
-        f"{cfg.start_distance[0]:g}-{cfg.start_distance[1]:g} m from the experiment spot) plus its experiments, so an approach from a near start, or an object whose probes end early, makes an "
+        f"{cfg.start_distance[0]:g}-{cfg.start_distance[1]:g} m from the experiment spot) plus its experiments, so an approach "
+        "from a near start, or an object whose probes end early, makes an "
         "episode about three standard deviations shorter than the mean; nothing is missing from it.",
     ]

@@ -90,7 +90,8 @@ def record_chunk(
         episodes = (run_episode(i, seed, cfg, renderer) for i in indices)
     counts, timing = Counts(), Timing()
     writer = DatasetWriter(
-        root, fps=cfg.fps, image_size=cfg.image_size, property_features=PROPERTY_FEATURES, continuous=True, second_camera=cfg.second_camera, repo_id=f"cap_torch/chunk_{chunk:05d}", overwrite=True
+        root, fps=cfg.fps, image_size=cfg.image_size, property_features=PROPERTY_FEATURES, continuous=True,
+        second_camera=cfg.second_camera, repo_id=f"cap_torch/chunk_{chunk:05d}", overwrite=True
     )
     write_s = 0.0
     for i, ep in zip(indices, itertools.islice(episodes, len(indices)), strict=True):
