@@ -274,13 +274,23 @@ def _shown(path: Path) -> str:
     return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
 
 
+def _models_args(args) -> str:
+    """The command line's model arguments where they are not the defaults (make train's models)."""
+    out = ""
+    for flag, value, default in (("--model", args.model, ROOT / "runs/default/model"), ("--dp", args.dp, ROOT / "runs/default/dp/model")):
+        if Path(value).resolve() != default.resolve():
+            out += f" {flag} {_shown(value)}"
+    return out
+
+
 def report(args, sources, frames, names, curve, order, cli: float, ours: float, n_check: int, wall: float) -> str:
     """The results page (Markdown; the PNG is written beside ``--write``)."""
     test_frames = sorted({r["test_frames"] for r in curve})
     kept = {n: sorted({r["kept"] for r in curve if r["model"] == "CA" and r["frames"] == n}) for n in args.frames}
     lines = [
         "# Growing a model: new affordances and the next experiment", "",
-        f"`.venv/bin/python benchmarks/bench_growing.py{' --write ' + str(args.write) if args.write else ''}`; machine: {machine()}; "
+        f"`.venv/bin/python benchmarks/bench_growing.py{_models_args(args)}{' --write ' + str(args.write) if args.write else ''}`; "
+        f"machine: {machine()}; "
         f"{wall / 60:.0f} min wall.", "",
         f"CA model: `{_shown(args.model)}` "
         f"({'a pool of ' + str(len(sources['CA'].members)) if sources['CA'].pooled else 'one fit'}, "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.config import load_config
 from cap_torch.data import split_by_object
 from cap_torch.models import JobConfig
+from cap_torch.models.training import resolve_input
 
 from .pools import ensemble_lines
 from .recipes import (
@@ -279,8 +279,8 @@ def report(out_dir: Path) -> Path:
     figures = out_dir / "figures"
     figures.mkdir(exist_ok=True)
     cfg = load_config(JobConfig, "train", "default", [])
-    default, new = labelled(recording("default")), labelled(recording("new"))
-    model_cfg = dataclasses.replace(cfg.model, image_size=default.images.shape[1])  # as fit() resolves image_size = 0
+    default, new = labelled(recording("default", variant="bumper")), labelled(recording("new", variant="bumper"))  # the floor: labels only
+    model_cfg = resolve_input(cfg.model, default.images)  # as fit() resolves image_size = 0 and the second view
     floor = [oracle(split_by_object(default, cfg.split, seed=s)[0], new, model_cfg) for s in (0, 1, 2)]
     curve_lines = curve_plot(rows, figures / "learning_curve.png", {k: float(np.mean([f[k] for f in floor])) for k in ("frame", "object")})
     text = [
