@@ -356,22 +356,18 @@ def _mjcf(obj: Instance, cfg: SimConfig, robot: Robot, timestep: float, v: _View
 {assets}
 <worldbody>
 <light directional="true" castshadow="false" pos="0 0 4" dir="{_f(*v.light_dir)}" diffuse="{_f(*v.light_rgb)}" specular="0.1 0.1 0.1"/>
-<geom name="floor" type="plane" size="14 14 {FLOOR_GRID}"
- material="floor" contype="{_FLOOR}" conaffinity="{_OBJECT | _CUP}" friction="0.01 0.005 0.0001"/>
+<geom name="floor" type="plane" size="14 14 {FLOOR_GRID}" material="floor" contype="{_FLOOR}" conaffinity="{_OBJECT | _CUP}" friction="0.01 0.005 0.0001"/>
 {"".join(room)}
 <body name="target" pos="{_f(cx, 0, 0)}">{joint}{_inertial(obj)}
 {"".join(body)}
 </body>
 <body name="robot" pos="0 0 0">
 <joint name="rx" type="slide" axis="1 0 0"/><joint name="ry" type="slide" axis="0 1 0"/><joint name="rz" type="hinge" axis="0 0 1"/>
-<geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}"
- mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="{_rgba(look.paint((0.2, 0.2, 0.22)))}"/>
-<camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}"
- xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
+<geom name="chassis" type="box" size="{_f(robot.half_length, robot.half_width, chassis_h)}" pos="{_f(0, 0, robot.clearance + chassis_h)}" mass="{robot.mass}" contype="{_ROBOT}" conaffinity="{_OBJECT}" friction="0.2 0.005 0.0001" rgba="{_rgba(look.paint((0.2, 0.2, 0.22)))}"/>
+<camera name="front" pos="{_f(robot.half_length - 0.01, 0, cfg.camera_height)}" xyaxes="{_f(0, -1, 0, math.sin(v.pitch), 0, math.cos(v.pitch))}" fovy="{v.fovy:.4g}"/>
 {_second_camera(robot, cfg)}</body>
 <body name="cup" pos="{_f(*CUP_PARK, CUP_HALF_HEIGHT)}"><freejoint name="cup"/>
-<geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25"
- rgba="{_rgba(look.paint((0.95, 0.95, 0.95)))}" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
+<geom name="cup" type="cylinder" size="{_f(CUP_RADIUS, CUP_HALF_HEIGHT)}" mass="0.25" rgba="{_rgba(look.paint((0.95, 0.95, 0.95)))}" contype="{_CUP}" conaffinity="{_FLOOR | _OBJECT}" friction="{SURFACE_FRICTION} 0.005 0.0001"/>
 </body>
 </worldbody>
 <actuator>
