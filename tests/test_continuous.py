@@ -195,7 +195,7 @@ def _run(capsys, module: str, *args, check=True):
     from types import SimpleNamespace
 
     from cap_torch.errors import run_cli
-    from cap_torch.extend import main as extend
+    from cap_torch.extend.__main__ import main as extend
     from cap_torch.prediction import main as predict
 
     rc = run_cli({"cap_torch.extend": extend, "cap_torch.predict": predict}[module], [str(a) for a in args])
@@ -278,7 +278,7 @@ def test_damaged_continuous_file_is_refused(tmp_path):
 def test_dp_model_gets_the_plain_regression(recording, tmp_path):
     """A DP model has no categories: one regression on its encoder (N = 1, posterior 1)."""
     from cap_torch.data import load_frames
-    from cap_torch.extend import main
+    from cap_torch.extend.__main__ import main
     from cap_torch.models import CAPModel, ModelConfig, load_pretrained
     from cap_torch.models.regression import regression_values
 

@@ -122,7 +122,7 @@ def runs(tmp_path_factory):
 
 def _extend(capsys, *args):
     from cap_torch.errors import run_cli
-    from cap_torch.extend import main
+    from cap_torch.extend.__main__ import main
 
     rc = run_cli(main, [str(a) for a in args])
     out = capsys.readouterr()

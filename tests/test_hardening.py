@@ -39,7 +39,7 @@ TINY = dict(image_size=16, channels=(4, 8), blocks_per_stage=0, embed_dim=3)
 
 def _cli(capsys, module: str, *args):
     """``python -m MODULE ARGS`` in this process: (exit code, stdout, stderr)."""
-    from cap_torch.extend import main as extend
+    from cap_torch.extend.__main__ import main as extend
     from cap_torch.prediction import main as predict
     from cap_torch.sim.__main__ import main as sim
 

@@ -65,7 +65,7 @@ def test_smoke_train_writes_the_card_and_the_picture(smoke_run):
 
 @pytest.mark.slow
 def test_extend_appends_its_section_and_keeps_the_card(smoke_run, tmp_path, capsys, tiny_dataset):  # noqa: F811
-    from cap_torch.extend import main as extend
+    from cap_torch.extend.__main__ import main as extend
 
     src = smoke_run / "model"
     out = tmp_path / "grown"

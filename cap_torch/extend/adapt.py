@@ -28,6 +28,12 @@ p'(c | x) = (1 - g_new) p(c | x) + g_new p_new(c | z), so the posterior moves by
 in total variation and log p'(c | x) >= log p(c | x) + log(1 - g_new(x)): not at all where the
 stage features are sure of the old condition, however likely the new components make its z. The
 affordance heads are unchanged. On a pool every member is adapted the same way, each in its own z.
+
+The command refuses, in one line and before any frame is read, a DP model (no mixtures), a model
+already adapted to the condition (a second component for it would only halve the first one's
+weight; adapt the folder it was adapted from instead), and a recording whose ``meta/info.json``
+says it was recorded under another condition (``sim.appearance``); frames that another writer
+recorded name no condition and are taken at the command's word.
 """
 
 from __future__ import annotations
@@ -35,14 +41,20 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
 from cap_torch import metrics
+from cap_torch.data import check_dataset_root, read_json
 from cap_torch.errors import CapError
+from cap_torch.extend.card import command_line, dataset_line, percent
+from cap_torch.extend.source import Source, Spec, pooled_like, split
 from cap_torch.models import ood
+from cap_torch.models.calibration import fusion
+from cap_torch.models.frames import frame_tensors
 
 #: lam, the new condition's share of every category's mixture: the old condition's log p(z | c)
 #: falls by at most log 2.
@@ -52,6 +64,7 @@ NEW_WEIGHT = 0.5
 PRIOR_FRAMES = 5.0
 #: Frames of the new condition used by default.
 DEFAULT_FRAMES = 50
+FLAG = "--adapt"
 
 
 def _old_moments(head) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,8 +151,6 @@ def adapt_member(member, images, labels: torch.Tensor, *, weight: float = NEW_WE
 def labelled_frames(frames, model, n: int, seed: int):
     """Up to ``n`` frames of ``frames`` labelled with one of the model's categories, drawn with
     ``seed``, and their model category indices ``(S,)``."""
-    from cap_torch.models.frames import frame_tensors
-
     cat = frame_tensors(frames, model.config).category.numpy()  # (F,) model slot or -1
     idx = np.flatnonzero(cat >= 0)
     if not len(idx):
@@ -150,9 +161,7 @@ def labelled_frames(frames, model, n: int, seed: int):
 
 
 def adapt(source, frames, labels: torch.Tensor, *, weight: float = NEW_WEIGHT):
-    """``source`` (:class:`cap_torch.extend.Source`) adapted member by member; a pool stays a pool."""
-    from cap_torch.extend import pooled_like
-
+    """``source`` (:class:`~cap_torch.extend.source.Source`) adapted member by member; a pool stays a pool."""
     return pooled_like(source, [adapt_member(m, frames.images, labels, weight=weight) for m in source.members])
 
 
@@ -161,9 +170,6 @@ def condition_figures(model, frames, *, batch_size: int = 512) -> dict:
     posterior's argmax against the true category), object group error (each episode fused,
     :func:`cap_torch.metrics.evaluate_tracks`) and the out-of-distribution flag rate of ``model``
     on ``frames`` (their truth), with the flag's margins for an AUROC."""
-    from cap_torch.models.calibration import fusion
-    from cap_torch.models.frames import frame_tensors
-
     if not len(frames):
         return {"frames": 0}
     data = frame_tensors(frames, model.config)
@@ -192,8 +198,6 @@ def adapt_condition(source, frames, name: str, *, n_frames: int = DEFAULT_FRAMES
     """The command's work: the source adapted to condition ``name`` from ``n_frames`` category-
     labelled frames of the training objects of ``frames`` (split by object with ``seed``), and a
     record for the model card with before/after figures on the held-out objects."""
-    from cap_torch.extend import split
-
     if n_frames < 1:
         raise CapError(f"--train-frames {n_frames} must be at least 1")
     train, _, test = split(frames, seed)
@@ -216,40 +220,80 @@ def adapt_condition(source, frames, name: str, *, n_frames: int = DEFAULT_FRAMES
     return adapted, record
 
 
-def card_section(record: dict, index: int, source, dataset, identity: dict, seed: int, when: str) -> str:
-    """The model card's section on an adaptation (Markdown)."""
-    from cap_torch.extend.card import percent
+def check(source: Source, spec: Spec) -> None:
+    """Refuse, before any frame is read, what cannot be adapted to condition ``spec.name``: a DP
+    model, a model already adapted to it (a second component for one condition would only
+    halve the first's weight), a recording that says it shows another condition."""
+    if not source.model.has_categories:
+        raise CapError("a DP model has no category mixtures to adapt; adapt a ca_full or ca_chain model")
+    done = [(i, e) for i, e in enumerate(source.extensions, 1) if e.get("kind") == "adaptation" and e.get("name") == spec.name]
+    if done:
+        i, e = done[-1]
+        raise CapError(f"{source.path} is already adapted to {spec.name!r} (extension {i}); to adapt it from other frames, run "
+                       f"{FLAG} on {e.get('source', 'the folder it was adapted from')}, the folder it was adapted from, or name another condition")
+    seen = recorded_appearance(spec.dataset)
+    if seen is not None and seen != spec.name:
+        raise CapError(f"{FLAG} {spec.name}: {spec.dataset} was recorded under the appearance condition {seen!r} (its meta/info.json), "
+                       f"not {spec.name!r}; adapt from a recording of {spec.name!r} (`python -m cap_torch.sim record --appearance {spec.name} ...`)")
 
+
+def recorded_appearance(dataset: str | Path) -> str | None:
+    """The appearance condition ``dataset`` was recorded under, as the simulator wrote it into
+    ``meta/info.json`` (``sim.appearance``; "default" for a recording made before the option);
+    None for frames that another writer recorded, whose condition is the command's word."""
+    root = check_dataset_root(dataset)
+    info = read_json(root / "meta" / "info.json", "record the dataset again")
+    own = info.get("cap_torch")
+    config = own.get("config") if isinstance(own, dict) else None
+    if not isinstance(config, dict):
+        return None
+    seen = config.get("appearance", "default")
+    if not isinstance(seen, str) or not seen:
+        raise CapError(f"{root / 'meta' / 'info.json'} names the appearance condition {seen!r}, not a condition's name; "
+                       "the file is damaged, record the dataset again")
+    return seen
+
+
+def grow(source: Source, frames, spec: Spec) -> tuple[torch.nn.Module, dict]:
+    """:func:`adapt_condition` as the command asks (after :func:`check`); the continuous
+    affordances come along (the same categories on the same embedding)."""
+    n = DEFAULT_FRAMES if spec.train_frames is None else spec.train_frames
+    model, record = adapt_condition(source, frames, spec.name, n_frames=n, seed=spec.seed)
+    record["appearance"] = recorded_appearance(spec.dataset)
+    model.continuous = source.continuous
+    return model, record
+
+
+def card_section(record: dict, index: int, source: Path, dataset: Path, seed: int) -> str:
+    """The model card's section on an adaptation (Markdown)."""
     r, f = record, record["frames"]
     per = ", ".join(f"{c} {k}" for c, k in f["per_category"].items())
+    seen = r.get("appearance")
+    told = (f"recorded under `{seen}` (its meta/info.json)" if seen else "the recording names no condition (not recorded by cap_torch.sim)")
     lines = [f"## Extension {index}: adaptation to the appearance condition `{r['name']}`", "",
-             f"- Command: `python -m cap_torch.extend {source} --adapt {r['name']} --dataset {dataset} --train-frames {f['asked']} "
-             f"--seed {seed}` ({when})",
-             f"- Dataset: `{identity['path']}` (sha256 `{identity['sha256'][:16]}`, {identity['frames']} frames)",
+             command_line(FLAG, r["name"], source, dataset, seed, f" --train-frames {f['asked']}"), dataset_line(dataset),
              f"- Frames: {f['used']} category-labelled frames of the training objects ({per}); the dataset's "
-             f"{f['objects']} objects were split by object, {f['test']} test frames held out",
+             f"{f['objects']} objects were split by object, {f['test']} test frames held out; {told}",
              f"- What changed: every category's mixture got one component for `{r['name']}` holding "
              f"{r['weight']:.0%} of its weight in log p(z) (the old components keep theirs in their old ratios); the feature-density "
              "out-of-distribution flag got one Gaussian per category with frames, and these Gaussians tell a frame's condition, "
-             "whose own components categorise it; the encoder and the affordance heads are unchanged",
+             "whose own components categorise it; the encoder, the affordance heads and the continuous affordances are unchanged",
              f"- Mean log p(z | c) of those frames under their category: {r['likelihood']['before']:.1f} before, "
              f"{r['likelihood']['after']:.1f} after",
              "", f"Figures on the held-out objects of `{r['name']}`:", "",
              "| | frame group error | frame category error | object group error | flagged out of distribution |",
              "|---|---|---|---|---|"]
-    for when_, t in r["test"].items():
+    for when, t in r["test"].items():
         if t.get("frames"):
-            lines.append(f"| {when_} | {percent(t['group_error'])} | {percent(t.get('category_error', math.nan))} | "
+            lines.append(f"| {when} | {percent(t['group_error'])} | {percent(t.get('category_error', math.nan))} | "
                          f"{percent(t['object_group_error'])} | {percent(t['flagged'])} |")
     if not f["test"]:
         lines += ["", "No object was left for a test split: record more objects for test figures."]
     return "\n".join(lines) + "\n"
 
 
-def report_line(record: dict) -> str:
+def summary(record: dict) -> str:
     """The command's one-line summary of an adaptation."""
-    from cap_torch.extend.card import percent
-
     b, a = record["test"]["before"], record["test"]["after"]
     if not b.get("frames"):
         return f"adapted to {record['name']!r} from {record['frames']['used']} frames (no held-out objects to score)"

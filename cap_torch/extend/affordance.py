@@ -1,18 +1,62 @@
 """A new affordance on the frozen categorisation (section 6.6): ``python -m cap_torch.extend MODEL
---new-affordance NAME``."""
+--new-affordance NAME``.
+
+The frames that measure it are split by object (60/20/20, ``--seed``), and it is learned on each
+member of a pool by the two steps of section 6.6.4: P(A | c) from posterior-weighted outcomes
+(eqs. 67-68; the CA-chain answer), then a per-category logistic classifier on z where that
+estimate is not near 0 or 1 (eqs. 39, 43; CA-full). Which of the two is kept is decided on the
+validation frames (lower error, then lower log loss; CA-chain without validation frames, as 6.6.4
+advises for scarce data); a ca_chain model takes the first step alone, a DP model (one shared
+encoder) one logistic classifier on its embedding. The new affordance gets a head of its own, so
+every old output, the continuous affordances' included, is computed exactly as before.
+"""
 
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from cap_torch import inference
 from cap_torch.errors import CapError
-from cap_torch.extend.source import EPS, KINDS, Source, _choose, _figures, pooled_like, split_rows
+from cap_torch.extend.card import command_line, dataset_line, learner_summary, learner_table, no_test_line
+from cap_torch.extend.source import (
+    CANDIDATES,
+    EPS,
+    Source,
+    Spec,
+    choose_learner,
+    outcome_figures,
+    pooled_like,
+    split_rows,
+)
 from cap_torch.models import conditions
+from cap_torch.models.new_affordance import fit_logistic, learn_new_affordance
+
+FLAG = "--new-affordance"
+
+
+def check(source: Source, spec: Spec) -> None:
+    """Refuse, before any frame is read, a model that cannot take affordance ``spec.name``."""
+    refuse(source, spec.name)
+
+
+def refuse(source: Source, name: str) -> None:
+    if getattr(source.model, "separate", False):
+        raise CapError(f"{source.path} holds a DP model with one encoder per affordance; a new affordance needs one shared "
+                       f"encoder (train it with dp_mode=shared)")
+    if name in source.model.config.affordances:
+        raise CapError(f"the model already predicts {name!r} ({list(source.model.config.affordances)})")
+
+
+def grow(source: Source, frames, spec: Spec) -> tuple[torch.nn.Module, dict]:
+    """:func:`grow_affordance` as the command asks; the grown folder keeps the continuous affordances."""
+    model, record = grow_affordance(source, frames, spec.name, seed=spec.seed, train_frames=spec.train_frames or 0)
+    model.continuous = source.continuous  # the same embedding and categories: still valid
+    return model, record
 
 
 def _measuring(frames, name: str):
@@ -71,8 +115,6 @@ def probe_member(member, z: torch.Tensor, y: torch.Tensor, name: str):
     """A copy of DP ``member`` with ``name`` as one logistic classifier on its embedding: eq. 43
     with one category, fitted on z standardised over the training frames (so that the L2 penalty
     weighs every dimension alike) and folded back into weights on z."""
-    from cap_torch.models.new_affordance import fit_logistic
-
     mu = z.mean(0)
     sd = z.std(0).clamp_min(1e-6) if len(z) > 1 else torch.ones(z.shape[1])
     w, b = fit_logistic((z - mu) / sd, y.float(), torch.ones(len(y)))
@@ -85,10 +127,8 @@ def probe_member(member, z: torch.Tensor, y: torch.Tensor, name: str):
 def _candidates(source: Source, train, name: str, zs: list[Embedded], y: torch.Tensor) -> tuple[dict, dict]:
     """The grown model of each candidate learner (CA-chain and CA-full, CA-chain alone, or the DP
     probe) and the CA learners' heads, from training frames ``train`` and their embeddings."""
-    from cap_torch.models.new_affordance import learn_new_affordance
-
     model = source.model
-    kinds = KINDS if model.config.learner == "ca_full" else ("ca_chain",) if model.has_categories else ("probe",)
+    kinds = CANDIDATES if model.config.learner == "ca_full" else ("ca_chain",) if model.has_categories else ("probe",)
     candidates, heads = {}, {}
     for kind in kinds:
         if kind == "probe":
@@ -115,8 +155,7 @@ def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_f
     A DP model (one shared encoder, no category) learns it as one logistic classifier on z
     (:func:`probe_member`), the baseline the categorisation's answer is measured against.
     """
-    if name in source.model.config.affordances:
-        raise CapError(f"the model already predicts {name!r} ({list(source.model.config.affordances)})")
+    refuse(source, name)
     if train_frames < 0:
         raise CapError(f"--train-frames {train_frames} must be >= 0 (0: every training frame)")
     frames, col, rows = _measuring(frames, name)
@@ -139,10 +178,10 @@ def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_f
     def prob(model, part):
         return inference.marginal(*factors_from_z(model, zs(part)))[:, k].numpy() if len(part) else np.zeros(0)  # eq. 60
 
-    val_fig = {kind: _figures(prob(m, val), y(val)) for kind, m in candidates.items()}
-    chosen = _choose(val_fig)
-    test_fig = {kind: _figures(prob(m, test), y(test)) for kind, m in candidates.items()}
-    test_fig["training rate"] = _figures(np.full(len(test), float(y(train).mean())), y(test))  # no appearance, no category
+    val_fig = {kind: outcome_figures(prob(m, val), y(val)) for kind, m in candidates.items()}
+    chosen = choose_learner(val_fig)
+    test_fig = {kind: outcome_figures(prob(m, test), y(test)) for kind, m in candidates.items()}
+    test_fig["training rate"] = outcome_figures(np.full(len(test), float(y(train).mean())), y(test))  # no appearance, no category
     p_c, with_classifier = {}, []
     if chosen in heads:
         cats = source.model.config.categories
@@ -156,3 +195,27 @@ def grow_affordance(source: Source, frames, name: str, *, seed: int = 0, train_f
         "validation": val_fig, "test": test_fig,
     }
     return candidates[chosen], record
+
+
+def card_section(record: dict, index: int, source: Path, dataset: Path, seed: int) -> str:
+    """The model card's section on a new affordance (Markdown)."""
+    r, f = record, record["frames"]
+    draw = f" --train-frames {f['train_draw']}" if f.get("train_draw") else ""
+    lines = [f"## Extension {index}: new affordance `{r['name']}`", "", command_line(FLAG, r["name"], source, dataset, seed, draw),
+             dataset_line(dataset),
+             f"- Frames that measure `{r['name']}`: {f['measuring']} frames of {f['objects']} objects, split by object into "
+             f"{f['train']} training / {f['val']} validation / {f['test']} test frames",
+             "- Learned on the frozen categorisation (section 6.6): the encoder, the category mixtures and the "
+             "other affordances are unchanged and predict exactly as before"]
+    if f.get("train_draw"):
+        lines += [f"- Learned from {f['train']} frames drawn at random from the training objects' frames"]
+    if r["learner"] == "probe":
+        lines += ["- Learned as one logistic classifier on the frozen encoder's embedding (a DP model has no categories)"]
+    else:
+        cls = ", ".join(r["classifier_categories"]) or "none"
+        lines += [f"- Kept: {r['learner']} (chosen on validation among {', '.join(r['candidates'])}); categories with a classifier: {cls}",
+                  "- P(" + r["name"] + " = 1 | c): " + ", ".join(f"{c} {p:.2f}" for c, p in r["p_given_category"].items())]
+    return "\n".join(lines + learner_table(r) + no_test_line(r)) + "\n"
+
+
+summary = learner_summary

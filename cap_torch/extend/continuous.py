@@ -11,17 +11,15 @@ plain one on its encoder. The values are divided by a scale first: the largest t
 (the probe's limit where some values are censored at it). The L2 weight is chosen on the
 validation frames; the test frames give the card's figures: RMSE on uncensored values, the share
 within :func:`tolerance`, and for censored ones the share predicted at least the bound minus the
-tolerance. The encoder, categories and binary affordances are untouched (the ONNX file, when
-the source has one, is copied as it is and carries the binary affordances only). Quantities
-learned before stay; a later ``--new-affordance`` keeps them, a ``--new-category`` (the category
-posterior changes) does not: learn them again on its folder.
+tolerance. The encoder, categories and binary affordances are untouched (the ONNX file, exported
+again when the source has one, carries the binary affordances only). Quantities learned before stay; a later
+``--new-affordance`` or ``--adapt`` keeps them, a ``--new-category`` (a category without a
+regression) is refused on a folder that holds them.
 """
 
 from __future__ import annotations
 
-import datetime
-import json
-import shutil
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +27,11 @@ import torch
 
 from cap_torch import schema
 from cap_torch.errors import CapError
-from cap_torch.extend.card import percent
+from cap_torch.extend.card import command_line, percent
+from cap_torch.extend.source import Source, Spec, split
+from cap_torch.models import conditions
+from cap_torch.models.continuous import ContinuousAffordances, members_of
+from cap_torch.models.regression import check_targets, fit_regression, mixture_prediction, regression_values
 
 #: L2 weights tried on the validation frames (the first without any).
 L2_GRID = (1e-4, 1e-3, 1e-2)
@@ -37,6 +39,7 @@ L2_GRID = (1e-4, 1e-3, 1e-2)
 #: (a push planned with that margin still moves the object), and 2 cm for where a cup comes to
 #: rest (half its height: the arm still sets it down without a drop that tips it).
 TOLERANCE = {"push_force": 6.0, "rest_height": 0.02}
+FLAG = "--continuous"
 
 
 def tolerance(name: str, scale: float) -> float:
@@ -62,9 +65,6 @@ def measuring(frames, name: str, dataset):
 def features(model, images) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per member of ``model``: its embedding ``(B, D)`` and category posterior ``(B, N)``, from one
     encoder pass (:func:`cap_torch.models.conditions.z_and_factors`)."""
-    from cap_torch.models import conditions
-    from cap_torch.models.continuous import members_of
-
     def both(member):
         def fn(pixels):
             z, (log_post, _) = conditions.z_and_factors(member, pixels)
@@ -78,8 +78,6 @@ def features(model, images) -> list[tuple[torch.Tensor, torch.Tensor]]:
 def fit(feats, value: np.ndarray, censored: np.ndarray | None, scale: float, *, l2: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Each member's regression on its ``feats`` for ``value (S,)`` in units: ``weight (M, N, D)``,
     ``bias (M, N)``; ``censored (S,)`` None treats every value as exact (censoring ignored)."""
-    from cap_torch.models.regression import check_targets, fit_regression
-
     # a cup's bottom a few micrometres below the floor is contact penetration, not a depth
     y, m, c = check_targets(np.clip(value / scale, 0.0, 1.0), None, censored)
     parts = [fit_regression(z, lp, y, m, c if censored is not None else None, l2=l2) for z, lp in feats]
@@ -107,8 +105,6 @@ def fit_chosen(train_feats, y_tr, c_tr, val_feats, y_va, c_va, scale: float, *, 
 
 def predict(feats, weight: torch.Tensor, bias: torch.Tensor, scale: float) -> np.ndarray:
     """The pooled prediction ``(S,)`` in units from per-member ``feats`` (eq. 87's mixture)."""
-    from cap_torch.models.regression import mixture_prediction, regression_values
-
     preds = [mixture_prediction(log_post=lp, values=regression_values(z, w[:, None], b[:, None]))[:, 0]
              for (z, lp), w, b in zip(feats, weight, bias)]
     return torch.stack(preds).mean(0).numpy().astype(np.float64) * scale
@@ -134,11 +130,12 @@ def _part(frames, col: int):
     return frames.continuous[:, col].astype(np.float64), frames.continuous_censored[:, col].astype(bool)
 
 
+def check(source: Source, spec: Spec) -> None:
+    """Nothing to refuse before the frames are read: a continuous affordance fits any learner."""
+
+
 def grow_continuous(model, frames, name: str, dataset, *, seed: int = 0):
     """``model``'s continuous affordances with ``name`` learned from ``frames``, and a record."""
-    from cap_torch.extend import split
-    from cap_torch.models.continuous import ContinuousAffordances
-
     own, col = measuring(frames, name, dataset)
     train, val, test = split(own, seed)
     y_tr, c_tr = _part(train, col)
@@ -163,12 +160,19 @@ def grow_continuous(model, frames, name: str, dataset, *, seed: int = 0):
     return heads.with_quantity(name, unit, scale, weight, bias, record), record
 
 
+def grow(source: Source, frames, spec: Spec) -> tuple[torch.nn.Module, dict]:
+    """The source model, unchanged but for its continuous affordances: those it had and
+    ``spec.name`` learned from ``frames`` (a copy: the source's model stays as it was read)."""
+    heads, record = grow_continuous(source.model, frames, spec.name, spec.dataset, seed=spec.seed)
+    model = copy.deepcopy(source.model)
+    model.continuous = heads
+    return model, record
+
+
 def card_section(record: dict, index: int, source: Path, dataset: Path, seed: int) -> str:
     """The model card's section on a continuous affordance (Markdown)."""
     r, f, u = record, record["frames"], record["unit"]
-    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    lines = [f"## Extension {index}: continuous affordance `{r['name']}` ({u})", "",
-             f"- Command: `python -m cap_torch.extend {source} --continuous {r['name']} --dataset {dataset} --seed {seed}` ({when})",
+    lines = [f"## Extension {index}: continuous affordance `{r['name']}` ({u})", "", command_line(FLAG, r["name"], source, dataset, seed),
              f"- Frames that measure it: {f['measuring']} frames of {f['objects']} objects, split by object into {f['train']} "
              f"training ({r['censored_training_frames']} censored) / {f['val']} validation / {f['test']} test frames",
              f"- Eq. 87 per category on the frozen embedding, censored values one-sided; scale {r['scale']:.4g} {u}, "
@@ -185,44 +189,13 @@ def card_section(record: dict, index: int, source: Path, dataset: Path, seed: in
     return "\n".join(lines) + "\n"
 
 
-def run(model_path: str | Path, name: str, dataset: Path, out: Path, seed: int) -> None:
-    """``python -m cap_torch.extend MODEL --continuous NAME``: learn, write ``out``, report."""
-    from cap_torch.extend import read_frames
-    from cap_torch.extend.card import first_card
-    from cap_torch.extend.folder import _OWN_KEYS, _finite
-    from cap_torch.model_card import FIGURE
-    from cap_torch.models import load_pretrained
-    from cap_torch.models.checkpoint import read_config, write_folder_atomic
-    from cap_torch.models.ensemble import ENSEMBLE_FILE
-
-    source = Path(model_path)
-    model = load_pretrained(source).eval()  # a CapError naming the folder when it is not one
-    meta = json.loads((source / ENSEMBLE_FILE).read_text()) if (source / ENSEMBLE_FILE).is_file() else read_config(source)[1]
-    frames = read_frames(dataset, model)
-    heads, record = grow_continuous(model, frames, name, dataset, seed=seed)
-    extensions = list(meta.get("extensions", [])) + [{**record, "dataset": str(dataset), "seed": seed, "source": str(source)}]
-    extra = {k: v for k, v in meta.items() if k not in _OWN_KEYS}
-    extra["extensions"] = extensions
-    old_card = source / "README.md"
-    card = old_card.read_text() if old_card.is_file() and not old_card.is_symlink() else first_card(model)
-    card = card.rstrip("\n") + "\n\n" + card_section(record, len(extensions), source, dataset, seed)
-
-    def fill(tmp: Path) -> None:
-        model.save_pretrained(tmp, extra=_finite(extra))
-        heads.write(tmp)
-        (tmp / "README.md").write_text(card)
-        for extra_file in (FIGURE, "model.onnx"):  # unchanged by a continuous affordance
-            if (source / extra_file).is_file() and not (source / extra_file).is_symlink():
-                shutil.copyfile(source / extra_file, tmp / extra_file)
-
-    write_folder_atomic(out, fill, then="nothing was written; free some space and run the command again")
-    t = record["test"].get("regression")
+def summary(record: dict) -> str:
+    """The command's one-line summary of a continuous affordance."""
+    name, unit, tol, t = record["name"], record["unit"], record["tolerance"], record["test"].get("regression")
     if t and t["rmse"] is not None:
-        print(f"continuous affordance {name!r} ({record['unit']}): test RMSE {t['rmse']:.4g} {record['unit']} on {t['frames']} "
-              f"held-out frames, {percent(t['within'])} within {record['tolerance']:g} {record['unit']}")
-    elif t:
-        print(f"continuous affordance {name!r} ({record['unit']}) learned; every one of its {t['censored_frames']} held-out "
-              f"frames is censored: {percent(t['censored_above'])} predicted at least the bound - {record['tolerance']:g} {record['unit']}")
-    else:
-        print(f"continuous affordance {name!r} ({record['unit']}) learned; no test objects were left")
-    print(f"model:      {out} (card: {out / 'README.md'})")
+        return (f"continuous affordance {name!r} ({unit}): test RMSE {t['rmse']:.4g} {unit} on {t['frames']} "
+                f"held-out frames, {percent(t['within'])} within {tol:g} {unit}")
+    if t:
+        return (f"continuous affordance {name!r} ({unit}) learned; every one of its {t['censored_frames']} held-out "
+                f"frames is censored: {percent(t['censored_above'])} predicted at least the bound - {tol:g} {unit}")
+    return f"continuous affordance {name!r} ({unit}) learned; no test objects were left"
