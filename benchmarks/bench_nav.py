@@ -26,11 +26,11 @@ from _timing import median_seconds  # noqa: E402
 
 def bench_loop(steps: int, seed: int) -> dict:
     from cap_torch.nav.config import NavConfig
-    from cap_torch.nav.experiments import _world
+    from cap_torch.nav.experiments import experiment_world
     from cap_torch.nav.loop import Navigator
 
     cfg = NavConfig()
-    nav = Navigator(_world(cfg, "grass", seed, "traverse"), cfg, "learned")
+    nav = Navigator(experiment_world(cfg, "grass", seed, "traverse"), cfg, "learned")
     walls = []
 
     def tick(n):

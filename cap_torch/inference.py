@@ -24,7 +24,7 @@ from cap_torch.errors import CapError
 MAX_JOINT_K = 12
 
 
-def _as_tensors(log_post, logits) -> tuple[torch.Tensor, torch.Tensor]:
+def as_tensors(log_post, logits) -> tuple[torch.Tensor, torch.Tensor]:
     log_post = torch.as_tensor(log_post)
     logits = torch.as_tensor(logits)
     if not torch.is_floating_point(log_post):
@@ -53,7 +53,7 @@ def category_posterior(log_post, logits, observed=None, mask=None) -> torch.Tens
     ``observed`` (B, K) holds measured values and ``mask`` (B, K) marks which are measured;
     with neither, this is p(c | x). Returns ``(B, N)`` probabilities.
     """
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     score = log_post
     if observed is not None:
         m = torch.ones_like(logits[:, 0]) if mask is None else torch.as_tensor(mask).to(logits.dtype)
@@ -64,7 +64,7 @@ def category_posterior(log_post, logits, observed=None, mask=None) -> torch.Tens
 
 def marginal(log_post, logits) -> torch.Tensor:
     """p(a^k = 1 | x) = sum_c p(c | x) p(a^k = 1 | c, x) (eq. 60); ``(B, K)``."""
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     return torch.logsumexp(log_post.unsqueeze(-1) + F.logsigmoid(logits), dim=1).exp()
 
 
@@ -74,7 +74,7 @@ def conditional(log_post, logits, observed, mask) -> torch.Tensor:
     Each affordance k is predicted from the appearance and every *other* measured affordance,
     so a measured k is never used to predict itself.
     """
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     m = torch.as_tensor(mask).to(logits.dtype).unsqueeze(1)  # (B, 1, K)
     terms = log_affordance_terms(logits, observed) * m  # (B, N, K)
     score = log_post.unsqueeze(-1) + terms.sum(-1, keepdim=True) - terms  # (B, N, K)
@@ -89,7 +89,7 @@ def all_configurations(k: int, dtype=torch.float64) -> torch.Tensor:
 
 def joint_log_prob(log_post, logits, configs: torch.Tensor) -> torch.Tensor:
     """log p(a | x) for each row ``a`` of ``configs`` (A, K): ``(B, A)`` (eq. 62's objective)."""
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     configs = configs.to(logits.dtype)
     log1 = F.logsigmoid(logits)  # (B, N, K)
     log0 = F.logsigmoid(-logits)
@@ -102,7 +102,7 @@ def joint_map(log_post, logits, batch_size: int = 512) -> tuple[torch.Tensor, to
 
     Returns ``(a_hat, log_p)``: ``(B, K)`` in {0, 1} and the log-probability of that set.
     """
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     k = logits.shape[-1]
     if k > MAX_JOINT_K:
         raise CapError(
@@ -162,7 +162,7 @@ def fuse_tracks(log_post, logits, track, *, log_prior=None, correlation: float =
     (default uniform). Returns ``(tracks (G,), log_post (G, N), logits (G, N, K))`` with the
     tracks in ascending id order.
     """
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     track = torch.as_tensor(track).long().flatten()
     if track.shape[0] != log_post.shape[0]:
         raise CapError(f"track must hold one id per frame ({log_post.shape[0]}), got {track.shape[0]}")
@@ -209,7 +209,7 @@ GAIN_TOL = 1e-12
 def _pair_log_joint(log_post, logits, observed, mask):
     """log p(a^k = v, a^j = u | x, a^S) ``(B, K, 2, K, 2)`` and log p(a^j = u | x, a^S) ``(B, K, 2)``
     under the category posterior given the measured set S (eq. 61's weights)."""
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     m = torch.as_tensor(mask).to(logits.dtype)  # (B, K)
     score = log_post + (log_affordance_terms(logits, torch.where(m > 0, torch.as_tensor(observed, dtype=logits.dtype), 0.0)) * m.unsqueeze(1)).sum(-1)
     log_q = torch.log_softmax(score, dim=-1)  # (B, N) log p(c | x, a^S)
@@ -224,7 +224,7 @@ def _gains(log_post, logits, observed, mask, objective: str) -> tuple[torch.Tens
     reduction of the loss on the other unmeasured ones if it were measured ``(B, K)``."""
     if objective not in OBJECTIVES:
         raise CapError(f"objective={objective!r}; use one of {', '.join(OBJECTIVES)}")
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     log_post, logits = log_post.double(), logits.double()  # gains are differences of near-equal sums
     b, _, k = logits.shape
     if observed is None or mask is None:
@@ -300,7 +300,7 @@ def rank_experiments(log_post, logits, observed=None, mask=None, *, cost=None, b
     log_post, logits = torch.as_tensor(log_post), torch.as_tensor(logits)
     if log_post.ndim == 1:
         log_post, logits = log_post[None], logits[None]
-    log_post, logits = _as_tensors(log_post, logits)
+    log_post, logits = as_tensors(log_post, logits)
     if log_post.shape[0] != 1:
         raise CapError(f"rank_experiments ranks one frame or track at a time, got {log_post.shape[0]}; use expected_gain for a batch")
     k = logits.shape[-1]

@@ -148,7 +148,7 @@ def evaluate(
     Affordances are predicted one at a time by eq. 60 for the per-affordance errors, and as a
     set by eq. 62 for the group error (``joint=False`` uses the marginals for both).
     """
-    log_post_t, logits_t = inference._as_tensors(log_post, logits)
+    log_post_t, logits_t = inference.as_tensors(log_post, logits)
     p1 = inference.marginal(log_post_t, logits_t)
     pred = _np(p1) > 0.5
     truth = _np(truth)
@@ -241,7 +241,7 @@ def recategorization(
     P(C) if it has one. A true category is listed behind a learned one when it supplies at least
     ``min_share`` of the learned category's frames.
     """
-    log_post_t, logits_t = inference._as_tensors(log_post, logits)
+    log_post_t, logits_t = inference.as_tensors(log_post, logits)
     q = _np(torch.softmax(log_post_t, dim=1))  # (B, N)
     p1 = _np(torch.sigmoid(logits_t))  # (B, N, K)
     n = q.shape[1]

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cap_torch import schema
-from cap_torch.data import DatasetWriter, _image_stats, load_frames, split_by_object
+from cap_torch.data import DatasetWriter, image_stats, load_frames, split_by_object
 from cap_torch.errors import CapError
 from cap_torch.inputs import fit_size
 from cap_torch.models import CAPModel, ModelConfig, TrainConfig, fit
@@ -94,7 +94,7 @@ def test_a_fovea_dataset_reads_back_as_both_views_side_by_side(tmp_path, monkeyp
         np.testing.assert_array_equal(np.asarray(frames.images[i]), np.concatenate([front, fov], axis=1))
     stats = json.loads((root / "meta" / "stats.json").read_text())
     for key, j in ((schema.IMAGE, 0), (schema.FOVEA, 1)):  # each camera's own statistics, over every pixel
-        want = _image_stats(np.stack([v[j] for v in views]))
+        want = image_stats(np.stack([v[j] for v in views]))
         np.testing.assert_allclose(np.asarray(stats[key]["mean"]), want["mean"], rtol=1e-6)
     plain, _ = _write(tmp_path / "plain", False, np.random.default_rng(0))
     assert load_frames(plain).images.shape == (6, 8, 8, 3)

@@ -48,12 +48,9 @@ def test_the_checks_see_a_long_function(tmp_path):
 ARCHITECTURE = ROOT / "docs" / "architecture.md"
 ENTRY_POINTS = ("train.py", "benchmarks/")  # the top floor, outside the package
 
-# Every group of modules that import each other, directly or round a longer path, as of mid-December;
-# a new circle, or a module drawn into one of these, fails `test_no_new_circles`.
-KNOWN_CIRCLES = {
-    frozenset({"extend/__init__.py", "extend/adapt.py", "extend/card.py", "extend/continuous.py", "extend/folder.py"}),
-    frozenset({"sim/card.py", "sim/merge.py"}),
-}
+# Groups of modules that import each other, directly or round a longer path: none. A circle fails
+# `test_no_new_circles`; one that must stay is named here and on docs/architecture.md.
+KNOWN_CIRCLES: set[frozenset[str]] = set()
 
 
 def module_files(package: Path) -> dict[str, Path]:
@@ -244,3 +241,44 @@ def test_the_checks_see_an_upward_import_and_a_circle(tmp_path):
     with pytest.raises(AssertionError, match="rooms import each other: low.py -> room/ -> low.py"):
         lowest_floors(pkg)
     assert file_of("pkg.room", pkg) == "room/__init__.py" and room_of("pkg.room.b", pkg) == "room/"
+
+
+# --- no module reaches into another's private names ----------------------------------------------
+
+
+def private_uses(files: list[Path], package: Path) -> list[str]:
+    """``file:line: name`` for each private name (one leading underscore) of a cap_torch module that
+    another file takes: ``from cap_torch.m import _x`` or ``m._x`` with ``m`` an imported cap_torch
+    module (attributes of objects are not followed)."""
+    modules = set(module_files(package))
+    found = []
+    for path in files:
+        tree = ast.parse(path.read_text())
+        aliases = {}  # local name -> cap_torch module
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(package.name):
+                for a in node.names:
+                    if a.name.startswith("_") and not a.name.startswith("__"):
+                        found.append(f"{path.name}:{node.lineno}: from {node.module} import {a.name}")
+                    if f"{node.module}.{a.name}" in modules:
+                        aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+            elif isinstance(node, ast.Import):
+                aliases.update({a.asname: a.name for a in node.names if a.asname and a.name.startswith(package.name)})
+        for node in ast.walk(tree):
+            private = isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
+            if private and isinstance(node.value, ast.Name) and node.value.id in aliases:
+                found.append(f"{path.name}:{node.lineno}: {node.value.id}.{node.attr}")
+    return found
+
+
+def test_no_module_takes_another_modules_private_name():
+    assert private_uses(_sources(), ROOT / "cap_torch") == []
+
+
+def test_the_check_sees_a_private_name_taken(tmp_path):
+    pkg = tmp_path / "cap_torch"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("_x = 1\n")
+    (pkg / "b.py").write_text("from cap_torch.a import _x\nfrom cap_torch import a\ny = a._x\n")
+    assert private_uses([pkg / "b.py"], pkg) == ["b.py:1: from cap_torch.a import _x", "b.py:3: a._x"]

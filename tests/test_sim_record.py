@@ -204,14 +204,14 @@ def test_show_writes_a_contact_sheet(recorded, tmp_path):
 
 @pytest.mark.parametrize("shape", [(5, 8, 8, 3), (1, 1, 1, 3), (3, 7, 5, 3)])
 def test_image_statistics_equal_sorting_every_pixel(shape):
-    from cap_torch.data import _image_stats
+    from cap_torch.data import image_stats
 
     rng = np.random.default_rng(sum(shape))
     images = (rng.integers(0, 256, shape) * rng.uniform(0, 1, (1, 1, 1, 3))).astype(np.uint8)
     x = images.reshape(-1, 3).astype(np.float64) / 255.0
     ref = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0)}
     ref.update({f"q{round(q * 100):02d}": np.quantile(x, q, axis=0) for q in (0.01, 0.1, 0.5, 0.9, 0.99)})
-    stats = _image_stats(images)
+    stats = image_stats(images)
     for key, want in ref.items():
         np.testing.assert_allclose(stats[key].ravel(), want, rtol=0, atol=1e-12, err_msg=key)
 

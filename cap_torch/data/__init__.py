@@ -25,7 +25,7 @@ from cap_torch.data.mapped import MappedImages
 from cap_torch.data.offline import datasets_cache
 from cap_torch.data.reader import check_dataset, load_frames
 from cap_torch.data.root import check_dataset_root, read_json, record_command
-from cap_torch.data.stats import _image_stats, exact_stats  # noqa: F401  (_image_stats: tests/test_sim_record.py)
+from cap_torch.data.stats import exact_stats, image_stats  # noqa: F401  (image_stats: tests/test_sim_record.py)
 from cap_torch.data.swap import move_into_place, recover_swap
 from cap_torch.data.writer import DatasetWriter, lerobot_features
 

@@ -7,7 +7,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from cap_torch.data.root import _regular_files, check_dataset_root, record_command
+from cap_torch.data.root import check_dataset_root, record_command, regular_files
 
 
 def dataset_identity(root: str | Path) -> dict[str, object]:
@@ -22,7 +22,7 @@ def dataset_identity(root: str | Path) -> dict[str, object]:
         timing.pop("timing", None)
     h = hashlib.sha256(json.dumps(info, sort_keys=True).encode())
     again = f"record the dataset again with `{record_command(root)} --overwrite`"
-    for path in _regular_files([root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))], again):
+    for path in regular_files([root / "meta" / "stats.json", *sorted((root / "data").glob("*/*.parquet"))], again):
         h.update(path.relative_to(root).as_posix().encode())
         with open(path, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):

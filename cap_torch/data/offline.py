@@ -2,7 +2,7 @@
 
 Importing this module sets ``HF_HUB_OFFLINE`` and ``HF_DATASETS_OFFLINE`` unless they are set
 already; :func:`datasets_cache` sends the copy ``datasets`` makes of a dataset to a folder that is
-removed afterwards, and :func:`_quiet_datasets` turns its progress bars off.
+removed afterwards, and :func:`quiet_datasets` turns its progress bars off.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 
-def _quiet_datasets() -> None:
+def quiet_datasets() -> None:
     import datasets
 
     datasets.disable_progress_bars()

@@ -32,12 +32,12 @@ from cap_torch.data.mapped import (
     images_file,
     open_cached,
 )
-from cap_torch.data.offline import _quiet_datasets, datasets_cache
-from cap_torch.data.root import _regular_files, check_dataset_root, record_command
+from cap_torch.data.offline import datasets_cache, quiet_datasets
+from cap_torch.data.root import check_dataset_root, record_command, regular_files
 from cap_torch.errors import CapError
 
 
-def _read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
+def read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -49,7 +49,7 @@ def _read_parquet(path: Path, fix: str, columns: Sequence[str] | None = None):
         raise CapError(f"{path} is damaged or truncated ({brief(exc, 120)}); {fix}") from None
 
 
-def _column(table, key: str, spec: Mapping, n: int, where: str, fix: str = "record the dataset again") -> np.ndarray:
+def parquet_column(table, key: str, spec: Mapping, n: int, where: str, fix: str = "record the dataset again") -> np.ndarray:
     """Column ``key`` as a NumPy array ``(n, *shape)`` of the feature's dtype; a ``bool`` one must
     store 0 or 1 (a 0.25 is refused, not read as true)."""
     import pyarrow as pa
@@ -164,9 +164,9 @@ def _check_files(root: Path, info: dict, again: str | None = None) -> list[str]:
 
     again = again or f"record the dataset again with `{record_command(root)} --overwrite`"
     feats = info["features"]
-    for meta_file in _regular_files([root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))], again):
-        _read_parquet(meta_file, again)
-    paths = _regular_files(sorted((root / "data").glob("*/*.parquet")), again)
+    for meta_file in regular_files([root / "meta" / "tasks.parquet", *sorted((root / "meta" / "episodes").glob("*/*.parquet"))], again):
+        read_parquet(meta_file, again)
+    paths = regular_files(sorted((root / "data").glob("*/*.parquet")), again)
     if not paths:
         raise CapError(f"dataset at {root} has no parquet files under data/; {again}")
     keys = [k for k, spec in feats.items() if spec["dtype"] != "video"]
@@ -179,7 +179,7 @@ def _check_files(root: Path, info: dict, again: str | None = None) -> list[str]:
     if n == 0:
         raise CapError(f"{where} holds no frames (meta/info.json: total_frames=0): nothing to read; {again}")
     table = pa.concat_tables(parts)
-    cols = {k: _column(table, k, feats[k], n, where, again) for k in numeric}
+    cols = {k: parquet_column(table, k, feats[k], n, where, again) for k in numeric}
     names = _names(feats[schema.AFFORDANCE], schema.AFFORDANCES, where)
     categories = _names(feats[schema.CATEGORY], schema.CATEGORIES, where)
     for key in (schema.AFFORDANCE, schema.AFFORDANCE_MASK, schema.GT_AFFORDANCE):
@@ -279,7 +279,7 @@ def _read_with_lerobot(root: Path, repo_id: str, keys: Sequence[str], feats: Map
 
     import datasets
 
-    _quiet_datasets()
+    quiet_datasets()
     where = f"dataset at {root}"
     numeric = [k for k in keys if feats[k]["dtype"] != "image"]
     verbosity = datasets.logging.get_verbosity()
@@ -353,7 +353,7 @@ def _embedded_images(column, where: str, first: int = 0, key: str = schema.IMAGE
     return data
 
 
-def _decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
+def decode_images(column, shape: tuple[int, ...], where: str) -> np.ndarray:
     """Decode a parquet column of PNG structs (``{bytes, path}``) into (F, H, W, 3) uint8."""
     return _decode_pngs(_embedded_images(column, where).to_pylist(), shape, where)
 

@@ -1,7 +1,7 @@
 """The cheap first check of a dataset folder, before any file is read in full:
 :func:`check_dataset_root` (the folder, ``meta/info.json`` and the files lerobot needs),
 :func:`read_json`, :func:`record_command` (the command the errors suggest) and
-:func:`_regular_files` (no FIFO or device is ever opened as a data file)."""
+:func:`regular_files` (no FIFO or device is ever opened as a data file)."""
 
 from __future__ import annotations
 
@@ -109,7 +109,7 @@ def check_dataset_root(root: str | Path) -> Path:
     return root
 
 
-def _regular_files(paths: Sequence[Path], fix: str) -> list[Path]:
+def regular_files(paths: Sequence[Path], fix: str) -> list[Path]:
     """``paths``, refused unless each is a regular file (after links): a FIFO or a device such
     as /dev/zero would block a reader, or feed a hash for ever."""
     for p in paths:

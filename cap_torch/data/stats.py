@@ -1,6 +1,6 @@
 """Dataset statistics as one uninterrupted recording writes them.
 
-:func:`_image_stats` gives the per-channel statistics of the images over every pixel, which
+:func:`image_stats` gives the per-channel statistics of the images over every pixel, which
 :class:`~cap_torch.data.writer.DatasetWriter` stores; :func:`exact_stats` recomputes the whole of
 ``meta/stats.json`` for a dataset joined from chunks.
 """
@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from cap_torch import schema
-from cap_torch.data.reader import _column, _decode_images, _read_parquet
+from cap_torch.data.reader import decode_images, parquet_column, read_parquet
 from cap_torch.data.root import check_dataset_root, record_command
 
 
-def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel statistics in [0, 1], shaped (3, 1, 1) as lerobot expects.
 
     Computed in float64 over every pixel: lerobot 0.4.4 sums uint8 images in their own dtype.
@@ -69,12 +69,12 @@ def exact_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
     info = json.loads((root / "meta" / "info.json").read_bytes())
     feats = info["features"]
     paths = sorted((root / "data").glob("*/*.parquet"))
-    table = pa.concat_tables([_read_parquet(p, again) for p in paths])
+    table = pa.concat_tables([read_parquet(p, again) for p in paths])
     n = table.num_rows
     numeric = {k: v for k, v in feats.items() if v["dtype"] not in ("image", "video", "string")}
     cols = {}
     for k, spec in numeric.items():
-        col = _column(table, k, spec, n, f"dataset at {root}")
+        col = parquet_column(table, k, spec, n, f"dataset at {root}")
         cols[k] = col.reshape(n) if k in _FLAT_FEATURES else col
     # lerobot's add_frame computes the timestamp as frame_index / fps in float64 and takes the
     # statistics of that, before the parquet file rounds it to float32
@@ -90,5 +90,5 @@ def exact_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
             stats = aggregate_stats([stats, ep_stats]) if stats is not None else ep_stats
     stats = dict(stats or {})
     for key in (k for k in schema.CAMERAS if k in feats):
-        stats[key] = _image_stats(_decode_images(table.column(key), tuple(feats[key]["shape"]), f"dataset at {root}"))
+        stats[key] = image_stats(decode_images(table.column(key), tuple(feats[key]["shape"]), f"dataset at {root}"))
     return stats

@@ -27,8 +27,8 @@ import numpy as np
 
 from cap_torch import lerobot_shim, schema
 from cap_torch.atomic import os_error_in, remove_tree, write_error, write_text_atomic
-from cap_torch.data.offline import _quiet_datasets
-from cap_torch.data.stats import _image_stats
+from cap_torch.data.offline import quiet_datasets
+from cap_torch.data.stats import image_stats
 from cap_torch.data.swap import move_into_place, recover_swap
 from cap_torch.errors import CapError
 
@@ -92,7 +92,7 @@ class DatasetWriter:
     ) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        _quiet_datasets()
+        quiet_datasets()
         self.root = Path(root)
         if self.root.exists() and not overwrite:
             raise CapError(
@@ -182,7 +182,7 @@ class DatasetWriter:
         shutil.rmtree(self.work / "images", ignore_errors=True)
         stats = dict(self._dataset.meta.stats or {})
         for key, images in self._all_images.items():
-            stats[key] = _image_stats(np.stack(images))
+            stats[key] = image_stats(np.stack(images))
         write_stats(stats, self.work)
         info_path = self.work / "meta" / "info.json"
         info = json.loads(info_path.read_text())

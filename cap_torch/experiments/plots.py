@@ -27,7 +27,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _curve_label(unit: dict, kind: str) -> str:
+def curve_label(unit: dict, kind: str) -> str:
     names = {"ca_chain": "CA-chain", "ca_full": "CA-full", "dp": "DP (from scratch)", "probe": "linear probe (DP encoder)"}
     return f"{unit['pipeline']}: {names.get(kind, kind)}"
 
@@ -45,7 +45,7 @@ def learning_curves(units: list[dict], path: Path) -> Path | None:
                 if aff not in affs:
                     affs.append(aff)
                 for size, errs in per_size.items():
-                    data[_curve_label(u, kind)][aff][int(size)].extend(errs)
+                    data[curve_label(u, kind)][aff][int(size)].extend(errs)
     if not data:
         return None
     panels = [*affs, "average", "average (log-log)"]

@@ -56,7 +56,7 @@ def new_affordance_table(units: list[dict]) -> str:
             for aff, per_size in per_aff.items():
                 affs.append(aff) if aff not in affs else None
                 for s, errs in per_size.items():
-                    data[(aff, plots._curve_label(u, kind))][int(s)].extend(errs)
+                    data[(aff, plots.curve_label(u, kind))][int(s)].extend(errs)
                     sizes.add(int(s))
     if not data:
         return "_no new-affordance results_"

@@ -61,7 +61,7 @@ def meets(value: float, target: float, *, at_most: bool = False) -> bool:
     return value <= target if at_most else value >= target
 
 
-def _world(cfg: NavConfig, layout: str, seed: int, exp: str) -> World:
+def experiment_world(cfg: NavConfig, layout: str, seed: int, exp: str) -> World:
     sx, sy = SIZES[exp]
     return make_world(replace(cfg.world, layout=layout, size_x=sx, size_y=sy), seed)
 
@@ -75,7 +75,7 @@ class ExperimentResult:
 
 
 def learn_preference(cfg: NavConfig, layout: str, seed: int, exp: str) -> tuple[ColourBayes, World, list[RunResult]]:
-    demo_world = _world(cfg, layout, seed + 1000, exp)
+    demo_world = experiment_world(cfg, layout, seed + 1000, exp)
     runs = demonstrate(demo_world, cfg)
     episodes = [[(f["rgb"], f["depth"], f["pose"]) for f in r.frames] for r in runs]
     model, _, _ = learn_from_demo(episodes, cfg.preference, demo_world.shape, demo_world.cfg.cell, cfg.camera)
@@ -85,7 +85,7 @@ def learn_preference(cfg: NavConfig, layout: str, seed: int, exp: str) -> tuple[
 def run_traverse(cfg: NavConfig, seeds, bar=None) -> ExperimentResult:
     out = ExperimentResult("traverse")
     for s in seeds:
-        w = _world(cfg, "grass", s, "traverse")
+        w = experiment_world(cfg, "grass", s, "traverse")
         res = {m: run_world(w, cfg, m) for m in ("learned", "height", "untrained")}
         for m, r in res.items():
             grass = share_on(w, r.trajectory, T["tall_grass"]) * r.path_length
@@ -115,7 +115,7 @@ def run_mulch(cfg: NavConfig, seeds, bar=None) -> ExperimentResult:
     out = ExperimentResult("mulch")
     for s in seeds:
         model, demo_world, demo_runs = learn_preference(cfg, "mulch_demo", s, "mulch")
-        w = _world(cfg, "mulch", s, "mulch")
+        w = experiment_world(cfg, "mulch", s, "mulch")
         res = {"before": run_world(w, cfg, "height"), "after": run_world(w, cfg, "height", pref=model)}
         for m, r in res.items():
             share = share_on(w, r.trajectory, T["mulch"])
@@ -137,7 +137,7 @@ def run_trail(cfg: NavConfig, seeds, bar=None) -> ExperimentResult:
     out = ExperimentResult("trail")
     for s in seeds:
         model, demo_world, demo_runs = learn_preference(cfg, "trail_demo", s, "trail")
-        w = _world(cfg, "trail", s, "trail")
+        w = experiment_world(cfg, "trail", s, "trail")
         res = {"before": run_world(w, cfg, "height"), "after": run_world(w, cfg, "height", pref=model)}
         for m, r in res.items():
             out.rows.append({"seed": s, "phase": m, "success": r.success,

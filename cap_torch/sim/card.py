@@ -7,16 +7,13 @@ keeps them, and :func:`dataset_card` turns them into the card's tables.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cap_torch import schema
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.objects import PROPERTY_FEATURES
-
-if TYPE_CHECKING:
-    from cap_torch.sim.merge import Shard
+from cap_torch.sim.parts import Shard
 
 
 @dataclass

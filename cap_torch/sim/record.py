@@ -38,8 +38,9 @@ from cap_torch.locks import exclusive
 from cap_torch.sim.card import Counts
 from cap_torch.sim.config import SimConfig
 from cap_torch.sim.episodes import Timing, run_episode
-from cap_torch.sim.merge import Shard, aggregate, finish_recording
+from cap_torch.sim.merge import aggregate, finish_recording
 from cap_torch.sim.objects import PROPERTY_FEATURES
+from cap_torch.sim.parts import Shard
 from cap_torch.sim.workers import EpisodeStream
 
 _RENDERER = None  # one GL context per process
