@@ -132,3 +132,13 @@ def test_experiments_refuse_the_fit_keys_they_never_read(key):
     with pytest.raises(ConfigError, match=f"experiments.{key.split('=')[0]}=.* has no effect here"):
         build_config("default", [f"--{key}"], quick=False, dataset=None)
     assert build_config("default", ["--fit.steps=7"], quick=False, dataset=None).fit.steps == 7
+
+
+def test_experiments_refuse_selecting_by_a_validation_split_they_do_not_have():
+    from cap_torch.errors import ConfigError
+    from cap_torch.experiments.__main__ import build_config
+
+    with pytest.raises(ConfigError, match="experiments.fit.select_by='val'.*set it to 'train'"):
+        build_config("default", ["--fit.select_by=val"], quick=False, dataset=None)
+    assert build_config("default", ["--fit.select_by=last"], quick=False, dataset=None).fit.select_by == "last"
+    assert build_config("smoke", [], quick=True, dataset=None).fit.select_by == "train"

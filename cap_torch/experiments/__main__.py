@@ -15,7 +15,7 @@ from pathlib import Path
 
 from cap_torch.config import check_refused, from_dict, load_preset, merge_tables, parse_overrides, to_dict
 from cap_torch.datasets import record_if_missing
-from cap_torch.errors import CapError, run_cli
+from cap_torch.errors import CapError, ConfigError, run_cli
 from cap_torch.experiments.config import PROTOCOLS, ExperimentsConfig
 
 
@@ -48,6 +48,9 @@ def build_config(preset: str, overrides: Sequence[str], quick: bool, dataset: st
         extra["dataset"] = dataset
     if extra:
         cfg = from_dict(ExperimentsConfig, merge_tables(to_dict(cfg), extra))
+    if cfg.fit.select_by == "val":
+        raise ConfigError("experiments.fit.select_by='val': the experiments' fits have no validation split, so it would "
+                          "keep the best model on the training frames; set it to 'train' (that, said) or 'last'")
     return cfg
 
 
