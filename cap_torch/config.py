@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from cap_torch.errors import ConfigError
+from cap_torch.errors import ConfigError, not_regular
 
 T = TypeVar("T")
 
@@ -42,6 +42,8 @@ def load_preset(name: str, section: str, config_dir: Path = CONFIG_DIR) -> dict[
     path = Path(name)
     if path.suffix != ".toml":
         path = config_dir / f"{name}.toml"
+    if (kind := not_regular(path)) is not None:  # never opened: a FIFO would block the read
+        raise ConfigError(f"preset {path} is {kind}, not a regular file; pass a .toml file or one of {preset_names(config_dir)}")
     if not path.is_file():
         raise ConfigError(
             f"no preset {name!r} (looked for {path}); choose one of {preset_names(config_dir)} "

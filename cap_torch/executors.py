@@ -21,13 +21,24 @@ launcher), and it replaces a killed worker and runs its task again (up to
 shared machines needs.
 
 Jobs compute the same results wherever they run: each job is a pure function of its argument
-(its seed fixes every draw) and writes what the same job writes in one process.
+(its seed fixes every draw) and writes what the same job writes in one process. A job on Dask
+runs with the torch thread count a local worker of the caller would start with (the caller's
+``OMP_NUM_THREADS``, else its torch count): Dask's workers start with ``OMP_NUM_THREADS=1``, and
+another thread count sums in another order (the smoke preset's weights differed by up to 9.5e-7).
+
+A scheduler that cannot be used ends the run in one line within seconds: an address that is
+empty or malformed at once, one where nothing answers after :data:`CONNECT_TIMEOUT_S`, one with
+no worker after :data:`WORKER_WAIT_S`. distributed's INFO lines (about 45 a run: the scheduler,
+each worker and client joining and leaving) are lowered to warnings for the run unless Dask's
+``logging`` setting asks for them (``DASK_LOGGING__DISTRIBUTED=info``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -37,6 +48,16 @@ from cap_torch.errors import CapError, ConfigError
 
 #: The executors :func:`run_jobs` knows.
 EXECUTORS = ("local", "dask")
+
+#: Seconds to reach the scheduler at ``DASK_SCHEDULER_ADDRESS`` (Dask's default of 30 s was the
+#: wait before a wrong address said anything).
+CONNECT_TIMEOUT_S = 5.0
+
+#: Seconds to wait for a first worker of a scheduler that has none (workers started beside it,
+#: by the same batch job, may still be joining).
+WORKER_WAIT_S = 10.0
+
+_UNSET = "or unset DASK_SCHEDULER_ADDRESS to run on a local cluster started for the run"
 
 #: Run tokens whose ``initializer`` has run in this (worker) process.
 _ready: set[str] = set()
@@ -79,13 +100,62 @@ def _dask():
     return dask, distributed
 
 
+def _scheduler_address(dask, distributed) -> str | None:
+    """``DASK_SCHEDULER_ADDRESS`` (Dask's ``scheduler-address`` setting), checked; None when unset."""
+    address = dask.config.get("scheduler-address", None)
+    if address is None:
+        return None
+    text = str(address).strip()
+    if not text:
+        raise CapError(f"DASK_SCHEDULER_ADDRESS={address!r} is empty; set it to the address `dask scheduler` prints "
+                       f"(e.g. tcp://HOST:8786), {_UNSET}")
+    try:
+        _, port = distributed.comm.get_address_host_port(text)
+        if not 0 < int(port) < 65536:
+            raise ValueError(f"port {port} is not in 1..65535")
+    except Exception as exc:  # noqa: BLE001 - ValueError, TypeError, ... : each backend words it its own way
+        raise CapError(f"DASK_SCHEDULER_ADDRESS={address!r} is not a scheduler address ({_brief(exc)}); give the one "
+                       f"`dask scheduler` prints, e.g. tcp://HOST:8786, {_UNSET}") from None
+    return text
+
+
+def _brief(exc: BaseException) -> str:
+    from cap_torch.atomic import brief
+
+    return brief(exc, 120)
+
+
+def _remote_client(distributed, address: str):
+    """A client of the scheduler at ``address`` that has a worker, else a one-line CapError."""
+    try:
+        client = distributed.Client(address, timeout=CONNECT_TIMEOUT_S)
+    except OSError:  # nothing listening, a host that does not answer (TimeoutError is one)
+        raise CapError(f"no Dask scheduler answered at DASK_SCHEDULER_ADDRESS={address!r} within {CONNECT_TIMEOUT_S:g} s; "
+                       f"start `dask scheduler` there and `dask worker {address} --nthreads 1` on the machines, fix the "
+                       f"address, {_UNSET}") from None
+    except Exception as exc:  # noqa: BLE001 - a scheme this client cannot speak (TLS without its settings, ...)
+        raise CapError(f"cannot connect to the Dask scheduler at DASK_SCHEDULER_ADDRESS={address!r} ({_brief(exc)}); "
+                       f"fix the address or Dask's settings for it, {_UNSET}") from None
+    try:
+        client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+    except (TimeoutError, OSError):
+        client.close()
+        raise CapError(f"the Dask scheduler at {address} has no worker: none joined within {WORKER_WAIT_S:g} s; start "
+                       f"`dask worker {address} --nthreads 1` on the machines (from this folder, which they must share), "
+                       f"{_UNSET}") from None
+    except BaseException:
+        client.close()
+        raise
+    return client
+
+
 @contextlib.contextmanager
 def _client(processes: int):
     """A client of ``DASK_SCHEDULER_ADDRESS``'s cluster, else of a local cluster started for the run."""
     dask, distributed = _dask()
-    address = dask.config.get("scheduler-address", None)
-    if address:
-        with distributed.Client(address) as client:
+    address = _scheduler_address(dask, distributed)
+    if address is not None:
+        with _remote_client(distributed, address) as client:
             yield client
         return
     with distributed.LocalCluster(n_workers=max(1, processes), threads_per_worker=1, processes=True,
@@ -94,10 +164,45 @@ def _client(processes: int):
         yield client
 
 
+@contextlib.contextmanager
+def _quiet_logs(dask) -> Iterator[None]:
+    """distributed's loggers at WARNING while the block runs (then as they were), unless Dask's
+    ``logging`` setting names their levels: distributed sets its logger to INFO, and when the root
+    logger already has a handler as distributed is imported (under train.py it has), every line
+    of it reaches stderr."""
+    asked = any(dask.config.get(key, None) for key in ("logging", "distributed.logging", "logging-file-config",
+                                                         "distributed.logging-file-config"))
+    logger = logging.getLogger("distributed")
+    old = logger.level
+    if not asked and logger.getEffectiveLevel() < logging.WARNING:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
+
+
+def _local_threads() -> int | None:
+    """The torch thread count a local worker spawned by this process starts with: the
+    ``OMP_NUM_THREADS`` (or ``MKL_NUM_THREADS``) it inherits, else this process's torch count;
+    None when neither says (torch not loaded here)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        value = os.environ.get(var, "").strip()
+        if value.isdigit() and int(value) > 0:
+            return int(value)
+    torch = sys.modules.get("torch")
+    return torch.get_num_threads() if torch is not None else None
+
+
 def _task(target: Callable, initializer: Callable | None, initargs: tuple, job, token: str, queue: str | None,
-          label: str):
-    """One job on a Dask worker: the run's initializer first (once per worker process), the
-    job's messages into the run's queue."""
+          label: str, threads: int | None = None):
+    """One job on a Dask worker: torch's thread count set to a local worker's (``threads``), the
+    run's initializer first (once per worker process), the job's messages into the run's queue."""
+    if threads:
+        import torch
+
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
     if initializer is not None and token not in _ready:
         initializer(*initargs)
         _ready.add(token)
@@ -105,11 +210,11 @@ def _task(target: Callable, initializer: Callable | None, initargs: tuple, job, 
         import distributed
 
         q = distributed.Queue(queue)
-        process_pool._send = lambda m: q.put((label, m))
+        process_pool.set_sender(lambda m: q.put((label, m)))
     try:
         return target(job)
     finally:
-        process_pool._send = None
+        process_pool.set_sender(None)
 
 
 def _drain(queue, on_message) -> None:
@@ -121,13 +226,14 @@ def _drain(queue, on_message) -> None:
 
 
 def _dask_jobs(target, jobs, processes, initializer, initargs, on_message, describe) -> Iterator[tuple[str, object]]:
-    _, distributed = _dask()
+    dask, distributed = _dask()
     token = uuid.uuid4().hex
-    with _client(processes) as client:
+    threads = _local_threads()
+    with _quiet_logs(dask), _client(processes) as client:
         shared = client.scatter([initargs], broadcast=True, hash=False)[0]
         queue = distributed.Queue(f"cap_torch-{token}", client=client) if on_message is not None else None
         name = queue.name if queue is not None else None
-        futures = {client.submit(_task, target, initializer, shared, job, token, name, label, pure=False,
+        futures = {client.submit(_task, target, initializer, shared, job, token, name, label, threads, pure=False,
                                  key=f"{label} ({token[:8]})"): label for label, job in jobs}
         pending = set(futures)
         try:

@@ -263,22 +263,26 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--suggest", action="store_true",
                     help="rank the unmeasured affordances by the expected reduction of error over them (eq. 61)")
     ap.add_argument("--cost", action="append", default=[], metavar="NAME=COST", help="with --suggest: an experiment's cost (default 1; repeatable)")
-    ap.add_argument("--budget", type=float, default=math.inf, help="with --suggest: leave out experiments that cost more")
+    ap.add_argument("--budget", type=float, default=None, help="with --suggest: leave out experiments that cost more (default: no budget)")
     ap.add_argument("--objective", choices=inference.OBJECTIVES, default="error", help="with --suggest: what the experiment should reduce")
     args = ap.parse_args(argv)
-    if (args.cost or args.budget != math.inf or args.objective != "error") and not args.suggest:
+    if (args.cost or args.budget is not None or args.objective != "error") and not args.suggest:
         raise CapError("--cost, --budget and --objective only apply with --suggest")
     if args.limit < 0:
         raise CapError(f"--limit={args.limit} must be 0 (every frame) or a positive count")
+    if args.budget is not None and not (math.isfinite(args.budget) and args.budget > 0):
+        raise CapError(f"--budget={args.budget!r} must be a positive finite cost (every experiment costs more than 0); "
+                       "leave it out for no budget")
+    measured, cost = _parse_measured(args.measured), _parse_cost(args.cost)  # before the model loads
     model = load_pretrained(args.checkpoint)  # one model or an ensemble folder
     if args.per_episode:
         if args.measured:
             raise CapError("--measured is not supported with --per-episode; predict the frames one by one to condition on it")
         pred = predict_tracks(model, args.inputs, limit=args.limit, resize=args.resize)
     else:
-        pred = predict(model, args.inputs, measured=_parse_measured(args.measured), resize=args.resize, limit=args.limit)
-    ranked = suggest(pred, measured=_parse_measured(args.measured), cost=_parse_cost(args.cost), budget=args.budget,
-                     objective=args.objective) if args.suggest else None
+        pred = predict(model, args.inputs, measured=measured, resize=args.resize, limit=args.limit)
+    budget = math.inf if args.budget is None else args.budget
+    ranked = suggest(pred, measured=measured, cost=cost, budget=budget, objective=args.objective) if args.suggest else None
     recs = pred.records()
     if ranked is not None:
         for rec, exps in zip(recs, ranked):

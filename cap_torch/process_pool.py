@@ -52,6 +52,13 @@ def send(message: object) -> None:
         _send(message)
 
 
+def set_sender(sender: Callable[[object], None] | None) -> None:
+    """Where :func:`send` passes messages in this process (None: nowhere); another executor's
+    worker (:mod:`cap_torch.executors`) sets its own."""
+    global _send
+    _send = sender
+
+
 def _portable(exc: Exception) -> Exception:
     """``exc`` if the parent can unpickle it, else one of the same kind (a :class:`CapError`
     stays one) with its text: an exception whose ``__init__`` takes other arguments than its
@@ -77,11 +84,12 @@ def _worker(conn, target, initializer) -> None:
         failed = exc
     while True:
         try:
-            job = conn.recv()
+            order = conn.recv()
         except (EOFError, OSError):
             return
-        if job is None:
+        if order is None:  # the parent's "exit"; a job comes as ("job", job), so a job of None is a job
             return
+        _, job = order
         try:
             if failed is not None:
                 raise failed
@@ -162,7 +170,7 @@ class _Pool:
             return
         w.label, job = self.todo.pop(0)
         try:
-            w.conn.send(job)
+            w.conn.send(("job", job))
         except (BrokenPipeError, EOFError, ConnectionResetError):
             raise self.died(w) from None
 

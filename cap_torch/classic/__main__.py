@@ -19,7 +19,7 @@ from cap_torch.atomic import write_text_atomic
 from cap_torch.classic.algorithms import SPECS
 from cap_torch.classic.config import ClassicConfig
 from cap_torch.config import load_config, to_dict
-from cap_torch.errors import CapError, run_cli
+from cap_torch.errors import CapError, not_regular, run_cli
 
 
 def _fmt(x: float) -> str:
@@ -89,6 +89,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--dataset", type=Path, default=None, help="a recorded cap_torch LeRobot dataset")
     parser.add_argument("--out", type=Path, default=None, help="also write the figures to this JSON file")
     args, overrides = parser.parse_known_args(argv)
+    if args.out is not None and (kind := not_regular(args.out)) is not None:  # before the fits, not after them
+        raise CapError(f"--out {args.out} is {kind}, not a regular file; choose a file name for the figures, e.g. classic.json")
     cfg = load_config(ClassicConfig, "classic", args.config, overrides)
     if args.dataset is None:
         raise CapError("no dataset given; pass --dataset DIR (record one with "

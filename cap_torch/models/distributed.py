@@ -32,6 +32,7 @@ import contextlib
 import os
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TypeVar
 
 import torch
@@ -133,8 +134,68 @@ def _env_int(name: str, default: int) -> int:
     return int(value)
 
 
+#: The world sizes MPI launchers give each process (those accelerate reads too): ``mpirun``
+#: starts processes that this project does not join, so each would train alone.
+_MPI_SIZES = ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "MV2_COMM_WORLD_SIZE")
+
+
+def _launcher_argv() -> list[str]:
+    """The command line of the process that started this one (from ``/proc``; none elsewhere)."""
+    try:
+        raw = Path(f"/proc/{os.getppid()}/cmdline").read_bytes()
+    except OSError:
+        return []
+    return [a.decode(errors="replace") for a in raw.split(b"\0") if a]
+
+
+def _asked_processes(argv: list[str]) -> int | None:
+    """``N`` of ``--num_processes N`` (``--num-processes``, ``=N``) on an accelerate command line."""
+    for i, arg in enumerate(argv):
+        for flag in ("--num_processes", "--num-processes"):
+            if arg == flag and i + 1 < len(argv):
+                value = argv[i + 1]
+            elif arg.startswith(flag + "="):
+                value = arg.split("=", 1)[1]
+            else:
+                continue
+            return int(value) if value.isdigit() else None
+    return None
+
+
+def check_not_alone(environ: Mapping[str, str]) -> None:
+    """Refuse a process started without ``WORLD_SIZE`` by a launcher that was asked for several:
+    ``accelerate launch --num_processes N`` without ``--multi_gpu`` (``--cpu`` rules it out)
+    starts the script once, with ``MASTER_ADDR`` and ``MASTER_PORT`` but no ``WORLD_SIZE``, so it
+    would train alone in one process where N were asked for; ``mpirun -n N`` starts N that
+    would each train alone."""
+    if "WORLD_SIZE" in environ:
+        return
+    for var in _MPI_SIZES:
+        n = environ.get(var, "").strip()
+        if n.isdigit() and int(n) > 1:
+            raise CapError(f"{var}={n}: this process is one of {n} started by mpirun, which this project does not join "
+                           "(each would train alone); start them with torchrun or accelerate launch --multi_gpu "
+                           "(README, Scaling out)")
+    by_accelerate = "ACCELERATE_MIXED_PRECISION" in environ or "ACCELERATE_USE_CPU" in environ
+    if not (by_accelerate and environ.get("MASTER_ADDR")):
+        return  # accelerate sets MASTER_ADDR only when asked for more than one process (or machine)
+    asked = _asked_processes(_launcher_argv())
+    if asked == 1:
+        return  # one asked for (a MASTER_ADDR of the caller's own)
+    n = str(asked) if asked else "N"
+    cpu = environ.get("ACCELERATE_USE_CPU", "").lower() == "true"
+    raise CapError(f"accelerate launch was asked for {f'{asked} processes' if asked else 'several processes'} but started "
+                   "this one alone (WORLD_SIZE is not set): without --multi_gpu it runs the script once"
+                   + (", and --cpu rules --multi_gpu out" if cpu else "")
+                   + f"; launch `accelerate launch --multi_gpu --num_processes {n} train.py ...` (on CPUs too, with "
+                   f"--fit.device=cpu) or `torchrun --standalone --nproc_per_node {n} train.py ...`, or leave out "
+                   "--num_processes to train in one process")
+
+
 def launched_world() -> World:
-    """The world a launcher describes in the environment (``WORLD_SIZE`` unset: one process)."""
+    """The world a launcher describes in the environment (``WORLD_SIZE`` unset: one process,
+    unless the launcher was asked for more: :func:`check_not_alone`)."""
+    check_not_alone(os.environ)
     size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", rank)

@@ -165,7 +165,9 @@ def _fits(cfg: JobConfig, train, val, run_dir: Path, identity: dict) -> Iterator
         return
     n = min(cfg.jobs, len(units))
     label = {u: u[0] if cfg.n_members(u[0]) == 1 else f"{u[0]} member {u[1]}" for u in units}
-    total = tqdm(total=len(units), desc=f"fits ({n} processes)" if cfg.executor == "local" else f"fits ({cfg.executor})", unit="fit")
+    # shown from the first fit's end (delay): a cluster that cannot be reached is then one line, with no bar above it
+    total = tqdm(total=len(units), desc=f"fits ({n} processes)" if cfg.executor == "local" else f"fits ({cfg.executor})", unit="fit",
+                 delay=1)
     bars: dict[str, tqdm] = {}
     finished: list[str] = []
 

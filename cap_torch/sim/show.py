@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import os
+import io
 from pathlib import Path
 
 import numpy as np
 
 from cap_torch import schema
+from cap_torch.atomic import write_bytes_atomic
+from cap_torch.errors import CapError, not_regular
 
 TILE = 128
 _SHORT = {"traversable": "T", "movable": "M", "supportive": "S", "magnetic": "g", "lockable": "l", "flammable": "f"}
@@ -43,6 +45,23 @@ def pick(frames, n: int, seed: int) -> np.ndarray:
     return np.array(sorted(chosen[:n]), dtype=int)
 
 
+def sheet_path(dataset: str | Path, out: str | Path | None) -> Path:
+    return Path(out) if out else Path(dataset) / "contact_sheet.png"
+
+
+def check_request(dataset: str | Path, out: str | Path | None, n: int, seed: int) -> None:
+    """Refuse, before the dataset is read, a sheet that cannot be drawn or written: fewer than one
+    frame, a negative seed, a ``--out`` that is something other than a regular file (a folder, a
+    FIFO, a device, a link to nothing: it is neither written into nor replaced)."""
+    if n < 1:
+        raise CapError(f"--frames={n} must be at least 1 (the frames on the sheet; default 48)")
+    if seed < 0:
+        raise CapError(f"--seed={seed} must be 0 or more (it picks the frames)")
+    path = sheet_path(dataset, out)
+    if (kind := not_regular(path)) is not None:
+        raise CapError(f"--out {path} is {kind}, not a regular file; choose a file name for the sheet, e.g. sheet.png")
+
+
 def contact_sheet(dataset: str | Path, out: str | Path | None = None, *, n: int = 48, seed: int = 0) -> Path:
     """Write a grid of ``n`` frames of ``dataset`` with captions to ``out`` (PNG), atomically.
 
@@ -54,6 +73,7 @@ def contact_sheet(dataset: str | Path, out: str | Path | None = None, *, n: int 
 
     from cap_torch.data import load_frames
 
+    check_request(dataset, out, n, seed)
     frames = load_frames(dataset)
     idx = pick(frames, n, seed)
     cols = 8
@@ -71,9 +91,6 @@ def contact_sheet(dataset: str | Path, out: str | Path | None = None, *, n: int 
             draw.rectangle([x, y, x + TILE - 1, y + TILE - 1], outline=(220, 0, 0), width=3)
         draw.text((x + 2, y + TILE), head, fill=(0, 0, 0))
         draw.text((x + 2, y + TILE + 11), body, fill=(0, 0, 160) if body != "unlabelled" else (120, 120, 120))
-    out = Path(out) if out else Path(dataset) / "contact_sheet.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    sheet.save(tmp, optimize=True)
-    os.replace(tmp, out)
-    return out
+    png = io.BytesIO()
+    sheet.save(png, format="PNG", optimize=True)
+    return write_bytes_atomic(sheet_path(dataset, out), png.getvalue())
