@@ -30,10 +30,14 @@ def parse_protocols(values: Sequence[str]) -> list[str]:
 
 
 #: Keys of [experiments] that would load and change nothing: the runs keep no checkpoints and
-#: have no validation split (each protocol fits on its training frames alone).
+#: have no validation split (each protocol fits on its training frames alone), and every fit
+#: derives ``second_view`` from the frames, and what growing records is no setting (tests/test_settings.py finds such keys).
 REFUSED = {
     "fit.checkpoint_every": "the experiments keep no checkpoints; remove the key",
     "fit.calibrate": "the experiments' fits have no validation split to calibrate on; remove the key",
+    "model.second_view": "every fit derives it from the dataset's cameras (record the dataset with or without sim.bumper); remove the key",
+    **{f"model.{k}": "growing writes it (python -m cap_torch.extend), the experiments' fits start from none; remove the key"
+       for k in ("grown_affordances", "conditions", "condition_gaussians")},
 }
 
 

@@ -203,7 +203,8 @@ class ExperimentsConfig:
     ``split_seed``: each run sets those, :data:`SET_PER_RUN`)."""
     model: ModelConfig = field(default_factory=ModelConfig)
     """The learned models' architecture (not ``learner``, ``dp_mode``, ``affordances`` or
-    ``image_size``: each run sets those from the learner and the dataset, :data:`SET_PER_RUN`)."""
+    ``image_size``: each run sets those from the learner and the dataset, :data:`SET_PER_RUN`;
+    nor ``second_view``, which every fit derives from the frames)."""
     fit: TrainConfig = field(default_factory=TrainConfig)
     """The learned models' training loop."""
     progress: bool = True
