@@ -21,7 +21,7 @@ import numbers
 import tomllib
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -333,16 +333,20 @@ def load_config(
     overrides: Sequence[str] | Mapping[str, Any] = (),
     config_dir: Path = CONFIG_DIR,
     refused: Mapping[str, str] | None = None,
+    adjust: Callable[[T], T] | None = None,
 ) -> T:
     """Preset ``preset``'s table ``section``, updated by ``overrides``, as a validated ``cls``.
 
     ``refused`` maps dotted keys that this entry point accepts nowhere (they would load and change
-    nothing) to what to do instead; a preset or override that sets one is an error naming it."""
+    nothing) to what to do instead; a preset or override that sets one is an error naming it.
+    ``adjust`` changes the preset's config before the overrides apply (the experiments'
+    ``--quick`` scaling), so an override still has the last word."""
     data = {k.replace("-", "_"): v for k, v in load_preset(preset, section, config_dir).items()}
     extra = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
-    merged = merge_tables(data, extra)
-    check_refused(section, merged, refused or {})
-    return from_dict(cls, merged)
+    check_refused(section, merge_tables(data, extra), refused or {})
+    if adjust is not None:
+        data = to_dict(adjust(from_dict(cls, data)))
+    return from_dict(cls, merge_tables(data, extra))
 
 
 def check_refused(section: str, table: Mapping[str, Any], refused: Mapping[str, str]) -> None:

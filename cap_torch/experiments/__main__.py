@@ -13,7 +13,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from cap_torch.config import check_refused, from_dict, load_preset, merge_tables, parse_overrides, to_dict
+from cap_torch.config import load_config, parse_overrides
 from cap_torch.datasets import record_if_missing
 from cap_torch.errors import CapError, ConfigError, run_cli
 from cap_torch.experiments.config import PROTOCOLS, ExperimentsConfig
@@ -43,15 +43,11 @@ REFUSED = {
 
 def build_config(preset: str, overrides: Sequence[str], quick: bool, dataset: str | None) -> ExperimentsConfig:
     """Preset table, then ``--quick``'s scaling, then the command-line overrides."""
-    table, extra = load_preset(preset, "experiments"), parse_overrides(overrides)
-    check_refused("experiments", merge_tables(table, extra), REFUSED)
-    cfg = from_dict(ExperimentsConfig, table)
-    if quick:
-        cfg = cfg.quickened()
+    extra = parse_overrides(overrides)
     if dataset is not None:
-        extra["dataset"] = dataset
-    if extra:
-        cfg = from_dict(ExperimentsConfig, merge_tables(to_dict(cfg), extra))
+        extra["dataset"] = dataset  # as given: not parsed as a value
+    cfg = load_config(ExperimentsConfig, "experiments", preset, extra, refused=REFUSED,
+                      adjust=ExperimentsConfig.quickened if quick else None)
     if cfg.fit.select_by == "val":
         raise ConfigError("experiments.fit.select_by='val': the experiments' fits have no validation split, so it would "
                           "keep the best model on the training frames; set it to 'train' (that, said) or 'last'")
