@@ -88,3 +88,16 @@ def test_seeded_worlds_are_the_same_in_every_interpreter():
                               env={**os.environ, "PYTHONHASHSEED": h}) for h in ("1", "2")]  # both at once
     outs = {p.communicate(timeout=60)[0] for p in procs}
     assert len(outs) == 1 and outs.pop().strip()
+
+
+def test_a_grass_field_too_short_to_draw_is_one_line_and_the_shortest_one_draws():
+    """The grass layout's obstacles lie between the start area and its band, a third of the way
+    along: a shorter field was a NumPy traceback (``high - low < 0``) from the drawing."""
+    from cap_torch.errors import ConfigError
+    from cap_torch.nav.config import GRASS_MIN_Y, WorldConfig
+    from cap_torch.nav.world import make_world
+
+    with pytest.raises(ConfigError, match=r"world.size_y=10.0 is too short for layout 'grass'.*at least 12.5 m"):
+        WorldConfig(layout="grass", size_x=8.0, size_y=10.0)
+    for seed in range(6):
+        make_world(WorldConfig(layout="grass", size_x=8.0, size_y=GRASS_MIN_Y), seed)

@@ -28,6 +28,11 @@ def _positive(obj, *names: str) -> None:
         check_positive(_SECTION[type(obj).__name__], name, getattr(obj, name))
 
 
+#: The shortest field the grass layout draws (cap_torch.nav.world._grass: obstacles between 3.5 m
+#: and 0.5 m before the band, which begins at 0.33-0.38 of the length).
+GRASS_MIN_Y = 12.5
+
+
 @dataclass
 class WorldConfig:
     """The terrain field."""
@@ -53,6 +58,9 @@ class WorldConfig:
             raise ConfigError(f"world.texels={self.texels!r} must be in 1..8")
         if self.size_x < 6 or self.size_y < 8:
             raise ConfigError(f"world {self.size_x} x {self.size_y} m is too small; use at least 6 x 8 m")
+        if self.layout == "grass" and self.size_y < GRASS_MIN_Y:
+            raise ConfigError(f"world.size_y={self.size_y} is too short for layout 'grass' (its band of tall grass starts a third of "
+                              f"the way along, behind a 3.5 m start area and a row of obstacles); use at least {GRASS_MIN_Y} m")
         if self.size_x * self.size_y / self.cell**2 > 2_000_000:
             raise ConfigError(f"world of {self.size_x} x {self.size_y} m at {self.cell} m cells is over 2M cells")
 
