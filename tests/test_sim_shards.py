@@ -27,7 +27,8 @@ from cap_torch.data import datasets_cache, load_frames
 from cap_torch.errors import CapError, run_cli
 from cap_torch.sim.__main__ import main as sim_main
 from cap_torch.sim.config import SimConfig
-from cap_torch.sim.merge import Shard, merge_shards
+from cap_torch.sim.merge import merge_shards
+from cap_torch.sim.parts import Shard
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = ["--episodes=7", "--image_size=32", "--fps=2"]  # the smoke preset, smaller still

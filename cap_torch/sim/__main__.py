@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.command == "record":
         from cap_torch.sim.card import summary_lines
         from cap_torch.sim.config import SimConfig
-        from cap_torch.sim.merge import Shard
+        from cap_torch.sim.parts import Shard
         from cap_torch.sim.record import record
 
         shard = Shard.parse(args.shard) if args.shard is not None else None
