@@ -163,7 +163,7 @@ def test_onnx_export_of_the_pool_matches_pytorch(tmp_path):
 def test_calibration_fits_the_pools_own_temperatures_and_keeps_the_members():
     from cap_torch.models.calibration import CORRELATIONS, fit_temperatures, track_nll
     from cap_torch.models.ensemble import calibrate
-    from cap_torch.models.training import FrameTensors
+    from cap_torch.models.frames import FrameTensors
 
     ms = members(2)
     before = [m.affordance_temperature.clone() for m in ms]

@@ -282,3 +282,42 @@ def test_the_check_sees_a_private_name_taken(tmp_path):
     (pkg / "a.py").write_text("_x = 1\n")
     (pkg / "b.py").write_text("from cap_torch.a import _x\nfrom cap_torch import a\ny = a._x\n")
     assert private_uses([pkg / "b.py"], pkg) == ["b.py:1: from cap_torch.a import _x", "b.py:3: a._x"]
+
+
+def second_hand_imports(files: list[Path], package: Path) -> list[str]:
+    """``file:line: name from module (lives in other)`` for each ``from cap_torch.module import name``
+    where ``module`` is not a package's ``__init__`` and only imports ``name`` from ``other``."""
+    modules = module_files(package)
+    own, taken = {}, {}
+    for name, path in modules.items():
+        own[name], taken[name] = set(), {}
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                own[name].add(node.name)
+            elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                own[name].update(x.id for t in targets for x in ast.walk(t) if isinstance(x, ast.Name))
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith(package.name):
+                taken[name].update({a.asname or a.name: node.module for a in node.names})
+    found = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module in modules and modules[node.module].name != "__init__.py":
+                for a in node.names:
+                    if a.name not in own[node.module] and a.name in taken[node.module] and f"{node.module}.{a.name}" not in modules:
+                        found.append(f"{path.name}:{node.lineno}: {a.name} from {node.module} (lives in {taken[node.module][a.name]})")
+    return found
+
+
+def test_names_are_imported_from_where_they_live():
+    assert second_hand_imports([*_sources(), *sorted((ROOT / "tests").glob("*.py"))], ROOT / "cap_torch") == []
+
+
+def test_the_check_sees_a_second_hand_import(tmp_path):
+    pkg = tmp_path / "cap_torch"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("class X: ...\n")
+    (pkg / "b.py").write_text("from cap_torch.a import X\n")
+    (pkg / "c.py").write_text("from cap_torch.b import X\nfrom cap_torch.a import X as Y\n")
+    assert second_hand_imports([pkg / "c.py"], pkg) == ["c.py:1: X from cap_torch.b (lives in cap_torch.a)"]

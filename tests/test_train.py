@@ -227,7 +227,7 @@ def test_members_pool_several_fits_of_a_learner_into_one_model(tiny_dataset, tmp
     again = score(ens, frame_tensors(test, ens.config))
     assert again == pytest.approx(results["ca_full"]["test"], nan_ok=True)
     assert isinstance(load_pretrained(run / "model"), CAPEnsemble)
-    from cap_torch.predict import main as predict
+    from cap_torch.prediction import main as predict
 
     rc = run_cli(predict, [str(run / "model"), str(tiny_dataset), "--per-episode", "--limit", "2"])
     pred = capsys.readouterr()
