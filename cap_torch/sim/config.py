@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cap_torch import schema
-from cap_torch.config import check_range
+from cap_torch.config import check_count, check_range
 from cap_torch.errors import ConfigError
 
 #: Physical properties whose per-category range a config may change, with their unit and the
@@ -145,12 +145,9 @@ class SimConfig:
     def __post_init__(self) -> None:
         self.categories = tuple(self.categories)
         self.measured = tuple(self.measured)
-        if self.episodes < 1:
-            raise ConfigError(f"sim.episodes={self.episodes!r} must be at least 1")
-        if not 1 <= self.fps <= 60:
-            raise ConfigError(f"sim.fps={self.fps!r} must lie in 1..60")
-        if not 16 <= self.image_size <= 128:
-            raise ConfigError(f"sim.image_size={self.image_size!r} must lie in 16..128 pixels")
+        check_count("sim", "episodes", self.episodes)
+        check_count("sim", "fps", self.fps, 1, 60)
+        check_count("sim", "image_size", self.image_size, 16, 128, "pixels")
         if not self.categories:
             raise ConfigError("sim.categories is empty; list at least one of " + str(list(schema.CATEGORIES)))
         _check_names("categories", self.categories, schema.CATEGORIES)
@@ -166,33 +163,24 @@ class SimConfig:
             "min_visible_fraction",
         ):
             _check_fraction(name, getattr(self, name))
-        if not 0.1 <= self.association_radius <= 10.0:
-            raise ConfigError(f"sim.association_radius={self.association_radius!r} must lie in 0.1..10 m")
-        if not 0 <= self.push_angle_std_deg <= 45:
-            raise ConfigError(f"sim.push_angle_std_deg={self.push_angle_std_deg!r} must lie in 0..45")
-        if not 0 <= self.cup_offset_std <= 1:
-            raise ConfigError(f"sim.cup_offset_std={self.cup_offset_std!r} must lie in 0..1 m")
-        if not 0 <= self.clutter_max <= 8:
-            raise ConfigError(f"sim.clutter_max={self.clutter_max!r} must lie in 0..8")
-        if not 0.5 <= self.camera_height <= 2.0:
-            raise ConfigError(f"sim.camera_height={self.camera_height!r} must lie in 0.5..2 m")
+        check_range("sim", "association_radius", self.association_radius, 0.1, 10, "m")
+        check_range("sim", "push_angle_std_deg", self.push_angle_std_deg, 0, 45)
+        check_range("sim", "cup_offset_std", self.cup_offset_std, 0, 1, "m")
+        check_count("sim", "clutter_max", self.clutter_max, 0, 8)
+        check_range("sim", "camera_height", self.camera_height, 0.5, 2, "m")
         lo, hi = self.camera_pitch_deg
         if not 0 <= lo <= hi <= 80:
             raise ConfigError(f"sim.camera_pitch_deg={list(self.camera_pitch_deg)} must satisfy 0 <= low <= high <= 80")
-        if not 0 <= self.camera_noise_std <= 50:
-            raise ConfigError(f"sim.camera_noise_std={self.camera_noise_std!r} must lie in 0..50")
+        check_range("sim", "camera_noise_std", self.camera_noise_std, 0, 50)
         lo, hi = self.start_distance
         if not self.association_radius * 0.5 <= lo <= hi <= 10:
             raise ConfigError(
                 f"sim.start_distance={list(self.start_distance)} must satisfy "
                 f"{self.association_radius * 0.5} <= low <= high <= 10 m"
             )
-        if not 0.05 <= self.speed <= 2.0:
-            raise ConfigError(f"sim.speed={self.speed!r} must lie in 0.05..2 m/s")
-        if not 0.1 <= self.turn_rate <= 5.0:
-            raise ConfigError(f"sim.turn_rate={self.turn_rate!r} must lie in 0.1..5 rad/s")
-        if self.chunk_episodes < 1:
-            raise ConfigError(f"sim.chunk_episodes={self.chunk_episodes!r} must be at least 1")
+        check_range("sim", "speed", self.speed, 0.05, 2, "m/s")
+        check_range("sim", "turn_rate", self.turn_rate, 0.1, 5, "rad/s")
+        check_count("sim", "chunk_episodes", self.chunk_episodes)
         self.ranges = check_ranges(self.ranges)
         for name in ("fovea", "bumper"):
             if not isinstance(getattr(self, name), bool):
