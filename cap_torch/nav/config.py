@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from cap_torch.config import check_positive, load_config
+from cap_torch.config import check_count, check_positive, check_range, load_config
 from cap_torch.errors import ConfigError
 
 LAYOUTS = ("grass", "mulch", "mulch_demo", "trail", "trail_demo", "open", "walled")
@@ -54,8 +54,7 @@ class WorldConfig:
         _positive(self, "size_x", "size_y", "cell", "block")
         if self.layout not in LAYOUTS:
             raise ConfigError(f"world.layout={self.layout!r} is not one of {list(LAYOUTS)}")
-        if not 1 <= self.texels <= 8:
-            raise ConfigError(f"world.texels={self.texels!r} must be in 1..8")
+        check_count("world", "texels", self.texels, 1, 8)
         if self.size_x < 6 or self.size_y < 8:
             raise ConfigError(f"world {self.size_x} x {self.size_y} m is too small; use at least 6 x 8 m")
         if self.layout == "grass" and self.size_y < GRASS_MIN_Y:
@@ -100,9 +99,7 @@ class RobotConfig:
         _positive(self, "length", "width", "height", "mass", "max_speed", "max_turn", "wheel_force",
                   "traction", "gain", "stall_time", "bumper_force")
         for name in ("current_spike", "slip_limit"):
-            v = getattr(self, name)
-            if not 0 < v < 1:
-                raise ConfigError(f"robot.{name}={v!r} must be in (0, 1)")
+            check_range("robot", name, getattr(self, name), 0, 1, open_low=True, open_high=True)
 
 
 @dataclass
@@ -128,10 +125,8 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "width", "height", "fovy", "mount_height", "max_range")
-        if not 0 <= self.pitch < 80:
-            raise ConfigError(f"camera.pitch={self.pitch!r} must be in [0, 80) degrees")
-        if self.noise < 0:
-            raise ConfigError(f"camera.noise={self.noise!r} must be >= 0")
+        check_range("camera", "pitch", self.pitch, 0, 80, "degrees", open_high=True)
+        check_positive("camera", "noise", self.noise, allow_zero=True)
 
 
 @dataclass
@@ -171,8 +166,7 @@ class LearnerConfig:
             raise ConfigError(f"learner.height_edges={self.height_edges!r} must be 4 increasing values (5 bins)")
         if any(w < 0 for w in self.weights):
             raise ConfigError(f"learner.weights={self.weights!r} must be >= 0")
-        if not 0 <= self.min_valid <= 1:
-            raise ConfigError(f"learner.min_valid={self.min_valid!r} must be in [0, 1]")
+        check_range("learner", "min_valid", self.min_valid, 0, 1)
 
 
 @dataclass
