@@ -1,16 +1,18 @@
 """Every accepted setting changes the run, or is refused in one line naming it.
 
 For each entry point (``train.py`` [train], ``python -m cap_torch.experiments`` [experiments],
-``python -m cap_torch.classic`` [classic], ``python -m cap_torch.sim record`` [sim],
-``python -m cap_torch.nav`` [nav]) this module lists every accepted dotted key (every field of its
+``python -m cap_torch.classic`` [classic], ``python -m cap_torch.sim record`` [sim]; each
+subcommand of ``python -m cap_torch.nav`` [nav run|learn|report] in tests/test_settings_nav.py, which
+imports these tools) this module lists every accepted dotted key (every field of its
 config dataclass, recursively: ``model.augment.hue``; a table-typed field such as ``members`` or
 ``ranges`` is one key) and shows that each one is
 
 * read by a tiny real run of the entry point's main code path (so setting it can change the run), or
-* refused: the entry point's ``REFUSED`` table (any explicit setting is an error) or the
-  experiments' ``SET_PER_RUN`` (a value other than the default is); :func:`test_refused_key_is_one_error_line`
-  sets each one on the command line and wants one ``error:`` line naming it, before any work; or
-* listed in :data:`ON_BRANCH` with the setting that turns its branch on. That list is checked too:
+* refused: the entry point's ``REFUSED`` table (any explicit setting is an error), the
+  experiments' ``SET_PER_RUN`` (a value other than the default is) or a nav subcommand's ``UNREAD``
+  (a command-line override is); :func:`assert_refused_in_one_line` sets each one on the command line
+  and wants one ``error:`` line naming it, before any work; or
+* listed in its entry's ``on_branch`` with the setting that turns its branch on. That list is checked too:
   the branch key is accepted, the runs read it and took the other side, and the listed key is
   unread by the runs (an entry whose key the runs do read is stale and fails).
 
@@ -35,8 +37,7 @@ config class's ``__getattribute__`` and ``__init__``.
 
 The runs use the ``smoke`` preset on tiny data: one recorded dataset of 140 frames of 16 px
 (train.py: 20 steps of each learner; the experiments: ``--quick``, every protocol; classic: every
-algorithm), 7 simulated episodes of 16 px, and for nav a run on a small mulch world and a report of
-the mulch experiment over one world. Each takes tens of seconds on 2 cores, so they are marked slow
+algorithm) and 7 simulated episodes of 16 px (nav's runs: tests/test_settings_nav.py). Each takes tens of seconds on 2 cores, so they are marked slow
 (``pytest -m slow``); the refusals and the tracer's self-tests form the unit tier.
 """
 
@@ -56,8 +57,6 @@ import torch
 
 import cap_torch.classic.__main__ as classic_main
 import cap_torch.experiments.__main__ as experiments_main
-import cap_torch.nav.__main__ as nav_main
-import cap_torch.nav.config as nav_config
 import cap_torch.sim.__main__ as sim_main
 import train
 from cap_torch import schema
@@ -68,7 +67,6 @@ from cap_torch.errors import run_cli
 from cap_torch.experiments.config import SET_PER_RUN, ExperimentsConfig
 from cap_torch.models.config import JobConfig
 from cap_torch.models.synthetic import synthetic_frames
-from cap_torch.nav.config import NavConfig
 from cap_torch.sim.config import SimConfig
 
 _MACHINERY = {str(Path(sys.modules["cap_torch.config"].__file__).resolve()), dataclasses.__file__, "<string>"}
@@ -198,6 +196,9 @@ class Entry:
     """Arguments before an override, for the refusal checks (``{tmp}``: a scratch folder)."""
     refused: dict[str, str] = field(default_factory=dict)
     refused_unless_default: dict[str, str] = field(default_factory=dict)
+    on_branch: dict[str, tuple[str, Any, str]] = field(default_factory=dict)
+    """Keys no run here reads, with the branch that does: key -> (branch key, its value there, why); a
+    tuple-valued branch key is on that branch when its value holds the given one."""
 
 
 ENTRIES = {
@@ -206,33 +207,31 @@ ENTRIES = {
                          ["run", "--config", "smoke", "--out", "{tmp}"], experiments_main.REFUSED, SET_PER_RUN),
     "classic": Entry(ClassicConfig, (classic_main, "load_config"), classic_main.main, ["--config", "smoke", "--dataset", "{tmp}"]),
     "sim": Entry(SimConfig, (sim_main, "load_config"), sim_main.main, ["record", "--config", "smoke", "--out", "{tmp}/ds"]),
-    "nav": Entry(NavConfig, (nav_config, "load_nav_config"), nav_main.main, ["run", "--config", "smoke", "--out={tmp}/nav"]),
-}
-
-#: Keys no run here reads, with the branch that does: entry -> key -> (branch key, its value there, why).
-ON_BRANCH: dict[str, dict[str, tuple[str, Any, str]]] = {
-    "nav": {"overwrite": ("record", True, "a recording run refuses an existing --out unless overwrite (nav.record.check_out)")},
 }
 
 
-def unexplained(entry: str, trace: ReadTrace) -> list[str]:
-    """Accepted keys of ``entry`` that its runs never read and that it neither refuses nor lists in ON_BRANCH."""
-    e = ENTRIES[entry]
+def unexplained(e: Entry, trace: ReadTrace) -> list[str]:
+    """Accepted keys of ``e`` that its runs never read and that it neither refuses nor lists in ``on_branch``."""
     return [k for k in accepted_keys(e.root) if k not in trace.read and k not in e.refused and k not in e.refused_unless_default
-            and k not in ON_BRANCH.get(entry, {})]
+            and k not in e.on_branch]
 
 
-def branch_problems(entry: str, trace: ReadTrace) -> list[str]:
-    """What is wrong with ``ON_BRANCH[entry]`` given the runs of ``trace``."""
-    keys, problems = accepted_keys(ENTRIES[entry].root), []
-    for key, (branch, value, _) in ON_BRANCH.get(entry, {}).items():
+def on_the_branch(read: Any, value: Any) -> bool:
+    """A run that read ``read`` took the branch ``value`` (of a tuple-valued key: one of its items)."""
+    return value in read if isinstance(read, (tuple, list)) and not isinstance(value, (tuple, list)) else read == value
+
+
+def branch_problems(e: Entry, trace: ReadTrace) -> list[str]:
+    """What is wrong with ``e.on_branch`` given the runs of ``trace``."""
+    keys, problems = accepted_keys(e.root), []
+    for key, (branch, value, _) in e.on_branch.items():
         if key not in keys or branch not in keys:
-            problems.append(f"{key}: {key if key not in keys else branch} is not a key of [{entry}]")
+            problems.append(f"{key}: {key if key not in keys else branch} is not an accepted key")
         elif key in trace.read:
-            problems.append(f"{key} is read by the runs ({trace.read[key][0]}): remove it from ON_BRANCH")
+            problems.append(f"{key} is read by the runs ({trace.read[key][0]}): remove it from on_branch")
         elif branch not in trace.read:
             problems.append(f"{key}: the runs never read its branch key {branch}")
-        elif trace.read[branch][1] == value:
+        elif on_the_branch(trace.read[branch][1], value):
             problems.append(f"{key}: the runs took its branch {branch}={value!r} and still did not read it")
     return problems
 
@@ -258,12 +257,10 @@ def other_value(tp: Any, default: Any) -> str:
 REFUSED_KEYS = [(name, key) for name, e in ENTRIES.items() for key in (*e.refused, *e.refused_unless_default)]
 
 
-@pytest.mark.parametrize("entry, key", REFUSED_KEYS, ids=[f"{n}-{k}" for n, k in REFUSED_KEYS])
-def test_refused_key_is_one_error_line(entry, key, tmp_path, capsys):
-    """A refused key set on the command line stops the entry point before any work, in one line naming it."""
-    e = ENTRIES[entry]
+def assert_refused_in_one_line(name: str, e: Entry, key: str, tmp_path: Path, capsys) -> str:
+    """Setting ``key`` on ``e``'s command line stops it before any work, in one line naming it: that line."""
     keys = accepted_keys(e.root)
-    assert key in keys, f"{entry} refuses {key}, which is not one of its keys"
+    assert key in keys, f"{name} refuses {key}, which is not one of its keys"
     value = other_value(*keys[key])
     argv = [a.replace("{tmp}", str(tmp_path)) for a in e.argv]
     assert run_cli(e.main, [*argv, f"--{key}={value}"]) == 2
@@ -271,6 +268,13 @@ def test_refused_key_is_one_error_line(entry, key, tmp_path, capsys):
     assert err.startswith("error: ") and err.count("\n") == 1, err
     assert f"{key}=" in err and ("has no effect" in err or "is not read" in err), err
     assert list(tmp_path.iterdir()) == [], "refused after work began"
+    return err
+
+
+@pytest.mark.parametrize("entry, key", REFUSED_KEYS, ids=[f"{n}-{k}" for n, k in REFUSED_KEYS])
+def test_refused_key_is_one_error_line(entry, key, tmp_path, capsys):
+    """A refused key set on the command line stops the entry point before any work, in one line naming it."""
+    assert_refused_in_one_line(entry, ENTRIES[entry], key, tmp_path, capsys)
 
 
 @pytest.fixture(scope="module")
@@ -288,9 +292,8 @@ def dataset(tmp_path_factory) -> Path:
     return w.finalize()
 
 
-def traced_runs(entry: str, runs: list[list[str]], monkeypatch) -> ReadTrace:
-    """``runs`` (argument lists) of ``entry``'s main in this process, under one trace."""
-    e = ENTRIES[entry]
+def traced_runs(e: Entry, runs: list[list[str]], monkeypatch) -> ReadTrace:
+    """``runs`` (argument lists) of ``e``'s main in this process, under one trace."""
     trace = ReadTrace(e.root)
     trace.install(monkeypatch)
     trace.adopt_results_of(monkeypatch, *e.loader)
@@ -303,42 +306,39 @@ def traced_runs(entry: str, runs: list[list[str]], monkeypatch) -> ReadTrace:
     return trace
 
 
-def check_entry(entry: str, trace: ReadTrace) -> None:
-    missing = unexplained(entry, trace)
-    assert not missing, (f"[{entry}] accepts {missing}, which no run reads: refuse them (the entry point's REFUSED), "
-                         "remove a dead field, or list the branch that reads them in ON_BRANCH")
-    assert not branch_problems(entry, trace), branch_problems(entry, trace)
+def check_entry(name: str, e: Entry, trace: ReadTrace) -> None:
+    missing = unexplained(e, trace)
+    assert not missing, (f"[{name}] accepts {missing}, which no run reads: refuse them (the entry point's REFUSED; "
+                         "nav: UNREAD in cap_torch/nav/__main__.py), remove a dead field, or list the branch that reads them in its on_branch")
+    assert not branch_problems(e, trace), branch_problems(e, trace)
+
+
+def check_runs(name: str, runs: list[list[str]], monkeypatch) -> None:
+    """``runs`` of entry point ``name`` read every setting it accepts (or list its branch)."""
+    check_entry(name, ENTRIES[name], traced_runs(ENTRIES[name], runs, monkeypatch))
 
 
 @pytest.mark.slow
 def test_train_reads_every_setting(dataset, tmp_path, monkeypatch):
     runs = [["--config", "smoke", f"--dataset={dataset}", f"--out_dir={tmp_path}", "--jobs=1", "--fit.num_threads=1"]]
-    check_entry("train", traced_runs("train", runs, monkeypatch))
+    check_runs("train", runs, monkeypatch)
 
 
 @pytest.mark.slow
 def test_experiments_read_every_setting(dataset, tmp_path, monkeypatch):
     runs = [["run", "--quick", "--config", "smoke", "--dataset", str(dataset), "--out", str(tmp_path), "--progress=false", "--jobs=1"]]
-    check_entry("experiments", traced_runs("experiments", runs, monkeypatch))
+    check_runs("experiments", runs, monkeypatch)
 
 
 @pytest.mark.slow
 def test_classic_reads_every_setting(dataset, monkeypatch):
-    check_entry("classic", traced_runs("classic", [["--config", "smoke", "--dataset", str(dataset)]], monkeypatch))
+    check_runs("classic", [["--config", "smoke", "--dataset", str(dataset)]], monkeypatch)
 
 
 @pytest.mark.slow
 def test_sim_record_reads_every_setting(tmp_path, monkeypatch):
     runs = [["record", "--config", "smoke", "--out", str(tmp_path / "ds"), "--episodes", "7", "--image-size", "16", "--quiet"]]
-    check_entry("sim", traced_runs("sim", runs, monkeypatch))
-
-
-@pytest.mark.slow
-def test_nav_reads_every_setting(tmp_path, monkeypatch):
-    """``run`` reads the loop's settings, ``report`` the experiments' and the preferability's."""
-    runs = [["run", "--config", "smoke", "--world.layout=mulch", f"--out={tmp_path / 'run'}"],
-            ["report", "--config", "smoke", "--experiments=mulch", f"--out={tmp_path / 'report'}"]]
-    check_entry("nav", traced_runs("nav", runs, monkeypatch))
+    check_runs("sim", runs, monkeypatch)
 
 
 # --- the tracer's self-tests: it must be able to fail ------------------------------------------
@@ -370,11 +370,11 @@ def test_a_planted_unread_field_is_caught(monkeypatch):
     assert "planted_knob" not in trace.read and "n_restarts" not in trace.read
     assert "canny_low" not in trace.read  # replace() set it: the extractor read the run's value, not the setting
     assert {"hs_bins", "canny_high", "whiten"} <= set(trace.read)  # replace() copied these
-    monkeypatch.setitem(ENTRIES, "planted", Entry(PlantedConfig, ENTRIES["classic"].loader, classic_main.main, []))
-    missing = unexplained("planted", trace)
+    planted = Entry(PlantedConfig, ENTRIES["classic"].loader, classic_main.main, [])
+    missing = unexplained(planted, trace)
     assert "planted_knob" in missing and "hs_bins" not in missing
     with pytest.raises(AssertionError, match="planted_knob"):
-        check_entry("planted", trace)
+        check_entry("planted", planted, trace)
 
 
 def test_properties_are_reads_and_loaders_adopt_only_their_result(monkeypatch):
@@ -390,16 +390,3 @@ def test_properties_are_reads_and_loaders_adopt_only_their_result(monkeypatch):
     frame_tensors(synthetic_frames(1, 1, image_size=16, seed=0), dataclasses.replace(cfg.model, affordances=("movable",)))
     assert "model.categories" in trace.read and "model.affordances" not in trace.read
 
-
-def test_branch_entries_are_checked(monkeypatch):
-    trace = ReadTrace(NavConfig)
-    trace.adopt(NavConfig())
-    trace.read["record"] = ("here", False)
-    assert branch_problems("nav", trace) == []
-    trace.read["overwrite"] = ("here", False)
-    assert "remove it from ON_BRANCH" in branch_problems("nav", trace)[0]
-    del trace.read["overwrite"]
-    trace.read["record"] = ("here", True)
-    assert "took its branch" in branch_problems("nav", trace)[0]
-    monkeypatch.setitem(ON_BRANCH, "nav", {"overwrite": ("recrod", True, "a typo")})
-    assert "recrod is not a key" in branch_problems("nav", trace)[0]
