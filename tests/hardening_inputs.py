@@ -65,6 +65,11 @@ def remove(p: Path) -> None:
         p.unlink()
 
 
+class Hang(BaseException):
+    """A round ran past its :class:`Deadline`: not an ``Exception``, so no ``except Exception``
+    in the code under test can take it for an error of its own (a ``TimeoutError`` is an ``OSError``)."""
+
+
 class Deadline:
     """Fail a round that takes longer than ``seconds`` (a read that blocks on a FIFO)."""
 
@@ -73,7 +78,7 @@ class Deadline:
 
     def __enter__(self):
         def fail(*_):
-            raise TimeoutError(f"a round took more than {self.seconds} s")
+            raise Hang(f"a hang: the round took more than {self.seconds} s")
 
         self.old = signal.signal(signal.SIGALRM, fail)
         signal.alarm(self.seconds)
@@ -89,7 +94,7 @@ def fake_shards(base: Path) -> list[Path]:
     from cap_torch.config import to_dict
     from cap_torch.sim.card import Counts
     from cap_torch.sim.config import SimConfig
-    from cap_torch.sim.merge import Shard
+    from cap_torch.sim.parts import Shard
 
     cfg = SimConfig(episodes=4, image_size=16, fps=2)
     k = len(schema.AFFORDANCES)
@@ -102,7 +107,11 @@ def fake_shards(base: Path) -> list[Path]:
                             schema.ACTION: np.zeros(2), schema.AFFORDANCE: np.zeros(k), schema.AFFORDANCE_MASK: np.ones(k, bool),
                             schema.CATEGORY: [-1], schema.GT_AFFORDANCE: np.zeros(k), schema.GT_CATEGORY: [i % 7],
                             schema.GT_OBJECT_ID: [i]} for _ in range(3)])
-        counts = Counts(episodes=2, frames=6)
+        cats = [schema.CATEGORIES[i % 7] for i in shard.episodes(cfg.episodes)]
+        zeros = dict.fromkeys(schema.AFFORDANCES, 0)
+        counts = Counts(episodes=2, frames=6, labelled_frames=6, episodes_per_category=dict.fromkeys(cats, 1),
+                        labelled_per_category=dict.fromkeys(cats, 3), measured=dict.fromkeys(schema.AFFORDANCES, 6),
+                        positive=zeros, wrong=zeros, true_positive_episodes={c: dict(zeros) for c in cats})
         out.append(w.finalize(extra_info={"seed": 5, "config": to_dict(cfg), "counts": counts.to_json(),
                                           "shard": shard.to_json(cfg.episodes)}))
     return out

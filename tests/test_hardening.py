@@ -1,7 +1,9 @@
 """What a damaged or odd input becomes: a correct result or one ``error:`` line, never a traceback,
 and nothing already written lost. The decoded-frame cache (rebuilt unless it is the frames),
 datasets with no frames, shards that are not the part they claim to be, a leftover ``.OUT.old``,
-continuous affordances with no censored (or no exact) test value and labels out of range."""
+continuous affordances with no censored (or no exact) test value and labels out of range; the
+three fuzzers of tests/fuzzers.py (frame cache, shards and merge, continuous labels), a few inputs
+each here and 500 or more in the slow tier (``benchmarks/bench_fuzz.py`` prints their counts)."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from fuzzers import fuzz_cache, fuzz_labels, fuzz_shards, record_shards
 from hardening_inputs import (
     CENSORED,
     MASK,
@@ -30,7 +33,7 @@ from hardening_inputs import (
 from test_train import write_dataset
 
 from cap_torch.data import load_frames
-from cap_torch.errors import CapError, run_cli
+from cap_torch.errors import run_cli
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
 
@@ -103,33 +106,19 @@ def test_a_damaged_cache_is_rebuilt_not_served(tiny, cache, tmp_path, kind):
     assert other.read_bytes()[:256] == bytes(range(256))  # the link's target is not written
 
 
-def _fuzz_cache(scratch: Path, rounds: int, seed: int) -> None:
-    from cap_torch.data.mapped import decode_into_file, open_cached
-
-    rng = np.random.default_rng(seed)
-    n, shape = 5, (4, 6, 3)
-    frames = rng.integers(0, 256, (n, *shape), dtype=np.uint8)
-    path = scratch / "cache" / "frames.u8"
-    for r in range(rounds):
-        with Deadline(20):
-            if open_cached(path, n, shape) is None:
-                decode_into_file(path, n, shape, iter([(0, frames[:3]), (3, frames[3:])]))
-            got = open_cached(path, n, shape)
-            assert got is not None and np.array_equal(np.asarray(got), frames), r
-            del got
-            kind = corrupt_cache(path, rng, scratch)
-            got = open_cached(path, n, shape)
-            assert got is None or np.array_equal(np.asarray(got), frames), (r, kind)
-            assert got is not None or kind != "none", r
+def _no_failures(tally) -> None:
+    assert not tally.failures, "\n".join(tally.failures[:5])
 
 
 def test_cache_fuzz(tmp_path):
-    _fuzz_cache(tmp_path, 40, seed=0)
+    tally = fuzz_cache(tmp_path, 40, seed=0)
+    _no_failures(tally)
+    assert tally.total["correct"] == 40 and tally.kinds["none"]["correct"] >= 1
 
 
 @pytest.mark.slow
 def test_cache_fuzz_many(tmp_path):
-    _fuzz_cache(tmp_path, 600, seed=1)
+    _no_failures(fuzz_cache(tmp_path, 600, seed=1))
 
 
 def test_cache_fuzz_through_load_frames(tiny, cache, tmp_path):
@@ -265,6 +254,137 @@ def test_a_killed_swap_is_put_back(tmp_path):
     assert (root / "f").read_text() == "the previous dataset" and not trash.exists()
 
 
+def _edit_info(root: Path, edit) -> None:
+    path = root / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    edit(info)
+    path.write_text(json.dumps(info))
+
+
+def _edit_stats(root: Path, edit) -> None:
+    path = root / "meta" / "stats.json"
+    stats = json.loads(path.read_text())
+    edit(stats)
+    path.write_text(json.dumps(stats))
+
+
+def _edit_table(root: Path, which: str, edit) -> None:
+    from shard_damage import rewrite_table
+
+    rewrite_table(sorted(root.glob(f"{which}/*/*.parquet"))[0] if which != "meta/tasks" else root / "meta" / "tasks.parquet", edit)
+
+
+def _edit_column(root: Path, which: str, name: str, edit) -> None:
+    from shard_damage import set_column
+
+    _edit_table(root, which, lambda t: set_column(t, name, edit(t.column(name).to_pylist())))
+
+
+def _nudge(values: list) -> list:
+    values[1] = [values[1][0] * (1 + 2**-20) + 2**-30, *values[1][1:]]
+    return values
+
+
+def _flip_png(values: list) -> list:
+    data = bytearray(values[2]["bytes"])
+    data[len(data) // 2] ^= 0x40
+    values[2] = {**values[2], "bytes": bytes(data)}
+    return values
+
+
+def _counts(key: str, value):
+    def edit(info: dict) -> None:
+        counts = info["cap_torch"]["counts"]
+        if value is KeyError:
+            counts.pop(key)
+        else:
+            counts[key] = value(counts[key]) if callable(value) else value
+    return edit
+
+
+# Each was a traceback or a merge that succeeded with a wrong result before the fuzz found it:
+# (what the second part gets, the words its one line must hold).
+SHARD_DAMAGES = {
+    "stats.json: a statistic of another shape": (lambda r: _edit_stats(r, lambda s: s["observation.state"].update(mean=1.0)),
+                                                ["meta/stats.json", "'observation.state' mean"]),
+    "stats.json: a table made a list": (lambda r: _edit_stats(r, lambda s: s.update(action=[1.0])), ["meta/stats.json", "'action'"]),
+    "counts: a table made a number": (lambda r: _edit_info(r, _counts("measured", 3)), ["meta/info.json", "measured=3"]),
+    "counts: an entry removed": (lambda r: _edit_info(r, _counts("labelled_frames", KeyError)), ["no entry 'labelled_frames'"]),
+    "counts: a number the frames contradict": (lambda r: _edit_info(r, _counts("labelled_frames", lambda v: v + 1)),
+                                               ["labelled_frames=7", "give 6"]),
+    "another robot type": (lambda r: _edit_info(r, lambda i: i.update(robot_type="another_robot")), ["robot_type 'another_robot'"]),
+    "the part -1/2": (lambda r: _edit_info(r, lambda i: i["cap_torch"]["shard"].update(index=-1)), ["meta/info.json", "-1/2"]),
+    "a task renamed": (lambda r: _edit_column(r, "meta/tasks", "__index_level_0__", lambda v: ["something else"] * len(v)),
+                       ["meta/episodes", "tasks="]),
+    "an episode's statistic changed": (lambda r: _edit_column(r, "meta/episodes", "stats/observation.state/max", lambda v: [[1.0] * 6] * len(v)),
+                                       ["meta/episodes", "statistics of episode 0"]),
+    "a timestamp changed": (lambda r: _edit_column(r, "data", "timestamp", lambda v: [v[0], v[1] + 1, *v[2:]]), ["frame 1 has timestamp"]),
+    "an index changed": (lambda r: _edit_column(r, "data", "index", lambda v: [v[0], 7, *v[2:]]), ["frame 1 has index 7"]),
+    "a frame's state changed by 2**-30": (lambda r: _edit_column(r, "data", "observation.state", _nudge), ["'observation.state'"]),
+    "an episode's tiny statistic doubled": (lambda r: _edit_column(r, "meta/episodes", "stats/task_index/q99", lambda v: [[2 * v[0][0]], *v[1:]]),
+                                            ["meta/episodes", "'task_index' q99"]),
+    "a byte of an image flipped": (lambda r: _edit_column(r, "data", "observation.images.front", _flip_png), ["image of frame 2"]),
+    "an episode's length changed": (lambda r: _edit_column(r, "meta/episodes", "length", lambda v: [v[0] + 1, *v[1:]]), ["length=4"]),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(SHARD_DAMAGES))
+def test_a_damaged_shard_is_one_line_before_lerobot_runs(shards, tmp_path, capsys, damage):
+    one, two = shards
+    bad = tmp_path / "part2"
+    shutil.copytree(two, bad)
+    edit, words = SHARD_DAMAGES[damage]
+    edit(bad)
+    rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", one, bad)
+    _one_line(rc, err, str(bad), *words)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["part2"]
+
+
+def test_a_recipe_that_is_not_one_names_the_shard(shards, tmp_path, capsys):
+    copies = []
+    for s in shards:
+        copies.append(tmp_path / s.name)
+        shutil.copytree(s, copies[-1])
+        _edit_info(copies[-1], lambda i: i["cap_torch"]["config"].update(clutter_max=-1))
+    rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
+    _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "sim.clutter_max=-1")
+
+
+def test_a_robot_type_that_is_not_a_name_is_one_line_even_in_every_part(shards, tmp_path, capsys):
+    copies = []
+    for s in shards:
+        copies.append(tmp_path / s.name)
+        shutil.copytree(s, copies[-1])
+        _edit_info(copies[-1], lambda i: i.update(robot_type=float("inf")))
+    rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
+    _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "robot_type=inf")
+
+
+def test_a_frame_column_missing_from_every_part_is_one_line(shards, tmp_path, capsys):
+    copies = []
+    for s in shards:
+        copies.append(tmp_path / s.name)
+        shutil.copytree(s, copies[-1])
+        _edit_info(copies[-1], lambda i: i["features"].pop("frame_index"))
+    rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
+    _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "'frame_index'")
+
+
+def test_merge_fuzz(shards, tmp_path):
+    tally = fuzz_shards(shards, tmp_path, 20, seed=0)
+    _no_failures(tally)
+    assert tally.inputs == 20 and tally.total["one line"] > 0
+
+
+@pytest.mark.slow
+def test_merge_fuzz_many(tmp_path):
+    """150 inputs from shards recorded by ``python -m cap_torch.sim record --shard I/2`` (about 0.6 s
+    each: CI's time; ``benchmarks/bench_fuzz.py`` runs 500 of each fuzzer and prints the counts)."""
+    tally = fuzz_shards(record_shards(tmp_path / "recorded"), tmp_path / "fuzz", 150, seed=1)
+    _no_failures(tally)
+    assert tally.total["correct"] > 0 and tally.total["one line"] > 0
+
+
 # -- 5. continuous affordances --------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -303,47 +423,15 @@ def test_bad_continuous_labels_are_refused_on_read(measured, model_dir, tmp_path
     assert not (tmp_path / "out").exists()
 
 
-def _fuzz_labels(measured: Path, scratch: Path, rounds: int, seed: int) -> None:
-    """Random label sets, a few entries damaged: the read refuses exactly the damaged ones, naming one."""
-    from cap_torch.data import check_dataset
-
-    root = scratch / "ds"
-    shutil.copytree(measured, root)
-    rng = np.random.default_rng(seed)
-    n = len(label_columns(root)[VALUE])
-    for r in range(rounds):
-        cols = {VALUE: rng.uniform(0.0, 1.5, (n, 2)) * [40.0, 1.0], MASK: (rng.random((n, 2)) < 0.6).astype(float)}
-        cols[CENSORED] = ((rng.random((n, 2)) < 0.3) & (cols[MASK] > 0)).astype(float)
-        damaged = []
-        for _ in range(int(rng.integers(0, 3))):
-            key = [VALUE, MASK, CENSORED][int(rng.integers(3))]
-            pool = [np.nan, np.inf, -np.inf, 3e38, -5.0] if key == VALUE else [0.25, 2.0, -1.0, np.nan, 0.999]
-            v, i, c = float(pool[int(rng.integers(len(pool)))]), int(rng.integers(n)), int(rng.integers(2))
-            cols[key][i, c] = v
-            if key == VALUE and cols[MASK][i, c] == 0 and np.isfinite(v):
-                cols[MASK][i, c] = 1.0  # out of range only matters where measured
-            damaged.append(v)
-        for key in (MASK, CENSORED):
-            relabel(root, key, cols[key], pa.float32(), ["bool", "float32"][int(rng.integers(2))])
-        relabel(root, VALUE, cols[VALUE], pa.float32(), "float32")
-        msg = None
-        with Deadline(30):
-            try:
-                check_dataset(root)
-            except CapError as exc:
-                msg = str(exc)
-        assert (msg is None) == (not damaged), (r, damaged, msg)
-        if msg is not None:
-            assert "\n" not in msg and any(f"{np.float32(v):g}" in msg for v in damaged), (r, damaged, msg)
-
-
 def test_continuous_label_fuzz(measured, tmp_path):
-    _fuzz_labels(measured, tmp_path, 40, seed=0)
+    tally = fuzz_labels(measured, tmp_path, 40, seed=0)
+    _no_failures(tally)
+    assert tally.total["correct"] > 0 and tally.total["one line"] > 0
 
 
 @pytest.mark.slow
 def test_continuous_label_fuzz_many(measured, tmp_path):
-    _fuzz_labels(measured, tmp_path, 500, seed=1)
+    _no_failures(fuzz_labels(measured, tmp_path, 500, seed=1))
 
 
 def test_figures_of_any_censoring_are_strict_json():

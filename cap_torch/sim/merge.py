@@ -4,11 +4,13 @@ Episode ``i`` depends only on ``(seed, i)`` (:func:`cap_torch.sim.episodes.episo
 ``record --shard I/N`` records part ``I`` of ``N``, the contiguous episodes
 ``[(I-1)·E//N, I·E//N)`` of the recipe's ``E``, and N machines can record one dataset.
 :func:`merge_shards` checks that the shards are one recipe and seed with every part exactly
-once and hold the episodes of their part, every file sound (:mod:`cap_torch.sim.shard_check`),
-and joins them in part order (which is episode order) with lerobot's own
-``aggregate_datasets``. The result equals a one-process recording of the recipe: the same
-frames, labels and episode numbering, and after the post-processing below the same statistics,
-``meta/info.json`` and dataset card. Where ``aggregate_datasets`` leaves something else:
+once and hold the episodes of their part, every file sound and everything lerobot copies from it
+(frame numbers, ``meta/episodes``, statistics) and the counts agreeing with the frames
+(:mod:`cap_torch.sim.shard_check`), so a damaged shard is one line before lerobot runs, and
+joins them in part order (which is episode order) with lerobot's own ``aggregate_datasets``.
+The result equals a one-process recording of the recipe: the same frames, labels and episode
+numbering, and after the post-processing below the same statistics, ``meta/info.json`` and
+dataset card. Where ``aggregate_datasets`` leaves something else:
 
 - ``meta/stats.json``: lerobot averages the shards' statistics, so quantiles come out
   approximate and ``index`` / ``episode_index`` keep each shard's numbering;
@@ -120,6 +122,7 @@ class _Part:
     seed: int
     config: dict
     counts: Counts
+    lerobot: dict  # what lerobot's aggregation requires equal in every part: fps, robot type, features
 
 
 def _recording_now(path: Path) -> int | None:
@@ -164,11 +167,13 @@ def _unfinished(path: Path) -> str | None:
 
 def _read_part(path: Path) -> _Part:
     from cap_torch.data import check_dataset_root, read_json
+    from cap_torch.sim.shard_check import counts_problem
 
     if not path.exists():
         raise CapError(_unfinished(path) or f"shard {path} does not exist; record it with `{RECORD} --shard I/N ... --out {path}`")
     check_dataset_root(path)
-    info = read_json(path / "meta" / "info.json", f"record shard {path} again with `{RECORD} --shard I/N ... --overwrite`")
+    where = path / "meta" / "info.json"
+    info = read_json(where, f"record shard {path} again with `{RECORD} --shard I/N ... --overwrite`")
     own = info.get("cap_torch")
     if not isinstance(own, dict) or not isinstance(own.get("config"), dict) or "seed" not in own or "counts" not in own:
         raise CapError(f"{path} was not recorded by `{RECORD}`; merge only shards recorded with `{RECORD} --shard I/N`")
@@ -180,18 +185,29 @@ def _read_part(path: Path) -> _Part:
     try:
         shard = Shard(int(own["shard"]["index"]), int(own["shard"]["count"]))
         expected = shard.episodes(int(own["config"]["episodes"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CapError(f"{path}/meta/info.json has a damaged shard entry ({exc!r}); record the shard again") from None
+    except (KeyError, TypeError, ValueError, OverflowError, CapError) as exc:
+        raise CapError(f"{where} has a damaged shard entry ({exc}); record the shard again with --overwrite") from None
     if info.get("total_episodes") != len(expected) or own["shard"].get("episodes") != [expected.start, expected.stop]:
         raise CapError(
             f"shard {path} holds {info.get('total_episodes')} episodes but part {shard} of "
             f"{own['config']['episodes']} is {_span(expected)} ({len(expected)}); record the shard again with --overwrite"
         )
-    try:
-        counts = Counts.from_json(own["counts"])
-    except (TypeError, ValueError, AttributeError):
-        raise CapError(f"{path}/meta/info.json has damaged counts; record the shard again with --overwrite") from None
-    return _Part(path, shard, int(own["seed"]), own["config"], counts)
+    seed = own["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise CapError(f"{where} has a damaged seed {seed!r} (a whole number, at least 0); record the shard again with --overwrite")
+    problem = counts_problem(own["counts"])
+    if problem:
+        raise CapError(f"{where} has damaged counts: {problem}; record the shard again with --overwrite")
+    size = own["config"].get("image_size")
+    for key, says, recipe in (("fps", info["fps"], own["config"].get("fps")),
+                              (f"{schema.IMAGE} shape", info["features"][schema.IMAGE]["shape"], [size, size, 3])):
+        if says != recipe:
+            raise CapError(f"{where} says {key}={says!r} but its recipe (sim.fps, sim.image_size) gives {recipe!r}; "
+                           "record the shard again with --overwrite")
+    if not isinstance(info.get("robot_type"), str):
+        raise CapError(f"{where} says robot_type={info.get('robot_type')!r}, not a name; record the shard again with --overwrite")
+    lerobot = {k: info.get(k) for k in ("codebase_version", "robot_type", "fps", "features")}
+    return _Part(path, shard, seed, own["config"], Counts.from_json(own["counts"]), lerobot)
 
 
 def _in_order(parts: list[_Part]) -> list[_Part]:
@@ -206,6 +222,12 @@ def _in_order(parts: list[_Part]) -> list[_Part]:
             if a != b:
                 what = "image size" if key == "image_size" else f"sim.{key}"
                 raise CapError(f"shard {p.path} has {what} {b!r} but shard {first.path} has {a!r}; {same}")
+        for key, a in first.lerobot.items():
+            if p.lerobot[key] != a:
+                b = p.lerobot[key]
+                what = "features" if key == "features" else f"{key} {b!r}"
+                raise CapError(f"shard {p.path}/meta/info.json has {what} but shard {first.path} has "
+                               f"{'others' if key == 'features' else repr(a)}; {same}")
         if p.shard.count != first.shard.count:
             raise CapError(
                 f"shard {p.path} is part {p.shard} but shard {first.path} is part {first.shard}; "
@@ -240,7 +262,7 @@ def _check_frames(p: _Part) -> None:
     total, n = int(p.config["episodes"]), p.shard.count
     parts = {str(Shard(i, n)): Shard(i, n).episodes(total) for i in range(1, n + 1)}
     check_episodes(p.path, str(p.shard), parts, f"record it again with `{RECORD} --shard {p.shard} --seed {p.seed} --out {p.path} "
-                   "--overwrite` and its other options")
+                   "--overwrite` and its other options", counts=p.counts)
 
 
 def _check_out(out: Path, paths: Sequence[Path], overwrite: bool) -> None:
@@ -269,7 +291,10 @@ def merge_shards(out: str | Path, shards: Sequence[str | Path], *, overwrite: bo
     parts = _in_order([_read_part(p) for p in paths])
     for p in parts:  # the frames themselves, not only what each shard's meta/info.json says
         _check_frames(p)
-    cfg = from_dict(SimConfig, parts[0].config, prefix="sim.")
+    try:
+        cfg = from_dict(SimConfig, parts[0].config, prefix="sim.")
+    except CapError as exc:
+        raise CapError(f"{parts[0].path / 'meta' / 'info.json'} holds a recipe that is not one: {exc}; record the shards again") from None
     seed = parts[0].seed
     counts = Counts()
     for p in parts:
