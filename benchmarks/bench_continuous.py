@@ -31,13 +31,13 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads must not spin
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _timing import machine  # noqa: E402
 
 from cap_torch import schema  # noqa: E402
 from cap_torch.extend.continuous import L2_GRID, figures, fit_chosen, predict, tolerance  # noqa: E402
@@ -47,17 +47,6 @@ SPLIT = (0.6, 0.2, 0.2)
 METRICS = (("rmse", "RMSE", "unit"), ("within", "within tolerance", "%"), ("censored_above", "censored: >= bound - tol", "%"))
 
 
-def machine() -> str:
-    name = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-        flags = "AVX-512" if "avx512f" in Path("/proc/cpuinfo").read_text() else "no AVX-512"
-    except OSError:
-        flags = "?"
-    return f"{os.cpu_count()} cores, {name}, {flags}"
 
 
 def record_if_missing(dataset: Path) -> None:

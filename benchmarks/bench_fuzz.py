@@ -28,7 +28,6 @@ row of each, and once in "all inputs".
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import sys
 import tempfile
@@ -41,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from _timing import machine  # noqa: E402
 from fuzzers import Tally, fuzz_cache, fuzz_labels, fuzz_shards, record_shards  # noqa: E402
 from hardening_inputs import continuous_dataset  # noqa: E402
 
@@ -48,16 +48,6 @@ from hardening_inputs import continuous_dataset  # noqa: E402
 SHOWN = 10
 
 
-def machine() -> str:
-    name = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores, {name}"
 
 
 def report(tally: Tally, seed: int) -> str:

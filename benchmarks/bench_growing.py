@@ -30,7 +30,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -44,6 +43,8 @@ from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _timing import machine  # noqa: E402
 
 from cap_torch import inference  # noqa: E402
 from cap_torch.extend import (  # noqa: E402
@@ -59,10 +60,6 @@ from cap_torch.extend import (  # noqa: E402
 FRAMES = (10, 25, 50, 100, 200, 400)
 
 
-def machine() -> str:
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next((line.split(":", 1)[1].strip() for line in flags.splitlines() if line.startswith("model name")), platform.processor())
-    return f"{os.cpu_count()} cores, {model}, {'AVX-512' if 'avx512f' in flags else 'no AVX-512'}"
 
 
 def mean_std(values) -> str:

@@ -24,12 +24,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py: idle threads
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import _timing as timing  # noqa: E402
 import torch  # noqa: E402
 from bench_train import matmul_bound, training_flops  # noqa: E402
 from torch.profiler import ProfilerActivity, profile, record_function  # noqa: E402
@@ -185,21 +185,15 @@ def profile_steps(model_cfg, fit_cfg, frames, steps: int) -> dict:
     return {**attribute(prof.events(), layers, steps), "median": statistics.median(times), "gap": gap, "layers": layers}
 
 
-def cpu_flags() -> str:
-    return Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
 
 
 def native_bf16() -> bool:
-    flags = cpu_flags()
+    flags = timing.cpu_flags()
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def machine() -> str:
-    flags = cpu_flags()
-    model = next((line.split(":", 1)[1].strip() for line in flags.splitlines() if line.startswith("model name")), platform.processor())
-    vec = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
-    bf16 = ("AVX-512 BF16" if "avx512_bf16" in flags else "no AVX-512 BF16") + (", AMX" if "amx_tile" in flags else ", no AMX")
-    return f"{os.cpu_count()} cores, {model}, {vec}, {bf16} (torch kernels: {torch.backends.cpu.get_cpu_capability()})"
+    return f"{timing.machine()} (torch kernels: {torch.backends.cpu.get_cpu_capability()})"
 
 
 def profile_lines(prof: dict, flops: float, bound: float, where: dict) -> list[str]:
