@@ -54,8 +54,10 @@ def write_error(path: str | Path, exc: BaseException, then: str) -> WriteFailed:
         path, exc = exc.path, exc.cause
     reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else brief(exc)
     if (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)) or "No space left" in str(exc) or "StorageFull" in str(exc):
-        reason = "the disk is full"
-    return WriteFailed(f"could not write {path}: {reason} ({free_space(path)}); {then}", Path(path), exc)
+        return WriteFailed(f"could not write {path}: the disk is full ({free_space(path)}); {then}", Path(path), exc)
+    # anything else (a folder that is not writable, a name too long, ...): the space is not the fix
+    then = then.replace("free some space and ", "fix that and ")
+    return WriteFailed(f"could not write {path}: {reason}; {then}", Path(path), exc)
 
 
 def os_error_in(exc: BaseException) -> OSError | None:

@@ -7,6 +7,7 @@ each here and 500 or more in the slow tier (``benchmarks/bench_fuzz.py`` prints 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -33,7 +34,7 @@ from hardening_inputs import (
 from test_train import write_dataset
 
 from cap_torch.data import load_frames
-from cap_torch.errors import run_cli
+from cap_torch.errors import CapError, run_cli
 from cap_torch.models import CAPModel, ModelConfig
 from cap_torch.models.synthetic import synthetic_frames
 
@@ -448,3 +449,33 @@ def test_figures_of_any_censoring_are_strict_json():
         record = {"name": "push_force", "unit": "N", "scale": 60.0, "tolerance": 6.0, "l2": 1e-3, "censored_training_frames": 0,
                   "frames": {"measuring": n, "train": n, "val": 0, "test": n, "objects": n}, "test": {"regression": json.loads(text)}}
         assert not re.search(r"\bnan\b", card_section(record, 1, Path("m"), Path("d"), 0), re.I)
+
+
+# -- messages: "free some space" only where the disk is full ----------------------------------------
+
+@pytest.mark.parametrize("code, says, fix", [(errno.ENOSPC, "the disk is full (", "free some space and run"),
+                                             (errno.EACCES, "Permission denied;", "fix that and run"),
+                                             (errno.ENAMETOOLONG, "File name too long;", "fix that and run")])
+def test_only_a_full_disk_is_told_to_free_some_space(tmp_path, code, says, fix):
+    from cap_torch.atomic import write_error
+
+    exc = OSError(code, os.strerror(code))
+    msg = str(write_error(tmp_path / "model", exc, "nothing was replaced; free some space and run the command again"))
+    assert says in msg and fix in msg and "\n" not in msg, msg
+    assert ("free some space" in msg) == (code == errno.ENOSPC), msg
+
+
+def test_an_unwritable_folder_is_not_told_to_free_some_space(tmp_path):
+    from cap_torch.atomic import write_text_atomic
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes into a read-only folder")
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        with pytest.raises(CapError, match=r"Permission denied; fix that and run the command again") as err:
+            write_text_atomic(folder / "x.txt", "x")
+        assert "free some space" not in str(err.value)
+    finally:
+        folder.chmod(0o700)
