@@ -341,32 +341,30 @@ def test_a_damaged_shard_is_one_line_before_lerobot_runs(shards, tmp_path, capsy
     assert sorted(p.name for p in tmp_path.iterdir()) == ["part2"]
 
 
-def test_a_recipe_that_is_not_one_names_the_shard(shards, tmp_path, capsys):
+def _edited_copies(shards, tmp_path, edit) -> list:
+    """A copy of each shard in ``tmp_path`` with ``edit`` applied to its ``meta/info.json``."""
     copies = []
     for s in shards:
         copies.append(tmp_path / s.name)
         shutil.copytree(s, copies[-1])
-        _edit_info(copies[-1], lambda i: i["cap_torch"]["config"].update(clutter_max=-1))
+        _edit_info(copies[-1], edit)
+    return copies
+
+
+def test_a_recipe_that_is_not_one_names_the_shard(shards, tmp_path, capsys):
+    copies = _edited_copies(shards, tmp_path, lambda i: i["cap_torch"]["config"].update(clutter_max=-1))
     rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
     _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "sim.clutter_max=-1")
 
 
 def test_a_robot_type_that_is_not_a_name_is_one_line_even_in_every_part(shards, tmp_path, capsys):
-    copies = []
-    for s in shards:
-        copies.append(tmp_path / s.name)
-        shutil.copytree(s, copies[-1])
-        _edit_info(copies[-1], lambda i: i.update(robot_type=float("inf")))
+    copies = _edited_copies(shards, tmp_path, lambda i: i.update(robot_type=float("inf")))
     rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
     _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "robot_type=inf")
 
 
 def test_a_frame_column_missing_from_every_part_is_one_line(shards, tmp_path, capsys):
-    copies = []
-    for s in shards:
-        copies.append(tmp_path / s.name)
-        shutil.copytree(s, copies[-1])
-        _edit_info(copies[-1], lambda i: i["features"].pop("frame_index"))
+    copies = _edited_copies(shards, tmp_path, lambda i: i["features"].pop("frame_index"))
     rc, _, err = _cli(capsys, "sim", "merge", tmp_path / "merged", *copies)
     _one_line(rc, err, str(copies[0] / "meta" / "info.json"), "'frame_index'")
 
