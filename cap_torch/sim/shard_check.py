@@ -346,27 +346,25 @@ def counts_problem(d) -> str | None:
 
 def _check_counts(path: Path, counts, cols: Mapping[str, np.ndarray], again: str) -> None:
     """The counts the frames say (every one but the timing, the strong episodes and the continuous
-    measurements) must be the frames'."""
+    measurements) must be the frames', counted by the recorder's own :meth:`Counts.add_episode`."""
+    from types import SimpleNamespace
+
+    from cap_torch.sim.card import Counts
+
     n = len(cols["episode_index"])
-    mask = cols[schema.AFFORDANCE_MASK].reshape(n, -1).astype(bool)  # (F, K)
-    value, truth = cols[schema.AFFORDANCE].reshape(n, -1), cols[schema.GT_AFFORDANCE].reshape(n, -1)  # (F, K)
-    episode, category = cols["episode_index"], cols[schema.GT_CATEGORY].reshape(-1)
-    per_cat, labelled, tp = {}, {}, {}
-    for e in np.unique(episode):
-        sel = episode == e
-        name = schema.CATEGORIES[int(category[sel][0])]
-        per_cat[name] = per_cat.get(name, 0) + 1
-        labelled[name] = labelled.get(name, 0) + int(mask[sel].any(1).sum())
-        row = tp.setdefault(name, {})
-        for k, a in enumerate(schema.AFFORDANCES):
-            row[a] = row.get(a, 0) + int(truth[sel][0, k])
-    want = {"episodes": len(np.unique(episode)), "frames": n, "labelled_frames": int(mask.any(1).sum()),
-            "category_labelled_frames": int((cols[schema.CATEGORY].reshape(-1) >= 0).sum()), "episodes_per_category": per_cat,
-            "labelled_per_category": labelled, "true_positive_episodes": tp,
-            "measured": {a: int(mask[:, k].sum()) for k, a in enumerate(schema.AFFORDANCES)},
-            "positive": {a: int(((value[:, k] == 1) & mask[:, k]).sum()) for k, a in enumerate(schema.AFFORDANCES)},
-            "wrong": {a: int(((value[:, k] != truth[:, k]) & mask[:, k]).sum()) for k, a in enumerate(schema.AFFORDANCES)}}
-    for key, v in want.items():
-        if getattr(counts, key) != v:
+    keys = (schema.AFFORDANCE_MASK, schema.AFFORDANCE, schema.CATEGORY)
+    flat = {k: cols[k].reshape(n, -1) for k in keys}  # (F, K) or (F, 1)
+    mask = flat[schema.AFFORDANCE_MASK].astype(bool)
+    truth, category = cols[schema.GT_AFFORDANCE].reshape(n, -1), cols[schema.GT_CATEGORY].reshape(-1)
+    frames_say = Counts()
+    for e in np.unique(cols["episode_index"]):
+        sel = np.flatnonzero(cols["episode_index"] == e)
+        frames = [{schema.AFFORDANCE_MASK: mask[i], schema.AFFORDANCE: flat[schema.AFFORDANCE][i],
+                   schema.CATEGORY: flat[schema.CATEGORY][i]} for i in sel]
+        frames_say.add_episode(SimpleNamespace(instance=SimpleNamespace(category=schema.CATEGORIES[int(category[sel[0]])]),
+                                               frames=frames, strong=False, truth=truth[sel[0]], measurements=[]))
+    for key in ("episodes", "frames", "labelled_frames", "category_labelled_frames", "episodes_per_category",
+                "labelled_per_category", "true_positive_episodes", "measured", "positive", "wrong"):
+        if getattr(counts, key) != getattr(frames_say, key):
             raise CapError(f"{path / 'meta' / 'info.json'}: its counts say {key}={_brief(getattr(counts, key))} but its frames "
-                           f"give {_brief(v)}; {again}")
+                           f"give {_brief(getattr(frames_say, key))}; {again}")
