@@ -36,6 +36,7 @@ from torch.profiler import ProfilerActivity, profile, record_function  # noqa: E
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the previous step's augmentation, written out (tests/augment_reference.py)
 
 import speed_levers as sl  # noqa: E402
 
@@ -270,7 +271,7 @@ def lever_lines(runs: list, flops: float, where: dict) -> list[str]:
 def before_after_lines(before, after, flops: float, fit_steps: int, where: dict) -> list[str]:
     if after is None:
         return [f"No lever is kept ({sl.KEEP_RATIO:.2f}x per core with the same numbers): after = before, the preset as it is."]
-    lines = [f"Before: the preset as it is; after: {after.lever.name}. Timed side by side as the levers are ({where['machine']}).", "",
+    lines = [f"Before: {before.lever.name}; after: {after.lever.name}. Timed side by side as the levers are ({where['machine']}).", "",
              "| | before | after | after / before |", "|---|---|---|---|"]
     rows = [("ms per step", 1e3 * before.median, 1e3 * after.median), ("frames/s", where["batch"] / before.median, where["batch"] / after.median),
             ("GFLOP/s", flops / before.median / 1e9, flops / after.median / 1e9), ("first step, s", before.first_s, after.first_s),
@@ -318,6 +319,9 @@ def measure(args, model_cfg, fit_cfg, data, say) -> tuple[list, object, object]:
         return [], None, None
     runs = sl.time_levers(chosen, model_cfg, fit_cfg, data, args.rounds, args.per_round, say)
     kept = sl.kept(runs)
+    previous = next((r for r in runs if r.lever.previous and not r.error), None)
+    if not kept and previous is not None:  # before: the previous step; after: the preset's
+        return runs, previous, runs[0]
     if len(kept) <= 1:
         return runs, runs[0], (kept[0] if kept else None)
     before, after = sl.time_levers([chosen[0], sl.combined(kept)], model_cfg, fit_cfg, data, args.rounds, args.per_round, say)

@@ -23,7 +23,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from cap_torch.models import encoder, training
+from cap_torch.models import cap_model, encoder, training
 from cap_torch.models.batches import make_batch
 from cap_torch.models.distributed import World
 from cap_torch.models.encoder import apply_augment, augment_draws, split_views
@@ -50,6 +50,20 @@ def patched(owner, name: str, value):
         yield
     finally:
         setattr(owner, name, old)
+
+
+#: The commit whose step the "previous" lever times: the augmentation and the batch check as they were.
+PREVIOUS = "cbdcd1a"
+
+
+@contextlib.contextmanager
+def previous_step():
+    """The step's augmentation and batch check as of :data:`PREVIOUS`, written out step by step in
+    ``tests/augment_reference.py``, which the tests hold the preset's to."""
+    from augment_reference import each_element_finite, one_change_after_another
+
+    with patched(encoder, "apply_augment", one_change_after_another), patched(cap_model, "all_finite", each_element_finite):
+        yield
 
 
 @contextlib.contextmanager
@@ -133,12 +147,16 @@ class Lever:
     context: Callable = contextlib.nullcontext  # around each of its steps
     cores: int = 1  # threads against the preset's: a doubled thread count is compared per core
     note: str = ""
+    previous: bool = False  # the step as it was before the preset's: the "before" column, never kept
 
 
 def levers(threads_: int, batch: int, bf16_note: str) -> list[Lever]:
     """The preset and each lever, in the order their set-ups compose (a compile comes last)."""
     more = 2 * threads_ if 2 * threads_ <= (os.cpu_count() or 1) else 0
     out = [Lever("preset as it is (activations channels-last in the encoder, weights contiguous)"),
+           Lever(f"the step before the one-pass augmentation and finiteness check (commit {PREVIOUS}): the colour changes one "
+                 "after another, the flip, pad and shift as three passes, `isfinite` element by element", context=previous_step,
+                 previous=True),
            Lever("contiguous activations (`encoder.CHANNELS_LAST` off)", context=lambda: patched(encoder, "CHANNELS_LAST", False)),
            Lever("channels_last model weights and batch", setup=lambda t: t.model.to(memory_format=torch.channels_last),
                  context=lambda: patched(training, "make_batch", channels_last_batch)),
@@ -209,7 +227,7 @@ def loss_gap(run: Run, base: Run) -> float:
 def kept(runs: list[Run]) -> list[Run]:
     """The levers that pass: per core used, ``KEEP_RATIO`` or more, the loss within ``LOSS_TOLERANCE``."""
     base = runs[0]
-    return [r for r in runs[1:] if not r.error and base.median / r.median / r.lever.cores >= KEEP_RATIO
+    return [r for r in runs[1:] if not r.error and not r.lever.previous and base.median / r.median / r.lever.cores >= KEEP_RATIO
             and loss_gap(r, base) <= LOSS_TOLERANCE]
 
 

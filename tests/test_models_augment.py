@@ -4,10 +4,12 @@ import math
 
 import pytest
 import torch
+from augment_reference import each_element_finite, one_change_after_another
 
 from cap_torch.errors import ConfigError
 from cap_torch.models import AugmentConfig
-from cap_torch.models.encoder import LUMA, augment, hue_rotation
+from cap_torch.models.cap_model import all_finite
+from cap_torch.models.encoder import LUMA, apply_augment, augment, augment_draws, hue_rotation
 
 COLOUR_ONLY = dict(flip=False, shift=0, brightness=0.0, contrast=0.0)
 
@@ -63,3 +65,33 @@ def test_bad_colour_settings_name_the_value(key, value):
     with pytest.raises(ConfigError, match=f"augment.{key}={value}"):
         AugmentConfig(**{key: value})
 
+
+
+@pytest.mark.parametrize("n_views", [1, 2])
+@pytest.mark.parametrize("settings", [
+    dict(hue=0.05, saturation=0.5),  # the preset's
+    dict(flip=False, shift=0, brightness=0.0, contrast=0.0),
+    dict(flip=True, shift=0, brightness=0.0, contrast=0.0),
+    dict(flip=False, shift=3, brightness=0.0, contrast=0.5),
+    dict(hue=0.5, saturation=0.9, brightness=0.5, contrast=0.5, shift=2),
+])
+def test_the_one_pass_augmentation_is_the_changes_one_after_another(settings, n_views):
+    cfg = AugmentConfig(**settings)
+    g = torch.Generator().manual_seed(n_views)
+    pixels = torch.rand(9, 3, 8, 8 * n_views, generator=g)
+    draws = augment_draws(9, cfg, g)
+    want = one_change_after_another(pixels, cfg, draws, n_views)
+    got = apply_augment(pixels, cfg, draws, n_views)
+    torch.testing.assert_close(got, want, rtol=0, atol=2e-6)
+    assert got.data_ptr() != pixels.data_ptr()  # the input is left as it was
+    if settings.get("shift", 4) or settings.get("flip", True):
+        assert not torch.equal(got, pixels)
+
+
+@pytest.mark.parametrize("planted", [None, math.nan, math.inf, -math.inf, 3e38])
+def test_the_one_pass_finiteness_check_is_the_element_by_element_one(planted):
+    x = torch.rand(4, 3, 5, 5)
+    if planted is not None:
+        x[2, 1, 3, 4] = planted
+        x[0, 0, 0, 0] = planted if planted == 3e38 else x[0, 0, 0, 0]  # two huge finite values overflow the sum
+    assert all_finite(x) is each_element_finite(x)

@@ -116,35 +116,73 @@ def augment_draws(b: int, cfg: AugmentConfig, generator: torch.Generator) -> dic
 
 def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor], n_views: int = 1) -> torch.Tensor:
     """The changes of :func:`augment_draws` applied to ``pixels (B, 3, H, W)`` in [0, 1], to each
-    of ``n_views`` views side by side alike (the front and the second camera's: :func:`split_views`)."""
-    if n_views > 1:
-        return torch.cat([apply_augment(v, cfg, draws) for v in split_views(pixels, n_views)], dim=3)
-    b, _, h, w = pixels.shape
+    of ``n_views`` views side by side alike (the front and the second camera's: :func:`split_views`).
+
+    In order: a mirror flip, a shift of up to ``cfg.shift`` pixels (edges replicated), a hue turn,
+    a saturation change towards the grey, a contrast change about the view's mean and a gain, then
+    the clamp to [0, 1]. The flip and shift are one gather (:func:`_moved`); the four colour
+    changes are linear in the pixels, so they are one matrix and one offset per frame and view
+    (:func:`_colour_map`), applied in a single pass: the same values as applying them one after
+    another up to float rounding (``tests/test_models_augment.py``), at a fifth of the passes over
+    the batch.
+    """
+    b, _, h, width = pixels.shape
+    w = width // n_views
     dev = pixels.device
-    out = pixels
-    if cfg.flip:
-        out = torch.where(draws["flip"].to(dev)[:, None, None, None], out.flip(-1), out)
-    if cfg.shift > 0:
-        s = cfg.shift
-        padded = nn.functional.pad(out, (s, s, s, s), mode="replicate")  # (B, 3, H+2s, W+2s)
-        dy, dx = draws["dy"].to(dev), draws["dx"].to(dev)
-        rows = (dy[:, None] + torch.arange(h, device=dev)[None]).view(b, 1, h, 1).expand(b, 3, h, w + 2 * s)
-        cols = (dx[:, None] + torch.arange(w, device=dev)[None]).view(b, 1, 1, w).expand(b, 3, h, w)
-        out = padded.gather(2, rows).gather(3, cols)  # (B, 3, H, W)
-    if cfg.hue > 0:
-        angle = cfg.hue * 2 * math.pi * draws["hue"]  # (B,)
-        out = torch.einsum("bij,bjhw->bihw", hue_rotation(angle).to(dev), out)  # (B, 3, H, W)
-    if cfg.saturation > 0:
-        amount = 1 + cfg.saturation * draws["saturation"]  # (B,)
-        grey = (out * LUMA.to(dev).view(1, 3, 1, 1)).sum(1, keepdim=True)  # (B, 1, H, W)
-        out = grey + (out - grey) * amount.to(dev).view(b, 1, 1, 1)  # (B, 3, H, W)
-    if cfg.brightness > 0 or cfg.contrast > 0:
-        gain = 1 + cfg.brightness * draws["brightness"]  # (B,)
-        con = 1 + cfg.contrast * draws["contrast"]  # (B,)
-        mean = out.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
-        out = (out - mean) * con.to(dev).view(b, 1, 1, 1) + mean
-        out = out * gain.to(dev).view(b, 1, 1, 1)
+    out = _moved(pixels, cfg, draws, n_views) if (cfg.flip or cfg.shift > 0) else pixels  # (B, 3, H, n_views * W)
+    colour = _colour_map(out.view(b, 3, h, n_views, w), cfg, draws)
+    if colour is not None:
+        matrix, offset = colour  # (B, 3, 3), (B, V)
+        out = torch.einsum("bij,bjhvw->bihvw", matrix.to(dev), out.view(b, 3, h, n_views, w))
+        out = out.add_(offset.to(dev).view(b, 1, 1, n_views, 1)).view(b, 3, h, width)
+        return out.clamp_(0.0, 1.0)
     return out.clamp(0.0, 1.0)  # hue turns and gains can leave [0, 1]
+
+
+def _moved(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor], n_views: int) -> torch.Tensor:
+    """Each view of ``pixels (B, 3, H, V * W)`` flipped left-right where ``draws["flip"]``, then shifted
+    by ``(dy, dx) - shift`` pixels with its edge pixels replicated, in one gather: output pixel
+    ``(i, j)`` of a view is its input pixel ``(clamp(i + dy - s), f(clamp(j + dx - s)))``, with
+    ``f(k) = W - 1 - k`` for a flipped frame, the pixel a flip followed by a padded shift reads."""
+    b, c, h, width = pixels.shape
+    w, s, dev = width // n_views, cfg.shift, pixels.device
+    zero = torch.zeros(b, dtype=torch.long)
+    dy, dx = (draws["dy"], draws["dx"]) if s > 0 else (zero, zero)
+    rows = (dy[:, None] + torch.arange(h)[None] - s).clamp_(0, h - 1)  # (B, H)
+    cols = (dx[:, None] + torch.arange(w)[None] - s).clamp_(0, w - 1)  # (B, W)
+    if cfg.flip:
+        cols = torch.where(draws["flip"][:, None], w - 1 - cols, cols)
+    views = torch.arange(n_views)[None, :, None] * w  # (1, V, 1): each view within its own frame
+    cols = (views + cols[:, None, :]).reshape(b, 1, width)  # (B, 1, V * W)
+    index = (rows[:, :, None] * width + cols).view(b, 1, h * width).expand(b, c, h * width)  # (B, 3, H * V * W)
+    return pixels.reshape(b, c, h * width).gather(2, index.to(dev)).view(b, c, h, width)
+
+
+def _colour_map(views: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The colour changes of :func:`apply_augment` as ``(matrix (B, 3, 3), offset (B, V))``: a pixel
+    ``x`` of view ``v`` becomes ``matrix @ x + offset[v]`` (before the clamp); None when there is none.
+
+    With the hue turn ``R`` (:func:`hue_rotation`), the saturation ``S = a I + (1 - a) 1 LUMA^T``
+    (each pixel blended with its grey by ``a``), the contrast ``k`` about the view's mean ``m`` and
+    the gain ``g``: ``g (k (S R x - m) + m)``, where ``m`` is the mean over channels of
+    ``S R mu`` and ``mu`` the view's mean pixel, so ``matrix = g k S R``, ``offset = g (1 - k) m``."""
+    b = views.shape[0]
+    matrix = torch.eye(3).expand(b, 3, 3)
+    if cfg.hue > 0:
+        matrix = hue_rotation(cfg.hue * 2 * math.pi * draws["hue"])  # (B, 3, 3)
+    if cfg.saturation > 0:
+        amount = (1 + cfg.saturation * draws["saturation"]).view(b, 1, 1)  # (B, 1, 1)
+        blend = amount * torch.eye(3) + (1 - amount) * LUMA.view(1, 1, 3)  # (B, 3, 3): every row adds (1 - a) LUMA
+        matrix = blend @ matrix
+    if cfg.brightness > 0 or cfg.contrast > 0:
+        gain = (1 + cfg.brightness * draws["brightness"]).view(b, 1)  # (B, 1)
+        con = (1 + cfg.contrast * draws["contrast"]).view(b, 1)
+        mu = views.mean(dim=(2, 4)).cpu()  # (B, 3, V): each view's mean pixel
+        mean = (matrix @ mu).mean(dim=1)  # (B, V)
+        return (gain * con).view(b, 1, 1) * matrix, gain * (1 - con) * mean
+    if cfg.hue > 0 or cfg.saturation > 0:
+        return matrix, torch.zeros(b, views.shape[3])
+    return None
 
 
 def hue_rotation(angle: torch.Tensor) -> torch.Tensor:
