@@ -240,3 +240,31 @@ def test_a_dead_worker_is_an_error_not_a_hang():
         stream._workers[0].proc.wait()
         with pytest.raises(CapError, match="simulation worker process .* exited"):
             list(stream.run(range(4)))
+
+
+_FRAMES_DIGEST = (
+    "import hashlib, sys\n"
+    "from cap_torch.sim.config import SimConfig\n"
+    "from cap_torch.sim.episodes import run_episode\n"
+    "from cap_torch.sim.gl import OffscreenRenderer\n"
+    "cfg = SimConfig(episodes=4, bumper=True, image_size=32)\n"
+    "ep = run_episode(3, 0, cfg, OffscreenRenderer(32, 32))\n"
+    "h = hashlib.sha256()\n"
+    "for f in ep.frames:\n"
+    "    h.update(f['observation.images.front'].tobytes()); h.update(f['observation.images.bumper'].tobytes())\n"
+    "import os; print(os.environ.get('LP_NUM_THREADS'), len(ep.frames), h.hexdigest())\n"
+)
+
+
+def test_frames_are_the_same_whatever_number_of_render_threads():
+    # select_backend has llvmpipe render in the calling thread; the pixels must not depend on it
+    digests = []
+    for threads in (None, "3"):
+        env = {k: v for k, v in os.environ.items() if k not in ("LP_NUM_THREADS", "CAP_TORCH_GL_OK")}
+        if threads is not None:
+            env["LP_NUM_THREADS"] = threads
+        out = subprocess.run([sys.executable, "-c", _FRAMES_DIGEST], env=env, capture_output=True, text=True, timeout=120, check=True)
+        digests.append(out.stdout.split())
+    assert [d[0] for d in digests] == ["0", "3"]  # unset: none; set: as the user set it
+    assert digests[0][1] == digests[1][1] and int(digests[0][1]) > 5
+    assert digests[0][2] == digests[1][2]

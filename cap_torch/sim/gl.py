@@ -7,6 +7,13 @@ abort the process) and passed on to worker processes through the environment.
 
 :class:`OffscreenRenderer` keeps one GL context per process and swaps models cheaply: creating
 a context costs about 100 ms under Mesa, a model's render context a few ms.
+
+Under Mesa's software rasteriser (llvmpipe, what headless machines without a GPU render with) a
+64-pixel frame is too small to share out: its helper threads, one per core in every recording
+process, cost more than they save, so :func:`select_backend` has llvmpipe render in the calling
+thread (``LP_NUM_THREADS=0``, unless the variable is set) and each simulation worker keeps to
+its own core. The pixels are the same (``tests/test_sim_record.py``); a simulated frame takes
+about a fifth less time (``benchmarks/bench_sim.py``).
 """
 
 from __future__ import annotations
@@ -27,6 +34,8 @@ _PROBE = (
     "r.update_scene(mujoco.MjData(m))\n"
     "r.render()\n"
 )
+#: llvmpipe's helper threads (``LP_NUM_THREADS``) unless the environment names them: none, it renders in the calling thread.
+LP_THREADS = "0"
 _INSTALL = {
     "egl": "apt-get install libegl1 libopengl0 libgl1-mesa-dri",
     "osmesa": "apt-get install libosmesa6",
@@ -58,6 +67,7 @@ def select_backend() -> str:
     if "mujoco" in sys.modules:
         # too late to choose; trust whatever the importer set
         return os.environ.get("MUJOCO_GL", "glfw")
+    os.environ.setdefault("LP_NUM_THREADS", LP_THREADS)
     requested = os.environ.get("MUJOCO_GL")
     candidates = (requested,) if requested else BACKENDS
     errors = {}
