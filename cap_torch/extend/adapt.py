@@ -122,7 +122,7 @@ def adapt_member(member, images, labels: torch.Tensor, *, weight: float = NEW_WE
     m_old, r_old, k = head.mean.shape[1], member.ood_feature_mean.shape[0], cfg.conditions + 1
     add_condition(head, mean, log_var, weight=weight)
     member.ood_threshold.add_(math.log(1 - weight))  # old frames' log p(z) falls by at most this
-    feats = member._batched(images, lambda px: ood.stage_features(member.encoder, px), 512)  # (S, F)
+    feats = member.batched(images, lambda px: ood.stage_features(member.encoder, px), 512)  # (S, F)
     seen = torch.nonzero(counts > 0).flatten()
     f_mean = torch.stack([feats[labels == c].mean(0) for c in seen.tolist()])  # (N', F)
     member.ood_feature_mean = torch.cat([member.ood_feature_mean, f_mean.to(member.ood_feature_mean)])

@@ -70,7 +70,7 @@ def features(model, images) -> list[tuple[torch.Tensor, torch.Tensor]]:
             z, (log_post, _) = conditions.z_and_factors(member, pixels)
             return z.flatten(1), log_post
 
-        return member._batched(images, fn, 512)
+        return member.batched(images, fn, 512)
 
     return [both(m) for m in members_of(model)]
 

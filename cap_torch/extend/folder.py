@@ -61,7 +61,7 @@ def member_sizes(member, images) -> np.ndarray:
     if member.config.conditions == 1:
         size = head.log_p_z(member.embed(images)).abs()  # (B,)
     else:
-        feats, z = member._batched(images, lambda p: ood.stage_features(member.encoder, p, with_z=True), 512)  # (B, F), (B, D)
+        feats, z = member.batched(images, lambda p: ood.stage_features(member.encoder, p, with_z=True), 512)  # (B, F), (B, D)
         joint = head.log_prior()[:, None] + conditions.condition_log_p_z_given_c(z, head, member.component_condition)  # (B, N, K)
         per_condition = member.log_condition(feats).exp() * torch.logsumexp(joint, 1).abs()  # (B, K) g_k |log p_k(z)|
         white = (feats.unsqueeze(1) - member.ood_feature_mean) @ member.condition_whiten.T  # (B, R, F), as the gate computes it

@@ -164,7 +164,10 @@ class CAPModel(nn.Module):
 
     # -- arrays in, CPU tensors out (inference API) ----------------------------------------------
 
-    def _batched(self, images, fn, batch_size: int):
+    def batched(self, images, fn, batch_size: int):
+        """``fn`` of the float pixels of uint8 frames ``images`` (``(B, H, W, 3)``, one ``(H, W, 3)``
+        frame, a mapped recording) or float ``(B, 3, H, W)`` ones, ``batch_size`` frames at a time, in
+        eval mode without gradients; its outputs (a tensor or a tuple of them) joined on CPU."""
         size = self.config.input_size
         if not isinstance(images, (np.ndarray, torch.Tensor, MappedImages)):
             images = np.asarray(images)
@@ -188,17 +191,17 @@ class CAPModel(nn.Module):
     def factors(self, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_post (B, N), logits (B, N, K))`` for uint8 ``(B, H, W, 3)`` or float
         ``(B, 3, H, W)`` frames, in eval mode without gradients. DP gives ``log_post = 0 (B, 1)``."""
-        return self._batched(images, self.factors_from_pixels, batch_size)
+        return self.batched(images, self.factors_from_pixels, batch_size)
 
     def embed(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """z ``(B, D)`` (``(B, K * D)`` for DP with separate encoders)."""
-        return self._batched(images, lambda p: self.embed_pixels(p).flatten(1), batch_size)
+        return self.batched(images, lambda p: self.embed_pixels(p).flatten(1), batch_size)
 
     def log_p_z(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """log p(z) under the category mixtures, ``(B,)``; low values flag unfamiliar frames."""
         if not self.has_categories:
             raise CapError("a DP model has no category mixtures, so no log p(z); use a ca_full or ca_chain model")
-        return self._batched(images, lambda p: self.category_head.log_p_z(self.embed_pixels(p)), batch_size)
+        return self.batched(images, lambda p: self.category_head.log_p_z(self.embed_pixels(p)), batch_size)
 
     def feature_log_density(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """Log density ``(B,)``, up to its constant, of the frames' pooled multi-scale encoder
@@ -206,7 +209,7 @@ class CAPModel(nn.Module):
         (:func:`cap_torch.models.ood.gaussian_score`); low = unfamiliar. :meth:`ood_margin` is it
         minus its threshold."""
         enc = self.encoders[0] if self.separate else self.encoder
-        return self._batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
+        return self.batched(images, lambda p: ood.gaussian_score(ood.stage_features(enc, p), self.ood_feature_mean, self.ood_feature_chol), batch_size)
 
     def ood_margin(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """``(B,)``: the out-of-distribution score minus its threshold calibrated on the training
@@ -253,7 +256,7 @@ class CAPModel(nn.Module):
                 if rates[j] is not None and eps < float(rates[j][1][0]) < 1 - eps and float(mj.sum()) >= min_weight:  # step 2 of 6.6.4
                     weight[j], bias[j] = fit_logistic(z[mj], y[mj, j], torch.ones(int(mj.sum())), l2=l2)
         enc = self.encoders[0] if self.separate else self.encoder
-        feats = self._batched(images, lambda px: ood.stage_features(enc, px), 512)  # (S, F)
+        feats = self.batched(images, lambda px: ood.stage_features(enc, px), 512)  # (S, F)
         idx = self.category_head.add_category(z.to(self.category_head.mean.device), prior=prior)
         g = len(self.grown_heads)
         self.heads.add_category(weight[: k - g], bias[: k - g])

@@ -86,7 +86,7 @@ def embed(model, images, *, batch_size: int = 512) -> tuple[torch.Tensor, torch.
 
     if model.config.conditions == 1:
         return model.embed(images, batch_size=batch_size), None
-    feats, z = model._batched(images, lambda p: ood.stage_features(model.encoder, p, with_z=True), batch_size)
+    feats, z = model.batched(images, lambda p: ood.stage_features(model.encoder, p, with_z=True), batch_size)
     with torch.no_grad():
         return z, model.log_condition(feats)
 

@@ -83,7 +83,7 @@ class ContinuousAffordances:
 
     def predict(self, model, images, *, batch_size: int = 512) -> np.ndarray:
         """``(B, C)`` float64 predictions in the quantities' units for uint8 frames ``images``."""
-        out = members_of(model)[0]._batched(images, lambda px: self.predict_from_pixels(model, px), batch_size)
+        out = members_of(model)[0].batched(images, lambda px: self.predict_from_pixels(model, px), batch_size)
         return out.numpy().astype(np.float64)
 
     def with_quantity(self, name: str, unit: str, scale: float, weight: torch.Tensor, bias: torch.Tensor,

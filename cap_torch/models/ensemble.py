@@ -145,7 +145,7 @@ class CAPEnsemble(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            return self.members[0]._batched(images, self.factors_from_pixels, batch_size)
+            return self.members[0].batched(images, self.factors_from_pixels, batch_size)
         finally:
             self.train(was_training)
 

@@ -108,7 +108,7 @@ class NewAffordanceHead(nn.Module):
             z = self.base.embed_pixels(pixels)
             return self.base.category_head.log_posterior(z), self.logits_from_z(z)
 
-        return self.base._batched(images, fn, batch_size)
+        return self.base.batched(images, fn, batch_size)
 
 
 def _posterior(model, frames, sel: np.ndarray, col: int, log_post: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:

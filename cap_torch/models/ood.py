@@ -117,7 +117,7 @@ def training_pass(model, images, *, batch_size: int = 512) -> tuple[Moments, tor
         moments.add(feats.cpu(), labels.cpu())
         return labels, lpz
 
-    labels, lpz = model._batched(images, one_pass, batch_size)
+    labels, lpz = model.batched(images, one_pass, batch_size)
     return moments, labels, lpz if model.has_categories else None
 
 

@@ -78,7 +78,7 @@ class RegressionHead(nn.Module):
 
     def predict(self, images, *, batch_size: int = 512) -> torch.Tensor:
         """The continuous affordance values ``(B, K)`` (scaled units)."""
-        return self.base._batched(images, self.predict_from_pixels, batch_size)
+        return self.base.batched(images, self.predict_from_pixels, batch_size)
 
 
 def check_targets(targets, mask=None, censored=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -73,7 +73,7 @@ class Encoded:
             key = ("object", id(images), len(images))
         if key not in self._kept:
             enc = self.model.encoder
-            feats, z = self.model._batched(images, lambda p: ood.stage_features(enc, p, with_z=True), self.batch_size)
+            feats, z = self.model.batched(images, lambda p: ood.stage_features(enc, p, with_z=True), self.batch_size)
             self._kept[key] = (images, feats, z)
         return self._kept[key][1:]
 
