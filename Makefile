@@ -17,7 +17,7 @@ train: dataset
 	$(PY) train.py --config $(CONFIG) --dataset=$(DATASET)
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 # the end-to-end cases marked slow (CI runs them after `make test`)
 test-slow: setup

@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_sim.py                 # a 28-episode recording, 3 repeats
     .venv/bin/python benchmarks/bench_sim.py --full          # plus the default recipe, once
     .venv/bin/python benchmarks/bench_sim.py --shards 2      # only: 1 process vs 2 shards at once
+    .venv/bin/python benchmarks/bench_sim.py --render-threads 2 0 --write docs/results/recording.md
 
 Stages are timed inside one process on the same episodes, side by side: physics (mj_step
 in the experiments), rendering (64x64 frames plus camera noise), scene building (MJCF compile
@@ -17,6 +18,11 @@ allow from those: ``labelled / max(writer CPU, all CPU / 2)`` (startup latency n
 Targets: >= 200 labelled frames/s with 2 workers at 64x64; the default recipe (about 8,000
 labelled frames) in under 120 s.
 
+``--render-threads A B ...`` times the stages and a 2-worker recording once per value of Mesa's
+``LP_NUM_THREADS`` (llvmpipe's helper threads; ``cap_torch.sim.gl`` sets 0 unless it is set), each
+in a fresh process, the values in turn every repeat, and prints (``--write``: into a page) their
+medians side by side with the machine.
+
 ``--shards N`` times sharded recording instead, as N machines would run it: one
 ``python -m cap_torch.sim record --workers 1`` of the recipe, against N ``record --shard I/N
 --workers 1`` processes started at once followed by ``merge``, each a fresh process (imports
@@ -29,6 +35,7 @@ would need (waits on the disk not included).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import shutil
@@ -194,6 +201,62 @@ def shard_report(args) -> dict[str, float]:
     return {k: _median(runs, k) for k in runs[0]}
 
 
+def one_setting(args) -> dict:
+    """This process's stages and one ``args.workers``-worker recording (``--json``), as a dict."""
+    import cap_torch.data  # noqa: F401  (lerobot's import stays out of the timings)
+
+    cfg = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}", f"--episodes={args.episodes}"])
+    run = stages(cfg, min(args.episodes, 14), seed=args.seed)
+    res = end_to_end(cfg, args.workers, seed=args.seed)
+    return {**{f"stage_{k}": v for k, v in run.items()}, **res}
+
+
+def render_threads_report(args) -> str:
+    """The stages and a recording per ``LP_NUM_THREADS`` value, in turn, each a fresh process."""
+    import _timing as timing
+
+    runs: dict[str, list[dict]] = {v: [] for v in args.render_threads}
+    load0 = os.getloadavg()
+    for r in range(args.repeats):
+        for value in args.render_threads:
+            env = {**os.environ, "LP_NUM_THREADS": value}
+            env.pop("CAP_TORCH_GL_OK", None)
+            cmd = [sys.executable, __file__, "--json", f"--episodes={args.episodes}", f"--workers={args.workers}",
+                   f"--image-size={args.image_size}", f"--seed={r}"]
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+            if out.returncode:
+                raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+            runs[value].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(f"  repeat {r + 1}, LP_NUM_THREADS={value}: {runs[value][-1]['lfps']:.0f} labelled frames/s", file=sys.stderr, flush=True)
+    base = args.render_threads[0]
+    head = " | ".join(f"LP_NUM_THREADS={v}" for v in args.render_threads)
+    lines = ["# Recording: where a frame's time goes", "",
+             f"Written by `.venv/bin/python benchmarks/bench_sim.py {' '.join(sys.argv[1:])}` on {timing.machine()}; load average "
+             f"{load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after. The preset's recipe (`configs/default.toml` [sim]: the front and the "
+             f"bumper camera, {args.image_size}x{args.image_size}) for {args.episodes} episodes; each setting of Mesa's llvmpipe helper "
+             f"threads (`LP_NUM_THREADS`) in a fresh process, in turn, {args.repeats} repeat(s); medians. The pixels are the same under "
+             "each (`tests/test_sim_record.py`).", "",
+             "Per stage, one process (ms per frame; `rendering` holds the three renders of a frame, front, bumper and the "
+             "segmentation that decides which frames a label reaches, and the camera noise; `writing` is lerobot's `add_frame` and "
+             "`save_episode`, PNG encoding included):", "",
+             f"| stage | {head} |", "|---" * (len(args.render_threads) + 1) + "|"]
+    for stage in ("physics", "rendering", "scene", "writing", "finalize"):
+        cells = [f"{_median([{'x': 1e3 * x[f'stage_{stage}'] / x['stage_frames']} for x in runs[v]], 'x'):.2f}" for v in args.render_threads]
+        lines.append(f"| {stage} | {' | '.join(cells)} |")
+    lines += ["", f"End to end, `record` with {args.workers} workers (the calling process writes):", "",
+              f"| | {head} |", "|---" * (len(args.render_threads) + 1) + "|"]
+    for label, key, fmt in (("wall, s", "wall", ".1f"), ("labelled frames/s", "lfps", ".0f"), ("frames/s", "fps", ".0f"),
+                            ("writer's CPU, ms per labelled frame", "writer_ms", ".2f"), ("workers' CPU, ms per labelled frame", "worker_ms", ".2f"),
+                            ("labelled frames/s two idle cores would allow", "idle_lfps", ".0f")):
+        for v in args.render_threads:
+            for x in runs[v]:
+                x["writer_ms"], x["worker_ms"] = 1e3 * x["parent_cpu"] / x["labelled"], 1e3 * x["worker_cpu"] / x["labelled"]
+        lines.append(f"| {label} | {' | '.join(format(_median(runs[v], key), fmt) for v in args.render_threads)} |")
+    ratio = {v: _median(runs[v], "lfps") / _median(runs[base], "lfps") for v in args.render_threads}
+    lines += ["", "Labelled frames/s against LP_NUM_THREADS=" + base + ": " + ", ".join(f"{v}: {ratio[v]:.2f}x" for v in args.render_threads) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
@@ -206,7 +269,22 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--full", action="store_true", help="also record the default preset's recipe once")
     p.add_argument("--shards", type=int, default=0, help="only time 1 process against this many shards plus merge")
+    p.add_argument("--render-threads", nargs="*", default=None, help="only: the stages and a recording per LP_NUM_THREADS value")
+    p.add_argument("--write", type=Path, default=None, help="with --render-threads: write the page here")
+    p.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.json:
+        print(json.dumps(one_setting(args)))
+        return
+    if args.render_threads:
+        text = render_threads_report(args)
+        print(text)
+        if args.write:
+            from cap_torch.atomic import write_text_atomic
+
+            write_text_atomic(args.write, text)
+        return
     if args.shards:
         shard_report(args)
         return
