@@ -12,8 +12,9 @@ Under Mesa's software rasteriser (llvmpipe, what headless machines without a GPU
 64-pixel frame is too small to share out: its helper threads, one per core in every recording
 process, cost more than they save, so :func:`select_backend` has llvmpipe render in the calling
 thread (``LP_NUM_THREADS=0``, unless the variable is set) and each simulation worker keeps to
-its own core. The pixels are the same (``tests/test_sim_record.py``); a simulated frame takes
-about a fifth less time (``benchmarks/bench_sim.py``).
+its own core. The pixels are the same (``tests/test_sim_record.py``); a frame's three renders
+take about a tenth less time on an idle 2-core machine, and more is saved when other work
+shares the cores (``benchmarks/bench_sim.py --render-threads 2 0``, ``docs/results/recording.md``).
 """
 
 from __future__ import annotations
