@@ -15,7 +15,7 @@ chunks are the preset's (``chunk_episodes``). Figures are medians over ``--repea
 On a shared machine wall time depends on what else runs, so each end-to-end run also reports
 the CPU seconds of the writing process and of the workers, and the rate two idle cores would
 allow from those: ``labelled / max(writer CPU, all CPU / 2)`` (startup latency not included).
-Targets: >= 200 labelled frames/s with 2 workers at 64x64; the default recipe (about 8,000
+Targets: >= 300 labelled frames/s with 2 workers at 64x64; the default recipe (about 8,000
 labelled frames) in under 120 s.
 
 ``--render-threads A B ...`` times the stages and a 2-worker recording once per value of Mesa's
@@ -288,6 +288,11 @@ def main() -> None:
     if args.shards:
         shard_report(args)
         return
+    default_report(args)
+
+
+def default_report(args) -> None:
+    """Print the stages of one process and the end-to-end rates with ``args.workers`` and with one worker."""
     import cap_torch.data  # noqa: F401  (lerobot's import, a few seconds, stays out of the timings)
 
     cfg = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}", f"--episodes={args.episodes}"])
@@ -321,7 +326,7 @@ def main() -> None:
               f"two idle cores would allow {_median(res, 'idle_lfps'):.0f} labelled frames/s")
     speedup = _median(multi, "lfps") / _median(one, "lfps")
     print(f"\n  speed-up {args.workers} workers / 1 worker: {speedup:.2f}x")
-    print(f"  target >= 200 labelled frames/s: {'met' if _median(multi, 'lfps') >= 200 else 'NOT met'} (wall)")
+    print(f"  target >= 300 labelled frames/s: {'met' if _median(multi, 'lfps') >= 300 else 'NOT met'} (wall)")
 
     if args.full:
         full = load_config(SimConfig, "sim", "default", [f"--image_size={args.image_size}"])
