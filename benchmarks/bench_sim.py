@@ -241,16 +241,15 @@ def render_threads_report(args) -> str:
              "`save_episode`, PNG encoding included):", "",
              f"| stage | {head} |", "|---" * (len(args.render_threads) + 1) + "|"]
     for stage in ("physics", "rendering", "scene", "writing", "finalize"):
-        cells = [f"{_median([{'x': 1e3 * x[f'stage_{stage}'] / x['stage_frames']} for x in runs[v]], 'x'):.2f}" for v in args.render_threads]
+        cells = [f"{statistics.median(1e3 * x[f'stage_{stage}'] / x['stage_frames'] for x in runs[v]):.2f}" for v in args.render_threads]
         lines.append(f"| {stage} | {' | '.join(cells)} |")
+    for x in (x for v in args.render_threads for x in runs[v]):
+        x["writer_ms"], x["worker_ms"] = 1e3 * x["parent_cpu"] / x["labelled"], 1e3 * x["worker_cpu"] / x["labelled"]
     lines += ["", f"End to end, `record` with {args.workers} workers (the calling process writes):", "",
               f"| | {head} |", "|---" * (len(args.render_threads) + 1) + "|"]
     for label, key, fmt in (("wall, s", "wall", ".1f"), ("labelled frames/s", "lfps", ".0f"), ("frames/s", "fps", ".0f"),
                             ("writer's CPU, ms per labelled frame", "writer_ms", ".2f"), ("workers' CPU, ms per labelled frame", "worker_ms", ".2f"),
                             ("labelled frames/s two idle cores would allow", "idle_lfps", ".0f")):
-        for v in args.render_threads:
-            for x in runs[v]:
-                x["writer_ms"], x["worker_ms"] = 1e3 * x["parent_cpu"] / x["labelled"], 1e3 * x["worker_cpu"] / x["labelled"]
         lines.append(f"| {label} | {' | '.join(format(_median(runs[v], key), fmt) for v in args.render_threads)} |")
     ratio = {v: _median(runs[v], "lfps") / _median(runs[base], "lfps") for v in args.render_threads}
     lines += ["", "Labelled frames/s against LP_NUM_THREADS=" + base + ": " + ", ".join(f"{v}: {ratio[v]:.2f}x" for v in args.render_threads) + "."]

@@ -243,7 +243,7 @@ def test_a_dead_worker_is_an_error_not_a_hang():
 
 
 _FRAMES_DIGEST = (
-    "import hashlib, sys\n"
+    "import hashlib, os\n"
     "from cap_torch.sim.config import SimConfig\n"
     "from cap_torch.sim.episodes import run_episode\n"
     "from cap_torch.sim.gl import OffscreenRenderer\n"
@@ -252,7 +252,7 @@ _FRAMES_DIGEST = (
     "h = hashlib.sha256()\n"
     "for f in ep.frames:\n"
     "    h.update(f['observation.images.front'].tobytes()); h.update(f['observation.images.bumper'].tobytes())\n"
-    "import os; print(os.environ.get('LP_NUM_THREADS'), len(ep.frames), h.hexdigest())\n"
+    "print(os.environ.get('LP_NUM_THREADS'), len(ep.frames), h.hexdigest())\n"
 )
 
 

@@ -135,8 +135,8 @@ def apply_augment(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, tor
         matrix, offset = colour  # (B, 3, 3), (B, V)
         out = torch.einsum("bij,bjhvw->bihvw", matrix.to(dev), out.view(b, 3, h, n_views, w))
         out = out.add_(offset.to(dev).view(b, 1, 1, n_views, 1)).view(b, 3, h, width)
-        return out.clamp_(0.0, 1.0)
-    return out.clamp(0.0, 1.0)  # hue turns and gains can leave [0, 1]
+        return out.clamp_(0.0, 1.0)  # hue turns and gains can leave [0, 1]
+    return out.clamp(0.0, 1.0)
 
 
 def _moved(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor], n_views: int) -> torch.Tensor:
@@ -154,8 +154,8 @@ def _moved(pixels: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tens
         cols = torch.where(draws["flip"][:, None], w - 1 - cols, cols)
     views = torch.arange(n_views)[None, :, None] * w  # (1, V, 1): each view within its own frame
     cols = (views + cols[:, None, :]).reshape(b, 1, width)  # (B, 1, V * W)
-    index = (rows[:, :, None] * width + cols).view(b, 1, h * width).expand(b, c, h * width)  # (B, 3, H * V * W)
-    return pixels.reshape(b, c, h * width).gather(2, index.to(dev)).view(b, c, h, width)
+    index = (rows[:, :, None] * width + cols).view(b, 1, h * width).to(dev).expand(b, c, h * width)  # (B, 3, H * V * W)
+    return pixels.reshape(b, c, h * width).gather(2, index).view(b, c, h, width)
 
 
 def _colour_map(views: torch.Tensor, cfg: AugmentConfig, draws: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor] | None:
